@@ -1,0 +1,141 @@
+"""Model configuration: every open modelling choice of SPEC.md (sections 1, 6, 7) as a named option.
+
+One frozen dataclass, :class:`ModelConfig`, carries the physical parameter set, friction, torque
+limit, controller phase rule, saturation placement, the sampled-data controller rate, integrator
+settings and time limit. It is hashable and serialisable (JSON) so that meshes and policy tables
+can record which model they were built from (:meth:`ModelConfig.model_hash`).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+import math
+from pathlib import Path
+
+PARAMETER_SETS = {
+    # RABBIT hardware set (Chevallereau et al. 2003; Westervelt et al. 2007). COM offsets are
+    # measured from the proximal joint: hip for torso and femurs, knee for tibias.
+    "rabbit": dict(m_torso=12.0, L_torso=0.625, I_torso=1.33, c_torso=0.24,
+                   m_femur=6.8, L_femur=0.40, I_femur=0.47, c_femur=0.11,
+                   m_tibia=3.2, L_tibia=0.40, I_tibia=0.20, c_tibia=0.24),
+    # The parameter set of the HZD papers (Westervelt, Grizzle, Koditschek 2003).
+    "hzd": dict(m_torso=20.0, L_torso=0.625, I_torso=2.22, c_torso=0.20,
+                m_femur=6.8, L_femur=0.40, I_femur=1.08, c_femur=0.163,
+                m_tibia=3.2, L_tibia=0.40, I_tibia=0.93, c_tibia=0.128),
+}
+PHASE_RULES = ("walking", "literal")
+SATURATIONS = ("clip", "none")
+IMPACT_GROUNDS = ("struck", "next")
+REFLECTED_ROTOR_INERTIA = 50.0**2 * 3.32e-4  # kg m^2, gear ratio 50, rotor 3.32e-4 kg m^2
+
+
+@dataclasses.dataclass(frozen=True)
+class ModelConfig:
+    """All modelling options of the biped, its controllers and the step map.
+
+    Attributes
+    ----------
+    parameter_set : {"rabbit", "hzd"}
+        Link masses, lengths, inertias and COM offsets (SPEC.md section 1).
+    rotor_inertia : float
+        Reflected rotor inertia added on each actuated relative joint q1..q4 [kg m^2]
+        (0 = none; ``REFLECTED_ROTOR_INERTIA`` = 0.83 is the full RABBIT value).
+    gravity : float
+        [m/s^2].
+    mu : float
+        Static friction coefficient of the ground (stance foot and impact impulse).
+    torque_limit : float
+        Saturation of every joint torque [N m], link side.
+    phase_rule : {"walking", "literal"}
+        Reference switch of eq. 13. ``"walking"``: ref1 from the start of the step while the stance
+        femur is in front of the vertical (theta1 > pi), ref2 after it passes the vertical.
+        ``"literal"``: the paper's text read in SPEC.md's convention, ref1 while theta1 <= pi.
+        The switch instant is located exactly (root-finding on theta1 = pi).
+    saturation : {"clip", "none"}
+        ``"clip"`` clips each torque of the feedback-linearising law to +-torque_limit.
+    control_dt : float
+        Sampling period of the digital controller [s]; torques are held (zero-order hold)
+        between samples and recomputed at every sample, at the reference switch and at t = 0.
+    substeps : int
+        RK4 steps per control period (the integrator step is control_dt / substeps).
+    max_step_time : float
+        A swing phase lasting longer than this is a failure (``timeout``) [s].
+    impact_ground : {"struck", "next"}
+        Ground whose normal is used for the impact checks: ``"struck"`` = the ground line the
+        swing foot hit (through both feet), ``"next"`` = the slope of the coming step.
+    """
+
+    parameter_set: str = "rabbit"
+    rotor_inertia: float = 0.0
+    gravity: float = 9.81
+    mu: float = 0.6
+    torque_limit: float = 50.0
+    phase_rule: str = "walking"
+    saturation: str = "clip"
+    control_dt: float = 1e-3
+    substeps: int = 1
+    max_step_time: float = 2.0
+    impact_ground: str = "struck"
+
+    def __post_init__(self):
+        if self.parameter_set not in PARAMETER_SETS:
+            raise ValueError(f"unknown parameter_set {self.parameter_set!r}; expected one of {sorted(PARAMETER_SETS)}")
+        if self.phase_rule not in PHASE_RULES:
+            raise ValueError(f"unknown phase_rule {self.phase_rule!r}; expected one of {PHASE_RULES}")
+        if self.saturation not in SATURATIONS:
+            raise ValueError(f"unknown saturation {self.saturation!r}; expected one of {SATURATIONS}")
+        if self.impact_ground not in IMPACT_GROUNDS:
+            raise ValueError(f"unknown impact_ground {self.impact_ground!r}; expected one of {IMPACT_GROUNDS}")
+        for name in ("rotor_inertia", "gravity", "mu", "torque_limit", "control_dt", "max_step_time"):
+            val = getattr(self, name)
+            if not (isinstance(val, (int, float)) and math.isfinite(val)):
+                raise ValueError(f"{name} must be a finite number, got {val!r}")
+        if self.rotor_inertia < 0 or self.mu <= 0 or self.torque_limit <= 0 or self.gravity <= 0:
+            raise ValueError("rotor_inertia must be >= 0 and mu, torque_limit, gravity > 0")
+        if not (1e-5 <= self.control_dt <= 1e-2):
+            raise ValueError(f"control_dt must be in [1e-5, 1e-2] s, got {self.control_dt}")
+        if not (isinstance(self.substeps, int) and 1 <= self.substeps <= 64):
+            raise ValueError(f"substeps must be an integer in [1, 64], got {self.substeps!r}")
+        if not (0.1 <= self.max_step_time <= 20):
+            raise ValueError(f"max_step_time must be in [0.1, 20] s, got {self.max_step_time}")
+
+    @property
+    def params(self) -> dict:
+        return dict(PARAMETER_SETS[self.parameter_set])
+
+    def to_dict(self) -> dict:
+        return dataclasses.asdict(self)
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "ModelConfig":
+        known = {f.name for f in dataclasses.fields(cls)}
+        unknown = set(d) - known
+        if unknown:
+            raise ValueError(f"unknown model option(s) {sorted(unknown)}; known: {sorted(known)}")
+        return cls(**d)
+
+    @classmethod
+    def from_file(cls, path) -> "ModelConfig":
+        p = Path(path)
+        try:
+            d = json.loads(p.read_text())
+        except FileNotFoundError:
+            raise ValueError(f"model config file {p} does not exist") from None
+        except json.JSONDecodeError as exc:
+            raise ValueError(f"model config file {p} is not valid JSON: {exc}") from None
+        if not isinstance(d, dict):
+            raise ValueError(f"model config file {p} must hold a JSON object")
+        return cls.from_dict(d)
+
+    def replace(self, **changes) -> "ModelConfig":
+        return dataclasses.replace(self, **changes)
+
+    def model_hash(self) -> str:
+        """Short hash of everything that changes the step map (16 hex digits)."""
+        blob = json.dumps(self.to_dict(), sort_keys=True).encode()
+        return hashlib.sha256(blob).hexdigest()[:16]
+
+
+DEFAULT_CONFIG = ModelConfig()
