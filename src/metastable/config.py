@@ -28,6 +28,7 @@ PARAMETER_SETS = {
 PHASE_RULES = ("walking", "literal")
 SATURATIONS = ("clip", "none")
 IMPACT_GROUNDS = ("struck", "next")
+FRICTION_CHECKS = ("dense", "off")
 REFLECTED_ROTOR_INERTIA = 50.0**2 * 3.32e-4  # kg m^2, gear ratio 50, rotor 3.32e-4 kg m^2
 
 
@@ -62,6 +63,9 @@ class ModelConfig:
         RK4 steps per control period (the integrator step is control_dt / substeps).
     max_step_time : float
         A swing phase lasting longer than this is a failure (``timeout``) [s].
+    friction_check : {"dense", "off"}
+        ``"dense"``: stance-foot friction (validity condition 1) checked at the start of every
+        integrator step; ``"off"``: not enforced (for gait searches and studies only).
     impact_ground : {"struck", "next"}
         Ground whose normal is used for the impact checks: ``"struck"`` = the ground line the
         swing foot hit (through both feet), ``"next"`` = the slope of the coming step.
@@ -78,6 +82,7 @@ class ModelConfig:
     substeps: int = 1
     max_step_time: float = 2.0
     impact_ground: str = "struck"
+    friction_check: str = "dense"
 
     def __post_init__(self):
         if self.parameter_set not in PARAMETER_SETS:
@@ -88,6 +93,8 @@ class ModelConfig:
             raise ValueError(f"unknown saturation {self.saturation!r}; expected one of {SATURATIONS}")
         if self.impact_ground not in IMPACT_GROUNDS:
             raise ValueError(f"unknown impact_ground {self.impact_ground!r}; expected one of {IMPACT_GROUNDS}")
+        if self.friction_check not in FRICTION_CHECKS:
+            raise ValueError(f"unknown friction_check {self.friction_check!r}; expected one of {FRICTION_CHECKS}")
         for name in ("rotor_inertia", "gravity", "mu", "torque_limit", "control_dt", "max_step_time"):
             val = getattr(self, name)
             if not (isinstance(val, (int, float)) and math.isfinite(val)):

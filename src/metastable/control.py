@@ -1,0 +1,169 @@
+"""Sliding-mode controllers zeta_1 and zeta_2 of the paper (eqs. 6-13, Tables I and II).
+
+Controlled outputs (eq. 6): ``q_c = [theta_2, q3, q4, theta_5] = S q``. The feedback-linearising
+law (eq. 7)
+
+    u = (S D^-1 B)^-1 (v + S D^-1 (C dq + G))
+
+gives ``ddq_c = v`` while no torque saturates. With ``e = q_c - q_c_ref`` and
+``sigma_i = de_i + e_i / tau_i`` (eq. 10), the sliding law is
+``v_i = -k_i |sigma_i|^(2 alpha_i - 1) sign(sigma_i)`` (eq. 11). Torques are then clipped to
++-torque_limit (SPEC.md section 6, *inferred* placement) and the true dynamics integrated.
+
+The controller is digital: it is evaluated at the samples of period ``ModelConfig.control_dt``
+(and at the exactly located reference switch) and its torques are held in between. Gains are in
+radians (SPEC.md section 7 explains why).
+
+Controllers are named 1 and 2 at every user-facing edge; ``z = controller - 1`` inside.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numba as nb
+import numpy as np
+
+from .model import B_INPUT, chol5, cholsolve5, dynamics_abs, gauss_solve, torque_to_abs
+
+CONTROLLERS = (1, 2)
+
+# Table I: tau [s], k, alpha for i = 1..4
+GAINS = np.array([
+    [1 / 10, 50.0, 0.7],
+    [1 / 10, 100.0, 0.7],
+    [1 / 20, 75.0, 0.7],
+    [1 / 5, 10.0, 0.7],
+])
+# Table II (degrees): theta2_ref1, theta2_ref2, q3_ref, q4_ref1, q4_ref2, theta5_ref
+REFERENCES_DEG = np.array([
+    [225.0, 204.0, 0.0, -60.0, -21.0, 0.0],    # zeta_1
+    [230.0, 210.0, 0.0, -45.0, -25.0, -15.0],  # zeta_2
+])
+REFERENCES_RAD = np.deg2rad(REFERENCES_DEG)
+S_OUTPUT = np.array([[0, 1, 0, 0, 1], [0, 0, 1, 0, 0], [0, 0, 0, 1, 0], [0, 0, 0, 0, 1]], dtype=float)
+"""Output matrix S of eq. (7): q_c = S q."""
+
+
+def validate_controller(controller) -> int:
+    """Return the controller as int 1 or 2, or raise ValueError naming the bad value."""
+    try:
+        c = int(controller)
+    except (TypeError, ValueError):
+        raise ValueError(f"unknown controller {controller!r}; expected 1 or 2") from None
+    if c not in CONTROLLERS or (isinstance(controller, float) and controller != c):
+        raise ValueError(f"unknown controller {controller!r}; expected 1 or 2")
+    return c
+
+
+@nb.njit(cache=True, inline="always")
+def outputs_abs(th, dth, yc, dyc):
+    """q_c and its rate from absolute angles: [theta_2, q3, q4, theta_5]."""
+    yc[0] = th[3]
+    yc[1] = th[0] - th[1]
+    yc[2] = th[4] - th[3]
+    yc[3] = th[2]
+    dyc[0] = dth[3]
+    dyc[1] = dth[0] - dth[1]
+    dyc[2] = dth[4] - dth[3]
+    dyc[3] = dth[2]
+
+
+@nb.njit(cache=True, inline="always")
+def in_phase_one(th1, phase_rule):
+    """True when reference set 1 applies (eq. 13). phase_rule 0 = 'walking', 1 = 'literal'."""
+    if phase_rule == 0:
+        return th1 > math.pi
+    return th1 <= math.pi
+
+
+@nb.njit(cache=True)
+def control_law(th, dth, z, phase_one, refs, gains, torque_limit, saturate, pv, D, L, h, work, u):
+    """Joint torques u (4) of controller z (0 or 1) at state (th, dth) in absolute coordinates.
+
+    ``work`` is a scratch array of at least 60 floats. Returns nothing; fills u.
+    """
+    dynamics_abs(th, dth, pv, D, h)
+    chol5(D, L)
+    # X = D^-1 W (W = T^-T B, columns = generalised forces of unit joint torques); y = D^-1 h
+    X = work[0:20]     # column-major 5x4
+    tau = work[20:25]
+    e4 = work[25:29]
+    y = work[29:34]
+    A = work[34:50].reshape((4, 4))
+    b = work[50:54]
+    yc = work[54:58]
+    for j in range(4):
+        for k in range(4):
+            e4[k] = 0.0
+        e4[j] = 1.0
+        torque_to_abs(e4, tau)
+        cholsolve5(L, tau, tau)
+        for i in range(5):
+            X[5 * j + i] = tau[i]
+    for i in range(5):
+        y[i] = h[i]
+    cholsolve5(L, y, y)
+    # P = S T^-1: rows pick theta_2, theta_t1 - theta_1, theta_t2 - theta_2, theta_5 (see outputs_abs)
+    for j in range(4):
+        c = X[5 * j:5 * j + 5]
+        A[0, j] = c[3]
+        A[1, j] = c[0] - c[1]
+        A[2, j] = c[4] - c[3]
+        A[3, j] = c[2]
+    b[0] = y[3]
+    b[1] = y[0] - y[1]
+    b[2] = y[4] - y[3]
+    b[3] = y[2]
+    # references
+    outputs_abs(th, dth, yc, e4)  # yc = q_c, e4 = dq_c
+    if phase_one:
+        r0 = refs[z, 0]
+        r2 = refs[z, 3]
+    else:
+        r0 = refs[z, 1]
+        r2 = refs[z, 4]
+    ref = (r0, refs[z, 2], r2, refs[z, 5])
+    for i in range(4):
+        e = yc[i] - ref[i]
+        sig = e4[i] + e / gains[i, 0]
+        mag = gains[i, 1] * math.pow(abs(sig), 2.0 * gains[i, 2] - 1.0)
+        v = -mag if sig > 0 else (mag if sig < 0 else 0.0)
+        b[i] += v
+    # solve A u = b (4x4)
+    gauss_solve(A, b, 4)
+    for i in range(4):
+        u[i] = b[i]
+    if saturate:
+        for i in range(4):
+            if u[i] > torque_limit:
+                u[i] = torque_limit
+            elif u[i] < -torque_limit:
+                u[i] = -torque_limit
+
+
+def control_torques(x, controller, config=None, phase_one=None):
+    """Python entry point: saturated torques u (4, N m) of ``controller`` (1 or 2) at state x.
+
+    ``phase_one`` overrides the reference-set choice (default: the configured phase rule).
+    """
+    from .config import DEFAULT_CONFIG
+    from .model import T_Q_TO_ABS, model_arrays
+
+    cfg = config or DEFAULT_CONFIG
+    c = validate_controller(controller)
+    x = np.asarray(x, dtype=float)
+    if x.shape != (10,) or not np.all(np.isfinite(x)):
+        raise ValueError("state must be 10 finite values")
+    th = T_Q_TO_ABS @ x[:5]
+    dth = T_Q_TO_ABS @ x[5:]
+    rule = 0 if cfg.phase_rule == "walking" else 1
+    p1 = bool(in_phase_one(th[1], rule)) if phase_one is None else bool(phase_one)
+    u = np.zeros(4)
+    control_law(th, dth, c - 1, p1, REFERENCES_RAD, GAINS, cfg.torque_limit, cfg.saturation == "clip",
+                model_arrays(cfg), np.empty((5, 5)), np.zeros((5, 5)), np.empty(5), np.empty(64), u)
+    return u
+
+
+__all__ = ["CONTROLLERS", "GAINS", "REFERENCES_DEG", "REFERENCES_RAD", "S_OUTPUT", "B_INPUT",
+           "validate_controller", "control_torques"]

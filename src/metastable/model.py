@@ -1,0 +1,473 @@
+"""Five-link planar point-foot biped (RABBIT-like): dynamics, kinematics, impact map, relabelling.
+
+Derivation (by hand, in absolute link angles; this module is its own generator)
+-------------------------------------------------------------------------------
+Conventions are those of SPEC.md section 2: world x forward, y up; an absolute angle theta is
+measured counter-clockwise from the upward vertical and a link at angle theta points along
+``e(theta) = (-sin theta, cos theta)`` from its proximal joint. The five absolute angles, in the
+order used internally, are
+
+    th = [theta_t1 (stance tibia), theta_1 (stance femur), theta_5 (torso),
+          theta_2 (swing femur), theta_t2 (swing tibia)] = T q,
+
+with ``T`` the constant integer matrix of :data:`T_Q_TO_ABS` (theta_t1 = q1+q3+q5, theta_1 = q1+q5,
+theta_5 = q5, theta_2 = q2+q5, theta_t2 = q2+q4+q5). With the stance foot at the origin every point
+of the robot is a constant combination ``p = sum_i a_i e(th_i)``; e.g. the hip is
+``-L_t e(th_t1) - L_f e(th_1)``. For centres of mass with coefficients ``a_ki`` (link k, angle i),
+the kinetic energy is
+
+    T = 1/2 sum_ij M_ij cos(th_i - th_j) dth_i dth_j + 1/2 sum_i I_i dth_i^2,
+    M_ij = sum_k m_k a_ki a_kj,
+
+and the potential energy ``V = g sum_i mb_i cos th_i`` with ``mb_i = sum_k m_k a_ki``. Lagrange's
+equations give, in absolute coordinates,
+
+    D_abs(th) ddth + h_abs(th, dth) = tau_abs,
+    D_abs_ij = M_ij cos(th_i - th_j) + I_i delta_ij (+ rotor inertia),
+    h_abs_i  = sum_j M_ij sin(th_i - th_j) dth_j^2 - g mb_i sin th_i,
+
+and the joint torques u (acting on the relative angles q1..q4, B = [I4; 0]) enter as
+``tau_abs = T^-T B u``. The relative-coordinate model of the paper's eq. (1) follows exactly:
+``D(q) = T^T D_abs T`` and ``C(q, dq) dq + G(q) = T^T h_abs``. Reflected rotor inertia ``J_r`` on
+each actuated relative joint adds ``diag(J_r, J_r, J_r, J_r, 0)`` to ``D(q)``.
+
+The rigid impact (SPEC.md section 4) uses extended coordinates (th, p) with p the stance-foot
+position; its inertia couples the foot velocity through ``mb_i e'(th_i)``. It is solved in the
+same absolute coordinates (the impact equations are invariant under the linear change q -> th).
+
+Numba kernels take a packed parameter vector (see :func:`model_arrays`) and preallocated work
+arrays, so that nothing allocates inside the integration loop.
+"""
+
+from __future__ import annotations
+
+import functools
+import math
+
+import numba as nb
+import numpy as np
+
+from .config import DEFAULT_CONFIG, ModelConfig
+
+# theta = T q  (absolute link angles from the paper's coordinates)
+T_Q_TO_ABS = np.array(
+    [[1, 0, 1, 0, 1],   # stance tibia
+     [1, 0, 0, 0, 1],   # stance femur (theta_1)
+     [0, 0, 0, 0, 1],   # torso (theta_5)
+     [0, 1, 0, 0, 1],   # swing femur (theta_2)
+     [0, 1, 0, 1, 1]],  # swing tibia
+    dtype=float)
+T_ABS_TO_Q = np.linalg.inv(T_Q_TO_ABS).round()
+B_INPUT = np.vstack([np.eye(4), np.zeros((1, 4))])
+"""Input matrix B of eq. (1): u1..u4 act on q1..q4."""
+RELABEL = np.array([[0, 1, 0, 0, 0], [1, 0, 0, 0, 0], [0, 0, 0, 1, 0], [0, 0, 1, 0, 0], [0, 0, 0, 0, 1]],
+                   dtype=float)
+"""Relabelling matrix R of eq. (4): swaps (q1, q2) and (q3, q4)."""
+
+# Named points (rows of the point-coefficient table).
+POINT_NAMES = ("knee1", "hip", "knee2", "foot2", "torso_top")
+P_KNEE1, P_HIP, P_KNEE2, P_FOOT2, P_TORSO_TOP = range(5)
+
+# Layout of the packed parameter vector.
+_OFF_MM = 0          # 25: M_ij
+_OFF_DC = 25         # 25: constant part of D_abs (link inertias + rotor)
+_OFF_GC = 50         # 5: g * mb_i
+_OFF_MB = 55         # 5: mb_i
+_OFF_MTOT = 60       # 1: total mass
+_OFF_PTS = 61        # 25: point coefficients (5 points x 5 angles)
+_OFF_G = 86          # 1: gravity
+PV_SIZE = 87
+
+
+def _link_tables(p: dict):
+    """COM coefficient rows, masses and inertias of the five links, point coefficient rows."""
+    Lt, Lf, LT = p["L_tibia"], p["L_femur"], p["L_torso"]
+    ct, cf, cT = p["c_tibia"], p["c_femur"], p["c_torso"]
+    com = np.array([
+        [-(Lt - ct), 0, 0, 0, 0],        # stance tibia (COM ct below the knee)
+        [-Lt, -Lf + cf, 0, 0, 0],        # stance femur (COM cf below the hip)
+        [-Lt, -Lf, cT, 0, 0],            # torso
+        [-Lt, -Lf, 0, cf, 0],            # swing femur
+        [-Lt, -Lf, 0, Lf, ct],           # swing tibia
+    ])
+    masses = np.array([p["m_tibia"], p["m_femur"], p["m_torso"], p["m_femur"], p["m_tibia"]])
+    inertias = np.array([p["I_tibia"], p["I_femur"], p["I_torso"], p["I_femur"], p["I_tibia"]])
+    pts = np.array([
+        [-Lt, 0, 0, 0, 0],               # knee1
+        [-Lt, -Lf, 0, 0, 0],             # hip
+        [-Lt, -Lf, 0, Lf, 0],            # knee2
+        [-Lt, -Lf, 0, Lf, Lt],           # foot2 (swing foot)
+        [-Lt, -Lf, LT, 0, 0],            # torso top
+    ])
+    return com, masses, inertias, pts
+
+
+@functools.lru_cache(maxsize=64)
+def model_arrays(config: ModelConfig = DEFAULT_CONFIG) -> np.ndarray:
+    """Packed parameter vector (float64, read-only) used by every numba kernel."""
+    com, masses, inertias, pts = _link_tables(config.params)
+    Mm = (com * masses[:, None]).T @ com
+    Jr = T_ABS_TO_Q.T @ np.diag([config.rotor_inertia] * 4 + [0.0]) @ T_ABS_TO_Q
+    Dc = np.diag(inertias) + Jr
+    mb = masses @ com
+    pv = np.zeros(PV_SIZE)
+    pv[_OFF_MM:_OFF_MM + 25] = Mm.ravel()
+    pv[_OFF_DC:_OFF_DC + 25] = Dc.ravel()
+    pv[_OFF_GC:_OFF_GC + 5] = config.gravity * mb
+    pv[_OFF_MB:_OFF_MB + 5] = mb
+    pv[_OFF_MTOT] = masses.sum()
+    pv[_OFF_PTS:_OFF_PTS + 25] = pts.ravel()
+    pv[_OFF_G] = config.gravity
+    pv.flags.writeable = False
+    return pv
+
+
+# ----------------------------------------------------------------------------- numba kernels
+
+@nb.njit(cache=True, inline="always")
+def q_to_abs(q, th):
+    """Absolute link angles th (internal order) from the paper's coordinates q."""
+    th[0] = q[0] + q[2] + q[4]
+    th[1] = q[0] + q[4]
+    th[2] = q[4]
+    th[3] = q[1] + q[4]
+    th[4] = q[1] + q[3] + q[4]
+
+
+@nb.njit(cache=True, inline="always")
+def abs_to_q(th, q):
+    """Inverse of :func:`q_to_abs`."""
+    q[4] = th[2]
+    q[0] = th[1] - th[2]
+    q[1] = th[3] - th[2]
+    q[2] = th[0] - th[1]
+    q[3] = th[4] - th[3]
+
+
+@nb.njit(cache=True, inline="always")
+def torque_to_abs(u, tau):
+    """Generalised forces in absolute coordinates, tau_abs = T^-T B u."""
+    tau[0] = u[2]
+    tau[1] = u[0] - u[2]
+    tau[2] = -u[0] - u[1]
+    tau[3] = u[1] - u[3]
+    tau[4] = u[3]
+
+
+@nb.njit(cache=True, inline="always")
+def chol5(A, L):
+    """Cholesky factor L (lower) of the symmetric positive definite 5x5 A (lower part read)."""
+    for j in range(5):
+        s = A[j, j]
+        for k in range(j):
+            s -= L[j, k] * L[j, k]
+        d = math.sqrt(s)
+        L[j, j] = d
+        for i in range(j + 1, 5):
+            s = A[i, j]
+            for k in range(j):
+                s -= L[i, k] * L[j, k]
+            L[i, j] = s / d
+
+
+@nb.njit(cache=True, inline="always")
+def cholsolve5(L, b, x):
+    """Solve L L^T x = b (x may alias b)."""
+    for i in range(5):
+        s = b[i]
+        for k in range(i):
+            s -= L[i, k] * x[k]
+        x[i] = s / L[i, i]
+    for i in range(4, -1, -1):
+        s = x[i]
+        for k in range(i + 1, 5):
+            s -= L[k, i] * x[k]
+        x[i] = s / L[i, i]
+
+
+@nb.njit(cache=True)
+def gauss_solve(A, b, n):
+    """Solve A x = b in place (x returned in b) for the leading n x n block of A, partial pivoting."""
+    for col in range(n):
+        piv = col
+        best = abs(A[col, col])
+        for r in range(col + 1, n):
+            val = abs(A[r, col])
+            if val > best:
+                best = val
+                piv = r
+        if piv != col:
+            for k in range(n):
+                tmp = A[col, k]
+                A[col, k] = A[piv, k]
+                A[piv, k] = tmp
+            tmp = b[col]
+            b[col] = b[piv]
+            b[piv] = tmp
+        for r in range(col + 1, n):
+            f = A[r, col] / A[col, col]
+            for k in range(col, n):
+                A[r, k] -= f * A[col, k]
+            b[r] -= f * b[col]
+    for r in range(n - 1, -1, -1):
+        s = b[r]
+        for k in range(r + 1, n):
+            s -= A[r, k] * b[k]
+        b[r] = s / A[r, r]
+
+
+@nb.njit(cache=True)
+def dynamics_abs(th, dth, pv, D, h):
+    """Fill D_abs(th) (lower triangle and full) and h_abs(th, dth) (Coriolis + gravity)."""
+    c0 = math.cos(th[0]); c1 = math.cos(th[1]); c2 = math.cos(th[2]); c3 = math.cos(th[3]); c4 = math.cos(th[4])
+    s0 = math.sin(th[0]); s1 = math.sin(th[1]); s2 = math.sin(th[2]); s3 = math.sin(th[3]); s4 = math.sin(th[4])
+    c = (c0, c1, c2, c3, c4)
+    s = (s0, s1, s2, s3, s4)
+    w0 = dth[0] * dth[0]; w1 = dth[1] * dth[1]; w2 = dth[2] * dth[2]; w3 = dth[3] * dth[3]; w4 = dth[4] * dth[4]
+    w = (w0, w1, w2, w3, w4)
+    for i in range(5):
+        acc = -pv[_OFF_GC + i] * s[i]
+        for j in range(5):
+            m = pv[_OFF_MM + 5 * i + j]
+            if j <= i:
+                D[i, j] = m * (c[i] * c[j] + s[i] * s[j]) + pv[_OFF_DC + 5 * i + j]
+                D[j, i] = D[i, j]
+            acc += m * (s[i] * c[j] - c[i] * s[j]) * w[j]
+        h[i] = acc
+
+
+@nb.njit(cache=True)
+def accel_abs(th, dth, tau, pv, D, L, h, ddth):
+    """Absolute angular accelerations for given generalised forces tau (absolute coordinates)."""
+    dynamics_abs(th, dth, pv, D, h)
+    chol5(D, L)
+    for i in range(5):
+        ddth[i] = tau[i] - h[i]
+    cholsolve5(L, ddth, ddth)
+
+
+@nb.njit(cache=True, inline="always")
+def point_position(th, pv, k):
+    """Position (x, y) of named point k (see POINT_NAMES) relative to the stance foot."""
+    x = 0.0
+    y = 0.0
+    for i in range(5):
+        a = pv[_OFF_PTS + 5 * k + i]
+        x -= a * math.sin(th[i])
+        y += a * math.cos(th[i])
+    return x, y
+
+
+@nb.njit(cache=True, inline="always")
+def point_velocity(th, dth, pv, k):
+    vx = 0.0
+    vy = 0.0
+    for i in range(5):
+        a = pv[_OFF_PTS + 5 * k + i] * dth[i]
+        vx -= a * math.cos(th[i])
+        vy -= a * math.sin(th[i])
+    return vx, vy
+
+
+@nb.njit(cache=True, inline="always")
+def stance_force(th, dth, ddth, pv):
+    """Ground reaction force on the stance foot, world (Fx, Fy): M_tot (p_com'' + g y)."""
+    ax = 0.0
+    ay = 0.0
+    for i in range(5):
+        b = pv[_OFF_MB + i]
+        ci = math.cos(th[i])
+        si = math.sin(th[i])
+        w = dth[i] * dth[i]
+        # d2/dt2 e(th) = ddth e'(th) - dth^2 e(th),  e' = (-cos, -sin)
+        ax += b * (-ddth[i] * ci + w * si)
+        ay += b * (-ddth[i] * si - w * ci)
+    return ax, ay + pv[_OFF_MTOT] * pv[_OFF_G]
+
+
+@nb.njit(cache=True)
+def impact_abs(th, dth, pv, dth_plus, foot_vel, impulse):
+    """Rigid impact of the swing foot (Westervelt-Grizzle), before relabelling.
+
+    Solves [D_e -E2^T; E2 0][dq_e+; F2] = [D_e dq_e-; 0] in absolute coordinates.
+    Outputs: dth_plus (5) joint rates after impact, foot_vel (2) velocity of the former stance
+    foot after impact, impulse (2) impulse on the swing foot (world x, y) [N s].
+    """
+    A = np.zeros((9, 9))
+    rhs = np.zeros(9)
+    D = np.empty((5, 5))
+    h = np.empty(5)
+    dynamics_abs(th, dth, pv, D, h)
+    mtot = pv[_OFF_MTOT]
+    for i in range(5):
+        for j in range(5):
+            A[i, j] = D[i, j]
+        ci = math.cos(th[i])
+        si = math.sin(th[i])
+        mb = pv[_OFF_MB + i]
+        A[i, 5] = -mb * ci
+        A[i, 6] = -mb * si
+        A[5, i] = -mb * ci
+        A[6, i] = -mb * si
+        af = pv[_OFF_PTS + 5 * P_FOOT2 + i]
+        # E2 = d foot2 / d (th, p): rows x, y
+        A[7, i] = -af * ci
+        A[8, i] = -af * si
+        A[i, 7] = af * ci
+        A[i, 8] = af * si
+    A[5, 5] = mtot
+    A[6, 6] = mtot
+    A[7, 5] = 1.0
+    A[8, 6] = 1.0
+    A[5, 7] = -1.0
+    A[6, 8] = -1.0
+    for i in range(7):
+        acc = 0.0
+        for j in range(5):
+            acc += A[i, j] * dth[j]
+        rhs[i] = acc
+    gauss_solve(A, rhs, 9)
+    for i in range(5):
+        dth_plus[i] = rhs[i]
+    foot_vel[0] = rhs[5]
+    foot_vel[1] = rhs[6]
+    impulse[0] = rhs[7]
+    impulse[1] = rhs[8]
+
+
+@nb.njit(cache=True, inline="always")
+def relabel_abs(th, out):
+    """Relabelling (eq. 4) in absolute coordinates: swap the two tibias and the two femurs."""
+    a0 = th[0]; a1 = th[1]; a2 = th[2]; a3 = th[3]; a4 = th[4]
+    out[0] = a4
+    out[1] = a3
+    out[2] = a2
+    out[3] = a1
+    out[4] = a0
+
+
+# ----------------------------------------------------------------------------- Python API
+
+def _check_q(q, name="q"):
+    a = np.asarray(q, dtype=float)
+    if a.shape != (5,):
+        raise ValueError(f"{name} must have 5 values (q1..q5), got shape {a.shape}")
+    if not np.all(np.isfinite(a)):
+        raise ValueError(f"{name} must be finite, got {a}")
+    return a
+
+
+def mass_matrix(q, config: ModelConfig = DEFAULT_CONFIG) -> np.ndarray:
+    """D(q) of eq. (1) in the paper's coordinates, 5x5 [kg m^2]."""
+    q = _check_q(q)
+    pv = model_arrays(config)
+    D = np.empty((5, 5))
+    h = np.empty(5)
+    dynamics_abs(T_Q_TO_ABS @ q, np.zeros(5), pv, D, h)
+    return T_Q_TO_ABS.T @ D @ T_Q_TO_ABS
+
+
+def bias_forces(q, dq, config: ModelConfig = DEFAULT_CONFIG) -> np.ndarray:
+    """C(q, dq) dq + G(q) of eq. (1), 5 values [N m]."""
+    q = _check_q(q)
+    dq = _check_q(dq, "dq")
+    pv = model_arrays(config)
+    D = np.empty((5, 5))
+    h = np.empty(5)
+    dynamics_abs(T_Q_TO_ABS @ q, T_Q_TO_ABS @ dq, pv, D, h)
+    return T_Q_TO_ABS.T @ h
+
+
+def gravity_forces(q, config: ModelConfig = DEFAULT_CONFIG) -> np.ndarray:
+    """G(q) of eq. (1) [N m]."""
+    return bias_forces(q, np.zeros(5), config)
+
+
+def forward_dynamics(q, dq, u, config: ModelConfig = DEFAULT_CONFIG) -> np.ndarray:
+    """ddq = D^-1 (B u - C dq - G) for joint torques u (4 values, N m)."""
+    u = np.asarray(u, dtype=float)
+    if u.shape != (4,):
+        raise ValueError(f"u must have 4 torques, got shape {u.shape}")
+    return np.linalg.solve(mass_matrix(q, config), B_INPUT @ u - bias_forces(q, dq, config))
+
+
+def points(q, config: ModelConfig = DEFAULT_CONFIG) -> dict:
+    """Positions (x, y) [m] of the stance foot (origin) and every named point, stance foot at 0."""
+    q = _check_q(q)
+    pv = model_arrays(config)
+    th = T_Q_TO_ABS @ q
+    out = {"foot1": np.zeros(2)}
+    for k, name in enumerate(POINT_NAMES):
+        out[name] = np.array(point_position(th, pv, k))
+    return out
+
+
+def com_position(q, config: ModelConfig = DEFAULT_CONFIG) -> np.ndarray:
+    """Centre of mass (x, y) [m] relative to the stance foot."""
+    q = _check_q(q)
+    pv = model_arrays(config)
+    th = T_Q_TO_ABS @ q
+    mb = pv[_OFF_MB:_OFF_MB + 5]
+    return np.array([-(mb * np.sin(th)).sum(), (mb * np.cos(th)).sum()]) / pv[_OFF_MTOT]
+
+
+def swing_foot_jacobian(q, config: ModelConfig = DEFAULT_CONFIG) -> np.ndarray:
+    """d foot2 / d q, 2x5 (rows: world x, y)."""
+    q = _check_q(q)
+    pv = model_arrays(config)
+    th = T_Q_TO_ABS @ q
+    a = pv[_OFF_PTS + 5 * P_FOOT2:_OFF_PTS + 5 * P_FOOT2 + 5]
+    J_abs = np.vstack([-a * np.cos(th), -a * np.sin(th)])
+    return J_abs @ T_Q_TO_ABS
+
+
+def total_energy(x, config: ModelConfig = DEFAULT_CONFIG) -> float:
+    """Kinetic + potential energy [J] of state x (stance foot fixed at the origin)."""
+    x = np.asarray(x, dtype=float)
+    q, dq = x[:5], x[5:]
+    pv = model_arrays(config)
+    D = mass_matrix(q, config)
+    th = T_Q_TO_ABS @ q
+    V = pv[_OFF_G] * (pv[_OFF_MB:_OFF_MB + 5] * np.cos(th)).sum()
+    return 0.5 * dq @ D @ dq + V
+
+
+def stance_foot_force(x, u, config: ModelConfig = DEFAULT_CONFIG) -> np.ndarray:
+    """Ground reaction force (world x, y) [N] on the stance foot in single support."""
+    x = np.asarray(x, dtype=float)
+    ddq = forward_dynamics(x[:5], x[5:], u, config)
+    pv = model_arrays(config)
+    return np.array(stance_force(T_Q_TO_ABS @ x[:5], T_Q_TO_ABS @ x[5:], T_Q_TO_ABS @ ddq, pv))
+
+
+def relabel(x) -> np.ndarray:
+    """Relabelling of eq. (4) applied to a state (angles and rates): q+ = R q, dq+ = R dq."""
+    x = np.asarray(x, dtype=float)
+    if x.shape != (10,):
+        raise ValueError(f"state must have 10 values, got shape {x.shape}")
+    return np.concatenate([RELABEL @ x[:5], RELABEL @ x[5:]])
+
+
+def impact(x_pre, config: ModelConfig = DEFAULT_CONFIG):
+    """Rigid impact map Delta before relabelling.
+
+    Returns ``(dq_plus, former_stance_foot_velocity, impulse)``: joint rates just after impact in
+    the pre-impact labelling (the swing foot of x_pre is the new pivot), the velocity (x, y) [m/s]
+    of the former stance foot, and the impulse (x, y) [N s] the ground applies to the swing foot.
+    """
+    x = np.asarray(x_pre, dtype=float)
+    if x.shape != (10,) or not np.all(np.isfinite(x)):
+        raise ValueError("x_pre must be 10 finite values")
+    pv = model_arrays(config)
+    dth_plus = np.empty(5)
+    fv = np.empty(2)
+    imp = np.empty(2)
+    impact_abs(T_Q_TO_ABS @ x[:5], T_Q_TO_ABS @ x[5:], pv, dth_plus, fv, imp)
+    return T_ABS_TO_Q @ dth_plus, fv, imp
+
+
+def impact_and_relabel(x_pre, config: ModelConfig = DEFAULT_CONFIG) -> np.ndarray:
+    """Post-impact state x+ = relabel(Delta(x-)) (eqs. 3-4), the stance foot being the new pivot."""
+    x = np.asarray(x_pre, dtype=float)
+    dq_plus, _, _ = impact(x, config)
+    return relabel(np.concatenate([x[:5], dq_plus]))
