@@ -29,6 +29,7 @@ PHASE_RULES = ("walking", "literal")
 SATURATIONS = ("clip", "none")
 IMPACT_GROUNDS = ("struck", "next")
 FRICTION_CHECKS = ("dense", "off")
+SLIDING_LAWS = ("implicit", "explicit")
 REFLECTED_ROTOR_INERTIA = 50.0**2 * 3.32e-4  # kg m^2, gear ratio 50, rotor 3.32e-4 kg m^2
 
 
@@ -59,6 +60,12 @@ class ModelConfig:
     control_dt : float
         Sampling period of the digital controller [s]; torques are held (zero-order hold)
         between samples and recomputed at every sample, at the reference switch and at t = 0.
+    sliding_law : {"implicit", "explicit"}
+        Discretisation of eq. (11) at the control samples. ``"explicit"`` evaluates
+        -k|sigma|^p sign(sigma) at the sample; with a hold this chatters numerically (the step map
+        then jitters by ~1e-4 at 1 kHz). ``"implicit"`` evaluates it at the sliding variable
+        predicted at the end of the hold (see :func:`metastable.control.sliding_law`); it tends to
+        the same continuous-time law as control_dt -> 0, without chattering.
     substeps : int
         RK4 steps per control period (the integrator step is control_dt / substeps).
     max_step_time : float
@@ -79,6 +86,7 @@ class ModelConfig:
     phase_rule: str = "walking"
     saturation: str = "clip"
     control_dt: float = 1e-3
+    sliding_law: str = "implicit"
     substeps: int = 1
     max_step_time: float = 2.0
     impact_ground: str = "struck"
@@ -93,6 +101,8 @@ class ModelConfig:
             raise ValueError(f"unknown saturation {self.saturation!r}; expected one of {SATURATIONS}")
         if self.impact_ground not in IMPACT_GROUNDS:
             raise ValueError(f"unknown impact_ground {self.impact_ground!r}; expected one of {IMPACT_GROUNDS}")
+        if self.sliding_law not in SLIDING_LAWS:
+            raise ValueError(f"unknown sliding_law {self.sliding_law!r}; expected one of {SLIDING_LAWS}")
         if self.friction_check not in FRICTION_CHECKS:
             raise ValueError(f"unknown friction_check {self.friction_check!r}; expected one of {FRICTION_CHECKS}")
         for name in ("rotor_inertia", "gravity", "mu", "torque_limit", "control_dt", "max_step_time"):

@@ -78,8 +78,49 @@ def in_phase_one(th1, phase_rule):
 
 
 @nb.njit(cache=True)
-def control_law(th, dth, z, phase_one, refs, gains, torque_limit, saturate, pv, D, L, h, work, u):
+def sliding_law(e, de, tau, k, p, implicit_dt):
+    """v = -k |sigma|^p sign(sigma), sigma = de + e / tau (eqs. 10-11), p = 2 alpha - 1.
+
+    With ``implicit_dt = h > 0`` the law is evaluated at the sliding variable predicted at the end
+    of the hold period, sigma+ = a + beta v with a = sigma + h de / tau and
+    beta = h (1 + h / (2 tau)) (double integrator e'' = v held for h), i.e. v solves
+    v = -k |a + beta v|^p sign(a + beta v). This implicit discretisation (Acary & Brogliato 2010)
+    removes the numerical chattering of a sampled |sigma|^p law and tends to eq. (11) as h -> 0.
+    The scalar equation is solved exactly: with r = |sigma+|^p, r^(1/p) + beta k r = |a|, convex
+    and increasing in r, by Newton's method from the right.
+    """
+    sig = de + e / tau
+    if implicit_dt <= 0.0:
+        mag = k * math.pow(abs(sig), p)
+        return -mag if sig > 0 else (mag if sig < 0 else 0.0)
+    h = implicit_dt
+    a = sig + h * de / tau
+    A = abs(a)
+    if A == 0.0:
+        return 0.0
+    c = h * (1.0 + 0.5 * h / tau) * k
+    inv_p = 1.0 / p
+    r = min(A / c, math.pow(A, p))
+    for _ in range(60):
+        rp = math.pow(r, inv_p)
+        g = rp + c * r - A
+        dg = inv_p * rp / r + c if r > 0 else c
+        r_new = r - g / dg
+        if r_new <= 0.0:
+            r_new = 0.5 * r
+        if abs(r_new - r) <= 1e-15 * max(r, 1e-300):
+            r = r_new
+            break
+        r = r_new
+    return -k * r if a > 0 else k * r
+
+
+@nb.njit(cache=True)
+def control_law(th, dth, z, phase_one, refs, gains, torque_limit, saturate, implicit_dt, pv, D, L, h, work, u):
     """Joint torques u (4) of controller z (0 or 1) at state (th, dth) in absolute coordinates.
+
+    ``implicit_dt`` > 0 selects the implicit discretisation of the sliding law over a control
+    period of that length (see :func:`sliding_law`); 0 evaluates eq. (11) explicitly.
 
     ``work`` is a scratch array of at least 60 floats. Returns nothing; fills u.
     """
@@ -125,11 +166,8 @@ def control_law(th, dth, z, phase_one, refs, gains, torque_limit, saturate, pv, 
         r2 = refs[z, 4]
     ref = (r0, refs[z, 2], r2, refs[z, 5])
     for i in range(4):
-        e = yc[i] - ref[i]
-        sig = e4[i] + e / gains[i, 0]
-        mag = gains[i, 1] * math.pow(abs(sig), 2.0 * gains[i, 2] - 1.0)
-        v = -mag if sig > 0 else (mag if sig < 0 else 0.0)
-        b[i] += v
+        b[i] += sliding_law(yc[i] - ref[i], e4[i], gains[i, 0], gains[i, 1], 2.0 * gains[i, 2] - 1.0,
+                            implicit_dt)
     # solve A u = b (4x4)
     gauss_solve(A, b, 4)
     for i in range(4):
@@ -160,8 +198,9 @@ def control_torques(x, controller, config=None, phase_one=None):
     rule = 0 if cfg.phase_rule == "walking" else 1
     p1 = bool(in_phase_one(th[1], rule)) if phase_one is None else bool(phase_one)
     u = np.zeros(4)
+    implicit_dt = cfg.control_dt if cfg.sliding_law == "implicit" else 0.0
     control_law(th, dth, c - 1, p1, REFERENCES_RAD, GAINS, cfg.torque_limit, cfg.saturation == "clip",
-                model_arrays(cfg), np.empty((5, 5)), np.zeros((5, 5)), np.empty(5), np.empty(64), u)
+                implicit_dt, model_arrays(cfg), np.empty((5, 5)), np.zeros((5, 5)), np.empty(5), np.empty(64), u)
     return u
 
 

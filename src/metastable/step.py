@@ -48,7 +48,7 @@ OK, STANCE_SLIP, STANCE_LIFTOFF, IMPACT_FRICTION, NO_LIFTOFF, SWING_FOOT_BEHIND,
     SCUFFING, TIMEOUT, NON_FINITE = range(len(FAILURE_REASONS))
 FAILURE_CODES = {name: code for code, name in enumerate(FAILURE_REASONS)}
 
-_N_OPTS = 9
+_N_OPTS = 10
 _SCUFF_TOL = 1e-12  # m: the lifting foot starts exactly on the ground line
 
 
@@ -58,6 +58,7 @@ def _opts(config: ModelConfig) -> np.ndarray:
         config.max_step_time, 0.0 if config.phase_rule == "walking" else 1.0,
         1.0 if config.saturation == "clip" else 0.0, 0.0 if config.impact_ground == "struck" else 1.0,
         1.0 if config.friction_check == "dense" else 0.0,
+        config.control_dt if config.sliding_law == "implicit" else 0.0,
     ])
 
 
@@ -166,6 +167,7 @@ def step_core(x_pre, slope, z, pv, opts, refs, gains, out_next, out_post,
     saturate = opts[6] > 0.5
     impact_next = opts[7] > 0.5
     check_friction = opts[8] > 0.5
+    implicit_dt = opts[9]
     hsub = control_dt / substeps
     for i in range(10):
         out_next[i] = np.nan
@@ -243,7 +245,7 @@ def step_core(x_pre, slope, z, pv, opts, refs, gains, out_next, out_post,
     phase1 = in_phase_one(th[1], rule)
     while True:
         # control update (held until the next sample or the reference switch)
-        control_law(th, dth, z, phase1, refs, gains, torque_limit, saturate, pv, D, L, hb, work, u)
+        control_law(th, dth, z, phase1, refs, gains, torque_limit, saturate, implicit_dt, pv, D, L, hb, work, u)
         torque_to_abs(u, tau)
         switched = False
         while t < next_sample - 1e-13:
