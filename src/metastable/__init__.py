@@ -5,3 +5,29 @@ user-facing edges (command line, files meant for people), as in the paper.
 """
 
 __version__ = "0.1.0"
+
+
+def _configure_numba_cache() -> None:
+    """Point numba's on-disk cache at a folder keyed by the hash of this package's sources.
+
+    Numba invalidates a cached kernel only when the file that defines it changes, not when a
+    function it calls (or inlines) from another module does; keying the cache folder on every
+    source file of the package makes a stale kernel impossible. ``NUMBA_CACHE_DIR`` sets the root.
+    """
+    import hashlib
+    import os
+    import pathlib
+
+    here = pathlib.Path(__file__).resolve().parent
+    digest = hashlib.sha256()
+    for path in sorted(here.glob("*.py")):
+        digest.update(path.name.encode())
+        digest.update(path.read_bytes())
+    root = os.environ.get("NUMBA_CACHE_DIR") or os.path.join(
+        os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache"), "metastable-numba")
+    import numba
+
+    numba.config.CACHE_DIR = os.path.join(root, digest.hexdigest()[:16])
+
+
+_configure_numba_cache()

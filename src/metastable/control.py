@@ -24,7 +24,7 @@ import math
 import numba as nb
 import numpy as np
 
-from .model import B_INPUT, chol5, cholsolve5, dynamics_abs, gauss_solve, torque_to_abs
+from .model import B_INPUT, dynamics_trig
 
 CONTROLLERS = (1, 2)
 
@@ -100,15 +100,21 @@ def sliding_law(e, de, tau, k, p, implicit_dt):
         return 0.0
     c = h * (1.0 + 0.5 * h / tau) * k
     inv_p = 1.0 / p
+    special = abs(inv_p - 2.5) < 1e-15   # alpha = 0.7 (Table I): r^2.5 = r r sqrt(r), no pow()
     r = min(A / c, math.pow(A, p))
-    for _ in range(60):
-        rp = math.pow(r, inv_p)
+    for _ in range(100):
+        if special:
+            sr = math.sqrt(r)
+            rp = r * r * sr
+            drp = 2.5 * r * sr
+        else:
+            rp = math.pow(r, inv_p)
+            drp = inv_p * rp / r if r > 0 else 0.0
         g = rp + c * r - A
-        dg = inv_p * rp / r + c if r > 0 else c
-        r_new = r - g / dg
+        r_new = r - g / (drp + c)
         if r_new <= 0.0:
             r_new = 0.5 * r
-        if abs(r_new - r) <= 1e-15 * max(r, 1e-300):
+        if abs(r_new - r) <= 4e-16 * r:
             r = r_new
             break
         r = r_new
@@ -116,62 +122,68 @@ def sliding_law(e, de, tau, k, p, implicit_dt):
 
 
 @nb.njit(cache=True)
-def control_law(th, dth, z, phase_one, refs, gains, torque_limit, saturate, implicit_dt, pv, D, L, h, work, u):
-    """Joint torques u (4) of controller z (0 or 1) at state (th, dth) in absolute coordinates.
+def control_law(th, dth, c_th, s_th, z, phase_one, refs, gains, torque_limit, saturate, implicit_dt, pv, D, L, h,
+                work, u):
+    """Joint torques u (4) of controller z (0 or 1) at state (th, dth) in absolute coordinates,
+    with c_th, s_th the cosines and sines of th. ``work`` is a scratch array (>= 10 floats).
 
-    ``implicit_dt`` > 0 selects the implicit discretisation of the sliding law over a control
-    period of that length (see :func:`sliding_law`); 0 evaluates eq. (11) explicitly.
-
-    ``work`` is a scratch array of at least 60 floats. Returns nothing; fills u.
+    Eq. (7) without any matrix inverse: with ddq_c = v imposed, the absolute accelerations are
+    ddth = ddth_v + a e with ddth_v = [v2, 0, v4, v1, v1 + v3] and e = [1, 1, 0, 0, 0] (a = stance
+    femur acceleration, the one free direction). The unactuated equation (generalised force on q5,
+    the sum of the absolute-coordinate equations, is zero) fixes
+    a = -(1^T D ddth_v + 1^T h) / (1^T D e); the torques then follow from tau_abs = D ddth + h and
+    tau_abs = T^-T B u. This equals (S D^-1 B)^-1 (v + S D^-1 (C dq + G)) exactly.
     """
-    dynamics_abs(th, dth, pv, D, h)
-    chol5(D, L)
-    # X = D^-1 W (W = T^-T B, columns = generalised forces of unit joint torques); y = D^-1 h
-    X = work[0:20]     # column-major 5x4
-    tau = work[20:25]
-    e4 = work[25:29]
-    y = work[29:34]
-    A = work[34:50].reshape((4, 4))
-    b = work[50:54]
-    yc = work[54:58]
-    for j in range(4):
-        for k in range(4):
-            e4[k] = 0.0
-        e4[j] = 1.0
-        torque_to_abs(e4, tau)
-        cholsolve5(L, tau, tau)
-        for i in range(5):
-            X[5 * j + i] = tau[i]
+    dynamics_trig(c_th, s_th, dth, pv, D, h)
     for i in range(5):
-        y[i] = h[i]
-    cholsolve5(L, y, y)
-    # P = S T^-1: rows pick theta_2, theta_t1 - theta_1, theta_t2 - theta_2, theta_5 (see outputs_abs)
-    for j in range(4):
-        c = X[5 * j:5 * j + 5]
-        A[0, j] = c[3]
-        A[1, j] = c[0] - c[1]
-        A[2, j] = c[4] - c[3]
-        A[3, j] = c[2]
-    b[0] = y[3]
-    b[1] = y[0] - y[1]
-    b[2] = y[4] - y[3]
-    b[3] = y[2]
-    # references
-    outputs_abs(th, dth, yc, e4)  # yc = q_c, e4 = dq_c
+        for j in range(i):
+            D[j, i] = D[i, j]
+    # outputs q_c = [theta_2, q3, q4, theta_5] and their rates
+    y0 = th[3]
+    y1 = th[0] - th[1]
+    y2 = th[4] - th[3]
+    y3 = th[2]
+    dy0 = dth[3]
+    dy1 = dth[0] - dth[1]
+    dy2 = dth[4] - dth[3]
+    dy3 = dth[2]
     if phase_one:
         r0 = refs[z, 0]
         r2 = refs[z, 3]
     else:
         r0 = refs[z, 1]
         r2 = refs[z, 4]
-    ref = (r0, refs[z, 2], r2, refs[z, 5])
-    for i in range(4):
-        b[i] += sliding_law(yc[i] - ref[i], e4[i], gains[i, 0], gains[i, 1], 2.0 * gains[i, 2] - 1.0,
-                            implicit_dt)
-    # solve A u = b (4x4)
-    gauss_solve(A, b, 4)
-    for i in range(4):
-        u[i] = b[i]
+    p0 = 2.0 * gains[0, 2] - 1.0
+    v0 = sliding_law(y0 - r0, dy0, gains[0, 0], gains[0, 1], p0, implicit_dt)
+    v1 = sliding_law(y1 - refs[z, 2], dy1, gains[1, 0], gains[1, 1], 2.0 * gains[1, 2] - 1.0, implicit_dt)
+    v2 = sliding_law(y2 - r2, dy2, gains[2, 0], gains[2, 1], 2.0 * gains[2, 2] - 1.0, implicit_dt)
+    v3 = sliding_law(y3 - refs[z, 5], dy3, gains[3, 0], gains[3, 1], 2.0 * gains[3, 2] - 1.0, implicit_dt)
+    acc = work[0:5]
+    acc[0] = v1
+    acc[1] = 0.0
+    acc[2] = v3
+    acc[3] = v0
+    acc[4] = v0 + v2
+    num = 0.0
+    den = 0.0
+    for i in range(5):
+        num += h[i]
+        den += D[i, 0] + D[i, 1]
+        for j in range(5):
+            num += D[i, j] * acc[j]
+    a = -num / den
+    acc[0] += a
+    acc[1] += a
+    tau = work[5:10]
+    for i in range(5):
+        t = h[i]
+        for j in range(5):
+            t += D[i, j] * acc[j]
+        tau[i] = t
+    u[2] = tau[0]
+    u[3] = tau[4]
+    u[0] = tau[1] + tau[0]
+    u[1] = tau[3] + tau[4]
     if saturate:
         for i in range(4):
             if u[i] > torque_limit:
@@ -199,7 +211,7 @@ def control_torques(x, controller, config=None, phase_one=None):
     p1 = bool(in_phase_one(th[1], rule)) if phase_one is None else bool(phase_one)
     u = np.zeros(4)
     implicit_dt = cfg.control_dt if cfg.sliding_law == "implicit" else 0.0
-    control_law(th, dth, c - 1, p1, REFERENCES_RAD, GAINS, cfg.torque_limit, cfg.saturation == "clip",
+    control_law(th, dth, np.cos(th), np.sin(th), c - 1, p1, REFERENCES_RAD, GAINS, cfg.torque_limit, cfg.saturation == "clip",
                 implicit_dt, model_arrays(cfg), np.empty((5, 5)), np.zeros((5, 5)), np.empty(5), np.empty(64), u)
     return u
 

@@ -176,7 +176,9 @@ def find_gait(controller, slope_rad, config: ModelConfig = DEFAULT_CONFIG, initi
         eig = np.full(10, np.nan)
     # perturbation decay under the configured model
     decay = math.inf
-    if valid:
+    if valid and perturbation_trials == 0:
+        decay = math.nan
+    elif valid:
         rng = np.random.default_rng(seed)
         d0 = 1e-5
         P = x + d0 * rng.standard_normal((perturbation_trials, 10))
@@ -189,7 +191,10 @@ def find_gait(controller, slope_rad, config: ModelConfig = DEFAULT_CONFIG, initi
             P = nxt
         if alive.all():
             decay = float(np.max(np.max(np.abs(P - x), axis=1)) / d0)
-    stable = bool(valid and decay < 0.5)
+    if math.isnan(decay):  # no perturbation trials requested: fall back on the FD spectrum
+        stable = bool(valid and eig[0] < 1.0)
+    else:
+        stable = bool(valid and decay < 0.5)
     return Gait(controller=c, slope_rad=s, state=x, step_length_m=float(r.step_length_m),
                 step_time_s=float(r.duration_s), speed_mps=float(r.step_length_m / r.duration_s),
                 eigenvalues=eig, spectral_radius=float(eig[0]), residual=residual, valid=valid,
@@ -221,16 +226,23 @@ def find_gait_continued(controller, slope_rad, config: ModelConfig = DEFAULT_CON
 
 @functools.lru_cache(maxsize=64)
 def _cached_start(controller: int, slope_deg: float, config: ModelConfig) -> np.ndarray:
-    try:
-        return find_gait_continued(controller, math.radians(slope_deg), config, perturbation_trials=0).state
-    except GaitNotFound:
-        return find_gait_continued(controller, math.radians(HOME_SLOPE_DEG[controller]), config,
-                                   perturbation_trials=0).state
+    home = HOME_SLOPE_DEG[controller]
+    n = int(round(abs(home - slope_deg) / 0.5))
+    candidates = [slope_deg + k * 0.5 * math.copysign(1.0, home - slope_deg) for k in range(n + 1)] + [home]
+    for s in candidates:
+        try:
+            g = find_gait_continued(controller, math.radians(s), config, perturbation_trials=0)
+        except GaitNotFound:
+            continue
+        if g.valid:
+            return g.state
+    raise GaitNotFound(f"controller {controller} has no valid gait between {slope_deg:g} and {home:g} deg")
 
 
 def default_start_state(controller: int = 1, config: ModelConfig = DEFAULT_CONFIG, slope_deg: float = 0.0) -> np.ndarray:
     """Pre-impact state at which walks and meshing start: the controller's period-one gait on
-    ``slope_deg`` (found with friction unenforced), or on its home slope if there is none."""
+    ``slope_deg``, or, if that gait does not exist or violates a validity condition (e.g. friction),
+    the gait on the nearest slope towards the controller's home slope (0.5 deg steps) that is valid."""
     return _cached_start(validate_controller(controller), float(slope_deg), config).copy()
 
 

@@ -41,6 +41,32 @@ VARIANTS = {
 SCAN_SLOPES_DEG = tuple(float(v) for v in np.arange(-6.0, 6.01, 0.5))
 
 
+# Table III "Simulation" column: (controller, mean_deg, sigma_deg, paper mean, paper std)
+TABLE3_ROWS = (
+    ("1", 0.0, 3.0, 20.9, 20.5),
+    ("1", 0.0, 2.0, 140.0, 141.8),
+    ("2", 0.0, 1.5, 515.1, 509.0),
+    ("2", 1.0, 3.0, 15.1, 14.5),
+    ("random", -1.0, 2.0, 5.1, 3.9),
+)
+
+
+def table3_variant(name: str, changes: dict, runs: int = 200, seed: int = 2013, max_steps: int = 20_000) -> dict:
+    """Full-model Monte Carlo of Table III's five cases under one model variant."""
+    from .montecarlo import walk_monte_carlo
+
+    cfg = DEFAULT_CONFIG.replace(**changes)
+    rows = []
+    for ctrl, mean, sigma, p_mean, p_std in TABLE3_ROWS:
+        t0 = time.time()
+        st = walk_monte_carlo(ctrl, mean, sigma, runs, seed, max_steps, cfg)
+        rows.append({"controller": ctrl, "mean_deg": mean, "sigma_deg": sigma, "mean_steps": round(st.mean_steps, 2),
+                     "std_steps": round(st.std_steps, 2), "censored": int(st.censored.sum()), "runs": runs,
+                     "paper_mean": p_mean, "paper_std": p_std, "ratio_to_paper": round(st.mean_steps / p_mean, 3),
+                     "failure_reasons": st.reasons, "wall_s": round(time.time() - t0, 1)})
+    return {"variant": name, "changes": changes, "rows": rows}
+
+
 def study_variant(name: str, changes: dict, slopes_deg=SCAN_SLOPES_DEG) -> dict:
     cfg = DEFAULT_CONFIG.replace(**changes)
     out = {"variant": name, "changes": changes, "controllers": {}}
@@ -112,6 +138,15 @@ def summary_markdown(results: list) -> str:
     return "\n".join(lines)
 
 
+def table3_markdown(results: list) -> str:
+    lines = ["| variant | " + " | ".join(f"ζ{c} N({m:g},{s:g}²) (paper {pm:g})" if c != "random" else
+                                        f"random N({m:g},{s:g}²) (paper {pm:g})" for c, m, s, pm, _ in TABLE3_ROWS) + " |",
+             "|---|" + "---|" * len(TABLE3_ROWS)]
+    for res in results:
+        lines.append(f"| {res['variant']} | " + " | ".join(f"{r['mean_steps']:g} ± {r['std_steps']:g}" for r in res["rows"]) + " |")
+    return "\n".join(lines)
+
+
 def main(argv=None) -> int:
     import argparse
 
@@ -119,7 +154,19 @@ def main(argv=None) -> int:
     ap.add_argument("--out", default="identification.json", help="JSON file for the results")
     ap.add_argument("--variants", nargs="*", choices=sorted(VARIANTS), help="subset of variants (default all)")
     ap.add_argument("--markdown", action="store_true", help="print a markdown summary at the end")
+    ap.add_argument("--table3", action="store_true", help="run Table III's Monte Carlo cases instead of the gait scan")
+    ap.add_argument("--runs", type=int, default=200, help="runs per Table III case")
     a = ap.parse_args(argv)
+    if a.table3:
+        results = []
+        for name in (a.variants or list(VARIANTS)):
+            results.append(table3_variant(name, VARIANTS[name], runs=a.runs))
+            print(table3_markdown(results[-1:]).splitlines()[-1], file=sys.stderr, flush=True)
+            with open(a.out, "w") as fh:
+                json.dump(results, fh, indent=1)
+        if a.markdown:
+            print(table3_markdown(results))
+        return 0
     res = run_study(a.variants, a.out)
     if a.markdown:
         print(summary_markdown(res))

@@ -216,34 +216,76 @@ def gauss_solve(A, b, n):
         b[r] = s / A[r, r]
 
 
-@nb.njit(cache=True)
-def dynamics_abs(th, dth, pv, D, h):
-    """Fill D_abs(th) (lower triangle and full) and h_abs(th, dth) (Coriolis + gravity)."""
-    c0 = math.cos(th[0]); c1 = math.cos(th[1]); c2 = math.cos(th[2]); c3 = math.cos(th[3]); c4 = math.cos(th[4])
-    s0 = math.sin(th[0]); s1 = math.sin(th[1]); s2 = math.sin(th[2]); s3 = math.sin(th[3]); s4 = math.sin(th[4])
-    c = (c0, c1, c2, c3, c4)
-    s = (s0, s1, s2, s3, s4)
-    w0 = dth[0] * dth[0]; w1 = dth[1] * dth[1]; w2 = dth[2] * dth[2]; w3 = dth[3] * dth[3]; w4 = dth[4] * dth[4]
-    w = (w0, w1, w2, w3, w4)
+@nb.njit(cache=True, inline="always")
+def trig5(th, c, s):
+    """c[i] = cos(th[i]), s[i] = sin(th[i])."""
+    for i in range(5):
+        c[i] = math.cos(th[i])
+        s[i] = math.sin(th[i])
+
+
+@nb.njit(cache=True, inline="always")
+def dynamics_trig(c, s, dth, pv, D, h):
+    """D_abs (lower triangle only) and h_abs from precomputed cos/sin of the absolute angles."""
     for i in range(5):
         acc = -pv[_OFF_GC + i] * s[i]
+        ci = c[i]
+        si = s[i]
         for j in range(5):
             m = pv[_OFF_MM + 5 * i + j]
             if j <= i:
-                D[i, j] = m * (c[i] * c[j] + s[i] * s[j]) + pv[_OFF_DC + 5 * i + j]
-                D[j, i] = D[i, j]
-            acc += m * (s[i] * c[j] - c[i] * s[j]) * w[j]
+                D[i, j] = m * (ci * c[j] + si * s[j]) + pv[_OFF_DC + 5 * i + j]
+            acc += m * (si * c[j] - ci * s[j]) * (dth[j] * dth[j])
         h[i] = acc
+
+
+@nb.njit(cache=True)
+def dynamics_abs(th, dth, pv, D, h):
+    """Fill D_abs(th) (full symmetric) and h_abs(th, dth) (Coriolis + gravity)."""
+    c = np.empty(5)
+    s = np.empty(5)
+    trig5(th, c, s)
+    dynamics_trig(c, s, dth, pv, D, h)
+    for i in range(5):
+        for j in range(i):
+            D[j, i] = D[i, j]
+
+
+@nb.njit(cache=True)
+def accel_trig(c, s, dth, tau, pv, D, L, h, ddth):
+    """Absolute angular accelerations from precomputed cos/sin, for generalised forces tau."""
+    dynamics_trig(c, s, dth, pv, D, h)
+    chol5(D, L)
+    for i in range(5):
+        ddth[i] = tau[i] - h[i]
+    cholsolve5(L, ddth, ddth)
+
+
+@nb.njit(cache=True, inline="always")
+def accel_trig_row(c, s, dth, tau, pv, D, L, h, out, row, col):
+    """As :func:`accel_trig`, writing the accelerations into out[row, col:col+5] (no views)."""
+    dynamics_trig(c, s, dth, pv, D, h)
+    chol5(D, L)
+    # forward substitution L y = tau - h, then back substitution L^T x = y
+    for i in range(5):
+        acc = tau[i] - h[i]
+        for k in range(i):
+            acc -= L[i, k] * out[row, col + k]
+        out[row, col + i] = acc / L[i, i]
+    for i in range(4, -1, -1):
+        acc = out[row, col + i]
+        for k in range(i + 1, 5):
+            acc -= L[k, i] * out[row, col + k]
+        out[row, col + i] = acc / L[i, i]
 
 
 @nb.njit(cache=True)
 def accel_abs(th, dth, tau, pv, D, L, h, ddth):
     """Absolute angular accelerations for given generalised forces tau (absolute coordinates)."""
-    dynamics_abs(th, dth, pv, D, h)
-    chol5(D, L)
-    for i in range(5):
-        ddth[i] = tau[i] - h[i]
-    cholsolve5(L, ddth, ddth)
+    c = np.empty(5)
+    s = np.empty(5)
+    trig5(th, c, s)
+    accel_trig(c, s, dth, tau, pv, D, L, h, ddth)
 
 
 @nb.njit(cache=True, inline="always")
@@ -270,19 +312,26 @@ def point_velocity(th, dth, pv, k):
 
 
 @nb.njit(cache=True, inline="always")
-def stance_force(th, dth, ddth, pv):
+def stance_force_trig(c, s, dth, ddth, pv):
     """Ground reaction force on the stance foot, world (Fx, Fy): M_tot (p_com'' + g y)."""
     ax = 0.0
     ay = 0.0
     for i in range(5):
         b = pv[_OFF_MB + i]
-        ci = math.cos(th[i])
-        si = math.sin(th[i])
         w = dth[i] * dth[i]
         # d2/dt2 e(th) = ddth e'(th) - dth^2 e(th),  e' = (-cos, -sin)
-        ax += b * (-ddth[i] * ci + w * si)
-        ay += b * (-ddth[i] * si - w * ci)
+        ax += b * (-ddth[i] * c[i] + w * s[i])
+        ay += b * (-ddth[i] * s[i] - w * c[i])
     return ax, ay + pv[_OFF_MTOT] * pv[_OFF_G]
+
+
+@nb.njit(cache=True)
+def stance_force(th, dth, ddth, pv):
+    """:func:`stance_force_trig` from the angles."""
+    c = np.empty(5)
+    s = np.empty(5)
+    trig5(th, c, s)
+    return stance_force_trig(c, s, dth, ddth, pv)
 
 
 @nb.njit(cache=True)

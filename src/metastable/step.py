@@ -29,8 +29,8 @@ import numpy as np
 
 from .config import DEFAULT_CONFIG, ModelConfig
 from .control import GAINS, REFERENCES_RAD, control_law, in_phase_one, validate_controller
-from .model import (P_FOOT2, abs_to_q, accel_abs, impact_abs, model_arrays, q_to_abs, relabel_abs,
-                    stance_force, torque_to_abs, _OFF_PTS)
+from .model import (P_FOOT2, abs_to_q, accel_abs, accel_trig_row, impact_abs, model_arrays, q_to_abs, relabel_abs,
+                    stance_force, torque_to_abs, trig5, _OFF_G, _OFF_MB, _OFF_MTOT, _OFF_PTS)
 
 FAILURE_REASONS = (
     "ok",
@@ -68,10 +68,13 @@ def record_capacity(config: ModelConfig) -> int:
 
 
 @nb.njit(cache=True)
-def _rk4(th, dth, tau, hs, pv, D, L, hb, k, tmp_th, tmp_dth, out_th, out_dth):
-    """One classic RK4 step of length hs with generalised forces tau held. k: (4, 10) stage rates."""
-    # stage 1
-    accel_abs(th, dth, tau, pv, D, L, hb, k[0, 5:])
+def _rk4(th, dth, c0, s0, tau, hs, pv, D, L, hb, k, tmp_th, tmp_dth, tmp_c, tmp_s, out_th, out_dth, out_c, out_s):
+    """One classic RK4 step of length hs with generalised forces tau held.
+
+    c0, s0: cos/sin of th (reused from the previous step). k: (4, 10) stage rates; k[0] holds the
+    rates at the start. out_c, out_s receive cos/sin of the new angles.
+    """
+    accel_trig_row(c0, s0, dth, tau, pv, D, L, hb, k, 0, 5)
     for i in range(5):
         k[0, i] = dth[i]
     for stage in range(1, 4):
@@ -79,12 +82,28 @@ def _rk4(th, dth, tau, hs, pv, D, L, hb, k, tmp_th, tmp_dth, out_th, out_dth):
         for i in range(5):
             tmp_th[i] = th[i] + c * k[stage - 1, i]
             tmp_dth[i] = dth[i] + c * k[stage - 1, 5 + i]
-        accel_abs(tmp_th, tmp_dth, tau, pv, D, L, hb, k[stage, 5:])
+        trig5(tmp_th, tmp_c, tmp_s)
+        accel_trig_row(tmp_c, tmp_s, tmp_dth, tau, pv, D, L, hb, k, stage, 5)
         for i in range(5):
             k[stage, i] = tmp_dth[i]
+    h6 = hs / 6.0
     for i in range(5):
-        out_th[i] = th[i] + hs / 6.0 * (k[0, i] + 2.0 * k[1, i] + 2.0 * k[2, i] + k[3, i])
-        out_dth[i] = dth[i] + hs / 6.0 * (k[0, 5 + i] + 2.0 * k[1, 5 + i] + 2.0 * k[2, 5 + i] + k[3, 5 + i])
+        out_th[i] = th[i] + h6 * (k[0, i] + 2.0 * k[1, i] + 2.0 * k[2, i] + k[3, i])
+        out_dth[i] = dth[i] + h6 * (k[0, 5 + i] + 2.0 * k[1, 5 + i] + 2.0 * k[2, 5 + i] + k[3, 5 + i])
+    trig5(out_th, out_c, out_s)
+
+
+@nb.njit(cache=True, inline="always")
+def stance_force_row(c, s, dth, k, pv):
+    """Stance-foot force (world x, y) with the accelerations read from k[0, 5:10]."""
+    ax = 0.0
+    ay = 0.0
+    for i in range(5):
+        b = pv[_OFF_MB + i]
+        w = dth[i] * dth[i]
+        ax += b * (-k[0, 5 + i] * c[i] + w * s[i])
+        ay += b * (-k[0, 5 + i] * s[i] - w * c[i])
+    return ax, ay + pv[_OFF_MTOT] * pv[_OFF_G]
 
 
 @nb.njit(cache=True, inline="always")
@@ -110,12 +129,14 @@ def _event_value(kind, th, pv, sf, cf):
 
 
 @nb.njit(cache=True)
-def _locate(kind, th, dth, tau, hs, pv, sf, cf, D, L, hb, k, tmp_th, tmp_dth, out_th, out_dth):
-    """Find s in (0, hs] where the event function crosses zero along the RK4 step; fills out_*."""
+def _locate(kind, th, dth, c0, s0, tau, hs, pv, sf, cf, D, L, hb, k, tmp_th, tmp_dth, tmp_c, tmp_s,
+            out_th, out_dth, out_c, out_s):
+    """Find s in (0, hs] where the event function crosses zero along the RK4 step from (th, dth);
+    leaves the state at the crossing (on the far side) in out_*. Returns s."""
     a = 0.0
     fa = _event_value(kind, th, pv, sf, cf)
     b = hs
-    _rk4(th, dth, tau, b, pv, D, L, hb, k, tmp_th, tmp_dth, out_th, out_dth)
+    _rk4(th, dth, c0, s0, tau, b, pv, D, L, hb, k, tmp_th, tmp_dth, tmp_c, tmp_s, out_th, out_dth, out_c, out_s)
     fb = _event_value(kind, out_th, pv, sf, cf)
     side = 0
     for _ in range(200):
@@ -124,7 +145,7 @@ def _locate(kind, th, dth, tau, hs, pv, sf, cf, D, L, hb, k, tmp_th, tmp_dth, ou
         c = (a * fb - b * fa) / (fb - fa)
         if not (c > a and c < b):
             c = 0.5 * (a + b)
-        _rk4(th, dth, tau, c, pv, D, L, hb, k, tmp_th, tmp_dth, out_th, out_dth)
+        _rk4(th, dth, c0, s0, tau, c, pv, D, L, hb, k, tmp_th, tmp_dth, tmp_c, tmp_s, out_th, out_dth, out_c, out_s)
         fc = _event_value(kind, out_th, pv, sf, cf)
         if fc == 0.0:
             a = c
@@ -144,8 +165,7 @@ def _locate(kind, th, dth, tau, hs, pv, sf, cf, D, L, hb, k, tmp_th, tmp_dth, ou
             side = 1
         if b - a < 1e-14:
             break
-    # the crossing side: b (event function has the sign of the end of the interval there)
-    _rk4(th, dth, tau, b, pv, D, L, hb, k, tmp_th, tmp_dth, out_th, out_dth)
+    _rk4(th, dth, c0, s0, tau, b, pv, D, L, hb, k, tmp_th, tmp_dth, tmp_c, tmp_s, out_th, out_dth, out_c, out_s)
     return b
 
 
@@ -234,8 +254,15 @@ def step_core(x_pre, slope, z, pv, opts, refs, gains, out_next, out_post,
     k = np.empty((4, 10))
     tmp_th = np.empty(5)
     tmp_dth = np.empty(5)
+    tmp_c = np.empty(5)
+    tmp_s = np.empty(5)
     new_th = np.empty(5)
     new_dth = np.empty(5)
+    cth = np.empty(5)
+    sth = np.empty(5)
+    new_c = np.empty(5)
+    new_s = np.empty(5)
+    trig5(th, cth, sth)
     n_rec = 0
     rec_cap = rec_t.shape[0]
 
@@ -245,7 +272,8 @@ def step_core(x_pre, slope, z, pv, opts, refs, gains, out_next, out_post,
     phase1 = in_phase_one(th[1], rule)
     while True:
         # control update (held until the next sample or the reference switch)
-        control_law(th, dth, z, phase1, refs, gains, torque_limit, saturate, implicit_dt, pv, D, L, hb, work, u)
+        control_law(th, dth, cth, sth, z, phase1, refs, gains, torque_limit, saturate, implicit_dt, pv, D, L, hb,
+                    work, u)
         torque_to_abs(u, tau)
         switched = False
         while t < next_sample - 1e-13:
@@ -253,9 +281,10 @@ def step_core(x_pre, slope, z, pv, opts, refs, gains, out_next, out_post,
                 if not (math.isfinite(th[i]) and math.isfinite(dth[i])):
                     return NON_FINITE, t, 0.0, n_rec
             hs = min(hsub, next_sample - t)
-            _rk4(th, dth, tau, hs, pv, D, L, hb, k, tmp_th, tmp_dth, new_th, new_dth)
+            _rk4(th, dth, cth, sth, tau, hs, pv, D, L, hb, k, tmp_th, tmp_dth, tmp_c, tmp_s,
+                 new_th, new_dth, new_c, new_s)
             # validity condition 1 at the start of the integrator step (k[0] holds the rates there)
-            grf_x, grf_y = stance_force(th, dth, k[0, 5:], pv)
+            grf_x, grf_y = stance_force_row(cth, sth, dth, k, pv)
             f_n = -sf * grf_x + cf * grf_y
             f_t = cf * grf_x + sf * grf_y
             if record and n_rec < rec_cap:
@@ -281,27 +310,24 @@ def step_core(x_pre, slope, z, pv, opts, refs, gains, out_next, out_post,
                     return STANCE_SLIP, t, 0.0, n_rec
             # reference switch inside this step: truncate the step at the switch instant
             if in_phase_one(new_th[1], rule) != phase1:
-                hs = _locate(0, th, dth, tau, hs, pv, sf, cf, D, L, hb, k, tmp_th, tmp_dth, new_th, new_dth)
+                hs = _locate(0, th, dth, cth, sth, tau, hs, pv, sf, cf, D, L, hb, k, tmp_th, tmp_dth, tmp_c, tmp_s,
+                             new_th, new_dth, new_c, new_s)
                 switched = True
             # ground contact of the swing foot and of the body
-            sn = (math.sin(new_th[0]), math.sin(new_th[1]), math.sin(new_th[2]), math.sin(new_th[3]),
-                  math.sin(new_th[4]))
-            cs = (math.cos(new_th[0]), math.cos(new_th[1]), math.cos(new_th[2]), math.cos(new_th[3]),
-                  math.cos(new_th[4]))
             for pt in range(5):
                 px = 0.0
                 py = 0.0
                 for i in range(5):
                     a = pv[_OFF_PTS + 5 * pt + i]
-                    px -= a * sn[i]
-                    py += a * cs[i]
+                    px -= a * new_s[i]
+                    py += a * new_c[i]
                 hgt = _ground_height(px, py, sf, cf, sb, cb)
                 if pt == P_FOOT2:
                     if px > 0.0 and hgt <= 0.0:
                         if _event_value(1, th, pv, sf, cf) <= 0.0:
                             return SCUFFING, t, 0.0, n_rec
-                        s = _locate(1, th, dth, tau, hs, pv, sf, cf, D, L, hb, k, tmp_th, tmp_dth,
-                                    new_th, new_dth)
+                        s = _locate(1, th, dth, cth, sth, tau, hs, pv, sf, cf, D, L, hb, k, tmp_th, tmp_dth,
+                                    tmp_c, tmp_s, new_th, new_dth, new_c, new_s)
                         t_imp = t + s
                         abs_to_q(new_th, q)
                         for i in range(5):
@@ -340,6 +366,8 @@ def step_core(x_pre, slope, z, pv, opts, refs, gains, out_next, out_post,
             for i in range(5):
                 th[i] = new_th[i]
                 dth[i] = new_dth[i]
+                cth[i] = new_c[i]
+                sth[i] = new_s[i]
             t += hs
             if t > max_time:
                 return TIMEOUT, t, 0.0, n_rec
