@@ -37,6 +37,8 @@ VARIANTS = {
     "control_dt_0.5ms": {"control_dt": 5e-4},
     "no_saturation": {"saturation": "none"},
     "impact_ground_next": {"impact_ground": "next"},
+    "friction_unenforced": {"friction_check": "off"},
+    "rotor_0.25_friction_unenforced": {"rotor_inertia": 0.25, "friction_check": "off"},
 }
 SCAN_SLOPES_DEG = tuple(float(v) for v in np.arange(-6.0, 6.01, 0.5))
 
