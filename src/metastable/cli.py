@@ -62,9 +62,24 @@ def _controller(value) -> int:
         raise CliError(str(exc)) from None
 
 
+def jsonable(obj):
+    """Replace non-finite floats (no JSON for them) by None, recursively; numpy scalars to Python."""
+    if isinstance(obj, dict):
+        return {k: jsonable(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [jsonable(v) for v in obj]
+    if isinstance(obj, (np.floating, float)):
+        return float(obj) if math.isfinite(obj) else None
+    if isinstance(obj, np.integer):
+        return int(obj)
+    if isinstance(obj, np.bool_):
+        return bool(obj)
+    return obj
+
+
 def _print_json(obj, fh=None):
     fh = fh or sys.stdout
-    fh.write(json.dumps(obj, allow_nan=False) + "\n")
+    fh.write(json.dumps(jsonable(obj), allow_nan=False) + "\n")
     fh.flush()
 
 
@@ -160,12 +175,38 @@ def cmd_gait(a) -> int:
     from .gait import GaitNotFound, find_gait_continued
 
     cfg = _load_config(a.config)
+    if a.scan:
+        return _gait_scan(a, cfg)
+    if a.slope_deg is None:
+        raise CliError("give --slope-deg G, or --scan for every slope of S")
     try:
         g = find_gait_continued(_controller(a.controller), _slope_rad(a.slope_deg), cfg)
     except GaitNotFound as exc:
         raise CliError(str(exc)) from None
     d = g.to_dict()
     _print_json(d)
+    return 0
+
+
+def _gait_scan(a, cfg) -> int:
+    from .gait import slope_scan
+    from .identify import _ranges
+    from .terrain import SLOPES_DEG
+
+    c = _controller(a.controller)
+    gaits = slope_scan(c, np.deg2rad(SLOPES_DEG), cfg)
+    rows = []
+    for s, g in zip(SLOPES_DEG, gaits):
+        row = {"slope_deg": float(s), "found": g is not None}
+        if g is not None:
+            row.update({"valid": g.valid, "stable": g.stable, "failure_reason": g.failure_reason,
+                        "step_length_m": g.step_length_m, "step_time_s": g.step_time_s,
+                        "speed_mps": g.speed_mps, "spectral_radius": g.spectral_radius,
+                        "max_friction_ratio": g.max_friction_ratio})
+        rows.append(row)
+    stable = [r["slope_deg"] for r in rows if r.get("stable")]
+    _print_json({"controller": c, "stable_slopes_deg": stable, "stable_ranges_deg": _ranges(stable, 0.25),
+                 "slopes": rows})
     return 0
 
 
@@ -232,7 +273,9 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("gait", help="period-one gait of a controller on a constant slope",
                        description="Fixed point of the step map by walking and Newton's method; prints JSON.")
     p.add_argument("--controller", required=True, metavar="{1,2}")
-    p.add_argument("--slope-deg", type=float, required=True, metavar="G")
+    p.add_argument("--slope-deg", type=float, metavar="G")
+    p.add_argument("--scan", action="store_true",
+                   help="every slope of S by continuation: prints the stable slopes and per-slope gaits")
     add_config(p)
     p.set_defaults(func=cmd_gait)
 

@@ -125,7 +125,7 @@ def sliding_law(e, de, tau, k, p, implicit_dt):
 def control_law(th, dth, c_th, s_th, z, phase_one, refs, gains, torque_limit, saturate, implicit_dt, pv, D, L, h,
                 work, u):
     """Joint torques u (4) of controller z (0 or 1) at state (th, dth) in absolute coordinates,
-    with c_th, s_th the cosines and sines of th. ``work`` is a scratch array (>= 10 floats).
+    with c_th, s_th the cosines and sines of th. ``work`` is unused (kept for the kernel signature).
 
     Eq. (7) without any matrix inverse: with ddq_c = v imposed, the absolute accelerations are
     ddth = ddth_v + a e with ddth_v = [v2, 0, v4, v1, v1 + v3] and e = [1, 1, 0, 0, 0] (a = stance
@@ -158,32 +158,28 @@ def control_law(th, dth, c_th, s_th, z, phase_one, refs, gains, torque_limit, sa
     v1 = sliding_law(y1 - refs[z, 2], dy1, gains[1, 0], gains[1, 1], 2.0 * gains[1, 2] - 1.0, implicit_dt)
     v2 = sliding_law(y2 - r2, dy2, gains[2, 0], gains[2, 1], 2.0 * gains[2, 2] - 1.0, implicit_dt)
     v3 = sliding_law(y3 - refs[z, 5], dy3, gains[3, 0], gains[3, 1], 2.0 * gains[3, 2] - 1.0, implicit_dt)
-    acc = work[0:5]
-    acc[0] = v1
-    acc[1] = 0.0
-    acc[2] = v3
-    acc[3] = v0
-    acc[4] = v0 + v2
+    # ddth_v (a = 0) and the free direction e = [1, 1, 0, 0, 0]
+    a0 = v1
+    a2 = v3
+    a3 = v0
+    a4 = v0 + v2
     num = 0.0
     den = 0.0
     for i in range(5):
-        num += h[i]
+        num += h[i] + D[i, 0] * a0 + D[i, 2] * a2 + D[i, 3] * a3 + D[i, 4] * a4
         den += D[i, 0] + D[i, 1]
-        for j in range(5):
-            num += D[i, j] * acc[j]
     a = -num / den
-    acc[0] += a
-    acc[1] += a
-    tau = work[5:10]
-    for i in range(5):
-        t = h[i]
-        for j in range(5):
-            t += D[i, j] * acc[j]
-        tau[i] = t
-    u[2] = tau[0]
-    u[3] = tau[4]
-    u[0] = tau[1] + tau[0]
-    u[1] = tau[3] + tau[4]
+    a0 += a
+    a1 = a
+    # tau_abs = D ddth + h for rows 0, 1, 3, 4 (row 2 follows from the unactuated equation)
+    t0 = h[0] + D[0, 0] * a0 + D[0, 1] * a1 + D[0, 2] * a2 + D[0, 3] * a3 + D[0, 4] * a4
+    t1 = h[1] + D[1, 0] * a0 + D[1, 1] * a1 + D[1, 2] * a2 + D[1, 3] * a3 + D[1, 4] * a4
+    t3 = h[3] + D[3, 0] * a0 + D[3, 1] * a1 + D[3, 2] * a2 + D[3, 3] * a3 + D[3, 4] * a4
+    t4 = h[4] + D[4, 0] * a0 + D[4, 1] * a1 + D[4, 2] * a2 + D[4, 3] * a3 + D[4, 4] * a4
+    u[2] = t0
+    u[3] = t4
+    u[0] = t1 + t0
+    u[1] = t3 + t4
     if saturate:
         for i in range(4):
             if u[i] > torque_limit:

@@ -274,3 +274,43 @@ def slope_scan(controller, slopes_rad, config: ModelConfig = DEFAULT_CONFIG, **k
             except GaitNotFound:
                 continue
     return results
+
+
+def constant_slope_walks(start_states, slopes_rad, controllers, steps: int, config: ModelConfig = DEFAULT_CONFIG):
+    """Walk each (start state, slope, controller) for ``steps`` steps on its constant slope, all in
+    parallel. Returns (final_states (K, 10), survived (K,) bool, fail_codes (K,) int8)."""
+    X = np.array(start_states, dtype=float, copy=True)
+    S = np.asarray(slopes_rad, dtype=float)
+    C = np.asarray(controllers)
+    alive = np.ones(len(X), dtype=bool)
+    codes_out = np.zeros(len(X), dtype=np.int8)
+    for _ in range(steps):
+        idx = np.flatnonzero(alive)
+        if idx.size == 0:
+            break
+        nxt, codes, _, _ = step_batch(X[idx], S[idx], C[idx], config)
+        ok = codes == 0
+        X[idx[ok]] = nxt[ok]
+        codes_out[idx[~ok]] = codes[~ok]
+        alive[idx[~ok]] = False
+    return X, alive, codes_out
+
+
+def initial_mesh_states(config: ModelConfig = DEFAULT_CONFIG, steps: int = 100, slopes_deg=None):
+    """The paper's initial set P_i (Section IV): for each controller and each slope of S, walk
+    ``steps`` steps on that constant slope from the controller's gait on its home slope; the final
+    states of the walks that did not fall form P_i.
+
+    Returns (states (M, 10), meta) with meta listing (controller, slope_deg) of each kept walk.
+    """
+    from .terrain import SLOPES_DEG
+
+    slopes = np.asarray(SLOPES_DEG if slopes_deg is None else slopes_deg, dtype=float)
+    starts = {c: find_gait_continued(c, math.radians(HOME_SLOPE_DEG[c]), config, perturbation_trials=0).state
+              for c in (1, 2)}
+    C = np.repeat([1, 2], len(slopes))
+    S = np.tile(slopes, 2)
+    X0 = np.array([starts[c] for c in C])
+    final, alive, _ = constant_slope_walks(X0, np.deg2rad(S), C, steps, config)
+    meta = [{"controller": int(c), "slope_deg": float(s)} for c, s, a in zip(C, S, alive) if a]
+    return final[alive], meta
