@@ -1,0 +1,357 @@
+"""biped_sim_node: the full-model step map of the five-link biped, one pre-impact state per step.
+
+A thin adapter over :class:`metastable.online.SimulatorSession` (which calls
+``metastable.step.step``). It waits until every expected peer is matched, then publishes the
+first pre-impact state; for each state it waits for the true slope (``terrain/slope``) and the
+controller (``policy/choice``) carrying *that state's* header stamp, applies the step and
+publishes the next state. Messages (all with the header of the state they belong to):
+
+- ``biped/pre_impact_state`` (sensor_msgs/JointState): position = q1..q5 [rad], velocity =
+  dq1..dq5 [rad/s], names :data:`metastable.online.JOINT_NAMES`; header.stamp = sim time of the
+  state, header.frame_id = ``step/<g>/walk/<w>/walk_step/<k>``;
+- ``/clock`` (rosgraph_msgs/Clock): the sim time of each new state;
+- ``biped/fall`` (diagnostic_msgs/DiagnosticArray): a step from that state failed; status
+  message = the failure reason (``metastable.step.FAILURE_REASONS``);
+- ``biped/walk_stats`` (diagnostic_msgs/DiagnosticArray): statistics of a walk when it ends; the
+  last one of the run has value ``done`` = ``true``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+
+import rclpy
+from builtin_interfaces.msg import Time
+from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
+from geometry_msgs.msg import Vector3Stamped
+from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor
+from rclpy.exceptions import ParameterUninitializedException
+from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
+from rclpy.node import Node
+from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+from rclpy.utilities import remove_ros_args
+from rosgraph_msgs.msg import Clock
+from sensor_msgs.msg import JointState
+
+from metastable import online
+
+PROG = "biped_sim_node"
+STATE_TOPIC = "biped/pre_impact_state"
+SLOPE_TOPIC = "terrain/slope"
+CHOICE_TOPIC = "policy/choice"
+FALL_TOPIC = "biped/fall"
+STATS_TOPIC = "biped/walk_stats"
+CLOCK_TOPIC = "/clock"
+DIAGNOSTICS_TOPIC = "/diagnostics"
+
+
+def step_qos(depth: int) -> QoSProfile:
+    """QoS of the step loop: reliable, transient-local (late matches still get every sample), deep keep-last."""
+    return QoSProfile(reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.TRANSIENT_LOCAL,
+                      history=HistoryPolicy.KEEP_LAST, depth=depth)
+
+
+def _key(header) -> int:
+    return online.join_ns(header.stamp.sec, header.stamp.nanosec)
+
+
+def _kv(d: dict) -> list:
+    return [KeyValue(key=str(k), value=str(v).lower() if isinstance(v, bool) else str(v)) for k, v in d.items()]
+
+
+def model_config_from_text(text: str):
+    """ModelConfig from a JSON object (options of metastable.config.ModelConfig); '' = default."""
+    from metastable.config import DEFAULT_CONFIG, ModelConfig
+    if not text:
+        return DEFAULT_CONFIG
+    try:
+        d = json.loads(text)
+    except json.JSONDecodeError as exc:
+        raise ValueError(f"model_config_json is not valid JSON: {exc}") from None
+    if not isinstance(d, dict):
+        raise ValueError("model_config_json must be a JSON object")
+    return ModelConfig.from_dict(d)
+
+
+class BipedSimNode(Node):
+    def __init__(self, *, session_factory=None, **kwargs):
+        """``session_factory(params) -> SimulatorSession`` replaces the real model (tests only)."""
+        super().__init__("biped_sim_node", **kwargs)
+        self._declare()
+        gp = self.get_parameter
+        self.expected_subscribers = int(gp("expected_state_subscribers").value)
+        self.start_timeout = float(gp("start_timeout_s").value)
+        self.stall_warn = float(gp("stall_warn_s").value)
+        params = {n: gp(n).value for n in ("gait_controller", "gait_slope_deg", "model_config_json",
+                                            "max_steps", "max_falls", "reset_on_fall")}
+        try:
+            params["initial_state"] = gp("initial_state").value
+        except ParameterUninitializedException:
+            params["initial_state"] = None
+        t0 = time.monotonic()
+        if session_factory is not None:
+            self.session = session_factory(params)
+        else:
+            config = model_config_from_text(params["model_config_json"])
+            limits = dict(max_steps=params["max_steps"], max_falls=params["max_falls"],
+                          reset_on_fall=params["reset_on_fall"])
+            if params["initial_state"] is not None and len(params["initial_state"]) > 0:
+                self.session = online.SimulatorSession(list(params["initial_state"]), config, **limits)
+                src = "the given initial state"
+            else:
+                self.session = online.SimulatorSession.from_gait(
+                    params["gait_controller"], params["gait_slope_deg"], config, **limits)
+                src = f"the gait of controller {params['gait_controller']} on {params['gait_slope_deg']:g} deg"
+            self.get_logger().info(f"walks start from {src} (model {config.model_hash()}, "
+                                   f"ready in {time.monotonic() - t0:.1f} s)")
+        qos = step_qos(int(gp("qos_depth").value))
+        self.pub_state = self.create_publisher(JointState, STATE_TOPIC, qos)
+        self.pub_clock = self.create_publisher(Clock, CLOCK_TOPIC, qos)
+        self.pub_fall = self.create_publisher(DiagnosticArray, FALL_TOPIC, qos)
+        self.pub_stats = self.create_publisher(DiagnosticArray, STATS_TOPIC, qos)
+        self.pub_diag = self.create_publisher(DiagnosticArray, DIAGNOSTICS_TOPIC, 100)
+        self.sub_slope = self.create_subscription(Vector3Stamped, SLOPE_TOPIC, self.on_slope, qos)
+        self.sub_choice = self.create_subscription(Vector3Stamped, CHOICE_TOPIC, self.on_choice, qos)
+        self._pending_key = None
+        self._pending_header = None
+        self._slope = None
+        self._choice = None
+        self._since = time.monotonic()
+        self._warned = False
+        self.started = False
+        self.errors = 0
+        self._created = time.monotonic()
+        self._timer = self.create_timer(0.01, self._wait_for_peers)
+        self.get_logger().info(f"waiting for {self.expected_subscribers} subscribers of {STATE_TOPIC} "
+                               f"and publishers of {SLOPE_TOPIC}, {CHOICE_TOPIC}")
+
+    def _declare(self):
+        def d(name, default, desc, *, fr=None, ir=None):
+            kw = dict(description=desc, read_only=True)
+            if fr is not None:
+                kw["floating_point_range"] = [FloatingPointRange(from_value=fr[0], to_value=fr[1], step=0.0)]
+            if ir is not None:
+                kw["integer_range"] = [IntegerRange(from_value=ir[0], to_value=ir[1], step=1)]
+            self.declare_parameter(name, default, ParameterDescriptor(**kw))
+
+        from rclpy.parameter import Parameter
+        self.declare_parameter("initial_state", Parameter.Type.DOUBLE_ARRAY, ParameterDescriptor(
+            description="Pre-impact state every walk starts from: q1..q5 [rad], dq1..dq5 [rad/s]. "
+                        "Unset or empty = the gait fixed point of gait_controller on gait_slope_deg.",
+            read_only=True))
+        d("gait_controller", 1, "Controller (1 or 2) of the gait whose fixed point starts every walk.", ir=(1, 2))
+        d("gait_slope_deg", 0.0, "Slope of that gait [deg].", fr=(-10.0, 10.0))
+        d("model_config_json", "", "Model options as a JSON object (metastable.config.ModelConfig fields); "
+          "empty = DEFAULT_CONFIG.")
+        d("max_steps", 0, "Stop after this many successful steps in total (0 = no limit).", ir=(0, 2**62))
+        d("max_falls", 0, "Stop after this many falls (0 = no limit).", ir=(0, 2**62))
+        d("reset_on_fall", True, "After a fall start a new walk from the initial state (else stop).")
+        d("expected_state_subscribers", 3, "Do not take step 1 before this many subscribers (terrain, policy, "
+          "recorder) are matched on biped/pre_impact_state.", ir=(0, 1000))
+        d("start_timeout_s", 0.0, "Give up (log an error, exit 1) if the peers are not matched within this "
+          "time [s]; 0 = wait forever.", fr=(0.0, 1e6))
+        d("stall_warn_s", 5.0, "Warn when the inputs of a step have not arrived within this time [s].",
+          fr=(0.0, 1e6))
+        d("qos_depth", 5000, "History depth of the step-loop topics (reliable, transient local, keep last).",
+          ir=(10, 1_000_000))
+
+    # -- start -------------------------------------------------------------------------------
+    def _wait_for_peers(self):
+        if self.started:
+            self._watchdog()
+            return
+        subs = self.pub_state.get_subscription_count()
+        ok = (subs >= self.expected_subscribers and self.sub_slope.get_publisher_count() >= 1
+              and self.sub_choice.get_publisher_count() >= 1)
+        if not ok:
+            if self.start_timeout and time.monotonic() - self._created > self.start_timeout:
+                self.get_logger().error(
+                    f"peers not matched within {self.start_timeout:g} s: {subs}/{self.expected_subscribers} "
+                    f"state subscribers, {self.sub_slope.get_publisher_count()} slope and "
+                    f"{self.sub_choice.get_publisher_count()} choice publishers")
+                raise SystemExit(1)
+            return
+        self.started = True
+        self._timer.cancel()
+        self._timer = self.create_timer(0.5, self._watchdog)
+        self.get_logger().info(f"peers matched after {time.monotonic() - self._created:.2f} s; walking")
+        self._publish_state(self.session.current)
+
+    def _watchdog(self):
+        if self._pending_key is None or self._warned or not self.stall_warn:
+            return
+        waited = time.monotonic() - self._since
+        if waited > self.stall_warn:
+            self._warned = True
+            missing = [n for n, v in (("slope", self._slope), ("choice", self._choice)) if v is None]
+            self.get_logger().warning(f"step {self._pending_header.frame_id!r} has waited {waited:.1f} s "
+                                      f"for its {' and '.join(missing)}")
+
+    # -- publishing --------------------------------------------------------------------------
+    def _header(self, p: online.PreImpact):
+        sec, ns = online.split_ns(p.sim_time_ns)
+        h = JointState().header
+        h.stamp = Time(sec=sec, nanosec=ns)
+        h.frame_id = online.format_step_id(p.global_step, p.walk, p.walk_step)
+        return h
+
+    def _publish_state(self, p: online.PreImpact):
+        h = self._header(p)
+        self._pending_key = p.sim_time_ns
+        self._pending_header = h
+        self._slope = None
+        self._choice = None
+        self._since = time.monotonic()
+        self._warned = False
+        m = JointState()
+        m.header = h
+        m.name = list(online.JOINT_NAMES)
+        m.position = p.state[:5].tolist()
+        m.velocity = p.state[5:].tolist()
+        self.pub_state.publish(m)
+        self.pub_clock.publish(Clock(clock=h.stamp))
+
+    def _publish_walk_stats(self, stats: online.WalkStats, header, done: bool):
+        s = self.session
+        arr = DiagnosticArray()
+        arr.header = header
+        level = DiagnosticStatus.WARN if stats.fell else DiagnosticStatus.OK
+        how = f"fell ({stats.reason})" if stats.fell else "ended"
+        d = {"walk": stats.walk, "steps": stats.steps, "fell": stats.fell, "reason": stats.reason or "",
+             "distance_m": repr(stats.distance_m), "sim_duration_s": repr(stats.sim_duration_s),
+             "controller_1_steps": stats.controller_counts.get(1, 0),
+             "controller_2_steps": stats.controller_counts.get(2, 0),
+             "first_step": stats.first_global_step, "total_steps": s.total_steps, "total_falls": s.total_falls,
+             "walks": len(s.walks), "done": done}
+        arr.status = [DiagnosticStatus(level=level, name="biped_sim_node: walk", hardware_id="biped_sim_node",
+                                       message=f"walk {stats.walk} {how} after {stats.steps} steps", values=_kv(d))]
+        self.pub_stats.publish(arr)
+        if done:
+            self.get_logger().info(f"run finished: {s.total_steps} steps, {s.total_falls} falls, "
+                                   f"{len(s.walks)} walks")
+
+    def _error(self, text: str, header=None):
+        self.errors += 1
+        self.get_logger().error(text)
+        arr = DiagnosticArray()
+        arr.header.stamp = self.get_clock().now().to_msg()
+        st = DiagnosticStatus(level=DiagnosticStatus.ERROR, name="biped_sim_node: input", message=text,
+                              hardware_id="biped_sim_node")
+        if header is not None:
+            st.values = [KeyValue(key="frame_id", value=str(header.frame_id)),
+                         KeyValue(key="stamp_ns", value=str(_key(header)))]
+        arr.status = [st]
+        self.pub_diag.publish(arr)
+
+    # -- inputs ------------------------------------------------------------------------------
+    def _for_pending(self, msg, what: str) -> bool:
+        key = _key(msg.header)
+        if key == self._pending_key and msg.header.frame_id == self._pending_header.frame_id:
+            return True
+        if self._pending_key is None or key > self._pending_key:
+            self._error(f"{what} for {msg.header.frame_id!r} (stamp {key} ns) does not belong to the step "
+                        f"awaiting inputs ({self._pending_header.frame_id if self._pending_header else 'none'}); "
+                        f"ignored", msg.header)
+        return False  # older stamps: a late duplicate, silently ignored
+
+    def on_slope(self, msg: Vector3Stamped) -> None:
+        if not self._for_pending(msg, "slope"):
+            return
+        try:
+            self._slope = online.validate_slope_rad(msg.vector.x, "true slope")
+        except ValueError as exc:
+            self._error(f"rejected slope for {msg.header.frame_id!r}: {exc}", msg.header)
+            return
+        self._try_step()
+
+    def on_choice(self, msg: Vector3Stamped) -> None:
+        if not self._for_pending(msg, "choice"):
+            return
+        try:
+            self._choice = online.validate_controller(msg.vector.x)
+        except ValueError as exc:
+            self._error(f"rejected choice for {msg.header.frame_id!r}: {exc}", msg.header)
+            return
+        self._try_step()
+
+    def _try_step(self) -> None:
+        if self._slope is None or self._choice is None:
+            return
+        header = self._pending_header
+        self._pending_key = None
+        out = self.session.apply(self._choice, self._slope)
+        if out.failed:
+            arr = DiagnosticArray()
+            arr.header = header
+            arr.status = [DiagnosticStatus(
+                level=DiagnosticStatus.ERROR, name="biped_sim_node: fall", hardware_id="biped_sim_node",
+                message=out.reason,
+                values=_kv({"global_step": out.start.global_step, "walk": out.start.walk,
+                            "walk_step": out.start.walk_step, "controller": out.controller,
+                            "slope_rad": repr(out.slope_rad), "duration_s": repr(out.duration_s)}))]
+            self.pub_fall.publish(arr)
+        if out.walk_ended is not None:
+            self._publish_walk_stats(out.walk_ended, header, done=self.session.finished)
+        if out.next is not None:
+            self._publish_state(out.next)
+        elif out.walk_ended is None:  # finished on max_steps: report the walk in progress
+            self._publish_walk_stats(self.session.walks[-1], header, done=True)
+
+
+def make_executor(kind: str):
+    if kind == "events":
+        from rclpy.experimental import EventsExecutor
+        return EventsExecutor()
+    if kind == "single":
+        return SingleThreadedExecutor()
+    raise ValueError(f"unknown executor {kind!r}")
+
+
+def spin(ex) -> None:
+    """Spin until the context shuts down (SIGINT/SIGTERM). EventsExecutor.spin() of rclpy 7.1
+    does not dispatch here, so both executors are driven by spin_once."""
+    while rclpy.ok():
+        ex.spin_once(timeout_sec=0.25)
+
+
+def parse_args(argv):
+    ap = argparse.ArgumentParser(prog="biped_sim_node", description=__doc__.splitlines()[0])
+    ap.add_argument("--executor", choices=("events", "single"), default="events",
+                    help="rclpy executor: EventsExecutor (default, lowest latency) or SingleThreadedExecutor")
+    return ap.parse_args(argv)
+
+
+def main(args=None) -> int:
+    argv = sys.argv if args is None else args
+    try:
+        opts = parse_args(remove_ros_args(argv)[1:])
+        rclpy.init(args=argv)
+    except Exception as exc:  # noqa: BLE001 - malformed --ros-args: say so, no traceback
+        print(f"{PROG}: {exc}", file=sys.stderr)
+        return 2
+    node = None
+    rc = 0
+    try:
+        node = BipedSimNode()
+        ex = make_executor(opts.executor)
+        ex.add_node(node)
+        spin(ex)
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+    except SystemExit as exc:
+        rc = int(exc.code or 0)
+    except (ValueError, RuntimeError) as exc:  # bad parameters or no gait: nothing to run
+        print(f"biped_sim_node: {exc}", file=sys.stderr)
+        rc = 2
+    finally:
+        if node is not None:
+            node.destroy_node()
+        rclpy.try_shutdown()
+    return rc
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,26 @@
+from setuptools import find_packages, setup
+
+package_name = 'biped_sim_node'
+
+setup(
+    name=package_name,
+    version='0.1.0',
+    packages=find_packages(exclude=['test']),
+    data_files=[
+        ('share/ament_index/resource_index/packages', ['resource/' + package_name]),
+        ('share/' + package_name, ['package.xml']),
+    ],
+    # The metastable library, rclpy and the message packages come from the project's venv
+    # (scripts/setup.sh installs them); they are not PyPI names of these projects.
+    install_requires=['setuptools'],
+    zip_safe=False,
+    maintainer='metastable developers',
+    maintainer_email='metastable@example.com',
+    description="Simulator node of metastable: the five-link biped's full-model step map, one pre-impact state per step, falls, resets, sim time on /clock and per-walk statistics.",
+    license='Apache-2.0',
+    entry_points={
+        'console_scripts': [
+            'biped_sim_node = biped_sim_node.node:main',
+        ],
+    },
+)

@@ -1,0 +1,144 @@
+"""biped_sim_node as a real process (real step map): waits for peers, steps exactly like the
+in-process session, rejects bad inputs without stepping, reports falls and walk statistics."""
+
+from __future__ import annotations
+
+import math
+import signal
+
+import numpy as np
+import pytest
+from diagnostic_msgs.msg import DiagnosticArray
+from geometry_msgs.msg import Vector3Stamped
+from rosgraph_msgs.msg import Clock
+from sensor_msgs.msg import JointState
+
+from biped_sim_node.node import (CHOICE_TOPIC, CLOCK_TOPIC, FALL_TOPIC, SLOPE_TOPIC, STATE_TOPIC,
+                                 STATS_TOPIC, step_qos)
+from metastable import online
+
+pytestmark = pytest.mark.ros
+
+GAIT_SLOPE_DEG = -2.0
+
+
+def _stamp(h) -> int:
+    return online.join_ns(h.stamp.sec, h.stamp.nanosec)
+
+
+class Peer:
+    """Plays terrain and policy for the simulator: answers every state (or only when told to)."""
+
+    def __init__(self, g, slopes_deg, controllers, auto=True):
+        qos = step_qos(1000)
+        self.g = g
+        self.slopes = slopes_deg
+        self.controllers = controllers
+        self.auto = auto
+        self.states, self.falls, self.stats, self.clock, self.diag = [], [], [], [], []
+        self.pub_slope = g.node.create_publisher(Vector3Stamped, SLOPE_TOPIC, qos)
+        self.pub_choice = g.node.create_publisher(Vector3Stamped, CHOICE_TOPIC, qos)
+        g.node.create_subscription(JointState, STATE_TOPIC, self.on_state, qos)
+        g.node.create_subscription(DiagnosticArray, FALL_TOPIC, self.falls.append, qos)
+        g.node.create_subscription(DiagnosticArray, STATS_TOPIC, self.stats.append, qos)
+        g.node.create_subscription(Clock, CLOCK_TOPIC, self.clock.append, qos)
+        g.node.create_subscription(DiagnosticArray, "/diagnostics", self.diag.append, 100)
+
+    def send(self, header, slope_rad=None, controller=None):
+        if slope_rad is not None:
+            m = Vector3Stamped()
+            m.header = header
+            m.vector.x = float(slope_rad)
+            self.pub_slope.publish(m)
+        if controller is not None:
+            m = Vector3Stamped()
+            m.header = header
+            m.vector.x = float(controller)
+            self.pub_choice.publish(m)
+
+    def on_state(self, m):
+        self.states.append(m)
+        if self.auto:
+            g, _, _ = online.parse_step_id(m.header.frame_id)
+            self.send(m.header, math.radians(self.slopes[g % len(self.slopes)]),
+                      self.controllers[g % len(self.controllers)])
+
+
+def test_sim_node_walks_like_the_session_and_rejects_bad_inputs(ros_graph):
+    g = ros_graph
+    rng = np.random.default_rng(0)
+    slopes = list(np.round(rng.normal(GAIT_SLOPE_DEG, 1.5, 400) * 4) / 4)  # on S, some too steep for zeta_1
+    controllers = [1] * 400
+    peer = Peer(g, slopes, controllers, auto=False)
+    sim = g.start(["biped_sim_node", "--ros-args", "-p", f"gait_slope_deg:={GAIT_SLOPE_DEG}",
+                   "-p", "max_steps:=150", "-p", "max_falls:=3", "-p", "expected_state_subscribers:=2"],
+                  name="sim")
+    # only one subscriber (this probe) but two expected: no step may be taken
+    g.spin_for(4.0)
+    assert peer.states == [] and sim.poll() is None
+    extra = g.node.create_subscription(JointState, STATE_TOPIC, lambda m: None, step_qos(1000))
+    g.spin_until(lambda: len(peer.states) == 1, 60, "the first state once the peers are matched")
+    first = peer.states[0]
+    assert first.header.frame_id == online.format_step_id(0, 0, 0)
+    assert _stamp(first.header) == 0 and list(first.name) == list(online.JOINT_NAMES)
+
+    # bad inputs for step 0: each is rejected with an error, no step is taken
+    h = first.header
+    peer.send(h, slope_rad=float("nan"))
+    peer.send(h, slope_rad=math.radians(12.0))
+    peer.send(h, controller=3)
+    peer.send(h, controller=1.5)
+    wrong = type(h)()
+    wrong.stamp.sec, wrong.stamp.nanosec = 99, 0
+    wrong.frame_id = h.frame_id
+    peer.send(wrong, slope_rad=0.0, controller=1)
+    g.spin_until(lambda: len(peer.diag) >= 5, 20, "five error diagnostics")
+    g.spin_for(0.5)
+    assert len(peer.states) == 1, "a bad input made the simulator step"
+    out = g.output(sim)
+    for needle in ("rejected slope", "must be finite", "outside the slope set", "rejected choice",
+                   "controller must be 1 or 2", "does not belong to the step"):
+        assert needle in out, needle
+
+    # now answer properly: the walk runs to its end
+    peer.auto = True
+    peer.send(h, math.radians(slopes[0]), controllers[0])
+    g.spin_until(lambda: any(kv.key == "done" and kv.value == "true" for m in peer.stats
+                             for kv in m.status[0].values), 120, "the end of the run")
+    g.spin_for(0.3)
+
+    # the same walk in process, through the same session core and the real step map
+    sess = online.SimulatorSession.from_gait(1, GAIT_SLOPE_DEG, max_steps=150, max_falls=3)
+    ref_states, ref_stamps, ref_ids, ref_falls = [], [], [], []
+    while not sess.finished:
+        cur = sess.current
+        ref_states.append(cur.state.copy())
+        ref_stamps.append(cur.sim_time_ns)
+        ref_ids.append(online.format_step_id(cur.global_step, cur.walk, cur.walk_step))
+        out = sess.apply(controllers[cur.global_step % 400], math.radians(slopes[cur.global_step % 400]))
+        if out.failed:
+            ref_falls.append((cur.sim_time_ns, out.reason))
+    got = np.array([list(m.position) + list(m.velocity) for m in peer.states])
+    assert len(peer.states) == len(ref_states)
+    assert np.array_equal(got, np.array(ref_states)), "states differ from the in-process session"
+    assert [_stamp(m.header) for m in peer.states] == ref_stamps
+    assert [m.header.frame_id for m in peer.states] == ref_ids
+    assert [(_stamp(m.header), m.status[0].message) for m in peer.falls] == ref_falls
+    assert [_stamp(m.header) for m in peer.states] == [online.join_ns(c.clock.sec, c.clock.nanosec)
+                                                       for c in peer.clock]
+    done = {kv.key: kv.value for kv in peer.stats[-1].status[0].values}
+    assert int(done["total_steps"]) == sess.total_steps and int(done["total_falls"]) == sess.total_falls
+    assert len(peer.stats) == len(sess.walks)
+    assert sim.poll() is None
+    assert g.stop(sim, signal.SIGINT) == 0
+    del extra
+
+
+def test_sim_node_bad_parameters_exit_cleanly(ros_graph):
+    g = ros_graph
+    p = g.start(["biped_sim_node", "--ros-args", "-p", "model_config_json:='{\"bogus\": 1}'"], name="sim-bad")
+    assert p.wait(60) == 2
+    assert "unknown model option" in g.output(p)
+    p = g.start(["biped_sim_node", "--ros-args", "-p", "initial_state:=[0.1, 0.2]"], name="sim-bad2")
+    assert p.wait(60) == 2
+    assert "10 values" in g.output(p)

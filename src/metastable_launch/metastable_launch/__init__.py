@@ -1,0 +1,1 @@
+"""metastable_launch: runner (metastable-walk) and MCAP recorder (metastable-record) of the ROS 2 stack."""

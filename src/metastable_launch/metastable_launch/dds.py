@@ -1,0 +1,143 @@
+"""DDS hygiene for every process of the stack: host-only discovery, own domain, own log folder.
+
+SPEC.md section 9: default discovery multicasts out of the network interface, so every process
+that touches ROS gets ``ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST`` *and*
+``FASTDDS_BUILTIN_TRANSPORTS=SHM`` (shared memory only: no UDP socket at all), its own
+``ROS_DOMAIN_ID`` (0..101; 233 makes rclpy exit silently) and a writable ``ROS_LOG_DIR``.
+Fast DDS leaves files in /dev/shm when a participant is killed; :class:`ShmJanitor` removes
+exactly the files that appeared while it was watching and that no live process holds open.
+"""
+
+from __future__ import annotations
+
+import os
+import tempfile
+from pathlib import Path
+
+DOMAIN_MIN, DOMAIN_MAX = 0, 101
+SAFE_ENV = {
+    "ROS_AUTOMATIC_DISCOVERY_RANGE": "LOCALHOST",
+    "FASTDDS_BUILTIN_TRANSPORTS": "SHM",
+}
+# Variables that could widen discovery again (static peers, XML profiles, the old switch).
+_UNSAFE = ("ROS_STATIC_PEERS", "FASTRTPS_DEFAULT_PROFILES_FILE", "FASTDDS_DEFAULT_PROFILES_FILE",
+           "ROS_DISCOVERY_SERVER", "ROS_LOCALHOST_ONLY")
+SHM_DIR = Path("/dev/shm")
+
+
+def domain_id_for(pid: int | None = None, offset: int = 0) -> int:
+    """A domain id in [1, 100] derived from a pid (so parallel runs rarely share one)."""
+    pid = os.getpid() if pid is None else int(pid)
+    return 1 + (pid + offset) % 100
+
+
+def validate_domain_id(domain_id) -> int:
+    d = int(domain_id)
+    if not DOMAIN_MIN <= d <= DOMAIN_MAX:
+        raise ValueError(f"ROS_DOMAIN_ID must be in [{DOMAIN_MIN}, {DOMAIN_MAX}], got {d}")
+    return d
+
+
+def dds_env(domain_id: int | None = None, log_dir: str | os.PathLike | None = None,
+            base: dict | None = None) -> dict:
+    """Environment for a child process that touches ROS (a copy of ``base``, default os.environ)."""
+    env = dict(os.environ if base is None else base)
+    for k in _UNSAFE:
+        env.pop(k, None)
+    env.update(SAFE_ENV)
+    env["ROS_DOMAIN_ID"] = str(validate_domain_id(domain_id_for() if domain_id is None else domain_id))
+    if log_dir is None:
+        log_dir = tempfile.mkdtemp(prefix="metastable-roslog-")
+    Path(log_dir).mkdir(parents=True, exist_ok=True)
+    env["ROS_LOG_DIR"] = str(log_dir)
+    env.setdefault("RCUTILS_COLORIZED_OUTPUT", "0")
+    return env
+
+
+def apply_dds_env(domain_id: int | None = None, log_dir=None) -> dict:
+    """Set the safe DDS variables in this process (before ``rclpy.init``); returns them."""
+    env = dds_env(domain_id, log_dir)
+    for k in _UNSAFE:
+        os.environ.pop(k, None)
+    for k in (*SAFE_ENV, "ROS_DOMAIN_ID", "ROS_LOG_DIR", "RCUTILS_COLORIZED_OUTPUT"):
+        os.environ[k] = env[k]
+    return {k: env[k] for k in (*SAFE_ENV, "ROS_DOMAIN_ID", "ROS_LOG_DIR")}
+
+
+def check_env(env: dict | None = None) -> None:
+    """Raise RuntimeError unless ``env`` (default os.environ) keeps DDS on this host."""
+    env = os.environ if env is None else env
+    for k, v in SAFE_ENV.items():
+        if env.get(k) != v:
+            raise RuntimeError(f"refusing to touch ROS: {k} must be {v!r} (SPEC.md section 9), got {env.get(k)!r}")
+    if "ROS_DOMAIN_ID" not in env:
+        raise RuntimeError("refusing to touch ROS: ROS_DOMAIN_ID is not set")
+    validate_domain_id(env["ROS_DOMAIN_ID"])
+    if not env.get("ROS_LOG_DIR"):
+        raise RuntimeError("refusing to touch ROS: ROS_LOG_DIR is not set")
+
+
+def _open_shm_files(ignore_pids=()) -> set[str]:
+    """Names of /dev/shm files some process on this machine holds open (via /proc/*/fd, maps)."""
+    held = set()
+    ignore = {str(p) for p in ignore_pids}
+    for proc in Path("/proc").iterdir():
+        if not proc.name.isdigit() or proc.name in ignore:
+            continue
+        try:
+            for fd in (proc / "fd").iterdir():
+                try:
+                    t = os.readlink(fd)
+                except OSError:
+                    continue
+                if t.startswith("/dev/shm/"):
+                    held.add(t[len("/dev/shm/"):].split(" ")[0])
+            with open(proc / "maps") as f:
+                for line in f:
+                    i = line.find("/dev/shm/")
+                    if i >= 0:
+                        held.add(line[i + len("/dev/shm/"):].strip().split(" ")[0])
+        except OSError:
+            continue
+    return held
+
+
+class ShmJanitor:
+    """Remember /dev/shm at start; :meth:`clean` removes files created since that nobody holds open.
+
+    Only files that appeared after the snapshot are candidates, so other people's segments are
+    never touched; of those, files still mapped or open by a live process (a parallel run) stay.
+    """
+
+    def __init__(self, shm_dir: Path = SHM_DIR):
+        self.dir = Path(shm_dir)
+        self.before = self._listing()
+
+    def _listing(self) -> set[str]:
+        try:
+            return {p.name for p in self.dir.iterdir()}
+        except OSError:
+            return set()
+
+    def new_files(self) -> set[str]:
+        return self._listing() - self.before
+
+    def clean(self, exiting: bool = False) -> list[str]:
+        """Remove new, unheld Fast DDS files. ``exiting=True``: this process is about to exit (its
+        participants are destroyed), so files only it still maps (Fast DDS caches the segments of
+        peers it talked to) count as unheld."""
+        new = self.new_files()
+        if not new:
+            return []
+        held = _open_shm_files(ignore_pids=(os.getpid(),) if exiting else ())
+        removed = []
+        for name in sorted(new - held):
+            if not (name.startswith("fastrtps_") or name.startswith("fast_datasharing")
+                    or name.startswith("sem.fastrtps_") or name.startswith("fastdds")):
+                continue
+            try:
+                (self.dir / name).unlink()
+                removed.append(name)
+            except OSError:
+                pass
+        return removed

@@ -1,0 +1,84 @@
+"""Child-process management: no orphans, ordered stops.
+
+Children are started with ``PR_SET_PDEATHSIG`` (Linux ``prctl``): the kernel sends them a signal
+when the thread that forked them dies, even if the runner is SIGKILLed. SIGTERM is used so that
+nodes shut down cleanly (and the recorder closes its MCAP file) rather than dying mid-write.
+"""
+
+from __future__ import annotations
+
+import ctypes
+import ctypes.util
+import os
+import signal
+import subprocess
+import time
+
+PR_SET_PDEATHSIG = 1
+_libc = None
+
+
+def _prctl():
+    global _libc
+    if _libc is None:
+        _libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6", use_errno=True)
+    return _libc.prctl
+
+
+def pdeathsig_preexec(sig: int = signal.SIGTERM):
+    """A ``preexec_fn`` for Popen: deliver ``sig`` to the child when its parent dies.
+
+    Also exits at once if the parent already died between fork and exec (the race prctl leaves).
+    """
+    parent = os.getpid()
+    prctl = _prctl()  # resolve before fork: no dlopen in the child
+
+    def preexec():
+        if prctl(PR_SET_PDEATHSIG, int(sig), 0, 0, 0) != 0:
+            os._exit(121)
+        if os.getppid() != parent:
+            os._exit(122)
+    return preexec
+
+
+def script_path(name: str) -> str:
+    """Path of a console script of this environment (next to the interpreter), else ``name``."""
+    import shutil
+    import sys
+    from pathlib import Path
+
+    if os.sep in name:
+        return name
+    cand = Path(sys.executable).parent / name
+    if cand.is_file() and os.access(cand, os.X_OK):
+        return str(cand)
+    return shutil.which(name) or name
+
+
+def stop_process(proc: subprocess.Popen, sig=signal.SIGINT, timeout: float = 10.0) -> int | None:
+    """Signal ``proc`` and wait; escalate to SIGTERM then SIGKILL. Returns its exit code."""
+    if proc.poll() is not None:
+        return proc.returncode
+    for s, t in ((sig, timeout), (signal.SIGTERM, 3.0), (signal.SIGKILL, 3.0)):
+        try:
+            proc.send_signal(s)
+        except ProcessLookupError:
+            break
+        try:
+            proc.wait(t)
+            break
+        except subprocess.TimeoutExpired:
+            continue
+    return proc.returncode
+
+
+def wait_any_exit(procs, timeout: float) -> subprocess.Popen | None:
+    """Return the first of ``procs`` that has exited within ``timeout`` s, or None."""
+    end = time.monotonic() + timeout
+    while True:
+        for p in procs:
+            if p.poll() is not None:
+                return p
+        if time.monotonic() >= end:
+            return None
+        time.sleep(0.02)

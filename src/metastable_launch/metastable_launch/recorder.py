@@ -1,0 +1,251 @@
+"""metastable-record: record the step loop's wire bytes into a rosbag2 directory (MCAP storage).
+
+Subscriptions are ``raw=True``, so the bytes written are exactly the CDR bytes on the wire. The
+directory is what ``ros2 bag record -s mcap`` writes: ``metadata.yaml`` (rosbag2 version 9) and
+``<name>.mcap`` with header profile ``ros2``, ros2msg schemas built from the installed .msg files
+(:mod:`metastable_launch.msgdefs`), ``cdr`` message encoding and zstd-compressed chunks, written
+by rosbags' rosbag2 Writer.
+
+Crash safety: the open chunk is closed and the file flushed whenever a new pre-impact state
+arrives (every step) and at least every ``flush_period_s``; metadata.yaml is written at start and
+rewritten every second. A recorder killed with SIGKILL therefore leaves every step before the kill
+in complete chunks; :func:`metastable.recording.read_recording` reads such a file and
+:func:`metastable.recording.recover_recording` rewrites it as a complete bag. SIGINT/SIGTERM (also
+sent by the kernel when the runner dies, via PR_SET_PDEATHSIG) drain the queues and close the
+bag properly.
+"""
+
+from __future__ import annotations
+
+import argparse
+import io
+import signal
+import sys
+import time
+from pathlib import Path
+
+from . import msgdefs, topics as T
+
+INFINITE = (9223372036, 854775807)  # rosbag2's "infinite" duration (sec, nsec)
+
+
+def _qos_for_metadata(kind: str, depth: int):
+    from rosbags.interfaces import Qos, QosDurability, QosHistory, QosLiveliness, QosReliability, QosTime
+    inf = QosTime(*INFINITE)
+    if kind == "step":
+        return Qos(QosHistory.KEEP_LAST, depth, QosReliability.RELIABLE, QosDurability.TRANSIENT_LOCAL,
+                   inf, inf, QosLiveliness.AUTOMATIC, inf, False)
+    return Qos(QosHistory.KEEP_LAST, 100, QosReliability.RELIABLE, QosDurability.VOLATILE,
+               inf, inf, QosLiveliness.AUTOMATIC, inf, False)
+
+
+class BagWriter:
+    """rosbags' rosbag2 Writer (v9, MCAP, zstd chunks) plus chunk flushing and early metadata."""
+
+    def __init__(self, path, topic_table=T.LOOP_TOPICS, depth: int = T.STEP_QOS_DEPTH,
+                 custom_data: dict | None = None):
+        from rosbags.rosbag2 import StoragePlugin, Writer
+        from rosbags.rosbag2.enums import CompressionFormat, CompressionMode
+
+        self.path = Path(path)
+        self.writer = Writer(self.path, version=9, storage_plugin=StoragePlugin.MCAP)
+        self.writer.set_compression(CompressionMode.STORAGE, CompressionFormat.ZSTD)
+        for k, v in (custom_data or {}).items():
+            self.writer.set_custom_data(str(k), str(v))
+        self.writer.open()
+        self.connections = {}
+        for topic, msgtype, kind in topic_table:
+            self.connections[topic] = self.writer.add_connection(
+                topic, msgtype, msgdef=msgdefs.msgdef(msgtype), rihs01=msgdefs.rihs01(msgtype),
+                serialization_format="cdr", offered_qos_profiles=[_qos_for_metadata(kind, depth)])
+        self.counts = {t: 0 for t in self.connections}
+        self.unflushed = 0
+        self.closed = False
+        storage = self.writer.storage
+        self._can_flush = all(hasattr(storage, a) for a in ("close_chunk", "bio", "chunk"))
+        self.write_metadata()
+
+    def write(self, topic: str, log_time_ns: int, data: bytes) -> None:
+        self.writer.write(self.connections[topic], int(log_time_ns), data)
+        self.counts[topic] += 1
+        self.unflushed += 1
+
+    def flush(self) -> None:
+        """Close the open chunk (if any) and flush the file: what is written so far survives a kill."""
+        st = self.writer.storage
+        if st is None:
+            return
+        if self._can_flush:
+            if st.chunk.msgs:  # only chunks with messages (the first one also carries the schemas)
+                st.close_chunk()
+            st.bio.flush()
+        self.unflushed = 0
+
+    def _metadata_text(self) -> str:
+        """metadata.yaml as rosbags' Writer.close writes it, for the bag as far as written."""
+        from rosbags.rosbag2.metadata import dump_qos_v9
+        from ruamel.yaml import YAML
+
+        w = self.writer
+        count = sum(w.counts.values())
+        start = w.min_timestamp if count else 0
+        duration = max(0, w.max_timestamp - w.min_timestamp) if count else 0
+        name = f"{self.path.name}.mcap"
+        meta = {"rosbag2_bagfile_information": {
+            "version": 9, "storage_identifier": "mcap", "relative_file_paths": [name],
+            "duration": {"nanoseconds": duration}, "starting_time": {"nanoseconds_since_epoch": start},
+            "message_count": count,
+            "topics_with_message_count": [
+                {"topic_metadata": {"name": c.topic, "type": c.msgtype,
+                                    "serialization_format": c.ext.serialization_format,
+                                    "offered_qos_profiles": dump_qos_v9(c.ext.offered_qos_profiles),
+                                    "type_description_hash": c.digest},
+                 "message_count": w.counts[c.id]} for c in w.connections],
+            "compression_format": "", "compression_mode": "",
+            "files": [{"path": name, "starting_time": {"nanoseconds_since_epoch": start},
+                       "duration": {"nanoseconds": duration}, "message_count": count}],
+            "custom_data": dict(w.custom_data) or None, "ros_distro": "rosbags"}}
+        yaml = YAML(typ="safe")
+        yaml.default_flow_style = False
+        s = io.StringIO()
+        yaml.dump(meta, s)
+        return s.getvalue()
+
+    def write_metadata(self) -> None:
+        if self.closed:
+            return
+        tmp = self.path / "metadata.yaml.tmp"
+        tmp.write_text(self._metadata_text())
+        tmp.replace(self.path / "metadata.yaml")
+
+    def close(self) -> None:
+        if not self.closed:
+            self.writer.close()  # final chunk, summary, footer and the final metadata.yaml
+            self.closed = True
+
+
+def make_recorder_node(out_dir, *, topic_table=T.LOOP_TOPICS, depth: int = T.STEP_QOS_DEPTH,
+                       flush_period_s: float = 0.1, custom_data: dict | None = None,
+                       node_name: str = "metastable_recorder", context=None):
+    """A node that records ``topic_table`` into ``out_dir`` (must not exist yet)."""
+    from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
+    from rclpy.node import Node
+
+    class RecorderNode(Node):
+        def __init__(self):
+            super().__init__(node_name, context=context)
+            self.bag = BagWriter(out_dir, topic_table, depth, custom_data)
+            self.last_message = time.monotonic()
+            self._last_meta = time.monotonic()
+            self.subs = []
+            for topic, msgtype, kind in topic_table:
+                cb = self._make_cb(topic, flush=(topic == T.STATE_TOPIC))
+                self.subs.append(self.create_subscription(
+                    T.message_class(msgtype), topic, cb, T.qos_profile(kind, depth), raw=True))
+            self.pub_status = self.create_publisher(DiagnosticArray, T.RECORDER_STATUS_TOPIC, 10)
+            self.timer = self.create_timer(flush_period_s, self._tick)
+            self.get_logger().info(f"recording {len(topic_table)} topics to {self.bag.path}")
+
+        def _make_cb(self, topic, flush):
+            bag = self.bag
+
+            def cb(data: bytes):
+                if bag.closed:
+                    return
+                if flush and bag.unflushed:
+                    bag.flush()  # a new step begins: everything of the previous steps is on disk
+                bag.write(topic, time.time_ns(), data)
+                self.last_message = time.monotonic()
+            return cb
+
+        def _tick(self):
+            if self.bag.closed:
+                return
+            if self.bag.unflushed:
+                self.bag.flush()
+            now = time.monotonic()
+            if now - self._last_meta > 1.0:
+                self._last_meta = now
+                self.bag.write_metadata()
+            self.publish_status()
+
+        def publish_status(self):
+            arr = DiagnosticArray()
+            arr.header.stamp = self.get_clock().now().to_msg()
+            vals = [KeyValue(key=t, value=str(n)) for t, n in self.bag.counts.items()]
+            vals.append(KeyValue(key="closed", value=str(self.bag.closed).lower()))
+            arr.status = [DiagnosticStatus(level=DiagnosticStatus.OK, name="metastable_recorder",
+                                           message=str(self.bag.path), hardware_id="metastable_recorder",
+                                           values=vals)]
+            self.pub_status.publish(arr)
+
+        def matched(self) -> int:
+            """Number of recorded topics with at least one matched publisher."""
+            return sum(1 for s in self.subs if s.get_publisher_count() > 0)
+
+        def close(self):
+            self.bag.close()
+
+    return RecorderNode()
+
+
+def drain(executor, node, quiet_s: float = 0.3, max_s: float = 5.0) -> None:
+    """Keep spinning until no message arrived for ``quiet_s`` (at most ``max_s``)."""
+    start = time.monotonic()
+    end = start + max_s
+    while time.monotonic() < end and time.monotonic() - max(node.last_message, start) < quiet_s:
+        executor.spin_once(timeout_sec=0.02)
+
+
+def parse_args(argv):
+    ap = argparse.ArgumentParser(prog="metastable-record", description=__doc__.splitlines()[0])
+    ap.add_argument("out", help="bag directory to create (must not exist)")
+    ap.add_argument("--qos-depth", type=int, default=T.STEP_QOS_DEPTH)
+    ap.add_argument("--flush-period", type=float, default=0.1, help="longest time between flushes [s]")
+    ap.add_argument("--custom", action="append", default=[], metavar="KEY=VALUE",
+                    help="custom_data entry of metadata.yaml (repeatable)")
+    return ap.parse_args(argv)
+
+
+def main(args=None) -> int:
+    import rclpy
+    from rclpy.utilities import remove_ros_args
+
+    argv = sys.argv if args is None else args
+    opts = parse_args(remove_ros_args(argv)[1:])
+    custom = dict(kv.split("=", 1) for kv in opts.custom)
+    stop = {"sig": None}
+
+    def on_signal(signum, _frame):
+        stop["sig"] = signum
+
+    rclpy.init(args=argv, signal_handler_options=rclpy.signals.SignalHandlerOptions.NO)
+    signal.signal(signal.SIGINT, on_signal)
+    signal.signal(signal.SIGTERM, on_signal)
+    node = None
+    rc = 0
+    try:
+        from rclpy.experimental import EventsExecutor
+        ex = EventsExecutor()
+        node = make_recorder_node(opts.out, depth=opts.qos_depth, flush_period_s=opts.flush_period,
+                                  custom_data=custom)
+        ex.add_node(node)
+        while stop["sig"] is None and rclpy.ok():
+            ex.spin_once(timeout_sec=0.1)
+        drain(ex, node)
+    except Exception as exc:  # noqa: BLE001
+        print(f"metastable-record: {type(exc).__name__}: {exc}", file=sys.stderr)
+        rc = 1
+    finally:
+        if node is not None:
+            try:
+                node.close()
+                node.publish_status()
+            finally:
+                node.destroy_node()
+        rclpy.try_shutdown()
+    return rc
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,386 @@
+"""metastable-walk: run the closed loop (terrain, simulator, policy) and record it to MCAP.
+
+Starts ``terrain_node``, ``switching_policy_node``, ``biped_sim_node`` and the recorder as separate
+processes (``--single-process``: all in this one), each with host-only DDS on its own domain
+(metastable_launch.dds) and PR_SET_PDEATHSIG so that none outlives the runner, even a SIGKILLed
+one. The simulator waits for its peers (discovery) before the first step; the walk runs until
+``--steps`` successful steps or ``--max-falls`` falls. Then everything is stopped in order (loop
+nodes first, the recorder last once it holds every step), the recording is read back and a
+summary printed: steps, falls, steps per second, controller usage, decision latency.
+
+Exit codes: 0 = finished or stopped by SIGINT/SIGTERM; 1 = a node died or the recording is
+incomplete; 2 = bad arguments or no policy table; 3 = ``--timeout`` expired.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+from . import dds, topics as T
+from .procs import pdeathsig_preexec, stop_process
+
+NODE_MODULES = {
+    "recorder": "metastable_launch.recorder",
+    "switching_policy_node": "switching_policy_node.node",
+    "terrain_node": "terrain_node.node",
+    "biped_sim_node": "biped_sim_node.node",
+}
+
+
+class RunError(Exception):
+    def __init__(self, msg, code=2):
+        super().__init__(msg)
+        self.code = code
+
+
+# --------------------------------------------------------------------------------------------
+# configuration
+# --------------------------------------------------------------------------------------------
+
+def build_parser():
+    ap = argparse.ArgumentParser(prog="metastable-walk", description=__doc__.split("\n\n")[0],
+                                 formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    ap.add_argument("--steps", type=int, default=1000, help="stop after this many successful steps (0 = no limit)")
+    ap.add_argument("--max-falls", type=int, default=100, help="stop after this many falls (0 = no limit)")
+    ap.add_argument("--no-reset-on-fall", action="store_true", help="end the run at the first fall")
+    ap.add_argument("--policy", default=None,
+                    help="policy table (.npz); default: $METASTABLE_POLICY, ./policies/default.npz, "
+                         "<repo>/policies/default.npz")
+    ap.add_argument("--mean-deg", type=float, default=None,
+                    help="terrain mean [deg] (default: the table's mean_deg, else 0)")
+    ap.add_argument("--sigma-deg", type=float, default=None,
+                    help="terrain standard deviation [deg] (default: the table's sigma_deg, else 1)")
+    ap.add_argument("--discretisation", choices=("pdf", "cdf"), default="pdf")
+    ap.add_argument("--seed", type=int, default=0, help="terrain seed")
+    ap.add_argument("--slope-file", default="", help="replay these slopes [deg] instead of drawing them")
+    ap.add_argument("--lookahead-noise-deg", type=float, default=0.0,
+                    help="Gaussian noise on the policy's lookahead only [deg]")
+    ap.add_argument("--gait-controller", type=int, choices=(1, 2), default=1,
+                    help="walks start from the fixed point of this controller's gait")
+    ap.add_argument("--gait-slope-deg", type=float, default=0.0, help="slope of that gait [deg]")
+    ap.add_argument("--model-config", default="table",
+                    help="'table' (the model the policy table was built for, else the default), "
+                         "'default', or a JSON file of ModelConfig options")
+    ap.add_argument("--far-factor", type=float, default=1.0, help="far-from-mesh threshold in units of d_max")
+    ap.add_argument("--out", default=None, help="run folder (default runs/walk-<time>-<pid>); the bag is <out>/bag")
+    ap.add_argument("--domain-id", type=int, default=None, help="ROS_DOMAIN_ID (0..101; default from the pid)")
+    ap.add_argument("--single-process", action="store_true", help="run all nodes in this process")
+    ap.add_argument("--executor", choices=("events", "single"), default="events")
+    ap.add_argument("--timeout", type=float, default=0.0, help="give up after this many seconds (0 = never)")
+    ap.add_argument("--discovery-timeout", type=float, default=60.0, help="seconds allowed for discovery")
+    ap.add_argument("--json", action="store_true", help="print the summary as JSON")
+    ap.add_argument("--quiet", action="store_true", help="no progress lines")
+    return ap
+
+
+def resolve_config(a) -> dict:
+    """Everything the nodes need, from the arguments and the policy table's metadata."""
+    from metastable import online
+
+    if a.steps < 0 or a.max_falls < 0:
+        raise RunError("--steps and --max-falls must be >= 0")
+    if a.steps == 0 and a.max_falls == 0 and not a.no_reset_on_fall:
+        raise RunError("the run needs an end: --steps, --max-falls or --no-reset-on-fall")
+    try:
+        policy = Path(a.policy) if a.policy else online.default_policy_path()
+    except FileNotFoundError as exc:
+        raise RunError(str(exc)) from None
+    if not policy.is_file():
+        raise RunError(f"policy table {policy} does not exist")
+    try:
+        agent = online.PolicyAgent.from_file(policy, far_factor=a.far_factor)
+    except (ValueError, OSError) as exc:
+        raise RunError(str(exc)) from None
+    meta = agent.metadata
+    mean = a.mean_deg if a.mean_deg is not None else float(meta.get("mean_deg", 0.0) or 0.0)
+    sigma = a.sigma_deg if a.sigma_deg is not None else float(meta.get("sigma_deg", 1.0) or 1.0)
+    if a.model_config == "table":
+        mc = meta.get("model_config")
+        model_json = json.dumps(mc, sort_keys=True) if isinstance(mc, dict) else ""
+    elif a.model_config == "default":
+        model_json = ""
+    else:
+        from metastable.config import ModelConfig
+        try:
+            model_json = json.dumps(ModelConfig.from_file(a.model_config).to_dict(), sort_keys=True)
+        except ValueError as exc:
+            raise RunError(str(exc)) from None
+    if a.slope_file:
+        try:
+            online.load_slope_file(a.slope_file)
+        except ValueError as exc:
+            raise RunError(str(exc)) from None
+    try:
+        online.TerrainStream(mean, sigma, a.seed, lookahead_noise_deg=a.lookahead_noise_deg,
+                             discretisation=a.discretisation)
+    except ValueError as exc:
+        raise RunError(str(exc)) from None
+    return {
+        "terrain_node": {"mean_deg": float(mean), "sigma_deg": float(sigma), "seed": int(a.seed),
+                         "discretisation": a.discretisation,
+                         "slope_file": str(Path(a.slope_file).resolve()) if a.slope_file else "",
+                         "lookahead_noise_deg": float(a.lookahead_noise_deg), "qos_depth": T.STEP_QOS_DEPTH},
+        "switching_policy_node": {"policy_path": str(policy.resolve()), "far_factor": float(a.far_factor),
+                                  "qos_depth": T.STEP_QOS_DEPTH},
+        "biped_sim_node": {"gait_controller": int(a.gait_controller), "gait_slope_deg": float(a.gait_slope_deg),
+                           "model_config_json": model_json, "max_steps": int(a.steps),
+                           "max_falls": int(a.max_falls), "reset_on_fall": not a.no_reset_on_fall,
+                           "expected_state_subscribers": 3, "start_timeout_s": float(a.discovery_timeout),
+                           "qos_depth": T.STEP_QOS_DEPTH},
+    }
+
+
+def write_params_yaml(params: dict, path: Path) -> Path:
+    """A ROS 2 parameters file (JSON is valid YAML; strings stay strings)."""
+    doc = {node: {"ros__parameters": p} for node, p in params.items()}
+    path.write_text(json.dumps(doc, indent=2) + "\n")
+    return path
+
+
+# --------------------------------------------------------------------------------------------
+# the run
+# --------------------------------------------------------------------------------------------
+
+class Monitor:
+    """The runner's own node: watches walk statistics and the recorder's counts."""
+
+    def __init__(self, context=None):
+        import rclpy
+        from diagnostic_msgs.msg import DiagnosticArray
+
+        self.node = rclpy.create_node(f"metastable_walk_{os.getpid()}", context=context)
+        self.done = None
+        self.walks = 0
+        self.recorder_counts = {}
+        self.recorder_closed = False
+        self.node.create_subscription(DiagnosticArray, T.STATS_TOPIC, self._on_stats, T.qos_profile("step"))
+        self.node.create_subscription(DiagnosticArray, T.RECORDER_STATUS_TOPIC, self._on_recorder, 10)
+
+    def _on_stats(self, msg):
+        for st in msg.status:
+            kv = {v.key: v.value for v in st.values}
+            self.walks += 1
+            if kv.get("done") == "true":
+                self.done = kv
+
+    def _on_recorder(self, msg):
+        for st in msg.status:
+            kv = {v.key: v.value for v in st.values}
+            self.recorder_counts = {k: int(v) for k, v in kv.items() if k.startswith("/")}
+            self.recorder_closed = kv.get("closed") == "true"
+
+    def decisions_done(self) -> int | None:
+        if self.done is None:
+            return None
+        return int(self.done["total_steps"]) + int(self.done["total_falls"])
+
+    def recorder_has(self, n: int) -> bool:
+        c = self.recorder_counts
+        loop = ("/biped/pre_impact_state", "/terrain/slope", "/terrain/lookahead", "/policy/choice",
+                "/policy/mesh_distance")
+        return bool(c) and all(c.get(t, 0) >= n for t in loop) and c.get(T.STATS_TOPIC, 0) >= 1
+
+
+def _say(a, text):
+    if not a.quiet:
+        print(f"[metastable-walk] {text}", flush=True)
+
+
+def run(a) -> int:
+    try:
+        params = resolve_config(a)
+    except RunError as exc:
+        print(f"metastable-walk: error: {exc}", file=sys.stderr)
+        return exc.code
+    out = Path(a.out) if a.out else Path("runs") / f"walk-{time.strftime('%Y%m%d-%H%M%S')}-{os.getpid()}"
+    bag = out / "bag"
+    if bag.exists():
+        print(f"metastable-walk: error: {bag} exists already", file=sys.stderr)
+        return 2
+    logs = out / "logs"
+    logs.mkdir(parents=True, exist_ok=True)
+    try:
+        domain = dds.validate_domain_id(a.domain_id) if a.domain_id is not None else dds.domain_id_for()
+    except ValueError as exc:
+        print(f"metastable-walk: error: {exc}", file=sys.stderr)
+        return 2
+    env = dds.dds_env(domain, logs / "ros")
+    dds.apply_dds_env(domain, logs / "ros")
+    params_file = write_params_yaml(params, out / "params.yaml")
+    janitor = dds.ShmJanitor()
+    stop = {"sig": None}
+
+    def on_signal(signum, _frame):
+        stop["sig"] = signum
+
+    old = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
+    import rclpy
+    rclpy.init(signal_handler_options=rclpy.signals.SignalHandlerOptions.NO, domain_id=domain)
+    procs: dict[str, subprocess.Popen] = {}
+    inproc = []
+    rc = 0
+    t_start = time.monotonic()
+    try:
+        monitor = Monitor()
+        from rclpy.experimental import EventsExecutor
+        from rclpy.executors import SingleThreadedExecutor
+        ex = EventsExecutor() if a.executor == "events" else SingleThreadedExecutor()
+        ex.add_node(monitor.node)
+        _say(a, f"domain {domain}, policy {params['switching_policy_node']['policy_path']}, out {out}")
+        if a.single_process:
+            inproc = _start_in_process(params, bag, a, ex)
+        else:
+            procs = _start_processes(params_file, bag, env, logs, a)
+        rc = _supervise(a, ex, monitor, procs, stop, t_start)
+    except RunError as exc:
+        print(f"metastable-walk: error: {exc}", file=sys.stderr)
+        rc = exc.code
+    finally:
+        codes = _stop_all(procs, inproc)
+        for name, code in codes.items():
+            if code not in (0, None) and rc == 0 and stop["sig"] is None:
+                print(f"metastable-walk: {name} exited with code {code} (log: {logs / (name + '.log')})",
+                      file=sys.stderr)
+                rc = 1
+        rclpy.try_shutdown()
+        for s, h in old.items():
+            signal.signal(s, h)
+        janitor.clean(exiting=True)
+    return _report(a, out, bag, rc, stop, time.monotonic() - t_start)
+
+
+def _start_processes(params_file, bag, env, logs, a) -> dict:
+    procs = {}
+    for name, module in NODE_MODULES.items():
+        args = [sys.executable, "-m", module]
+        if name == "recorder":
+            args += [str(bag), "--qos-depth", str(T.STEP_QOS_DEPTH)]
+        else:
+            args += ["--executor", a.executor]
+        args += ["--ros-args", "--params-file", str(params_file)]
+        fh = open(logs / f"{name}.log", "wb")
+        procs[name] = subprocess.Popen(args, env=env, stdin=subprocess.DEVNULL, stdout=fh, stderr=subprocess.STDOUT,
+                                       preexec_fn=pdeathsig_preexec(signal.SIGTERM), process_group=0)
+        fh.close()
+    return procs
+
+
+def _start_in_process(params, bag, a, ex) -> list:
+    from rclpy.parameter import Parameter
+
+    from biped_sim_node.node import BipedSimNode
+    from switching_policy_node.node import SwitchingPolicyNode
+    from terrain_node.node import TerrainNode
+
+    from .recorder import make_recorder_node
+
+    def ov(d):
+        return [Parameter(k, value=v) for k, v in d.items()]
+
+    try:
+        rec = make_recorder_node(bag)
+        nodes = [rec, SwitchingPolicyNode(parameter_overrides=ov(params["switching_policy_node"])),
+                 TerrainNode(parameter_overrides=ov(params["terrain_node"])),
+                 BipedSimNode(parameter_overrides=ov(params["biped_sim_node"]))]
+    except (ValueError, RuntimeError) as exc:
+        raise RunError(f"could not start the nodes: {exc}") from None
+    for n in nodes:
+        ex.add_node(n)
+    return nodes
+
+
+def _supervise(a, ex, monitor, procs, stop, t_start) -> int:
+    last = time.monotonic()
+    t_first = None
+    while True:
+        ex.spin_once(timeout_sec=0.05)
+        if stop["sig"] is not None:
+            _say(a, f"signal {signal.Signals(stop['sig']).name}: stopping")
+            return 0
+        for name, p in procs.items():
+            if p.poll() is not None:
+                raise RunError(f"{name} exited with code {p.returncode} before the walk ended", code=1)
+        n_state = monitor.recorder_counts.get(T.STATE_TOPIC, 0)
+        if t_first is None and n_state > 0:
+            t_first = time.monotonic()
+            _say(a, f"discovery done, first step after {t_first - t_start:.2f} s")
+        n_done = monitor.decisions_done()
+        if n_done is not None and monitor.recorder_has(n_done):
+            _say(a, f"walk finished: {monitor.done['total_steps']} steps, {monitor.done['total_falls']} falls")
+            return 0
+        now = time.monotonic()
+        if a.timeout and now - t_start > a.timeout:
+            _say(a, f"timeout after {a.timeout:g} s: stopping")
+            return 3
+        if t_first is None and now - t_start > a.discovery_timeout + 30:
+            raise RunError("the walk did not start (discovery or startup failed); see the logs", code=1)
+        if not a.quiet and now - last > 2.0:
+            last = now
+            _say(a, f"{n_state} decisions recorded")
+
+
+def _stop_all(procs: dict, inproc: list) -> dict:
+    codes = {}
+    loop = [n for n in ("biped_sim_node", "terrain_node", "switching_policy_node") if n in procs]
+    for n in loop:
+        if procs[n].poll() is None:
+            procs[n].send_signal(signal.SIGINT)
+    for n in loop:
+        codes[n] = stop_process(procs[n], signal.SIGINT, timeout=10.0)
+    if "recorder" in procs:
+        codes["recorder"] = stop_process(procs["recorder"], signal.SIGINT, timeout=20.0)
+    for node in inproc:
+        if hasattr(node, "close"):
+            try:
+                node.close()
+            except Exception as exc:  # noqa: BLE001
+                print(f"metastable-walk: closing the recording failed: {exc}", file=sys.stderr)
+        node.destroy_node()
+    return codes
+
+
+def _report(a, out, bag, rc, stop, wall) -> int:
+    from metastable import recording
+
+    if not bag.exists():
+        return rc or 1
+    try:
+        tab = recording.load_step_table(bag)
+    except recording.RecordingError as exc:
+        print(f"metastable-walk: the recording could not be read: {exc}", file=sys.stderr)
+        return rc or 1
+    s = recording.summary(tab)
+    s.update({"recording": str(bag), "exit_code": rc, "run_wall_time_s": wall,
+              "stopped_by_signal": signal.Signals(stop["sig"]).name if stop["sig"] else None})
+    (out / "summary.json").write_text(json.dumps(s, indent=2) + "\n")
+    if a.json:
+        print(json.dumps(s, indent=2))
+    else:
+        lat = s["decision_latency_mean_ms"]
+        print(f"steps {s['steps']}  falls {s['falls']}  walks {s['walks']}  decisions {s['decisions']}\n"
+              f"steps/s {s['steps_per_s']:.1f} (wall {s['wall_time_s']:.2f} s, sim {s['sim_time_s']:.1f} s)\n"
+              f"controller usage  1: {s['controller_usage']['1']}  2: {s['controller_usage']['2']}\n"
+              f"decision latency  mean {lat:.3f} ms  p50 {s['decision_latency_p50_ms']:.3f} ms  "
+              f"p99 {s['decision_latency_p99_ms']:.3f} ms\n"
+              f"far from mesh {s['far_from_mesh']}  fall reasons {s['fall_reasons'] or '-'}\n"
+              f"recording {bag}" + ("" if s["complete_recording"] else " (incomplete)"))
+    if rc == 0 and stop["sig"] is None and not s["complete_recording"]:
+        return 1
+    return rc
+
+
+def main(argv=None) -> int:
+    a = build_parser().parse_args(argv)
+    return run(a)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,26 @@
+<?xml version="1.0"?>
+<?xml-model href="http://download.ros.org/schema/package_format3.xsd" schematypens="http://www.w3.org/2001/XMLSchema"?>
+<package format="3">
+  <name>metastable_launch</name>
+  <version>0.1.0</version>
+  <description>Runner and MCAP recorder of metastable's ROS 2 stack: starts the terrain, simulator and policy nodes, records the step loop to a rosbag2 (MCAP) directory and prints a summary. A thin adapter over the metastable Python library (src/metastable), which it needs on the Python path.</description>
+  <maintainer email="metastable@example.com">metastable developers</maintainer>
+  <license>Apache-2.0</license>
+
+  <exec_depend>rclpy</exec_depend>
+  <exec_depend>sensor_msgs</exec_depend>
+  <exec_depend>geometry_msgs</exec_depend>
+  <exec_depend>diagnostic_msgs</exec_depend>
+  <exec_depend>rosgraph_msgs</exec_depend>
+  <exec_depend>builtin_interfaces</exec_depend>
+  <exec_depend>terrain_node</exec_depend>
+  <exec_depend>biped_sim_node</exec_depend>
+  <exec_depend>switching_policy_node</exec_depend>
+  <exec_depend>python3-numpy</exec_depend>
+
+  <test_depend>python3-pytest</test_depend>
+
+  <export>
+    <build_type>ament_python</build_type>
+  </export>
+</package>

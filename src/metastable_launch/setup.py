@@ -1,0 +1,27 @@
+from setuptools import find_packages, setup
+
+package_name = 'metastable_launch'
+
+setup(
+    name=package_name,
+    version='0.1.0',
+    packages=find_packages(exclude=['test']),
+    data_files=[
+        ('share/ament_index/resource_index/packages', ['resource/' + package_name]),
+        ('share/' + package_name, ['package.xml']),
+    ],
+    # The metastable library, rclpy and the message packages come from the project's venv
+    # (scripts/setup.sh installs them); they are not PyPI names of these projects.
+    install_requires=['setuptools'],
+    zip_safe=False,
+    maintainer='metastable developers',
+    maintainer_email='metastable@example.com',
+    description="Runner and MCAP recorder of metastable's ROS 2 stack: starts the terrain, simulator and policy nodes, records the step loop to a rosbag2 (MCAP) directory and prints a summary.",
+    license='Apache-2.0',
+    entry_points={
+        'console_scripts': [
+            'metastable-walk = metastable_launch.runner:main',
+            'metastable-record = metastable_launch.recorder:main',
+        ],
+    },
+)

@@ -1,0 +1,1 @@
+"""switching_policy_node: controller choice from an offline policy table (adapter over metastable.online)."""

@@ -1,0 +1,249 @@
+"""switching_policy_node: the controller for each step, from an offline policy table.
+
+A thin adapter over :class:`metastable.online.PolicyAgent` (which wraps
+``metastable.policy_table``: nearest mesh state by KD-tree in the table's weighted space, then the
+table's choice for the lookahead slope). For every step it joins, by header stamp (the sim time
+of the pre-impact state), the state on ``biped/pre_impact_state`` and the lookahead on
+``terrain/lookahead``, and publishes with that header:
+
+- ``policy/choice`` (geometry_msgs/Vector3Stamped): ``x`` = controller (1.0 or 2.0),
+  ``y`` = index of the nearest mesh state, ``z`` = index into S of the lookahead used;
+- ``policy/mesh_distance`` (geometry_msgs/Vector3Stamped): ``x`` = squared weighted distance to
+  the nearest mesh state (eq. 15, same units as the table's d_max), ``y`` = 1.0 if the state is
+  far from the mesh (x > far_factor * d_max) else 0.0, ``z`` = decision latency [s] (the later
+  input received -> choice published).
+
+Bad input (wrong number of joints, non-finite values, a slope outside S, no usable table) is
+logged as an error and reported on /diagnostics; nothing is published for that step and the node
+keeps running. ``policy_path`` may be changed at run time; a file that does not load is rejected
+and the current table is kept.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from collections import OrderedDict
+
+import rclpy
+from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
+from geometry_msgs.msg import Vector3Stamped
+from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor, SetParametersResult
+from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
+from rclpy.node import Node
+from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+from rclpy.utilities import remove_ros_args
+from sensor_msgs.msg import JointState
+
+from metastable import online
+
+PROG = "switching_policy_node"
+STATE_TOPIC = "biped/pre_impact_state"
+LOOKAHEAD_TOPIC = "terrain/lookahead"
+CHOICE_TOPIC = "policy/choice"
+DISTANCE_TOPIC = "policy/mesh_distance"
+DIAGNOSTICS_TOPIC = "/diagnostics"
+MAX_PENDING = 1000  # unmatched inputs kept per topic (oldest dropped first)
+
+
+def step_qos(depth: int) -> QoSProfile:
+    """QoS of the step loop: reliable, transient-local (late matches still get every sample), deep keep-last."""
+    return QoSProfile(reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.TRANSIENT_LOCAL,
+                      history=HistoryPolicy.KEEP_LAST, depth=depth)
+
+
+def _key(header) -> int:
+    return online.join_ns(header.stamp.sec, header.stamp.nanosec)
+
+
+class SwitchingPolicyNode(Node):
+    def __init__(self, **kwargs):
+        super().__init__("switching_policy_node", **kwargs)
+        self.declare_parameter("policy_path", "", ParameterDescriptor(
+            description="Policy table (.npz, metastable.policy_table format). Empty = the default table "
+                        "($METASTABLE_POLICY, ./policies/default.npz or <repo>/policies/default.npz). "
+                        "May be changed at run time; a table that does not load is rejected."))
+        self.declare_parameter("far_factor", 1.0, ParameterDescriptor(
+            description="A state is far from the mesh when its squared weighted distance exceeds "
+                        "far_factor * d_max of the table (warned, flagged in policy/mesh_distance.y).",
+            floating_point_range=[FloatingPointRange(from_value=1e-6, to_value=1e6, step=0.0)], read_only=True))
+        self.declare_parameter("far_warn_period_s", 5.0, ParameterDescriptor(
+            description="At most one far-from-mesh warning per this many seconds (they are counted anyway).",
+            floating_point_range=[FloatingPointRange(from_value=0.0, to_value=3600.0, step=0.0)], read_only=True))
+        self.declare_parameter("qos_depth", 5000, ParameterDescriptor(
+            description="History depth of the step-loop topics (reliable, transient local, keep last).",
+            integer_range=[IntegerRange(from_value=10, to_value=1_000_000, step=1)], read_only=True))
+        self.far_factor = float(self.get_parameter("far_factor").value)
+        self.far_warn_period = float(self.get_parameter("far_warn_period_s").value)
+        qos = step_qos(int(self.get_parameter("qos_depth").value))
+        self.pub_choice = self.create_publisher(Vector3Stamped, CHOICE_TOPIC, qos)
+        self.pub_distance = self.create_publisher(Vector3Stamped, DISTANCE_TOPIC, qos)
+        self.pub_diag = self.create_publisher(DiagnosticArray, DIAGNOSTICS_TOPIC, 100)
+        self._states: OrderedDict[int, tuple] = OrderedDict()
+        self._lookaheads: OrderedDict[int, float] = OrderedDict()
+        self.decisions = 0
+        self.far_count = 0
+        self.errors = 0
+        self._last_far_warn = -1e18
+        self.agent = None
+        self._load(self.get_parameter("policy_path").value, at_start=True)
+        self.add_on_set_parameters_callback(self._on_set_parameters)
+        self.sub_state = self.create_subscription(JointState, STATE_TOPIC, self.on_state, qos)
+        self.sub_lookahead = self.create_subscription(Vector3Stamped, LOOKAHEAD_TOPIC, self.on_lookahead, qos)
+
+    # -- table -------------------------------------------------------------------------------
+    def _load(self, path: str, at_start: bool = False) -> str | None:
+        """Load a table; returns an error text (and keeps the current table) if it fails."""
+        try:
+            agent = online.PolicyAgent.from_file(path or None, far_factor=self.far_factor)
+        except (ValueError, FileNotFoundError, OSError) as exc:
+            msg = f"policy table not loaded: {exc}"
+            if at_start or self.agent is None:
+                msg += " -- no choices will be published until a table loads (set policy_path)"
+            self._error(msg)
+            return msg
+        self.agent = agent
+        meta = agent.metadata
+        self.get_logger().info(
+            f"policy table {agent.path}: kind {meta.get('policy_kind', '?')}, mesh {meta.get('mesh_size', '?')} "
+            f"states, mean {meta.get('mean_deg', '?')} deg, far threshold {agent.far_distance:g}")
+        return None
+
+    def _on_set_parameters(self, params):
+        for p in params:
+            if p.name == "policy_path":
+                err = self._load(p.value)
+                if err:
+                    return SetParametersResult(successful=False, reason=err)
+        return SetParametersResult(successful=True)
+
+    # -- inputs ------------------------------------------------------------------------------
+    def _error(self, text: str, header=None):
+        self.errors += 1
+        self.get_logger().error(text)
+        arr = DiagnosticArray()
+        arr.header.stamp = self.get_clock().now().to_msg()
+        st = DiagnosticStatus(level=DiagnosticStatus.ERROR, name="switching_policy_node: input",
+                              message=text, hardware_id="switching_policy_node")
+        if header is not None:
+            st.values = [KeyValue(key="frame_id", value=str(header.frame_id)),
+                         KeyValue(key="stamp_ns", value=str(_key(header)))]
+        arr.status = [st]
+        self.pub_diag.publish(arr)
+
+    @staticmethod
+    def _remember(d: OrderedDict, key, value):
+        d[key] = value
+        while len(d) > MAX_PENDING:
+            d.popitem(last=False)
+
+    def on_state(self, msg: JointState) -> None:
+        t_in = time.perf_counter()
+        try:
+            x = online.state_from_joint_arrays(msg.name, msg.position, msg.velocity)
+        except ValueError as exc:
+            self._error(f"rejected pre-impact state {msg.header.frame_id!r}: {exc}", msg.header)
+            return
+        key = _key(msg.header)
+        self._remember(self._states, key, (x, msg.header))
+        self._try_decide(key, t_in)
+
+    def on_lookahead(self, msg: Vector3Stamped) -> None:
+        t_in = time.perf_counter()
+        try:
+            s = online.validate_slope_rad(msg.vector.x, "lookahead slope")
+        except ValueError as exc:
+            self._error(f"rejected lookahead {msg.header.frame_id!r}: {exc}", msg.header)
+            return
+        key = _key(msg.header)
+        self._remember(self._lookaheads, key, s)
+        self._try_decide(key, t_in)
+
+    def _try_decide(self, key: int, t_in: float) -> None:
+        st = self._states.get(key)
+        if st is None or key not in self._lookaheads:
+            return
+        slope = self._lookaheads.pop(key)
+        del self._states[key]
+        x, header = st
+        if self.agent is None:
+            self._error(f"no policy table loaded: no choice for {header.frame_id!r}", header)
+            return
+        try:
+            dec = self.agent.decide(x, slope)
+        except ValueError as exc:
+            self._error(f"no choice for {header.frame_id!r}: {exc}", header)
+            return
+        ch = Vector3Stamped()
+        ch.header = header
+        ch.vector.x = float(dec.controller)
+        ch.vector.y = float(dec.mesh_index)
+        ch.vector.z = float(dec.slope_index)
+        self.pub_choice.publish(ch)
+        latency = time.perf_counter() - t_in
+        dm = Vector3Stamped()
+        dm.header = header
+        dm.vector.x = dec.distance
+        dm.vector.y = 1.0 if dec.far else 0.0
+        dm.vector.z = latency
+        self.pub_distance.publish(dm)
+        self.decisions += 1
+        if dec.far:
+            self.far_count += 1
+            now = time.monotonic()
+            if now - self._last_far_warn >= self.far_warn_period:
+                self._last_far_warn = now
+                self.get_logger().warning(
+                    f"state {header.frame_id!r} is far from the mesh: squared weighted distance "
+                    f"{dec.distance:.4g} > {self.agent.far_distance:.4g} ({self.far_count} far states so far)")
+
+
+def make_executor(kind: str):
+    if kind == "events":
+        from rclpy.experimental import EventsExecutor
+        return EventsExecutor()
+    if kind == "single":
+        return SingleThreadedExecutor()
+    raise ValueError(f"unknown executor {kind!r}")
+
+
+def spin(ex) -> None:
+    """Spin until the context shuts down (SIGINT/SIGTERM). EventsExecutor.spin() of rclpy 7.1
+    does not dispatch here, so both executors are driven by spin_once."""
+    while rclpy.ok():
+        ex.spin_once(timeout_sec=0.25)
+
+
+def parse_args(argv):
+    ap = argparse.ArgumentParser(prog="switching_policy_node", description=__doc__.splitlines()[0])
+    ap.add_argument("--executor", choices=("events", "single"), default="events",
+                    help="rclpy executor: EventsExecutor (default, lowest latency) or SingleThreadedExecutor")
+    return ap.parse_args(argv)
+
+
+def main(args=None) -> int:
+    argv = sys.argv if args is None else args
+    try:
+        opts = parse_args(remove_ros_args(argv)[1:])
+        rclpy.init(args=argv)
+    except Exception as exc:  # noqa: BLE001 - malformed --ros-args: say so, no traceback
+        print(f"{PROG}: {exc}", file=sys.stderr)
+        return 2
+    node = None
+    try:
+        node = SwitchingPolicyNode()
+        ex = make_executor(opts.executor)
+        ex.add_node(node)
+        spin(ex)
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+    finally:
+        if node is not None:
+            node.destroy_node()
+        rclpy.try_shutdown()
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,26 @@
+from setuptools import find_packages, setup
+
+package_name = 'terrain_node'
+
+setup(
+    name=package_name,
+    version='0.1.0',
+    packages=find_packages(exclude=['test']),
+    data_files=[
+        ('share/ament_index/resource_index/packages', ['resource/' + package_name]),
+        ('share/' + package_name, ['package.xml']),
+    ],
+    # The metastable library, rclpy and the message packages come from the project's venv
+    # (scripts/setup.sh installs them); they are not PyPI names of these projects.
+    install_requires=['setuptools'],
+    zip_safe=False,
+    maintainer='metastable developers',
+    maintainer_email='metastable@example.com',
+    description="Terrain node of metastable: per-step slopes drawn from N(mean, sigma^2) snapped to the slope set S (or replayed from a file), published as the true slope and the policy's lookahead.",
+    license='Apache-2.0',
+    entry_points={
+        'console_scripts': [
+            'terrain_node = terrain_node.node:main',
+        ],
+    },
+)

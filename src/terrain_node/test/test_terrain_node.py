@@ -1,0 +1,99 @@
+"""terrain_node as a real process: slopes per step id, lookahead noise, bad input, SIGINT."""
+
+from __future__ import annotations
+
+import math
+import signal
+
+import pytest
+from builtin_interfaces.msg import Time
+from diagnostic_msgs.msg import DiagnosticArray
+from geometry_msgs.msg import Vector3Stamped
+from sensor_msgs.msg import JointState
+
+from metastable import online
+from terrain_node.node import LOOKAHEAD_TOPIC, SLOPE_TOPIC, STATE_TOPIC, step_qos
+
+pytestmark = pytest.mark.ros
+
+
+def _state(g: int, t_ns: int, frame_id: str | None = None) -> JointState:
+    m = JointState()
+    sec, ns = online.split_ns(t_ns)
+    m.header.stamp = Time(sec=sec, nanosec=ns)
+    m.header.frame_id = online.format_step_id(g, 0, g) if frame_id is None else frame_id
+    m.name = list(online.JOINT_NAMES)
+    m.position = [0.1] * 5
+    m.velocity = [0.0] * 5
+    return m
+
+
+def _probe(g):
+    qos = step_qos(1000)
+    got = {"slope": [], "lookahead": [], "diag": []}
+    pub = g.node.create_publisher(JointState, STATE_TOPIC, qos)
+    g.node.create_subscription(Vector3Stamped, SLOPE_TOPIC, got["slope"].append, qos)
+    g.node.create_subscription(Vector3Stamped, LOOKAHEAD_TOPIC, got["lookahead"].append, qos)
+    g.node.create_subscription(DiagnosticArray, "/diagnostics", got["diag"].append, 100)
+    return pub, got
+
+
+def test_terrain_node_serves_the_seeded_stream(ros_graph):
+    g = ros_graph
+    pub, got = _probe(g)
+    proc = g.start(["terrain_node", "--ros-args", "-p", "mean_deg:=1.5", "-p", "seed:=42",
+                    "-p", "lookahead_noise_deg:=0.5"], name="terrain")
+    g.spin_until(lambda: pub.get_subscription_count() >= 1, 30, "terrain_node to subscribe")
+    n = 200
+    order = list(range(0, n, 2)) + list(range(1, n, 2))  # out of order on purpose: slopes follow the index
+    for i, gi in enumerate(order):
+        pub.publish(_state(gi, 1000 + 7 * gi))
+    g.spin_until(lambda: len(got["slope"]) >= n and len(got["lookahead"]) >= n, 30, "slopes")
+    ref = online.TerrainStream(1.5, 1.0, 42, lookahead_noise_deg=0.5)
+    by_stamp = {online.join_ns(m.header.stamp.sec, m.header.stamp.nanosec): m for m in got["slope"]}
+    la_by_stamp = {online.join_ns(m.header.stamp.sec, m.header.stamp.nanosec): m for m in got["lookahead"]}
+    for gi in range(n):
+        s = by_stamp[1000 + 7 * gi]
+        assert s.header.frame_id == online.format_step_id(gi, 0, gi)
+        assert s.vector.x == ref.sample(gi).slope_rad
+        assert la_by_stamp[1000 + 7 * gi].vector.x == ref.sample(gi).lookahead_rad
+        assert s.vector.y == 0.0 and s.vector.z == 0.0
+    assert any(la_by_stamp[k].vector.x != by_stamp[k].vector.x for k in by_stamp)
+
+    # bad input: a state without a step id gets a logged error and no slope; the node stays up
+    before = len(got["slope"])
+    pub.publish(_state(0, 5, frame_id="base_link"))
+    pub.publish(_state(0, 6, frame_id="step/-3/walk/0/walk_step/0"))
+    g.spin_until(lambda: len(got["diag"]) >= 2, 20, "error diagnostics")
+    assert all("terrain_node" in d.status[0].name for d in got["diag"])
+    pub.publish(_state(n, 10**9))
+    g.spin_until(lambda: len(got["slope"]) >= before + 1, 20, "slope after bad input")
+    assert len(got["slope"]) == before + 1
+    assert proc.poll() is None
+    assert g.stop(proc, signal.SIGINT) == 0
+    out = g.output(proc)
+    assert "no slope for pre-impact state" in out and "base_link" in out
+
+
+def test_terrain_node_replays_a_file_and_rejects_bad_files(ros_graph, tmp_path):
+    g = ros_graph
+    good = tmp_path / "slopes.txt"
+    good.write_text("0.25\n-1\n2.5\n")
+    pub, got = _probe(g)
+    proc = g.start(["terrain_node", "--ros-args", "-p", f"slope_file:={good}", "-p", "replay_loop:=false"],
+                   name="terrain")
+    g.spin_until(lambda: pub.get_subscription_count() >= 1, 30, "terrain_node to subscribe")
+    for gi in range(4):
+        pub.publish(_state(gi, 100 + gi))
+    g.spin_until(lambda: len(got["slope"]) >= 3 and len(got["diag"]) >= 1, 20, "replayed slopes")
+    g.spin_for(0.3)
+    assert [m.vector.x for m in sorted(got["slope"], key=lambda m: m.header.stamp.nanosec)] == \
+        [math.radians(v) for v in (0.25, -1.0, 2.5)]
+    assert "has none" in got["diag"][0].status[0].message
+    assert g.stop(proc, signal.SIGTERM) == 0
+
+    bad = tmp_path / "bad.txt"
+    bad.write_text("0.3\n")
+    proc = g.start(["terrain_node", "--ros-args", "-p", f"slope_file:={bad}"], name="terrain-bad")
+    assert proc.wait(30) == 2
+    assert "not in the slope set" in g.output(proc)
