@@ -428,6 +428,10 @@ class SimulatorSession:
         self.walks: list[WalkStats] = []
         self._walk_start_ns = 0
         self._current: PreImpact | None = None
+        self._prefetched = None
+        self._last_controller = None
+        self.prefetch_hits = 0
+        self.prefetch_misses = 0
         self._next_global = 0
         self._sim_time_ns = 0
         self._start_walk()
@@ -484,6 +488,24 @@ class SimulatorSession:
         self._start_walk()
         return self._current
 
+    @property
+    def last_controller(self) -> int | None:
+        """Controller of the most recent step taken (None before the first step)."""
+        return self._last_controller
+
+    def prefetch(self, controller, slope_rad) -> None:
+        """Compute the step from the current state for a *guessed* controller ahead of the decision.
+
+        The step map is a pure function, so when :meth:`apply` is then called with the same
+        controller and slope it uses this result (bit-identical to computing it then); any other
+        call recomputes. Lets a node overlap the physics with waiting for the policy's choice.
+        """
+        if self._current is None:
+            return
+        c = validate_controller(controller)
+        s = validate_slope_rad(slope_rad)
+        self._prefetched = (self._current.global_step, c, s, self._step_fn(self._current.state, s, c, self.config))
+
     def apply(self, controller, slope_rad) -> StepOutcome:
         """Take the step from the current state with ``controller`` on the ground of ``slope_rad``."""
         if self._current is None:
@@ -491,7 +513,15 @@ class SimulatorSession:
         c = validate_controller(controller)
         s = validate_slope_rad(slope_rad)
         start = self._current
-        res = self._step_fn(start.state, s, c, self.config)
+        pre, self._prefetched = self._prefetched, None
+        if pre is not None and pre[0] == start.global_step and pre[1] == c and pre[2] == s:
+            res = pre[3]
+            self.prefetch_hits += 1
+        else:
+            res = self._step_fn(start.state, s, c, self.config)
+            if pre is not None:
+                self.prefetch_misses += 1
+        self._last_controller = c
         stats = self.walks[-1]
         stats.controller_counts[c] = stats.controller_counts.get(c, 0) + 1
         self._sim_time_ns += sim_time_increment_ns(res.duration_s)
@@ -619,10 +649,11 @@ class PolicyAgent:
         from .policy_table import load_policy_table
         try:
             table = load_policy_table(p)
-        except ValueError:
-            raise
         except Exception as exc:  # noqa: BLE001 - a corrupt file must become a clear error
-            raise ValueError(f"policy table {p} could not be loaded: {type(exc).__name__}: {exc}") from None
+            text = str(exc)
+            if str(p) not in text:
+                text = f"policy table {p} could not be loaded: {type(exc).__name__}: {text}"
+            raise ValueError(text) from None
         agent = cls(table, **kwargs)
         agent.path = p
         return agent

@@ -85,6 +85,8 @@ class BipedSimNode(Node):
         self.expected_subscribers = int(gp("expected_state_subscribers").value)
         self.start_timeout = float(gp("start_timeout_s").value)
         self.stall_warn = float(gp("stall_warn_s").value)
+        self.speculate = bool(gp("speculate").value)
+        self._guess_default = int(gp("gait_controller").value)
         params = {n: gp(n).value for n in ("gait_controller", "gait_slope_deg", "model_config_json",
                                             "max_steps", "max_falls", "reset_on_fall")}
         try:
@@ -155,6 +157,9 @@ class BipedSimNode(Node):
           "time [s]; 0 = wait forever.", fr=(0.0, 1e6))
         d("stall_warn_s", 5.0, "Warn when the inputs of a step have not arrived within this time [s].",
           fr=(0.0, 1e6))
+        d("speculate", True, "When the slope arrives before the choice, compute the step for the previous "
+          "step's controller while waiting (the step map is pure: a correct guess gives the identical "
+          "result sooner, a wrong one is recomputed).")
         d("qos_depth", 5000, "History depth of the step-loop topics (reliable, transient local, keep last).",
           ir=(10, 1_000_000))
 
@@ -225,7 +230,8 @@ class BipedSimNode(Node):
              "controller_1_steps": stats.controller_counts.get(1, 0),
              "controller_2_steps": stats.controller_counts.get(2, 0),
              "first_step": stats.first_global_step, "total_steps": s.total_steps, "total_falls": s.total_falls,
-             "walks": len(s.walks), "done": done}
+             "walks": len(s.walks), "prefetch_hits": s.prefetch_hits, "prefetch_misses": s.prefetch_misses,
+             "done": done}
         arr.status = [DiagnosticStatus(level=level, name="biped_sim_node: walk", hardware_id="biped_sim_node",
                                        message=f"walk {stats.walk} {how} after {stats.steps} steps", values=_kv(d))]
         self.pub_stats.publish(arr)
@@ -265,6 +271,8 @@ class BipedSimNode(Node):
         except ValueError as exc:
             self._error(f"rejected slope for {msg.header.frame_id!r}: {exc}", msg.header)
             return
+        if self._choice is None and self.speculate:
+            self.session.prefetch(self.session.last_controller or self._guess_default, self._slope)
         self._try_step()
 
     def on_choice(self, msg: Vector3Stamped) -> None:
@@ -344,8 +352,13 @@ def main(args=None) -> int:
     except SystemExit as exc:
         rc = int(exc.code or 0)
     except (ValueError, RuntimeError) as exc:  # bad parameters or no gait: nothing to run
-        print(f"biped_sim_node: {exc}", file=sys.stderr)
-        rc = 2
+        if rclpy.ok():
+            print(f"{PROG}: {exc}", file=sys.stderr)
+            rc = 2
+    except Exception as exc:  # noqa: BLE001
+        if rclpy.ok():
+            raise
+        print(f"{PROG}: stopped during start-up ({type(exc).__name__})", file=sys.stderr)  # SIGINT/SIGTERM
     finally:
         if node is not None:
             node.destroy_node()

@@ -25,10 +25,11 @@ def _prctl():
     return _libc.prctl
 
 
-def pdeathsig_preexec(sig: int = signal.SIGTERM):
+def pdeathsig_preexec(sig: int = signal.SIGTERM, nice: int = 0):
     """A ``preexec_fn`` for Popen: deliver ``sig`` to the child when its parent dies.
 
     Also exits at once if the parent already died between fork and exec (the race prctl leaves).
+    ``nice`` > 0 lowers the child's CPU priority (for work off the critical path, e.g. recording).
     """
     parent = os.getpid()
     prctl = _prctl()  # resolve before fork: no dlopen in the child
@@ -38,6 +39,8 @@ def pdeathsig_preexec(sig: int = signal.SIGTERM):
             os._exit(121)
         if os.getppid() != parent:
             os._exit(122)
+        if nice > 0:
+            os.nice(nice)
     return preexec
 
 

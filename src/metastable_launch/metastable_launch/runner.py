@@ -35,6 +35,10 @@ NODE_MODULES = {
 }
 
 
+RECORDER_NICE = 5  # the recorder only has to keep up on average (deep transient-local history)
+RECORDER_GRACE_S = 60.0  # after the walk, how long the recorder may take to catch up
+
+
 class RunError(Exception):
     def __init__(self, msg, code=2):
         super().__init__(msg)
@@ -227,6 +231,7 @@ def run(a) -> int:
     procs: dict[str, subprocess.Popen] = {}
     inproc = []
     rc = 0
+    exit_codes: dict = {}
     t_start = time.monotonic()
     try:
         monitor = Monitor()
@@ -239,12 +244,15 @@ def run(a) -> int:
             inproc = _start_in_process(params, bag, a, ex)
         else:
             procs = _start_processes(params_file, bag, env, logs, a)
+        (out / "pids.json").write_text(json.dumps({"runner": os.getpid(), "domain_id": domain,
+                                                   **{n: p.pid for n, p in procs.items()}}) + "\n")
         rc = _supervise(a, ex, monitor, procs, stop, t_start)
     except RunError as exc:
         print(f"metastable-walk: error: {exc}", file=sys.stderr)
         rc = exc.code
     finally:
         codes = _stop_all(procs, inproc)
+        exit_codes.update(codes)
         for name, code in codes.items():
             if code not in (0, None) and rc == 0 and stop["sig"] is None:
                 print(f"metastable-walk: {name} exited with code {code} (log: {logs / (name + '.log')})",
@@ -254,7 +262,7 @@ def run(a) -> int:
         for s, h in old.items():
             signal.signal(s, h)
         janitor.clean(exiting=True)
-    return _report(a, out, bag, rc, stop, time.monotonic() - t_start)
+    return _report(a, out, bag, rc, stop, time.monotonic() - t_start, exit_codes)
 
 
 def _start_processes(params_file, bag, env, logs, a) -> dict:
@@ -268,7 +276,8 @@ def _start_processes(params_file, bag, env, logs, a) -> dict:
         args += ["--ros-args", "--params-file", str(params_file)]
         fh = open(logs / f"{name}.log", "wb")
         procs[name] = subprocess.Popen(args, env=env, stdin=subprocess.DEVNULL, stdout=fh, stderr=subprocess.STDOUT,
-                                       preexec_fn=pdeathsig_preexec(signal.SIGTERM), process_group=0)
+                                       preexec_fn=pdeathsig_preexec(signal.SIGTERM, nice=RECORDER_NICE if name == "recorder" else 0),
+                                       process_group=0)
         fh.close()
     return procs
 
@@ -300,6 +309,7 @@ def _start_in_process(params, bag, a, ex) -> list:
 def _supervise(a, ex, monitor, procs, stop, t_start) -> int:
     last = time.monotonic()
     t_first = None
+    t_done = None
     while True:
         ex.spin_once(timeout_sec=0.05)
         if stop["sig"] is not None:
@@ -313,10 +323,16 @@ def _supervise(a, ex, monitor, procs, stop, t_start) -> int:
             t_first = time.monotonic()
             _say(a, f"discovery done, first step after {t_first - t_start:.2f} s")
         n_done = monitor.decisions_done()
-        if n_done is not None and monitor.recorder_has(n_done):
-            _say(a, f"walk finished: {monitor.done['total_steps']} steps, {monitor.done['total_falls']} falls")
-            return 0
         now = time.monotonic()
+        if n_done is not None:
+            if monitor.recorder_has(n_done):
+                _say(a, f"walk finished: {monitor.done['total_steps']} steps, {monitor.done['total_falls']} falls")
+                return 0
+            t_done = t_done or now
+            if now - t_done > RECORDER_GRACE_S:
+                raise RunError(f"the walk finished ({n_done} decisions) but the recorder holds only "
+                               f"{monitor.recorder_counts.get(T.STATE_TOPIC, 0)} states after "
+                               f"{RECORDER_GRACE_S:g} s", code=1)
         if a.timeout and now - t_start > a.timeout:
             _say(a, f"timeout after {a.timeout:g} s: stopping")
             return 3
@@ -347,7 +363,7 @@ def _stop_all(procs: dict, inproc: list) -> dict:
     return codes
 
 
-def _report(a, out, bag, rc, stop, wall) -> int:
+def _report(a, out, bag, rc, stop, wall, exit_codes) -> int:
     from metastable import recording
 
     if not bag.exists():
@@ -358,7 +374,7 @@ def _report(a, out, bag, rc, stop, wall) -> int:
         print(f"metastable-walk: the recording could not be read: {exc}", file=sys.stderr)
         return rc or 1
     s = recording.summary(tab)
-    s.update({"recording": str(bag), "exit_code": rc, "run_wall_time_s": wall,
+    s.update({"recording": str(bag), "exit_code": rc, "run_wall_time_s": wall, "node_exit_codes": exit_codes,
               "stopped_by_signal": signal.Signals(stop["sig"]).name if stop["sig"] else None})
     (out / "summary.json").write_text(json.dumps(s, indent=2) + "\n")
     if a.json:

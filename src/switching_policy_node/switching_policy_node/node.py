@@ -238,6 +238,10 @@ def main(args=None) -> int:
         spin(ex)
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
+    except Exception as exc:  # noqa: BLE001
+        if rclpy.ok():
+            raise
+        print(f"{PROG}: stopped during start-up ({type(exc).__name__})", file=sys.stderr)  # SIGINT/SIGTERM
     finally:
         if node is not None:
             node.destroy_node()

@@ -109,14 +109,14 @@ class TerrainNode(Node):
         except (ValueError, online.TerrainExhausted) as exc:
             self._error(f"no slope for pre-impact state (frame_id {msg.header.frame_id!r}): {exc}", msg.header)
             return
+        sl = Vector3Stamped()
+        sl.header = msg.header
+        sl.vector.x = smp.slope_rad
+        self.pub_slope.publish(sl)  # first: the simulator starts computing the step with it
         la = Vector3Stamped()
         la.header = msg.header
         la.vector.x = smp.lookahead_rad
         self.pub_lookahead.publish(la)
-        sl = Vector3Stamped()
-        sl.header = msg.header
-        sl.vector.x = smp.slope_rad
-        self.pub_slope.publish(sl)
         self.published += 1
 
 
@@ -161,8 +161,13 @@ def main(args=None) -> int:
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
     except ValueError as exc:  # bad parameters: nothing to run
-        print(f"terrain_node: {exc}", file=sys.stderr)
-        rc = 2
+        if rclpy.ok():
+            print(f"{PROG}: {exc}", file=sys.stderr)
+            rc = 2
+    except Exception as exc:  # noqa: BLE001
+        if rclpy.ok():
+            raise
+        print(f"{PROG}: stopped during start-up ({type(exc).__name__})", file=sys.stderr)  # SIGINT/SIGTERM
     finally:
         if node is not None:
             node.destroy_node()

@@ -1,0 +1,112 @@
+"""Closed-loop rate through three ROS 2 processes vs the same walk in process; decision latency.
+
+Runs the walk once with ``metastable.online.closed_loop_walk`` (terrain -> policy -> step map in one
+process) and once through ``metastable-walk`` (terrain, policy and simulator nodes as separate
+processes plus the recorder), with the same seeds and limits, and prints
+
+- decisions per second of each (the ROS rate from the recorder's receive times of the first and
+  last pre-impact state, so start-up and discovery are excluded; the in-process rate from the
+  loop's wall time), and their ratio;
+- the policy decision latency p50/p99 (state and lookahead received -> choice published, measured
+  inside the policy node and recorded per step on /policy/mesh_distance.z);
+- optionally (``--single-process``) the rate with all nodes in one process.
+
+No assertions: numbers depend on the machine and its load (2 shared cores here).
+Usage: .venv/bin/python benchmarks/bench_closed_loop.py [--steps 2000] [--policy PATH] ...
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+
+def in_process(a, policy: Path) -> dict:
+    from metastable import online
+    from metastable.config import DEFAULT_CONFIG, ModelConfig
+
+    agent = online.PolicyAgent.from_file(policy)
+    meta = agent.metadata
+    mean = a.mean_deg if a.mean_deg is not None else float(meta.get("mean_deg", 0.0) or 0.0)
+    sigma = a.sigma_deg if a.sigma_deg is not None else float(meta.get("sigma_deg", 1.0) or 1.0)
+    mc = meta.get("model_config")
+    config = ModelConfig.from_dict(mc) if isinstance(mc, dict) else DEFAULT_CONFIG
+    state0 = online.gait_initial_state(a.gait_controller, a.gait_slope_deg, config)  # also compiles numba
+    terrain = online.TerrainStream(mean, sigma, a.seed)
+    sess = online.SimulatorSession(state0, config, max_steps=a.steps, max_falls=a.max_falls)
+    log = online.closed_loop_walk(agent, terrain, sess)
+    return {"decisions": len(log), "steps": log.steps, "falls": log.falls, "wall_s": log.wall_time_s,
+            "rate": len(log) / log.wall_time_s, "decide_us_p50": float(np.median(log.decision_time_s) * 1e6),
+            "log": log}
+
+
+def through_ros(a, policy: Path, single: bool) -> dict:
+    out = Path(tempfile.mkdtemp(prefix="bench-closed-loop-")) / "run"
+    cmd = [sys.executable, "-m", "metastable_launch.runner", "--steps", str(a.steps), "--max-falls",
+           str(a.max_falls), "--seed", str(a.seed), "--policy", str(policy), "--gait-controller",
+           str(a.gait_controller), "--gait-slope-deg", str(a.gait_slope_deg), "--out", str(out), "--json",
+           "--quiet"]
+    if a.mean_deg is not None:
+        cmd += ["--mean-deg", str(a.mean_deg)]
+    if a.sigma_deg is not None:
+        cmd += ["--sigma-deg", str(a.sigma_deg)]
+    if single:
+        cmd.append("--single-process")
+    t0 = time.monotonic()
+    res = subprocess.run(cmd, capture_output=True, text=True, timeout=1800)
+    if res.returncode != 0:
+        sys.stderr.write(res.stdout + res.stderr)
+        raise SystemExit(f"metastable-walk failed with code {res.returncode}")
+    s = json.loads((out / "summary.json").read_text())
+    s["total_wall_s"] = time.monotonic() - t0
+    s["out"] = str(out)
+    return s
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--steps", type=int, default=2000)
+    ap.add_argument("--max-falls", type=int, default=200)
+    ap.add_argument("--policy", default=None, help="policy table (default: the default table)")
+    ap.add_argument("--mean-deg", type=float, default=None)
+    ap.add_argument("--sigma-deg", type=float, default=None)
+    ap.add_argument("--seed", type=int, default=1)
+    ap.add_argument("--gait-controller", type=int, default=1)
+    ap.add_argument("--gait-slope-deg", type=float, default=0.0)
+    ap.add_argument("--single-process", action="store_true", help="also time the one-process ROS graph")
+    a = ap.parse_args(argv)
+
+    from metastable import online
+    policy = Path(a.policy) if a.policy else online.default_policy_path()
+    print(f"policy {policy}, {a.steps} steps / {a.max_falls} falls, seed {a.seed}, "
+          f"{os.cpu_count()} CPUs, load {os.getloadavg()[0]:.2f}")
+    ip = in_process(a, policy)
+    ros = through_ros(a, policy, single=False)
+    print(f"in-process   : {ip['decisions']} decisions ({ip['steps']} steps, {ip['falls']} falls) "
+          f"in {ip['wall_s']:.2f} s = {ip['rate']:.1f} /s  (policy lookup p50 {ip['decide_us_p50']:.0f} us)")
+    print(f"3 processes  : {ros['decisions']} decisions ({ros['steps']} steps, {ros['falls']} falls) "
+          f"in {ros['wall_time_s']:.2f} s = {ros['steps_per_s']:.1f} /s  (whole run incl. start-up "
+          f"{ros['total_wall_s']:.1f} s)")
+    print(f"ratio        : {ros['steps_per_s'] / ip['rate']:.3f} of the in-process rate")
+    print(f"decision latency (state received -> choice published): p50 {ros['decision_latency_p50_ms']:.3f} ms, "
+          f"p99 {ros['decision_latency_p99_ms']:.3f} ms, mean {ros['decision_latency_mean_ms']:.3f} ms")
+    same = ros["decisions"] == ip["decisions"] and ros["falls"] == ip["falls"]
+    print(f"same walk    : {'yes' if same else 'NO'} (decisions and falls of both runs)")
+    if a.single_process:
+        sp = through_ros(a, policy, single=True)
+        print(f"1 process    : {sp['steps_per_s']:.1f} /s = {sp['steps_per_s'] / ip['rate']:.3f} of in-process; "
+              f"latency p50 {sp['decision_latency_p50_ms']:.3f} ms, p99 {sp['decision_latency_p99_ms']:.3f} ms")
+    print(f"load after   : {os.getloadavg()[0]:.2f}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

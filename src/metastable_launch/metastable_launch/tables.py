@@ -1,0 +1,55 @@
+"""A tiny but real policy table for tests and demos (metastable.policy_table's format).
+
+Mesh states are the pre-impact states of a short walk of the real step map from a gait; the
+choice is a slope threshold (zeta_1 below ``threshold_deg``, zeta_2 from it on), i.e. the paper's
+simple switching policy zeta_s(gamma*) on this mesh. It is written with
+``metastable.policy_table.save_policy_table``; nothing here decides anything at run time.
+"""
+
+from __future__ import annotations
+
+import inspect
+import math
+from pathlib import Path
+
+import numpy as np
+
+
+def walk_states(n: int = 60, controller: int = 1, gait_slope_deg: float = -2.0, mean_deg: float = -1.5,
+                sigma_deg: float = 1.0, seed: int = 0, config=None) -> np.ndarray:
+    """Pre-impact states visited by ``controller`` walking on random slopes (restarting on falls)."""
+    from metastable import online
+
+    x0 = online.gait_initial_state(controller, gait_slope_deg, config)
+    sess = online.SimulatorSession(x0, config, max_steps=n, max_falls=10 * n)
+    terrain = online.TerrainStream(mean_deg, sigma_deg, seed)
+    out = []
+    while not sess.finished:
+        cur = sess.current
+        out.append(cur.state.copy())
+        sess.apply(controller, terrain.sample(cur.global_step).slope_rad)
+    return np.unique(np.array(out), axis=0)
+
+
+def make_threshold_table(path, *, threshold_deg: float = 0.0, n_states: int = 60, d_max: float = 1e-3,
+                         mean_deg: float = -1.5, sigma_deg: float = 1.0, config=None) -> Path:
+    from metastable import terrain
+    from metastable.config import DEFAULT_CONFIG
+    from metastable.policy_table import save_policy_table
+
+    config = config or DEFAULT_CONFIG
+    states = np.vstack([walk_states(n_states, 1, -2.0, mean_deg, sigma_deg, 0, config),
+                        walk_states(max(5, n_states // 4), 2, 2.0, 2.0, sigma_deg, 1, config)])
+    n = states.shape[0]
+    spread = states.std(axis=0)
+    weights = 1.0 / np.where(spread > 1e-9, spread, 1.0) ** 2
+    choice = np.where(terrain.SLOPES_DEG < threshold_deg, 1, 2).astype(np.int8)
+    choice = np.broadcast_to(choice, (n, terrain.SLOPES_DEG.size)).copy()
+    meta = {"policy_kind": f"simple threshold {threshold_deg:g} deg (test table)", "mean_deg": mean_deg,
+            "sigma_deg": sigma_deg, "d_max": d_max, "mesh_size": n}
+    kwargs = dict(mesh_states=states, weights_r=weights, choice=choice, metadata=meta, config=config)
+    sig = inspect.signature(save_policy_table)
+    if not any(p.kind == p.VAR_KEYWORD for p in sig.parameters.values()):
+        kwargs = {k: v for k, v in kwargs.items() if k in sig.parameters}
+    save_policy_table(Path(path), **kwargs)
+    return Path(path)

@@ -1,0 +1,156 @@
+"""switching_policy_node as a real process: choices by stamp, bad input, missing/corrupt tables."""
+
+from __future__ import annotations
+
+import math
+import signal
+
+import numpy as np
+import pytest
+from builtin_interfaces.msg import Time
+from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
+from geometry_msgs.msg import Vector3Stamped
+from sensor_msgs.msg import JointState
+
+from metastable import online
+from switching_policy_node.node import CHOICE_TOPIC, DISTANCE_TOPIC, LOOKAHEAD_TOPIC, STATE_TOPIC, step_qos
+
+pytestmark = pytest.mark.ros
+
+
+@pytest.fixture(scope="module")
+def table(tmp_path_factory):
+    pytest.importorskip("metastable.policy_table")
+    from metastable_launch.tables import make_threshold_table
+    return make_threshold_table(tmp_path_factory.mktemp("tables") / "tiny.npz", n_states=25)
+
+
+class Probe:
+    def __init__(self, g):
+        qos = step_qos(1000)
+        self.g = g
+        self.choices, self.dist, self.diag = [], [], []
+        self.pub_state = g.node.create_publisher(JointState, STATE_TOPIC, qos)
+        self.pub_la = g.node.create_publisher(Vector3Stamped, LOOKAHEAD_TOPIC, qos)
+        g.node.create_subscription(Vector3Stamped, CHOICE_TOPIC, self.choices.append, qos)
+        g.node.create_subscription(Vector3Stamped, DISTANCE_TOPIC, self.dist.append, qos)
+        g.node.create_subscription(DiagnosticArray, "/diagnostics", self.diag.append, 100)
+
+    def matched(self):
+        return self.pub_state.get_subscription_count() >= 1 and self.pub_la.get_subscription_count() >= 1
+
+    def header(self, gi, t_ns):
+        h = JointState().header
+        sec, ns = online.split_ns(t_ns)
+        h.stamp = Time(sec=sec, nanosec=ns)
+        h.frame_id = online.format_step_id(gi, 0, gi)
+        return h
+
+    def send(self, gi, t_ns, position=None, velocity=None, slope_rad=0.0, names=None):
+        h = self.header(gi, t_ns)
+        if position is not None:
+            m = JointState(header=h, name=list(online.JOINT_NAMES) if names is None else names,
+                           position=list(position), velocity=list(velocity))
+            self.pub_state.publish(m)
+        if slope_rad is not None:
+            la = Vector3Stamped(header=h)
+            la.vector.x = float(slope_rad)
+            self.pub_la.publish(la)
+
+
+def test_policy_node_chooses_like_the_agent_and_survives_bad_input(ros_graph, table):
+    g = ros_graph
+    probe = Probe(g)
+    proc = g.start(["switching_policy_node", "--ros-args", "-p", f"policy_path:={table}"], name="policy")
+    g.spin_until(probe.matched, 30, "the policy node to subscribe")
+    agent = online.PolicyAgent.from_file(table)
+    states = agent.table.mesh_states if hasattr(agent.table, "mesh_states") else None
+    rng = np.random.default_rng(1)
+    base = np.asarray(states[0] if states is not None else np.zeros(10))
+    cases = []
+    for i in range(40):
+        x = base + 1e-3 * rng.standard_normal(10)
+        s = math.radians(float(rng.choice([-3.0, -0.25, 0.0, 0.25, 2.5])))
+        cases.append((x, s))
+    # lookahead first for half of them: the join is by stamp, not by arrival order
+    for i, (x, s) in enumerate(cases):
+        if i % 2:
+            probe.send(i, 1000 + i, slope_rad=s)
+            probe.send(i, 1000 + i, x[:5], x[5:], slope_rad=None)
+        else:
+            probe.send(i, 1000 + i, x[:5], x[5:], slope_rad=s)
+    g.spin_until(lambda: len(probe.choices) >= 40 and len(probe.dist) >= 40, 30, "40 choices")
+    by = {online.join_ns(m.header.stamp.sec, m.header.stamp.nanosec): m for m in probe.choices}
+    dist = {online.join_ns(m.header.stamp.sec, m.header.stamp.nanosec): m for m in probe.dist}
+    for i, (x, s) in enumerate(cases):
+        dec = agent.decide(x, s)
+        m = by[1000 + i]
+        assert m.header.frame_id == online.format_step_id(i, 0, i)
+        assert (m.vector.x, m.vector.y, m.vector.z) == (dec.controller, dec.mesh_index, dec.slope_index)
+        assert dist[1000 + i].vector.x == dec.distance and dist[1000 + i].vector.y == float(dec.far)
+        assert 0 < dist[1000 + i].vector.z < 0.5  # decision latency [s]
+    assert {int(m.vector.x) for m in probe.choices} == {1, 2}
+
+    # bad input: each gets a logged error and a diagnostic, no choice; the node stays up
+    n_before = len(probe.choices)
+    x = cases[0][0]
+    probe.send(100, 5000, x[:4], x[5:9], slope_rad=0.0)                       # 4 joints
+    probe.send(101, 5001, np.r_[x[:4], np.nan], x[5:], slope_rad=0.0)         # NaN
+    probe.send(102, 5002, x[:5], x[5:], slope_rad=math.radians(15.0))         # slope outside S
+    probe.send(103, 5003, x[:5], x[5:], slope_rad=float("nan"))               # NaN slope
+    probe.send(104, 5004, x[:5], x[5:], slope_rad=0.0, names=["a", "b", "c", "d", "e"])  # unknown joints
+    g.spin_until(lambda: len(probe.diag) >= 5, 20, "five error diagnostics")
+    g.spin_for(0.5)
+    assert len(probe.choices) == n_before, "a choice was published for bad input"
+    out = g.output(proc)
+    for needle in ("5 joint positions", "non-finite values", "outside the slope set", "must be finite",
+                   "joint names"):
+        assert needle in out, needle
+    assert all(d.status[0].level == DiagnosticStatus.ERROR for d in probe.diag)
+    probe.send(105, 5005, x[:5], x[5:], slope_rad=0.0)
+    g.spin_until(lambda: len(probe.choices) == n_before + 1, 20, "a choice after the bad input")
+    assert proc.poll() is None
+    assert g.stop(proc, signal.SIGINT) == 0
+
+
+def _set_policy_path(g, value: str):
+    from rcl_interfaces.msg import Parameter, ParameterType, ParameterValue
+    from rcl_interfaces.srv import SetParameters
+
+    cli = g.node.create_client(SetParameters, "/switching_policy_node/set_parameters")
+    g.spin_until(lambda: cli.service_is_ready(), 20, "the parameter service")
+    fut = cli.call_async(SetParameters.Request(parameters=[Parameter(
+        name="policy_path", value=ParameterValue(type=ParameterType.PARAMETER_STRING, string_value=value))]))
+    g.spin_until(fut.done, 20, "set_parameters")
+    return fut.result().results[0]
+
+
+@pytest.mark.parametrize("start_with", ["missing", "corrupt"])
+def test_policy_node_without_a_usable_table_stays_alive_and_silent(ros_graph, table, tmp_path, start_with):
+    g = ros_graph
+    bad = tmp_path / "table.npz"
+    if start_with == "corrupt":
+        bad.write_bytes(b"this is not an npz file")
+    probe = Probe(g)
+    proc = g.start(["switching_policy_node", "--ros-args", "-p", f"policy_path:={bad}"], name="policy")
+    g.spin_until(probe.matched, 30, "the policy node to subscribe")
+    x = np.zeros(10)
+    probe.send(0, 10, x[:5], x[5:], slope_rad=0.0)
+    g.spin_until(lambda: len(probe.diag) >= 1, 20, "an error diagnostic")
+    g.spin_for(0.5)
+    assert probe.choices == [] and proc.poll() is None
+    out = g.output(proc)
+    assert "policy table not loaded" in out and str(bad) in out
+    if start_with == "missing":
+        assert "does not exist" in out
+
+    # a corrupt table set at run time is rejected with the reason; a good one is taken
+    corrupt = tmp_path / "corrupt.npz"
+    corrupt.write_bytes(b"PK\x03\x04 truncated zip")
+    res = _set_policy_path(g, str(corrupt))
+    assert not res.successful and "policy table not loaded" in res.reason
+    res = _set_policy_path(g, str(table))
+    assert res.successful, res.reason
+    probe.send(1, 20, x[:5], x[5:], slope_rad=0.0)
+    g.spin_until(lambda: len(probe.choices) == 1, 20, "a choice once a table is loaded")
+    assert g.stop(proc, signal.SIGTERM) == 0
