@@ -310,3 +310,42 @@ def test_noise_changes_choices_not_slopes():
     t = TerrainStream(0.5, 1.0, 9)
     assert noisy.slope_rad.tolist() == [t.sample(g).slope_rad for g in noisy.global_step]
     assert not np.array_equal(noisy.lookahead_rad, noisy.slope_rad)
+
+
+def test_prefetch_gives_the_same_walk_hit_or_miss():
+    calls = []
+
+    def counting(state, slope, c, cfg):
+        calls.append(c)
+        return fake_step(state, slope, c, cfg)
+
+    plain = SimulatorSession(X0, object(), max_steps=50, step_fn=fake_step)
+    spec = SimulatorSession(X0, object(), max_steps=50, step_fn=counting)
+    t = TerrainStream(0.0, 1.0, 2)
+    while not plain.finished:
+        g = plain.current.global_step
+        c = 1 if g % 3 else 2
+        s = t.sample(g).slope_rad
+        spec.prefetch(spec.last_controller or 1, s)  # guess: the previous controller
+        a, b = plain.apply(c, s), spec.apply(c, s)
+        assert (a.next is None) == (b.next is None)
+        if a.next is not None:
+            assert np.array_equal(a.next.state, b.next.state) and a.next.sim_time_ns == b.next.sim_time_ns
+    assert spec.prefetch_hits > 0 and spec.prefetch_misses > 0
+    assert spec.prefetch_hits + spec.prefetch_misses == 50
+    assert len(calls) == 50 + spec.prefetch_misses  # a miss costs one extra step, a hit none
+
+
+def test_protocol_helpers():
+    assert online.parse_step_id(online.format_step_id(12, 3, 4)) == (12, 3, 4)
+    for bad in ("", "base_link", "step/1/walk/2", "step/a/walk/0/walk_step/0", "step/-1/walk/0/walk_step/0"):
+        with pytest.raises(ValueError):
+            online.parse_step_id(bad)
+    assert online.split_ns(3_000_000_007) == (3, 7) and online.join_ns(3, 7) == 3_000_000_007
+    x = online.state_from_joint_arrays(list(reversed(online.JOINT_NAMES)), [5, 4, 3, 2, 1], [10, 9, 8, 7, 6])
+    assert x.tolist() == [1, 2, 3, 4, 5, 6, 7, 8, 9, 10]
+    assert online.state_from_joint_arrays([], [1] * 5, [2] * 5).tolist() == [1] * 5 + [2] * 5
+    with pytest.raises(ValueError, match="5 joint positions"):
+        online.state_from_joint_arrays([], [1] * 4, [2] * 5)
+    with pytest.raises(ValueError, match="joint names"):
+        online.state_from_joint_arrays(["a"] * 5, [1] * 5, [2] * 5)
