@@ -73,6 +73,8 @@ def build_parser():
     ap.add_argument("--model-config", default="table",
                     help="'table' (the model the policy table was built for, else the default), "
                          "'default', or a JSON file of ModelConfig options")
+    ap.add_argument("--no-speculate", action="store_true",
+                    help="the simulator waits for the choice before computing the step (no guess)")
     ap.add_argument("--far-factor", type=float, default=1.0, help="far-from-mesh threshold in units of d_max")
     ap.add_argument("--out", default=None, help="run folder (default runs/walk-<time>-<pid>); the bag is <out>/bag")
     ap.add_argument("--domain-id", type=int, default=None, help="ROS_DOMAIN_ID (0..101; default from the pid)")
@@ -138,6 +140,7 @@ def resolve_config(a) -> dict:
                            "model_config_json": model_json, "max_steps": int(a.steps),
                            "max_falls": int(a.max_falls), "reset_on_fall": not a.no_reset_on_fall,
                            "expected_state_subscribers": 3, "start_timeout_s": float(a.discovery_timeout),
+                           "speculate": not a.no_speculate,
                            "qos_depth": T.STEP_QOS_DEPTH},
     }
 
