@@ -57,9 +57,11 @@ def _env(tmp_path):
 
 
 def _reference(table, steps, falls, noise=0.0) -> online.WalkLog:
+    from metastable.config import ModelConfig
     agent = online.PolicyAgent.from_file(table)
+    config = ModelConfig.from_dict(agent.metadata["model_config"])  # what the runner gives the simulator
     terrain = online.TerrainStream(WALK["mean_deg"], WALK["sigma_deg"], WALK["seed"], lookahead_noise_deg=noise)
-    sess = online.SimulatorSession.from_gait(WALK["gait_controller"], WALK["gait_slope_deg"],
+    sess = online.SimulatorSession.from_gait(WALK["gait_controller"], WALK["gait_slope_deg"], config,
                                              max_steps=steps, max_falls=falls)
     return online.closed_loop_walk(agent, terrain, sess)
 

@@ -8,8 +8,6 @@ simple switching policy zeta_s(gamma*) on this mesh. It is written with
 
 from __future__ import annotations
 
-import inspect
-import math
 from pathlib import Path
 
 import numpy as np
@@ -31,7 +29,7 @@ def walk_states(n: int = 60, controller: int = 1, gait_slope_deg: float = -2.0, 
     return np.unique(np.array(out), axis=0)
 
 
-def make_threshold_table(path, *, threshold_deg: float = 0.0, n_states: int = 60, d_max: float = 1e-3,
+def make_threshold_table(path, *, threshold_deg: float = 0.0, n_states: int = 60, d_max: float = 0.05,
                          mean_deg: float = -1.5, sigma_deg: float = 1.0, config=None) -> Path:
     from metastable import terrain
     from metastable.config import DEFAULT_CONFIG
@@ -42,14 +40,9 @@ def make_threshold_table(path, *, threshold_deg: float = 0.0, n_states: int = 60
                         walk_states(max(5, n_states // 4), 2, 2.0, 2.0, sigma_deg, 1, config)])
     n = states.shape[0]
     spread = states.std(axis=0)
-    weights = 1.0 / np.where(spread > 1e-9, spread, 1.0) ** 2
+    weights_r = np.where(spread > 1e-9, spread, 1.0)  # R of eq. 15: d = sum(((x - p) / r)^2)
     choice = np.where(terrain.SLOPES_DEG < threshold_deg, 1, 2).astype(np.int8)
     choice = np.broadcast_to(choice, (n, terrain.SLOPES_DEG.size)).copy()
     meta = {"policy_kind": f"simple threshold {threshold_deg:g} deg (test table)", "mean_deg": mean_deg,
-            "sigma_deg": sigma_deg, "d_max": d_max, "mesh_size": n}
-    kwargs = dict(mesh_states=states, weights_r=weights, choice=choice, metadata=meta, config=config)
-    sig = inspect.signature(save_policy_table)
-    if not any(p.kind == p.VAR_KEYWORD for p in sig.parameters.values()):
-        kwargs = {k: v for k, v in kwargs.items() if k in sig.parameters}
-    save_policy_table(Path(path), **kwargs)
-    return Path(path)
+            "sigma_deg": sigma_deg, "d_max": d_max}
+    return save_policy_table(Path(path), states, weights_r, choice, meta, config)
