@@ -25,6 +25,7 @@ never on arrival order or timing.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 import os
 import time
@@ -553,17 +554,29 @@ class SimulatorSession:
 
 def gait_initial_state(controller: int = 1, slope_deg: float = 0.0, config=None, *,
                        gait_fn: Callable | None = None) -> np.ndarray:
-    """Pre-impact fixed point of the period-one gait of ``controller`` on ``slope_deg``."""
+    """Pre-impact fixed point of the period-one gait of ``controller`` on ``slope_deg``.
+
+    With the default ``gait_fn`` (``metastable.gait.find_gait``) results are memoised per process.
+    """
     c = validate_controller(controller)
     s = validate_slope_rad(slope_deg_to_rad(slope_deg), "gait slope")
     if config is None:
         from .config import DEFAULT_CONFIG
         config = DEFAULT_CONFIG
     if gait_fn is None:
-        from .gait import find_gait as gait_fn
+        return _default_gait_state(c, s, config).copy()
     gait = gait_fn(c, s, config)
     state = getattr(gait, "state", gait)
     return validate_state(state, f"gait fixed point of controller {c} on {slope_deg:g} deg").copy()
+
+
+@functools.lru_cache(maxsize=16)
+def _default_gait_state(c: int, slope_rad: float, config) -> np.ndarray:
+    from .gait import find_gait
+    state = validate_state(find_gait(c, slope_rad, config).state,
+                           f"gait fixed point of controller {c} on {math.degrees(slope_rad):g} deg").copy()
+    state.setflags(write=False)
+    return state
 
 
 # --------------------------------------------------------------------------------------------

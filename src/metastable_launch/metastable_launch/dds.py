@@ -77,10 +77,11 @@ def check_env(env: dict | None = None) -> None:
         raise RuntimeError("refusing to touch ROS: ROS_LOG_DIR is not set")
 
 
-def _open_shm_files(ignore_pids=()) -> set[str]:
-    """Names of /dev/shm files some process on this machine holds open (via /proc/*/fd, maps)."""
+def _open_shm_files(ignore_pids=(), shm_dir: Path = SHM_DIR) -> set[str]:
+    """Names of files in ``shm_dir`` some process holds open or mapped (via /proc/*/fd, maps)."""
     held = set()
     ignore = {str(p) for p in ignore_pids}
+    prefix = str(Path(shm_dir).resolve()).rstrip("/") + "/"
     for proc in Path("/proc").iterdir():
         if not proc.name.isdigit() or proc.name in ignore:
             continue
@@ -90,13 +91,13 @@ def _open_shm_files(ignore_pids=()) -> set[str]:
                     t = os.readlink(fd)
                 except OSError:
                     continue
-                if t.startswith("/dev/shm/"):
-                    held.add(t[len("/dev/shm/"):].split(" ")[0])
+                if t.startswith(prefix):
+                    held.add(t[len(prefix):].split(" ")[0])
             with open(proc / "maps") as f:
                 for line in f:
-                    i = line.find("/dev/shm/")
+                    i = line.find(prefix)
                     if i >= 0:
-                        held.add(line[i + len("/dev/shm/"):].strip().split(" ")[0])
+                        held.add(line[i + len(prefix):].strip().split(" ")[0])
         except OSError:
             continue
     return held
@@ -129,7 +130,7 @@ class ShmJanitor:
         new = self.new_files()
         if not new:
             return []
-        held = _open_shm_files(ignore_pids=(os.getpid(),) if exiting else ())
+        held = _open_shm_files(ignore_pids=(os.getpid(),) if exiting else (), shm_dir=self.dir)
         removed = []
         for name in sorted(new - held):
             if not (name.startswith("fastrtps_") or name.startswith("fast_datasharing")
