@@ -554,9 +554,12 @@ class SimulatorSession:
 
 def gait_initial_state(controller: int = 1, slope_deg: float = 0.0, config=None, *,
                        gait_fn: Callable | None = None) -> np.ndarray:
-    """Pre-impact fixed point of the period-one gait of ``controller`` on ``slope_deg``.
+    """Pre-impact state walks start from: the period-one gait of ``controller`` on ``slope_deg``.
 
-    With the default ``gait_fn`` (``metastable.gait.find_gait``) results are memoised per process.
+    By default this is ``metastable.gait.default_start_state`` (the state meshing starts from too:
+    if the gait on ``slope_deg`` is invalid, e.g. violates friction, the nearest valid gait towards
+    the controller's home slope), memoised per process. ``gait_fn(c, slope_rad, config)`` returning
+    an object with ``.state`` (or the state) replaces it.
     """
     c = validate_controller(controller)
     s = validate_slope_rad(slope_deg_to_rad(slope_deg), "gait slope")
@@ -572,9 +575,9 @@ def gait_initial_state(controller: int = 1, slope_deg: float = 0.0, config=None,
 
 @functools.lru_cache(maxsize=16)
 def _default_gait_state(c: int, slope_rad: float, config) -> np.ndarray:
-    from .gait import find_gait
-    state = validate_state(find_gait(c, slope_rad, config).state,
-                           f"gait fixed point of controller {c} on {math.degrees(slope_rad):g} deg").copy()
+    from .gait import default_start_state
+    state = validate_state(default_start_state(c, config, math.degrees(slope_rad)),
+                           f"start state of controller {c} on {math.degrees(slope_rad):g} deg").copy()
     state.setflags(write=False)
     return state
 

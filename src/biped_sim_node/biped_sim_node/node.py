@@ -106,7 +106,8 @@ class BipedSimNode(Node):
             else:
                 self.session = online.SimulatorSession.from_gait(
                     params["gait_controller"], params["gait_slope_deg"], config, **limits)
-                src = f"the gait of controller {params['gait_controller']} on {params['gait_slope_deg']:g} deg"
+                src = (f"the start state of controller {params['gait_controller']} for "
+                       f"{params['gait_slope_deg']:g} deg (metastable.gait.default_start_state)")
             self.get_logger().info(f"walks start from {src} (model {config.model_hash()}, "
                                    f"ready in {time.monotonic() - t0:.1f} s)")
         qos = step_qos(int(gp("qos_depth").value))
@@ -144,7 +145,9 @@ class BipedSimNode(Node):
             description="Pre-impact state every walk starts from: q1..q5 [rad], dq1..dq5 [rad/s]. "
                         "Unset or empty = the gait fixed point of gait_controller on gait_slope_deg.",
             read_only=True))
-        d("gait_controller", 1, "Controller (1 or 2) of the gait whose fixed point starts every walk.", ir=(1, 2))
+        d("gait_controller", 1, "Controller (1 or 2) of the gait whose fixed point starts every walk "
+          "(metastable.gait.default_start_state: the gait on gait_slope_deg, or the nearest valid one "
+          "towards the controller's home slope).", ir=(1, 2))
         d("gait_slope_deg", 0.0, "Slope of that gait [deg].", fr=(-10.0, 10.0))
         d("model_config_json", "", "Model options as a JSON object (metastable.config.ModelConfig fields); "
           "empty = DEFAULT_CONFIG.")

@@ -68,8 +68,10 @@ def build_parser():
     ap.add_argument("--lookahead-noise-deg", type=float, default=0.0,
                     help="Gaussian noise on the policy's lookahead only [deg]")
     ap.add_argument("--gait-controller", type=int, choices=(1, 2), default=1,
-                    help="walks start from the fixed point of this controller's gait")
-    ap.add_argument("--gait-slope-deg", type=float, default=0.0, help="slope of that gait [deg]")
+                    help="walks start from this controller's gait (metastable.gait.default_start_state)")
+    ap.add_argument("--gait-slope-deg", type=float, default=0.0,
+                    help="slope of that gait [deg] (the nearest valid gait towards the controller's home slope "
+                         "if it is invalid there)")
     ap.add_argument("--model-config", default="table",
                     help="'table' (the model the policy table was built for, else the default), "
                          "'default', or a JSON file of ModelConfig options")
@@ -111,6 +113,13 @@ def resolve_config(a) -> dict:
     if a.model_config == "table":
         mc = meta.get("model_config")
         model_json = json.dumps(mc, sort_keys=True) if isinstance(mc, dict) else ""
+        if model_json:
+            from metastable.config import ModelConfig
+            try:
+                ModelConfig.from_dict(mc)
+            except (TypeError, ValueError) as exc:
+                raise RunError(f"the policy table's model_config is not usable here: {exc} "
+                               "(use --model-config default or a JSON file)") from None
     elif a.model_config == "default":
         model_json = ""
     else:
