@@ -145,11 +145,19 @@ def _read_stream(path: Path) -> RawRecording:
     return RawRecording(Path(path), out, False, types, defs, _custom_data(Path(path)))
 
 
-def read_recording(path) -> RawRecording:
-    """Read every message of a recording (complete bag, or one whose recorder was killed)."""
+def resolve_recording(path) -> Path:
+    """A bag directory, an .mcap file, or a run folder of metastable-walk (holding ``bag/``)."""
     p = Path(path)
     if not p.exists():
         raise RecordingError(f"recording {p} does not exist")
+    if p.is_dir() and not any(p.glob("*.mcap")) and (p / "bag").is_dir():
+        return p / "bag"
+    return p
+
+
+def read_recording(path) -> RawRecording:
+    """Read every message of a recording (complete bag, or one whose recorder was killed)."""
+    p = resolve_recording(path)
     _mcap_file(p)  # validates the layout
     try:
         return _read_with_rosbags(p)
@@ -176,7 +184,7 @@ def recover_recording(path, out=None) -> Path:
     from rosbags.rosbag2.enums import CompressionFormat, CompressionMode
     from rosbags.typesys import Stores, get_types_from_msg, get_typestore
 
-    src = Path(path)
+    src = resolve_recording(path)
     f = _mcap_file(src)
     dst = Path(out) if out is not None else src.with_name(src.name.removesuffix(".mcap") + "-recovered")
     schemas, channels, msgs = {}, {}, []
@@ -423,7 +431,7 @@ def inspect_main(argv=None) -> int:
     """``metastable inspect RECORDING [--plot out.png] [--limit N] [--all] [--json] [--recover]``."""
     ap = argparse.ArgumentParser(prog="metastable inspect",
                                  description="Print the per-step table of a walk recording (and plot it).")
-    ap.add_argument("recording", help="bag directory (metadata.yaml + .mcap) or .mcap file")
+    ap.add_argument("recording", help="bag directory (metadata.yaml + .mcap), .mcap file, or a metastable-walk run folder")
     ap.add_argument("--plot", metavar="PNG", help="render joint angles, slope and controller over steps")
     ap.add_argument("--limit", type=int, default=40, help="rows shown (first and last half; default 40)")
     ap.add_argument("--all", action="store_true", help="show every row")
