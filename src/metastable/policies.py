@@ -1,0 +1,693 @@
+"""The switching policies of the paper (Section V) as choice tables.
+
+Every policy is a table ``choice`` int8 ``(N, 81)`` with values in {1, 2}: the controller used in
+mesh state ``i`` when the coming slope is ``S[j]`` (``metastable.terrain.SLOPES_DEG``).
+
+=====================  ======================================================  =====================
+policy                 rule                                                    function
+=====================  ======================================================  =====================
+zeta_1, zeta_2         one controller always (eq. 26)                          :func:`fixed_policy`
+zeta_s(gamma*)         zeta_1 if gamma < gamma*, else zeta_2 (eq. 28)          :func:`simple_policy`
+zeta_s_mu              zeta_s(gamma*) with gamma* maximising the MFPT of each  :func:`threshold_search`
+                       terrain mean (eq. 30)
+zeta_a(gamma*)         zeta_s(gamma*), but the other controller where the      :func:`avoid_policy`
+                       chosen one fails at once (eq. 31)
+zeta_a_mu              zeta_a(gamma*) with the best gamma* per mean (eq. 33)   :func:`threshold_search`
+zeta_o_mu              value iteration for each mean (eqs. 35-36)              :func:`value_iteration`
+zeta_o(0)              zeta_o_mu of mean 0 used for every mean                 :func:`optimal_policy`
+suggested (eq. 37)     zeta_o_mu of the mean where its MFPT peaks              :func:`suggested_policy`
+=====================  ======================================================  =====================
+
+Thresholds gamma* are in degrees (like the paper and ``SLOPES_DEG``); the comparison
+``S[j] < gamma*`` is made in degrees, where the slope grid is exact.
+
+Ties
+----
+Whenever two controllers are equally good (equal values in value iteration, both next states
+identical or both failing) controller 1 is chosen. Among thresholds with equal MFPT the *largest*
+(the one using controller 1 on most slopes) is chosen. Both rules are deterministic.
+
+Value iteration (eq. 36 as corrected in SPEC.md section 8)
+----------------------------------------------------------
+``v_i[0] = 1`` for mesh states, ``v_failure = 0`` always, and
+
+    v_i[n+1] = 1 + alpha * sum_j Pr(gamma_j) * max_k v[T_d[i, j, k]],
+
+with ``alpha = 0.95``. The greedy policy of sweep n, ``pi_n[i, j] = argmax_k v[n-1][T_d[i, j, k]]``
+(ties -> controller 1), is recorded at the *check sweeps* n = ``check_every`` (default 10),
+``2 check_every``, ... and ``max_sweeps``, and compared with the previous record (``pi_0`` :=
+controller 1 everywhere). *Stopping rule* (per terrain mean): stop at a check
+sweep n if
+
+* ``pi`` last changed at a check sweep ``<= n - patience`` (so it was identical at every check in
+  ``[n - patience, n]``; default ``patience`` = 50 sweeps), **and**
+* ``alpha / (1 - alpha) * max_i |v_i[n] - v_i[n-1]| <= value_tol`` (the contraction bound on the
+  distance of ``v[n]`` from the fixed point; default 1e-10 steps),
+
+otherwise stop after ``max_sweeps`` (default 1000, the paper's count). The returned policy is
+``pi_n`` and the returned values ``v[n]``. With ``check_every = 1`` the policy is compared at every
+sweep. From ``v[0] = 1`` the bound needs roughly 500 sweeps at the default tolerance; after 1000
+sweeps (the paper) ``v`` equals the fixed point to double precision, and with the default
+tolerance a greedy choice can only differ from the fixed point's where the two controllers'
+values differ by less than ~1e-10 steps. Eight means iterate side by side in one pass over
+``T_d`` (numba ``prange`` over states, float64, the 8 means vectorised); a mean that stops hands
+its slot to the next pending mean. Each mean's arithmetic is independent of the others, so the
+results do not depend on this scheduling. States are relabelled internally for
+memory locality (reverse Cuthill-McKee), which does not change a single bit of the result.
+
+Note (SPEC.md section 8): with alpha = 0.95 value iteration maximises a discounted survival over
+roughly 20 steps, not the MFPT itself.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from typing import Callable, Sequence
+
+import numba as nb
+import numpy as np
+
+from . import markov, terrain
+
+N_SLOPES = len(terrain.SLOPES_DEG)
+DEFAULT_THRESHOLDS_DEG = np.round(np.append(terrain.SLOPES_DEG, terrain.SLOPE_MAX_DEG + terrain.SLOPE_STEP_DEG), 10)
+"""Default candidate thresholds gamma* [deg]: every slope of S and one above it, so that the
+search includes zeta_2 (gamma* = -10) and zeta_1 (gamma* = 10.25) themselves."""
+
+__all__ = [
+    "DEFAULT_THRESHOLDS_DEG", "fixed_policy", "simple_policy", "avoid_policy", "ThresholdSearch",
+    "threshold_search", "ValueIterationResult", "value_iteration", "optimal_policy",
+    "OptimalCurve", "optimal_policies", "suggested_policy",
+]
+
+
+# --------------------------------------------------------------------------------------------
+# fixed, simple and avoid-failure policies
+# --------------------------------------------------------------------------------------------
+
+def fixed_policy(n_states: int, controller: int) -> np.ndarray:
+    """zeta_1 or zeta_2 (eq. 26): the same controller everywhere; int8 (N, 81)."""
+    if controller not in (1, 2):
+        raise ValueError(f"controller must be 1 or 2, got {controller!r}")
+    if n_states < 1:
+        raise ValueError("n_states must be >= 1")
+    return np.full((n_states, N_SLOPES), controller, dtype=np.int8)
+
+
+def _threshold_row(threshold_deg: float) -> np.ndarray:
+    t = float(threshold_deg)
+    if not math.isfinite(t):
+        raise ValueError(f"threshold must be finite, got {threshold_deg!r} deg")
+    return np.where(terrain.SLOPES_DEG < t, 1, 2).astype(np.int8)
+
+
+def simple_policy(n_states: int, threshold_deg: float) -> np.ndarray:
+    """zeta_s(gamma*) of eq. 28: controller 1 if the coming slope gamma < gamma*, else 2.
+
+    Parameters
+    ----------
+    n_states : int
+        Mesh size N.
+    threshold_deg : float
+        gamma* [deg]. ``-10`` gives zeta_2 everywhere, anything above 10 gives zeta_1.
+
+    Returns
+    -------
+    ndarray of int8, shape (N, 81)
+    """
+    if n_states < 1:
+        raise ValueError("n_states must be >= 1")
+    return np.ascontiguousarray(np.broadcast_to(_threshold_row(threshold_deg), (n_states, N_SLOPES)))
+
+
+def avoid_policy(T_d, threshold_deg: float) -> np.ndarray:
+    """zeta_a(gamma*) of eq. 31: zeta_s(gamma*) unless its controller fails at once, then the other.
+
+    Immediate failure is read from the transition map: ``T_d[i, j, k - 1] == N``. Where both
+    controllers fail, eq. 31 taken literally picks the other controller; it makes no difference
+    to the chain (both entries are the failure state).
+
+    Parameters
+    ----------
+    T_d : array_like of int, shape (N, 81, 2)
+        Deterministic transition map, failure index N.
+    threshold_deg : float
+        gamma* [deg].
+
+    Returns
+    -------
+    ndarray of int8, shape (N, 81)
+    """
+    T = markov.validate_transition_map(T_d)
+    n = T.shape[0]
+    base = np.broadcast_to(_threshold_row(threshold_deg), (n, N_SLOPES))
+    base_fails = np.where(base == 1, T[:, :, 0], T[:, :, 1]) == n
+    return np.where(base_fails, 3 - base, base).astype(np.int8)
+
+
+@dataclasses.dataclass
+class ThresholdSearch:
+    """Result of :func:`threshold_search` (zeta_s_mu or zeta_a_mu).
+
+    Attributes
+    ----------
+    kind : {"simple", "avoid"}
+    thresholds_deg : ndarray (K,)
+        Candidate gamma* [deg].
+    means_deg : ndarray (M,)
+        Terrain means [deg].
+    sigma_deg : float
+    mfpt : ndarray (K, M)
+        Exact MFPT of every candidate at every mean [steps].
+    best_threshold_deg : ndarray (M,)
+        gamma* maximising the MFPT at each mean (ties -> largest gamma*).
+    best_mfpt : ndarray (M,)
+        The MFPT of zeta_s_mu / zeta_a_mu at each mean.
+    """
+
+    kind: str
+    thresholds_deg: np.ndarray
+    means_deg: np.ndarray
+    sigma_deg: float
+    mfpt: np.ndarray
+    best_threshold_deg: np.ndarray
+    best_mfpt: np.ndarray
+
+    def policy(self, T_d, mean_deg: float) -> np.ndarray:
+        """The choice table of this search at one of its means."""
+        k = _mean_index(self.means_deg, mean_deg)
+        thr = float(self.best_threshold_deg[k])
+        T = markov.validate_transition_map(T_d)
+        return simple_policy(T.shape[0], thr) if self.kind == "simple" else avoid_policy(T, thr)
+
+
+def _mean_index(means, mean_deg) -> int:
+    means = np.asarray(means)
+    k = int(np.argmin(np.abs(means - float(mean_deg))))
+    if abs(means[k] - float(mean_deg)) > 1e-9:
+        raise ValueError(f"mean {mean_deg} deg is not one of the computed means")
+    return k
+
+
+def threshold_search(T_d, kind: str = "simple", means_deg=None, sigma_deg: float = 1.0,
+                     thresholds_deg=None, method: str = "pdf", *, progress: bool = False,
+                     **mfpt_kwargs) -> ThresholdSearch:
+    """zeta_s_mu (eq. 30) or zeta_a_mu (eq. 33): the best threshold gamma* for every terrain mean.
+
+    For every candidate gamma* the policy is fixed, so its MFPT over all means is one call of
+    :func:`metastable.markov.mfpt_over_means` (chain pattern built once, phi warm-started).
+
+    Parameters
+    ----------
+    T_d : array_like of int, shape (N, 81, 2)
+        Deterministic transition map.
+    kind : {"simple", "avoid"}
+        zeta_s(gamma*) or zeta_a(gamma*) candidates.
+    means_deg : array_like (M,), optional
+        Terrain means [deg]; default ``terrain.MEANS_DEG``.
+    sigma_deg : float
+        Terrain standard deviation [deg].
+    thresholds_deg : array_like (K,), optional
+        Candidate gamma* [deg]; default :data:`DEFAULT_THRESHOLDS_DEG` (82 values).
+    method : {"pdf", "cdf"}
+        Discretisation of the slope distribution.
+    progress : bool
+        Show a tqdm bar (stderr) over the candidates.
+    **mfpt_kwargs
+        Passed to :func:`metastable.markov.mfpt_over_means`.
+
+    Returns
+    -------
+    ThresholdSearch
+
+    Notes
+    -----
+    Cost: K x M exact MFPT evaluations (82 x 65 = 5330 at the defaults; ~0.3-1 s each at
+    N = 139k on this machine), so pass a coarser ``thresholds_deg`` for a quick look.
+    """
+    if kind not in ("simple", "avoid"):
+        raise ValueError(f"kind must be 'simple' or 'avoid', got {kind!r}")
+    T = markov.validate_transition_map(T_d)
+    n = T.shape[0]
+    means = np.asarray(terrain.MEANS_DEG if means_deg is None else means_deg, dtype=np.float64).reshape(-1)
+    thr = np.asarray(DEFAULT_THRESHOLDS_DEG if thresholds_deg is None else thresholds_deg,
+                     dtype=np.float64).reshape(-1)
+    if thr.size == 0:
+        raise ValueError("thresholds_deg must not be empty")
+    table = np.empty((thr.size, means.size))
+    it = range(thr.size)
+    if progress:
+        from tqdm import tqdm
+
+        it = tqdm(it, desc=f"zeta_{kind[0]}(gamma*)", unit="gamma*")
+    for k in it:
+        c = simple_policy(n, thr[k]) if kind == "simple" else avoid_policy(T, thr[k])
+        table[k] = markov.mfpt_over_means(T, c, means, sigma_deg, method, **mfpt_kwargs).mfpt
+    # argmax with ties -> largest threshold: search the reversed candidate list (thresholds sorted)
+    order = np.argsort(thr, kind="stable")[::-1]
+    best_in_order = np.argmax(table[order], axis=0)
+    best = order[best_in_order]
+    return ThresholdSearch(kind, thr, means, float(sigma_deg), table, thr[best],
+                           table[best, np.arange(means.size)])
+
+
+# --------------------------------------------------------------------------------------------
+# value iteration (optimal policies)
+# --------------------------------------------------------------------------------------------
+
+MAX_BLOCK = 8  # means per pass over T_d: the greedy choices of a block fit in one uint8 per (i, j)
+
+
+# The two sweep kernels work on blocks of exactly 8 means (a shorter block is padded with frozen
+# columns) so that the 8 accumulators live in registers and LLVM vectorises across the means.
+# Both evaluate every value with the same operations in the same order (acc += P * max(x, y) over
+# j = 0..80, then 1 + alpha * acc), so a sweep with the greedy choices is bitwise identical to one
+# without them. V, Vnew: float64 (N + 1, 8), row N = failure state = 0. act: bool (8,), frozen
+# columns are copied unchanged.
+
+@nb.njit(parallel=True, cache=True)
+def _vi_sweep(T, P, V, Vnew, act, alpha):
+    n = T.shape[0]
+    ns = T.shape[1]
+    m0, m1, m2, m3, m4, m5, m6, m7 = act[0], act[1], act[2], act[3], act[4], act[5], act[6], act[7]
+    for i in nb.prange(n):
+        a0 = a1 = a2 = a3 = a4 = a5 = a6 = a7 = 0.0
+        for j in range(ns):
+            a = T[i, j, 0]
+            b = T[i, j, 1]
+            a0 += P[j, 0] * max(V[a, 0], V[b, 0])
+            a1 += P[j, 1] * max(V[a, 1], V[b, 1])
+            a2 += P[j, 2] * max(V[a, 2], V[b, 2])
+            a3 += P[j, 3] * max(V[a, 3], V[b, 3])
+            a4 += P[j, 4] * max(V[a, 4], V[b, 4])
+            a5 += P[j, 5] * max(V[a, 5], V[b, 5])
+            a6 += P[j, 6] * max(V[a, 6], V[b, 6])
+            a7 += P[j, 7] * max(V[a, 7], V[b, 7])
+        Vnew[i, 0] = 1.0 + alpha * a0 if m0 else V[i, 0]
+        Vnew[i, 1] = 1.0 + alpha * a1 if m1 else V[i, 1]
+        Vnew[i, 2] = 1.0 + alpha * a2 if m2 else V[i, 2]
+        Vnew[i, 3] = 1.0 + alpha * a3 if m3 else V[i, 3]
+        Vnew[i, 4] = 1.0 + alpha * a4 if m4 else V[i, 4]
+        Vnew[i, 5] = 1.0 + alpha * a5 if m5 else V[i, 5]
+        Vnew[i, 6] = 1.0 + alpha * a6 if m6 else V[i, 6]
+        Vnew[i, 7] = 1.0 + alpha * a7 if m7 else V[i, 7]
+    for c in range(8):
+        Vnew[n, c] = 0.0
+
+
+@nb.njit(parallel=True, cache=True)
+def _vi_sweep_greedy(T, P, V, Vnew, act, upd, alpha, bits, changed):
+    """:func:`_vi_sweep` that also records the greedy choices of V (the policy this sweep uses).
+
+    bits : uint8 (N, 81), bit c = controller 2 is strictly better for mean c (ties -> 1); only
+    the bits of the columns in ``upd`` (bool (8,)) are updated. changed : uint8 (N,), bit c set if
+    a choice of mean c in row i differs from the previous content of ``bits``.
+    """
+    n = T.shape[0]
+    ns = T.shape[1]
+    m0, m1, m2, m3, m4, m5, m6, m7 = act[0], act[1], act[2], act[3], act[4], act[5], act[6], act[7]
+    am = 0
+    for c in range(8):
+        if upd[c]:
+            am |= 1 << c
+    keep = 255 - am
+    for i in nb.prange(n):
+        a0 = a1 = a2 = a3 = a4 = a5 = a6 = a7 = 0.0
+        ch = 0
+        for j in range(ns):
+            a = T[i, j, 0]
+            b = T[i, j, 1]
+            x0, y0 = V[a, 0], V[b, 0]
+            x1, y1 = V[a, 1], V[b, 1]
+            x2, y2 = V[a, 2], V[b, 2]
+            x3, y3 = V[a, 3], V[b, 3]
+            x4, y4 = V[a, 4], V[b, 4]
+            x5, y5 = V[a, 5], V[b, 5]
+            x6, y6 = V[a, 6], V[b, 6]
+            x7, y7 = V[a, 7], V[b, 7]
+            g = (np.int64(y0 > x0) | (np.int64(y1 > x1) << 1) | (np.int64(y2 > x2) << 2)
+                 | (np.int64(y3 > x3) << 3) | (np.int64(y4 > x4) << 4) | (np.int64(y5 > x5) << 5)
+                 | (np.int64(y6 > x6) << 6) | (np.int64(y7 > x7) << 7))
+            old = np.int64(bits[i, j])
+            new = (g & am) | (old & keep)
+            ch |= new ^ old
+            bits[i, j] = np.uint8(new)
+            a0 += P[j, 0] * max(x0, y0)
+            a1 += P[j, 1] * max(x1, y1)
+            a2 += P[j, 2] * max(x2, y2)
+            a3 += P[j, 3] * max(x3, y3)
+            a4 += P[j, 4] * max(x4, y4)
+            a5 += P[j, 5] * max(x5, y5)
+            a6 += P[j, 6] * max(x6, y6)
+            a7 += P[j, 7] * max(x7, y7)
+        changed[i] = np.uint8(ch)
+        Vnew[i, 0] = 1.0 + alpha * a0 if m0 else V[i, 0]
+        Vnew[i, 1] = 1.0 + alpha * a1 if m1 else V[i, 1]
+        Vnew[i, 2] = 1.0 + alpha * a2 if m2 else V[i, 2]
+        Vnew[i, 3] = 1.0 + alpha * a3 if m3 else V[i, 3]
+        Vnew[i, 4] = 1.0 + alpha * a4 if m4 else V[i, 4]
+        Vnew[i, 5] = 1.0 + alpha * a5 if m5 else V[i, 5]
+        Vnew[i, 6] = 1.0 + alpha * a6 if m6 else V[i, 6]
+        Vnew[i, 7] = 1.0 + alpha * a7 if m7 else V[i, 7]
+    for c in range(8):
+        Vnew[n, c] = 0.0
+
+
+@nb.njit(parallel=True, cache=True)
+def _max_abs_diff_cols(A, B, out):
+    """out[c] = max_i |A[i, c] - B[i, c]| (no allocation per row)."""
+    n, K = A.shape
+    nchunk = 64
+    part = np.zeros((nchunk, K))
+    step = (n + nchunk - 1) // nchunk
+    for t in nb.prange(nchunk):
+        lo = t * step
+        hi = min(n, lo + step)
+        for i in range(lo, hi):
+            for c in range(K):
+                d = abs(A[i, c] - B[i, c])
+                if d > part[t, c]:
+                    part[t, c] = d
+    for c in range(K):
+        out[c] = 0.0
+        for t in range(nchunk):
+            if part[t, c] > out[c]:
+                out[c] = part[t, c]
+
+
+def _locality_order(T: np.ndarray) -> np.ndarray:
+    """Reverse Cuthill-McKee order of the (symmetrised) transition graph, for cache locality."""
+    import scipy.sparse as sp
+    from scipy.sparse.csgraph import reverse_cuthill_mckee
+
+    n = T.shape[0]
+    dst = T.reshape(n, -1)
+    ok = dst < n
+    rows = np.broadcast_to(np.arange(n, dtype=np.int32)[:, None], dst.shape)[ok]
+    A = sp.csr_matrix((np.ones(rows.size, np.int8), (rows, dst[ok])), shape=(n, n))
+    A = (A + A.T).tocsr()
+    return reverse_cuthill_mckee(A, symmetric_mode=True).astype(np.int64)
+
+
+@dataclasses.dataclass
+class ValueIterationResult:
+    """Result of :func:`value_iteration` for one or more terrain means.
+
+    Attributes
+    ----------
+    means_deg : ndarray (M,) or None
+        Terrain means [deg] when built from means (None for explicit slope distributions).
+    values : ndarray (M, N)
+        Final values v[n] of the mesh states [discounted steps].
+    sweeps : ndarray of int (M,)
+        Sweeps performed.
+    stopped_early : ndarray of bool (M,)
+        True if the stopping rule fired before ``max_sweeps``.
+    policy_stable_sweeps : ndarray of int (M,)
+        Sweeps since the greedy policy was last seen to change, at the end.
+    value_bound : ndarray (M,)
+        ``alpha / (1 - alpha) * max|v[n] - v[n-1]|`` at the end [steps].
+    alpha, value_tol : float
+    patience, check_every, max_sweeps, n_states : int
+    """
+
+    means_deg: np.ndarray | None
+    values: np.ndarray
+    sweeps: np.ndarray
+    stopped_early: np.ndarray
+    policy_stable_sweeps: np.ndarray
+    value_bound: np.ndarray
+    alpha: float
+    value_tol: float
+    patience: int
+    check_every: int
+    max_sweeps: int
+    n_states: int
+    _packed: list = dataclasses.field(repr=False, default_factory=list)
+
+    def __len__(self) -> int:
+        return self.values.shape[0]
+
+    def choice(self, k: int = 0) -> np.ndarray:
+        """Greedy policy of the k-th mean (int8 (N, 81) in {1, 2}); stored bit-packed."""
+        bits = np.unpackbits(self._packed[k], count=self.n_states * N_SLOPES)
+        return (bits.reshape(self.n_states, N_SLOPES) + 1).astype(np.int8)
+
+    def choice_for_mean(self, mean_deg: float) -> np.ndarray:
+        if self.means_deg is None:
+            raise ValueError("this result was computed for explicit slope distributions")
+        return self.choice(_mean_index(self.means_deg, mean_deg))
+
+
+def value_iteration(T_d, slope_probs=None, *, means_deg=None, sigma_deg: float = 1.0,
+                    method: str = "pdf", alpha: float = 0.95, max_sweeps: int = 1000,
+                    value_tol: float = 1e-10, patience: int = 50, check_every: int = 10,
+                    reorder: bool = True, progress: bool = False) -> ValueIterationResult:
+    """Optimal switching zeta_o_mu by value iteration (eqs. 35-36 as corrected in SPEC.md section 8).
+
+    ``v_i[0] = 1``, ``v_failure = 0``, ``v_i[n+1] = 1 + alpha sum_j Pr(gamma_j) max_k v[T_d[i, j, k]]``.
+
+    Stopping rule (exact, per mean): the greedy policy ``pi_n`` (the argmax used by sweep n, i.e.
+    greedy for ``v[n-1]``, ties -> controller 1) is recorded at the check sweeps n = ``check_every``,
+    ``2 check_every``, ... and ``max_sweeps``; ``pi_0`` is "controller 1 everywhere". Iteration stops
+    at a check sweep n when ``pi`` last changed (relative to the previous check) at a check sweep
+    ``<= n - patience`` and ``alpha / (1 - alpha) * max_i |v_i[n] - v_i[n-1]| <= value_tol``;
+    otherwise after ``max_sweeps`` sweeps. With ``check_every = 1`` the policy is compared at every
+    sweep. Returned: ``v[n]`` and ``pi_n``. Eight means iterate side by side in one pass over
+    ``T_d``; a mean that stops hands its slot to the next one, and since every mean's arithmetic
+    is independent of the others the results do not depend on this scheduling.
+
+    Parameters
+    ----------
+    T_d : array_like of int, shape (N, 81, 2)
+        Deterministic transition map, failure index N.
+    slope_probs : array_like (81,) or (M, 81), optional
+        Explicit slope distributions; otherwise built from ``means_deg`` and ``sigma_deg``.
+    means_deg : array_like (M,), optional
+        Terrain means [deg] (default ``terrain.MEANS_DEG`` when ``slope_probs`` is None).
+    sigma_deg : float
+        Terrain standard deviation [deg].
+    method : {"pdf", "cdf"}
+        Discretisation of the normal onto S.
+    alpha : float
+        Discount factor, 0 < alpha < 1.
+    max_sweeps : int
+        Sweep limit (the paper: 1000).
+    value_tol : float
+        Tolerance of the contraction bound [steps]; 0 disables early stopping.
+    patience : int
+        Sweeps over which the greedy policy must not have changed.
+    check_every : int
+        Sweeps between two recordings of the greedy policy (a recording sweep costs ~1.7 plain
+        sweeps).
+    reorder : bool
+        Relabel the states internally in reverse Cuthill-McKee order of the transition graph for
+        memory locality (faster; results are bitwise identical).
+    progress : bool
+        Show a tqdm bar (stderr) over the means.
+
+    Returns
+    -------
+    ValueIterationResult
+        ``result.choice(k)`` is the policy of the k-th mean.
+    """
+    T = markov.validate_transition_map(T_d)
+    n = T.shape[0]
+    if not (0.0 < alpha < 1.0):
+        raise ValueError(f"alpha must lie in (0, 1), got {alpha}")
+    if max_sweeps < 1 or patience < 0 or value_tol < 0 or check_every < 1:
+        raise ValueError("need max_sweeps >= 1, patience >= 0, value_tol >= 0, check_every >= 1")
+    if slope_probs is not None:
+        P = np.atleast_2d(np.asarray(slope_probs, dtype=np.float64))
+        P = np.stack([markov.validate_slope_probs(row) for row in P])
+        means = None
+    else:
+        means = np.asarray(terrain.MEANS_DEG if means_deg is None else means_deg, dtype=np.float64).reshape(-1)
+        P = np.stack([terrain.slope_probabilities(float(mu), sigma_deg, method) for mu in means])
+    m = P.shape[0]
+    order = None
+    if reorder and n > 1:
+        order = _locality_order(T)                 # new position -> old state
+        inv = np.empty(n, np.int64)
+        inv[order] = np.arange(n)
+        Tw = T[order]
+        Tw = np.where(Tw < n, inv[np.minimum(Tw, n - 1)], n).astype(np.int32)
+    else:
+        Tw = T
+    values = np.empty((m, n))
+    sweeps = np.zeros(m, dtype=np.int64)
+    early = np.zeros(m, dtype=bool)
+    stable = np.zeros(m, dtype=np.int64)
+    bound = np.zeros(m)
+    packed: list = [None] * m
+    bar = None
+    if progress:
+        from tqdm import tqdm
+
+        bar = tqdm(total=m, desc="value iteration", unit="mean")
+    factor = alpha / (1.0 - alpha)
+    # 8 slots, each iterating one mean; a slot whose mean stops takes the next pending mean.
+    bits = np.zeros((n, N_SLOPES), dtype=np.uint8)
+    changed = np.zeros(n, dtype=np.uint8)
+    diff = np.empty(MAX_BLOCK)
+    V = np.ones((n + 1, MAX_BLOCK))
+    V[n] = 0.0
+    Vn = np.empty_like(V)
+    Pb = np.repeat(P[:1].T, MAX_BLOCK, axis=1).copy()   # (81, 8)
+    act = np.zeros(MAX_BLOCK, dtype=np.bool_)
+    slot_mean = np.full(MAX_BLOCK, -1, dtype=np.int64)
+    local = np.zeros(MAX_BLOCK, dtype=np.int64)
+    last_change = np.zeros(MAX_BLOCK, dtype=np.int64)
+    pending = list(range(m))[::-1]
+
+    def fill(c):
+        if not pending:
+            act[c] = False
+            slot_mean[c] = -1
+            return
+        k = pending.pop()
+        slot_mean[c] = k
+        V[:n, c] = 1.0
+        V[n, c] = 0.0
+        Pb[:, c] = P[k]
+        np.bitwise_and(bits, np.uint8(255 - (1 << c)), out=bits)   # pi_0 := controller 1 everywhere
+        local[c] = 0
+        last_change[c] = 0
+        act[c] = True
+
+    def finish(c, stopped):
+        k = int(slot_mean[c])
+        v = V[:n, c]
+        bc = ((bits >> c) & 1).astype(np.uint8)
+        if order is not None:
+            v_out = np.empty(n)
+            v_out[order] = v
+            b_out = np.empty_like(bc)
+            b_out[order] = bc
+        else:
+            v_out, b_out = v.copy(), bc
+        values[k] = v_out
+        sweeps[k] = local[c]
+        early[k] = stopped
+        stable[k] = local[c] - last_change[c]
+        packed[k] = np.packbits(b_out.reshape(-1))
+        if bar is not None:
+            bar.update(1)
+
+    for c in range(MAX_BLOCK):
+        fill(c)
+    upd = np.zeros(MAX_BLOCK, dtype=np.bool_)
+    while act.any():
+        local[act] += 1
+        upd[:] = act & ((local % check_every == 0) | (local == max_sweeps))
+        if upd.any():
+            _vi_sweep_greedy(Tw, Pb, V, Vn, act, upd, alpha, bits, changed)
+            anych = int(np.bitwise_or.reduce(changed))
+        else:
+            _vi_sweep(Tw, Pb, V, Vn, act, alpha)
+        _max_abs_diff_cols(Vn, V, diff)
+        V, Vn = Vn, V
+        for c in range(MAX_BLOCK):
+            if not act[c]:
+                continue
+            bound[slot_mean[c]] = factor * diff[c]
+            if not upd[c]:
+                continue
+            if (anych >> c) & 1:
+                last_change[c] = local[c]
+            stop = (value_tol > 0 and local[c] - last_change[c] >= patience
+                    and factor * diff[c] <= value_tol)
+            if stop or local[c] >= max_sweeps:
+                finish(c, stop and local[c] < max_sweeps)
+                fill(c)
+    if bar is not None:
+        bar.close()
+    return ValueIterationResult(means, values, sweeps, early, stable, bound, float(alpha),
+                                float(value_tol), int(patience), int(check_every), int(max_sweeps),
+                                n, packed)
+
+
+def optimal_policy(T_d, mean_deg: float = 0.0, sigma_deg: float = 1.0, method: str = "pdf",
+                   **vi_kwargs) -> np.ndarray:
+    """zeta_o_mu of one terrain mean; with ``mean_deg = 0`` this is the paper's zeta_o(0).
+
+    Keyword arguments go to :func:`value_iteration`. Returns int8 (N, 81).
+    """
+    res = value_iteration(T_d, means_deg=[mean_deg], sigma_deg=sigma_deg, method=method, **vi_kwargs)
+    return res.choice(0)
+
+
+@dataclasses.dataclass
+class OptimalCurve:
+    """zeta_o_mu over the terrain means, with the MFPT of each mean's own optimal policy.
+
+    Attributes
+    ----------
+    vi : ValueIterationResult
+        Value iteration of every mean (``vi.choice(k)`` = policy of mean k).
+    mfpt : ndarray (M,)
+        Exact MFPT of zeta_o_mu at its own mean [steps] (Figure 7).
+    peak_index : int
+        Index of the mean where ``mfpt`` is largest (first one on ties).
+    """
+
+    vi: ValueIterationResult
+    mfpt: np.ndarray
+    peak_index: int
+
+    @property
+    def means_deg(self) -> np.ndarray:
+        return self.vi.means_deg
+
+    @property
+    def peak_mean_deg(self) -> float:
+        """gamma_peak of eq. 37 [deg]."""
+        return float(self.vi.means_deg[self.peak_index])
+
+
+def optimal_policies(T_d, means_deg=None, sigma_deg: float = 1.0, method: str = "pdf", *,
+                     progress: bool = False, vi_kwargs: dict | None = None,
+                     mfpt_kwargs: dict | None = None) -> OptimalCurve:
+    """zeta_o_mu for every mean and its exact MFPT at that mean (Figure 7, Table IV).
+
+    Parameters
+    ----------
+    T_d : array_like of int, shape (N, 81, 2)
+    means_deg : array_like (M,), optional
+        Default ``terrain.MEANS_DEG``.
+    sigma_deg : float
+    method : {"pdf", "cdf"}
+    progress : bool
+        tqdm bars on stderr.
+    vi_kwargs, mfpt_kwargs : dict, optional
+        Passed to :func:`value_iteration` and :func:`metastable.markov.mfpt_over_means`.
+    """
+    T = markov.validate_transition_map(T_d)
+    means = np.asarray(terrain.MEANS_DEG if means_deg is None else means_deg, dtype=np.float64).reshape(-1)
+    vi = value_iteration(T, means_deg=means, sigma_deg=sigma_deg, method=method, progress=progress,
+                         **(vi_kwargs or {}))
+    curve = markov.mfpt_over_means(T, lambda mu: vi.choice_for_mean(mu), means, sigma_deg, method,
+                                   **(mfpt_kwargs or {}))
+    peak = int(np.argmax(curve.mfpt))
+    return OptimalCurve(vi, curve.mfpt, peak)
+
+
+def suggested_policy(T_d, optimal: OptimalCurve | None = None, sigma_deg: float = 1.0,
+                     method: str = "pdf", **kwargs) -> tuple[np.ndarray, float]:
+    """The suggested policy of eq. 37: zeta_o_mu at gamma_peak, the mean where its MFPT peaks.
+
+    Parameters
+    ----------
+    T_d : array_like of int, shape (N, 81, 2)
+    optimal : OptimalCurve, optional
+        A previous :func:`optimal_policies` result (computed here if None, with ``**kwargs``).
+
+    Returns
+    -------
+    choice : ndarray of int8 (N, 81)
+    gamma_peak_deg : float
+    """
+    if optimal is None:
+        optimal = optimal_policies(T_d, sigma_deg=sigma_deg, method=method, **kwargs)
+    return optimal.vi.choice(optimal.peak_index), optimal.peak_mean_deg
