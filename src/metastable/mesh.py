@@ -1,0 +1,373 @@
+"""Meshing of the step-to-step dynamics (paper Algorithm 1, with SPEC.md section 8's correction).
+
+Starting from an initial set P_i, every mesh state is stepped on every slope of S with every
+controller; a resulting state x joins the mesh (and the queue of the next wave) when its distance
+to the mesh, eq. 15's squared weighted distance d(x, P_f) = min_p sum_i ((x_i - p_i)/r_i)^2, is
+at least ``d_max``; otherwise it is snapped to its nearest mesh state. Falls go to the failure
+state. The result is the deterministic transition map T_d.
+
+Order and exactness. A wave's (state, slope, controller) triples are processed in the fixed order
+(source state, slope index, controller), so a state added early in a wave is seen by every later
+candidate of the same wave. Step simulations run in parallel in batches; the sequential decision
+pass uses a KD-tree (scipy cKDTree) of the mesh plus a brute-force scan of the states added since
+the tree was built (the tree is rebuilt when that buffer grows), which gives exactly the decisions
+of a brute-force search (`tests/test_mesh.py`).
+
+Long runs. Progress (states, queue, simulations per second, ETA of the wave) goes to stderr; the
+whole state of the algorithm is checkpointed atomically at batch boundaries at least every
+``checkpoint_every_s`` seconds, and :func:`build_mesh` resumes from a checkpoint (also after
+``kill -9``) to exactly the mesh an uninterrupted run gives, because every decision depends only on
+the deterministic step map and on the decisions before it.
+
+Files (format version 1): a mesh is an ``.npz`` written without pickle holding ``states``
+(N, 10), ``weights_r`` (10,), ``T_d`` int32 (N, 81, 2) (failure index N), ``reasons`` int8
+(N, 81, 2) (:data:`metastable.step.FAILURE_REASONS` codes), ``durations`` float32 (N, 81, 2) and
+``metadata_json`` (d_max, model hash and options, wall time, simulations per second, ...).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import os
+import sys
+import time
+import zipfile
+from pathlib import Path
+
+import numba as nb
+import numpy as np
+
+from . import __version__, terrain
+from .config import DEFAULT_CONFIG, ModelConfig
+
+FORMAT = "metastable-mesh"
+FORMAT_VERSION = 1
+N_SLOPES = len(terrain.SLOPES_DEG)
+N_CONTROLLERS = 2
+CANDIDATES_PER_STATE = N_SLOPES * N_CONTROLLERS
+
+
+class MeshError(ValueError):
+    """A mesh or checkpoint file is missing, corrupt, of another version or of another model."""
+
+
+@dataclasses.dataclass
+class Mesh:
+    states: np.ndarray      # (N, 10)
+    weights_r: np.ndarray   # (10,)
+    d_max: float
+    T_d: np.ndarray         # int32 (N, 81, 2), failure index N
+    reasons: np.ndarray     # int8 (N, 81, 2)
+    durations: np.ndarray   # float32 (N, 81, 2)
+    metadata: dict
+
+    @property
+    def n_states(self) -> int:
+        return self.states.shape[0]
+
+    @property
+    def failure_index(self) -> int:
+        return self.n_states
+
+
+# ----------------------------------------------------------------------------- decisions
+
+class _Builder:
+    """Algorithm 1 state: mesh states, partially filled T_d, the queue; (de)serialisable."""
+
+    def __init__(self, initial_states, weights_r, d_max):
+        self.R = np.asarray(weights_r, dtype=np.float64)
+        self.d_max = float(d_max)
+        self.states = [np.asarray(x, dtype=np.float64) for x in initial_states]
+        n = len(self.states)
+        self.T = [np.full((N_SLOPES, N_CONTROLLERS), -1, np.int32) for _ in range(n)]
+        self.reasons = [np.zeros((N_SLOPES, N_CONTROLLERS), np.int8) for _ in range(n)]
+        self.durations = [np.zeros((N_SLOPES, N_CONTROLLERS), np.float32) for _ in range(n)]
+        self.wave = list(range(n))   # Q2: source states of the current wave
+        self.pos = 0                 # next source position in the wave
+        self.next_wave: list = []    # Q
+        self.waves_done = 0
+        self.sims = 0
+        self.sim_seconds = 0.0
+
+    def to_arrays(self) -> dict:
+        return {"states": np.array(self.states), "R": self.R, "T": np.array(self.T), "reasons": np.array(self.reasons),
+                "durations": np.array(self.durations), "wave": np.array(self.wave, np.int64),
+                "next_wave": np.array(self.next_wave, np.int64),
+                "scalars": np.array([self.d_max, self.pos, self.waves_done, self.sims, self.sim_seconds])}
+
+    @classmethod
+    def from_arrays(cls, a) -> "_Builder":
+        b = cls.__new__(cls)
+        b.R = a["R"]
+        b.states = list(a["states"])
+        b.T = list(a["T"])
+        b.reasons = list(a["reasons"])
+        b.durations = list(a["durations"])
+        b.wave = a["wave"].tolist()
+        b.next_wave = a["next_wave"].tolist()
+        d_max, pos, waves, sims, secs = a["scalars"].tolist()
+        b.d_max, b.pos, b.waves_done, b.sims, b.sim_seconds = d_max, int(pos), int(waves), int(sims), secs
+        return b
+
+@nb.njit(cache=True)
+def _decide_chunk(cand_w, tree_d2, tree_idx, d_max, base, max_buf, out_idx, buf_w, created_by):
+    """Sequential Algorithm-1 decisions (weighted coordinates, squared distances).
+
+    tree_d2/tree_idx: nearest state of the mesh as it was when the tree was built. States added
+    during this chunk are kept in buf_w and searched by brute force; the b-th gets index base + b.
+    A candidate at distance >= d_max from everything is added; otherwise out_idx gets the index of
+    its nearest state. Stops when the buffer is full. Returns (candidates processed, states added).
+    """
+    m = cand_w.shape[0]
+    n_buf = 0
+    for k in range(m):
+        best = tree_d2[k]
+        best_i = tree_idx[k]
+        for b in range(n_buf):
+            d = 0.0
+            for c in range(10):
+                t = cand_w[k, c] - buf_w[b, c]
+                d += t * t
+            if d < best:
+                best = d
+                best_i = base + b
+        if best >= d_max:
+            if n_buf >= max_buf:
+                return k, n_buf
+            for c in range(10):
+                buf_w[n_buf, c] = cand_w[k, c]
+            created_by[n_buf] = k
+            out_idx[k] = base + n_buf
+            n_buf += 1
+        else:
+            out_idx[k] = best_i
+    return m, n_buf
+
+
+def _process(self, sources, step_fn, config, max_states=None):
+    """One batch of Algorithm 1: simulate the sources' candidates, decide them in order."""
+    from scipy.spatial import cKDTree
+
+    k = len(sources)
+    X = np.repeat(np.array([self.states[i] for i in sources]), CANDIDATES_PER_STATE, axis=0)
+    slopes = np.tile(np.repeat(np.deg2rad(terrain.SLOPES_DEG), N_CONTROLLERS), k)
+    ctrls = np.tile(np.array([1, 2] * N_SLOPES), k)
+    t0 = time.perf_counter()
+    nxt, codes, dur, _ = step_fn(X, slopes, ctrls, config)
+    self.sim_seconds += time.perf_counter() - t0
+    self.sims += len(X)
+    codes = np.asarray(codes, dtype=np.int8)
+    okidx = np.flatnonzero(codes == 0)
+    inv = 1.0 / self.R
+    cand = np.ascontiguousarray(nxt[okidx] * inv)
+    out = np.full(len(cand), -1, np.int64)
+    done = 0
+    max_buf = 4096
+    buf_w = np.empty((max_buf, 10))
+    created_by = np.empty(max_buf, np.int64)
+    while done < len(cand):
+        tree = cKDTree(np.array(self.states) * inv)
+        d, idx = tree.query(cand[done:])
+        base = len(self.states)
+        n_proc, n_buf = _decide_chunk(cand[done:], d * d, idx.astype(np.int64), self.d_max, base, max_buf,
+                                      out[done:], buf_w, created_by)
+        for b in range(n_buf):
+            self.states.append(nxt[okidx[done + created_by[b]]].copy())
+            self.T.append(np.full((N_SLOPES, N_CONTROLLERS), -1, np.int32))
+            self.reasons.append(np.zeros((N_SLOPES, N_CONTROLLERS), np.int8))
+            self.durations.append(np.zeros((N_SLOPES, N_CONTROLLERS), np.float32))
+        self.next_wave.extend(range(base, base + n_buf))
+        done += n_proc
+        if max_states is not None and len(self.states) > max_states:
+            raise MeshError(f"the mesh grew past max_states = {max_states}; use a larger d_max")
+    targets = np.full(k * CANDIDATES_PER_STATE, -1, np.int64)
+    targets[okidx] = out
+    targets = targets.reshape(k, N_SLOPES, N_CONTROLLERS)
+    codes = codes.reshape(k, N_SLOPES, N_CONTROLLERS)
+    dur = np.asarray(dur, dtype=np.float32).reshape(k, N_SLOPES, N_CONTROLLERS)
+    for r, i in enumerate(sources):
+        self.T[i] = targets[r].astype(np.int32)
+        self.reasons[i] = codes[r]
+        self.durations[i] = dur[r]
+
+
+_Builder.process = _process
+# ----------------------------------------------------------------------------- files
+
+def _atomic_savez(path: Path, **arrays):
+    tmp = path.with_name(path.name + ".tmp.npz")
+    with open(tmp, "wb") as fh:
+        np.savez(fh, **arrays)
+        fh.flush()
+        os.fsync(fh.fileno())
+    os.replace(tmp, path)
+
+
+def _load_npz(path: Path, what: str) -> dict:
+    if not path.is_file():
+        raise MeshError(f"{what} {path} does not exist")
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            return {k: z[k] for k in z.files}
+    except (zipfile.BadZipFile, OSError, EOFError, ValueError) as exc:
+        raise MeshError(f"{what} {path} is truncated or corrupt ({type(exc).__name__}: {exc})") from None
+
+
+def save_mesh(path, mesh: Mesh) -> Path:
+    p = Path(path)
+    p.parent.mkdir(parents=True, exist_ok=True)
+    meta = dict(mesh.metadata)
+    meta.update({"format": FORMAT, "format_version": FORMAT_VERSION, "n_states": mesh.n_states, "d_max": mesh.d_max})
+    _atomic_savez(p, states=mesh.states, weights_r=mesh.weights_r, T_d=mesh.T_d, reasons=mesh.reasons,
+                  durations=mesh.durations, metadata_json=np.array(json.dumps(meta, sort_keys=True)))
+    return p
+
+
+def load_mesh(path, expected_model_hash: str | None = None) -> Mesh:
+    """Load and validate a mesh file; MeshError names the file and the problem."""
+    p = Path(path)
+    a = _load_npz(p, "mesh")
+    need = ("states", "weights_r", "T_d", "reasons", "durations", "metadata_json")
+    missing = [k for k in need if k not in a]
+    if missing:
+        raise MeshError(f"mesh {p}: missing array(s) {missing}; not a {FORMAT} file")
+    try:
+        meta = json.loads(str(a["metadata_json"]))
+    except json.JSONDecodeError as exc:
+        raise MeshError(f"mesh {p}: metadata is not valid JSON ({exc.msg})") from None
+    if meta.get("format") != FORMAT:
+        raise MeshError(f"mesh {p}: not a {FORMAT} file")
+    if meta.get("format_version") != FORMAT_VERSION:
+        raise MeshError(f"mesh {p}: format version {meta.get('format_version')!r}, this library reads {FORMAT_VERSION}")
+    if expected_model_hash is not None and meta.get("model_hash") != expected_model_hash:
+        raise MeshError(f"mesh {p} was built for model {meta.get('model_hash')!r}, not {expected_model_hash!r}")
+    X, T = a["states"], a["T_d"]
+    n = X.shape[0] if X.ndim == 2 else -1
+    if X.ndim != 2 or X.shape[1] != 10 or not np.all(np.isfinite(X)):
+        raise MeshError(f"mesh {p}: states must be finite with shape (N, 10), got {X.shape}")
+    if T.shape != (n, N_SLOPES, N_CONTROLLERS) or T.dtype != np.int32 or T.min() < 0 or T.max() > n:
+        raise MeshError(f"mesh {p}: T_d must be int32 (N, 81, 2) with entries in [0, N]")
+    return Mesh(X, a["weights_r"], float(meta["d_max"]), T, a["reasons"], a["durations"], meta)
+
+
+# ----------------------------------------------------------------------------- driver
+
+def build_mesh(initial_states, weights_r, d_max: float, config: ModelConfig = DEFAULT_CONFIG, *,
+               step_fn=None, checkpoint=None, checkpoint_every_s: float = 120.0, batch_states: int = 64,
+               max_states: int | None = None, progress: bool = True, stop_after_batches: int | None = None,
+               label: str = "mesh") -> Mesh | None:
+    """Algorithm 1 from ``initial_states`` with weights R and threshold d_max.
+
+    ``checkpoint``: path of a checkpoint file; if it exists the run resumes from it (its model hash,
+    R and d_max must match). ``max_states``: raise MeshError if the mesh grows beyond it (a guard
+    against a too-small d_max). ``stop_after_batches`` simulates an
+    interruption (returns None after that many batches, leaving the checkpoint) for tests.
+    """
+    from .step import step_batch
+
+    step_fn = step_fn or step_batch
+    R = np.asarray(weights_r, dtype=np.float64)
+    if R.shape != (10,) or not np.all(np.isfinite(R)) or np.any(R <= 0):
+        raise ValueError("weights_r must be 10 finite positive values")
+    if not (math.isfinite(d_max) and d_max > 0):
+        raise ValueError(f"d_max must be a positive number, got {d_max!r}")
+    P0 = np.asarray(initial_states, dtype=np.float64)
+    if P0.ndim != 2 or P0.shape[1] != 10 or P0.shape[0] < 1 or not np.all(np.isfinite(P0)):
+        raise ValueError("initial_states must be finite with shape (M, 10), M >= 1")
+    model_hash = config.model_hash()
+    ck = None if checkpoint is None else Path(checkpoint)
+    builder = None
+    wall0 = time.time()
+    wall_before = 0.0
+    if ck is not None and ck.exists():
+        a = _load_npz(ck, "mesh checkpoint")
+        meta = json.loads(str(a.pop("metadata_json")))
+        if meta.get("model_hash") != model_hash or meta.get("format") != FORMAT + "-checkpoint":
+            raise MeshError(f"mesh checkpoint {ck} belongs to another model or run (hash {meta.get('model_hash')!r}); "
+                            "delete it or use another --checkpoint")
+        builder = _Builder.from_arrays(a)
+        if not (np.array_equal(builder.R, R) and builder.d_max == float(d_max)):
+            raise MeshError(f"mesh checkpoint {ck} was made with other weights or d_max")
+        wall_before = float(meta.get("wall_s", 0.0))
+    if builder is None:
+        builder = _Builder(P0, R, d_max)
+    bar = None
+    if progress:
+        from tqdm import tqdm
+
+        bar = tqdm(total=len(builder.wave) * CANDIDATES_PER_STATE, initial=builder.pos * CANDIDATES_PER_STATE,
+                   desc=f"{label} wave {builder.waves_done + 1}", unit="sim", file=sys.stderr, dynamic_ncols=True)
+    last_ck = time.time()
+    batches = 0
+
+    def save_checkpoint():
+        if ck is None:
+            return
+        meta = {"format": FORMAT + "-checkpoint", "model_hash": model_hash, "wall_s": wall_before + time.time() - wall0}
+        ck.parent.mkdir(parents=True, exist_ok=True)
+        _atomic_savez(ck, metadata_json=np.array(json.dumps(meta)), **builder.to_arrays())
+
+    while builder.wave:
+        while builder.pos < len(builder.wave):
+            sources = builder.wave[builder.pos:builder.pos + batch_states]
+            builder.process(sources, step_fn, config, max_states)
+            builder.pos += len(sources)
+            batches += 1
+            if bar is not None:
+                bar.update(len(sources) * CANDIDATES_PER_STATE)
+                rate = builder.sims / builder.sim_seconds if builder.sim_seconds > 0 else 0.0
+                bar.set_postfix(states=len(builder.states), queue=len(builder.next_wave), sims_per_s=f"{rate:.0f}")
+            if time.time() - last_ck >= checkpoint_every_s:
+                save_checkpoint()
+                last_ck = time.time()
+            if stop_after_batches is not None and batches >= stop_after_batches:
+                save_checkpoint()
+                if bar is not None:
+                    bar.close()
+                return None
+        builder.wave = builder.next_wave
+        builder.next_wave = []
+        builder.pos = 0
+        builder.waves_done += 1
+        if bar is not None:
+            bar.close()
+            bar = None
+            if builder.wave:
+                from tqdm import tqdm
+
+                bar = tqdm(total=len(builder.wave) * CANDIDATES_PER_STATE, desc=f"{label} wave {builder.waves_done + 1}",
+                           unit="sim", file=sys.stderr, dynamic_ncols=True)
+        save_checkpoint()
+        last_ck = time.time()
+    if bar is not None:
+        bar.close()
+    n = len(builder.states)
+    T = np.array(builder.T, dtype=np.int32)
+    T[T < 0] = n
+    wall = wall_before + time.time() - wall0
+    meta = {"label": label, "model_hash": model_hash, "model_config": config.to_dict(), "library_version": __version__,
+            "initial_states": int(P0.shape[0]), "waves": builder.waves_done, "step_simulations": int(builder.sims),
+            "wall_s": round(wall, 3),
+            "step_simulations_per_s": round(builder.sims / builder.sim_seconds, 1) if builder.sim_seconds else None,
+            "failure_fraction": float(np.mean(T == n))}
+    return Mesh(np.array(builder.states), R.copy(), float(d_max), T, np.array(builder.reasons, dtype=np.int8),
+                np.array(builder.durations, dtype=np.float32), meta)
+
+
+def two_pass_mesh(initial_states, d_max: float, config: ModelConfig = DEFAULT_CONFIG, *, d_max_first: float | None = None,
+                  checkpoint_dir=None, progress: bool = True, **kwargs) -> tuple[Mesh, Mesh]:
+    """The paper's two passes: R = 1 first, then R = the standard deviation of the first mesh's
+    states. ``d_max_first`` (default ``d_max``) is the first pass's threshold, in raw units."""
+    ckd = None if checkpoint_dir is None else Path(checkpoint_dir)
+    first = build_mesh(initial_states, np.ones(10), d_max if d_max_first is None else d_max_first, config,
+                       checkpoint=None if ckd is None else ckd / "pass1.ckpt.npz", progress=progress,
+                       label="pass 1 (R = 1)", **kwargs)
+    R = first.states.std(axis=0)
+    R = np.where(R > 1e-12, R, 1.0)
+    final = build_mesh(initial_states, R, d_max, config, checkpoint=None if ckd is None else ckd / "pass2.ckpt.npz",
+                       progress=progress, label="pass 2 (R = std)", **kwargs)
+    final.metadata["first_pass"] = {"n_states": first.n_states, "d_max": first.d_max, "wall_s": first.metadata["wall_s"]}
+    return first, final

@@ -1,0 +1,184 @@
+"""Policy-table files: what the switching-policy node loads (format version 1).
+
+A policy table is an ``.npz`` archive written with ``allow_pickle=False`` holding
+
+=================  ================  ==========================================================
+array              dtype, shape      meaning
+=================  ================  ==========================================================
+``mesh_states``    float64 (N, 10)   mesh (pre-impact) states [rad, rad/s]
+``weights_r``      float64 (10,)     R of eq. 15: d(x, p) = sum_i ((x_i - p_i) / r_i)^2
+``slopes_deg``     float64 (81,)     the slope set S [deg]
+``choice``         int8 (N, 81)      controller (1 or 2) for mesh state i and slope S[j]
+``metadata_json``  str (0-d)         JSON object, see below
+=================  ================  ==========================================================
+
+Metadata keys: ``format`` = "metastable-policy-table", ``format_version`` = 1, ``policy_kind``,
+``mean_deg``, ``sigma_deg``, ``d_max``, ``mesh_size``, ``library_version``, ``model_hash``
+(:meth:`metastable.config.ModelConfig.model_hash`), ``model_config`` and free-form extras.
+
+Lookup: the nearest mesh state in the weighted space (``x / R``) by a KD-tree (scipy cKDTree),
+the slope snapped to S, and the table entry there. Errors are :class:`PolicyTableError` (a
+``ValueError``) whose message names the file and the problem.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import zipfile
+from pathlib import Path
+
+import numpy as np
+
+from . import __version__, terrain
+
+FORMAT = "metastable-policy-table"
+FORMAT_VERSION = 1
+_ARRAYS = ("mesh_states", "weights_r", "slopes_deg", "choice", "metadata_json")
+
+
+class PolicyTableError(ValueError):
+    """A policy-table file is missing, corrupt, of another version or of another model."""
+
+
+def save_policy_table(path, mesh_states, weights_r, choice, metadata: dict | None = None, config=None) -> Path:
+    """Write a policy table (atomically: a temporary file is renamed into place).
+
+    Parameters
+    ----------
+    path : file name (``.npz`` is appended by numpy if missing; the returned path is exact)
+    mesh_states : (N, 10) float; weights_r : (10,) positive; choice : (N, 81) in {1, 2}
+    metadata : dict of JSON-serialisable extras (policy_kind, mean_deg, sigma_deg, d_max, ...)
+    config : ModelConfig whose hash and options are recorded (default: DEFAULT_CONFIG)
+    """
+    from .config import DEFAULT_CONFIG
+
+    cfg = config or DEFAULT_CONFIG
+    X = np.ascontiguousarray(mesh_states, dtype=np.float64)
+    R = np.ascontiguousarray(weights_r, dtype=np.float64)
+    C = np.asarray(choice)
+    _validate_arrays(X, R, terrain.SLOPES_DEG, C, where="save_policy_table")
+    meta = dict(metadata or {})
+    meta.update({"format": FORMAT, "format_version": FORMAT_VERSION, "library_version": __version__,
+                 "model_hash": cfg.model_hash(), "model_config": cfg.to_dict(), "mesh_size": int(X.shape[0])})
+    for key in ("policy_kind", "mean_deg", "sigma_deg", "d_max"):
+        meta.setdefault(key, None)
+    p = Path(path)
+    if p.suffix != ".npz":
+        p = p.with_suffix(p.suffix + ".npz") if p.suffix else p.with_suffix(".npz")
+    tmp = p.with_name(p.name + ".tmp.npz")
+    p.parent.mkdir(parents=True, exist_ok=True)
+    np.savez_compressed(tmp, mesh_states=X, weights_r=R, slopes_deg=terrain.SLOPES_DEG.astype(np.float64),
+                        choice=C.astype(np.int8), metadata_json=np.array(json.dumps(meta, sort_keys=True)))
+    tmp.replace(p)
+    return p
+
+
+def _validate_arrays(X, R, S, C, where):
+    def bad(msg):
+        raise PolicyTableError(f"{where}: {msg}")
+
+    if X.ndim != 2 or X.shape[1] != 10 or X.shape[0] < 1:
+        bad(f"mesh_states must have shape (N, 10) with N >= 1, got {X.shape}")
+    if not np.all(np.isfinite(X)):
+        bad("mesh_states has non-finite values")
+    if R.shape != (10,) or not np.all(np.isfinite(R)) or np.any(R <= 0):
+        bad(f"weights_r must be 10 finite positive values, got shape {R.shape}")
+    if S.shape != terrain.SLOPES_DEG.shape or not np.allclose(S, terrain.SLOPES_DEG, atol=1e-12):
+        bad("slopes_deg is not the slope set S of this library (-10..10 deg in 0.25 deg steps)")
+    if C.shape != (X.shape[0], len(terrain.SLOPES_DEG)):
+        bad(f"choice must have shape ({X.shape[0]}, {len(terrain.SLOPES_DEG)}), got {C.shape}")
+    if not np.issubdtype(C.dtype, np.integer):
+        bad(f"choice must be integers 1 or 2, got dtype {C.dtype}")
+    if not np.all((C == 1) | (C == 2)):
+        bad("choice values must be 1 or 2")
+
+
+class PolicyTable:
+    """A loaded policy table with nearest-mesh-state lookup (see the module docstring)."""
+
+    def __init__(self, mesh_states, weights_r, choice, metadata: dict, path=None):
+        from scipy.spatial import cKDTree
+
+        self.mesh_states = np.ascontiguousarray(mesh_states, dtype=np.float64)
+        self.weights_r = np.ascontiguousarray(weights_r, dtype=np.float64)
+        self.choice = np.ascontiguousarray(choice, dtype=np.int8)
+        self.metadata = dict(metadata)
+        self.path = None if path is None else Path(path)
+        self._inv_r = 1.0 / self.weights_r
+        self._tree = cKDTree(self.mesh_states * self._inv_r)
+        self._buf = np.empty(10)
+
+    def __len__(self) -> int:
+        return self.mesh_states.shape[0]
+
+    @property
+    def d_max(self):
+        return self.metadata.get("d_max")
+
+    def choose(self, pre_impact_state, slope_deg) -> tuple[int, float, int]:
+        """(controller, squared weighted distance to the nearest mesh state, its index)."""
+        x = np.asarray(pre_impact_state, dtype=np.float64)
+        if x.shape != (10,):
+            raise ValueError(f"pre_impact_state must have 10 values, got {x.size}")
+        if not np.all(np.isfinite(x)):
+            raise ValueError("pre_impact_state has non-finite values")
+        s = terrain.validate_slope_deg(slope_deg)
+        np.multiply(x, self._inv_r, out=self._buf)
+        dist, idx = self._tree.query(self._buf)
+        j = terrain.slope_index(s)
+        return int(self.choice[idx, j]), float(dist * dist), int(idx)
+
+    def choose_batch(self, states, slopes_deg):
+        """Vectorised :meth:`choose`: returns (controllers int8 (K,), distances (K,), indices (K,))."""
+        X = np.asarray(states, dtype=np.float64)
+        if X.ndim != 2 or X.shape[1] != 10:
+            raise ValueError(f"states must have shape (K, 10), got {X.shape}")
+        if not np.all(np.isfinite(X)):
+            raise ValueError("states have non-finite values")
+        S = np.asarray(slopes_deg, dtype=np.float64).reshape(-1)
+        if S.shape[0] != X.shape[0]:
+            raise ValueError("one slope per state is needed")
+        if not np.all(np.isfinite(S)) or np.any(np.abs(S) > terrain.SLOPE_MAX_DEG + 1e-9):
+            raise ValueError("slopes must be finite and within [-10, 10] deg")
+        dist, idx = self._tree.query(X * self._inv_r)
+        j = terrain.slope_index(S)
+        return self.choice[idx, j], dist * dist, idx
+
+
+def load_policy_table(path, expected_model_hash: str | None = None) -> PolicyTable:
+    """Load and validate a policy table; raise PolicyTableError naming the file and the problem."""
+    p = Path(path)
+    where = f"policy table {p}"
+    if not p.is_file():
+        raise PolicyTableError(f"{where} does not exist")
+    try:
+        with np.load(p, allow_pickle=False) as z:
+            missing = [k for k in _ARRAYS if k not in z.files]
+            if missing:
+                raise PolicyTableError(f"{where}: missing array(s) {missing}; not a {FORMAT} file")
+            arrays = {k: z[k] for k in _ARRAYS}
+    except PolicyTableError:
+        raise
+    except (zipfile.BadZipFile, OSError, EOFError, ValueError) as exc:
+        raise PolicyTableError(f"{where} is truncated or corrupt ({type(exc).__name__}: {exc})") from None
+    try:
+        meta = json.loads(str(arrays["metadata_json"]))
+    except json.JSONDecodeError as exc:
+        raise PolicyTableError(f"{where}: metadata is not valid JSON ({exc.msg})") from None
+    if not isinstance(meta, dict) or meta.get("format") != FORMAT:
+        raise PolicyTableError(f"{where}: not a {FORMAT} file")
+    if meta.get("format_version") != FORMAT_VERSION:
+        raise PolicyTableError(f"{where}: format version {meta.get('format_version')!r}, this library reads "
+                               f"version {FORMAT_VERSION}")
+    if expected_model_hash is not None and meta.get("model_hash") != expected_model_hash:
+        raise PolicyTableError(f"{where} was built for model {meta.get('model_hash')!r}, not {expected_model_hash!r} "
+                               "(different model options)")
+    _validate_arrays(arrays["mesh_states"], arrays["weights_r"], arrays["slopes_deg"], arrays["choice"], where)
+    if meta.get("mesh_size") not in (None, arrays["mesh_states"].shape[0]):
+        raise PolicyTableError(f"{where}: metadata says {meta.get('mesh_size')} mesh states, file holds "
+                               f"{arrays['mesh_states'].shape[0]}")
+    d_max = meta.get("d_max")
+    if d_max is not None and not (isinstance(d_max, (int, float)) and math.isfinite(d_max) and d_max > 0):
+        raise PolicyTableError(f"{where}: d_max must be a positive number, got {d_max!r}")
+    return PolicyTable(arrays["mesh_states"], arrays["weights_r"], arrays["choice"], meta, p)

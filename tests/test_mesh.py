@@ -1,0 +1,145 @@
+"""Algorithm 1: exact in-wave decisions, checkpoint/resume, file validation, a small real mesh."""
+
+import json
+import math
+
+import numpy as np
+import pytest
+
+from metastable import terrain
+from metastable.config import DEFAULT_CONFIG
+from metastable.mesh import CANDIDATES_PER_STATE, MeshError, build_mesh, load_mesh, save_mesh, two_pass_mesh
+
+RNG = np.random.default_rng(0)
+A = np.diag(RNG.uniform(0.3, 0.8, 10))
+
+
+def synthetic_step(X, slopes, ctrls, config):
+    """A contracting affine map with a slope- and controller-dependent offset; falls when
+    coordinate 0 leaves [-0.3, 0.3]."""
+    X = np.asarray(X)
+    off = np.outer(np.sin(3 * np.asarray(slopes) * 57.3 / 10), np.linspace(0.2, 1.0, 10))
+    off += np.outer(np.asarray(ctrls) - 1.5, np.linspace(0.1, -0.1, 10))
+    nxt = X @ A.T + off
+    codes = np.where(np.abs(nxt[:, 0]) > 0.3, 7, 0).astype(np.int8)
+    nxt[codes != 0] = np.nan
+    return nxt, codes, np.full(len(X), 0.5), np.zeros(len(X))
+
+
+def brute_force_mesh(P0, R, d_max):
+    states = [x.copy() for x in P0]
+    T = {}
+    wave = list(range(len(states)))
+    while wave:
+        nxt_wave = []
+        for i in wave:
+            X = np.repeat(states[i][None], CANDIDATES_PER_STATE, axis=0)
+            slopes = np.repeat(np.deg2rad(terrain.SLOPES_DEG), 2)
+            ctrls = np.array([1, 2] * 81)
+            nxt, codes, _, _ = synthetic_step(X, slopes, ctrls, None)
+            row = np.empty(CANDIDATES_PER_STATE, np.int64)
+            for k in range(CANDIDATES_PER_STATE):
+                if codes[k]:
+                    row[k] = -1
+                    continue
+                d = (((np.array(states) - nxt[k]) / R) ** 2).sum(axis=1)
+                j = int(np.argmin(d))
+                if d[j] >= d_max:
+                    states.append(nxt[k].copy())
+                    nxt_wave.append(len(states) - 1)
+                    row[k] = len(states) - 1
+                else:
+                    row[k] = j
+            T[i] = row.reshape(81, 2)
+        wave = nxt_wave
+    n = len(states)
+    Td = np.array([T[i] for i in range(n)])
+    Td[Td < 0] = n
+    return np.array(states), Td
+
+
+P0 = RNG.normal(0, 0.2, (3, 10))
+R = np.linspace(0.5, 1.5, 10)
+
+
+def test_mesh_equals_brute_force_algorithm_1():
+    d_max = 0.2
+    m = build_mesh(P0, R, d_max, step_fn=synthetic_step, progress=False, batch_states=5)
+    states, Td = brute_force_mesh(P0, R, d_max)
+    assert m.n_states == len(states) > 50
+    np.testing.assert_array_equal(m.states, states)
+    np.testing.assert_array_equal(m.T_d, Td)
+    assert m.T_d.dtype == np.int32 and m.T_d.shape == (m.n_states, 81, 2)
+    assert np.all((m.reasons == 7) == (m.T_d == m.n_states))
+    assert m.metadata["step_simulations"] == m.n_states * CANDIDATES_PER_STATE
+
+
+def test_resume_after_interruption_gives_the_same_mesh(tmp_path):
+    d_max = 0.2
+    full = build_mesh(P0, R, d_max, step_fn=synthetic_step, progress=False, batch_states=4)
+    ck = tmp_path / "run.ckpt.npz"
+    for k in (1, 3, 2, 5):  # interrupt repeatedly, each time resuming from the last checkpoint
+        assert build_mesh(P0, R, d_max, step_fn=synthetic_step, progress=False, batch_states=4,
+                          checkpoint=ck, checkpoint_every_s=1e9, stop_after_batches=k) is None
+    # a crash while writing leaves a partial temporary file beside the checkpoint: it is ignored
+    (tmp_path / "run.ckpt.npz.tmp.npz").write_bytes(b"PK\x03\x04 partial")
+    resumed = build_mesh(P0, R, d_max, step_fn=synthetic_step, progress=False, batch_states=4, checkpoint=ck)
+    np.testing.assert_array_equal(resumed.states, full.states)
+    np.testing.assert_array_equal(resumed.T_d, full.T_d)
+    np.testing.assert_array_equal(resumed.reasons, full.reasons)
+
+
+def test_checkpoint_of_another_run_is_refused(tmp_path):
+    ck = tmp_path / "c.npz"
+    build_mesh(P0, R, 0.2, step_fn=synthetic_step, progress=False, checkpoint=ck, stop_after_batches=1)
+    with pytest.raises(MeshError, match="other weights or d_max"):
+        build_mesh(P0, R, 0.05, step_fn=synthetic_step, progress=False, checkpoint=ck)
+    ck.write_bytes(ck.read_bytes()[:100])
+    with pytest.raises(MeshError, match="truncated or corrupt"):
+        build_mesh(P0, R, 0.2, step_fn=synthetic_step, progress=False, checkpoint=ck)
+
+
+def test_mesh_file_round_trip_and_errors(tmp_path):
+    m = build_mesh(P0, R, 0.05, step_fn=synthetic_step, progress=False)
+    m.metadata["model_hash"] = DEFAULT_CONFIG.model_hash()
+    p = save_mesh(tmp_path / "mesh.npz", m)
+    m2 = load_mesh(p, expected_model_hash=DEFAULT_CONFIG.model_hash())
+    np.testing.assert_array_equal(m2.T_d, m.T_d)
+    with pytest.raises(MeshError, match="built for model"):
+        load_mesh(p, expected_model_hash="0" * 16)
+    bad = tmp_path / "trunc.npz"
+    bad.write_bytes(p.read_bytes()[: len(p.read_bytes()) // 2])
+    with pytest.raises(MeshError, match=r"trunc.npz is truncated or corrupt"):
+        load_mesh(bad)
+    with pytest.raises(MeshError, match="does not exist"):
+        load_mesh(tmp_path / "none.npz")
+    z = dict(np.load(p))
+    meta = json.loads(str(z["metadata_json"]))
+    meta["format_version"] = 99
+    z["metadata_json"] = np.array(json.dumps(meta))
+    np.savez(tmp_path / "v99.npz", **z)
+    with pytest.raises(MeshError, match="format version 99"):
+        load_mesh(tmp_path / "v99.npz")
+
+
+def test_two_pass_uses_std_of_first_mesh():
+    first, final = two_pass_mesh(P0, 0.05, step_fn=synthetic_step, progress=False)
+    np.testing.assert_allclose(final.weights_r, first.states.std(axis=0))
+    np.testing.assert_array_equal(first.weights_r, np.ones(10))
+
+
+@pytest.mark.slow
+def test_small_real_mesh_of_the_biped():
+    """Algorithm 1 with the real step map from a few gait states, coarse d_max."""
+    from metastable.gait import find_gait
+
+    P = np.array([find_gait(1, math.radians(-2), perturbation_trials=0).state,
+                  find_gait(2, math.radians(2), perturbation_trials=0).state])
+    R = np.array([0.05, 0.1, 0.02, 0.05, 0.05, 0.5, 0.8, 0.3, 0.5, 0.4])
+    m = build_mesh(P, R, 40.0, progress=False, max_states=400)
+    assert 3 <= m.n_states <= 400
+    fail = m.T_d == m.n_states
+    assert 0 < fail.mean() < 1
+    ok = ~fail
+    assert np.all(m.reasons[ok] == 0) and np.all(m.reasons[fail] > 0)
+    assert np.all(m.durations[ok] > 0.2)

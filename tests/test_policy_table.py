@@ -1,0 +1,90 @@
+"""Policy-table files: round trip, nearest-state lookup, clear errors."""
+
+import json
+
+import numpy as np
+import pytest
+
+from metastable import terrain
+from metastable.config import DEFAULT_CONFIG, ModelConfig
+from metastable.policy_table import PolicyTableError, load_policy_table, save_policy_table
+
+RNG = np.random.default_rng(3)
+STATES = RNG.normal(0, 1, (50, 10))
+R = RNG.uniform(0.5, 2.0, 10)
+CHOICE = RNG.integers(1, 3, (50, 81)).astype(np.int8)
+
+
+@pytest.fixture
+def table_path(tmp_path):
+    return save_policy_table(tmp_path / "t.npz", STATES, R, CHOICE,
+                             {"policy_kind": "test", "mean_deg": 0.0, "sigma_deg": 1.0, "d_max": 0.5})
+
+
+def test_round_trip_and_metadata(table_path):
+    t = load_policy_table(table_path, expected_model_hash=DEFAULT_CONFIG.model_hash())
+    np.testing.assert_array_equal(t.mesh_states, STATES)
+    np.testing.assert_array_equal(t.choice, CHOICE)
+    m = t.metadata
+    assert m["format_version"] == 1 and m["mesh_size"] == 50 and m["policy_kind"] == "test" and m["d_max"] == 0.5
+    assert m["model_config"]["mu"] == 0.6 and len(m["model_hash"]) == 16
+    with np.load(table_path, allow_pickle=False) as z:  # no pickle needed
+        assert set(z.files) == {"mesh_states", "weights_r", "slopes_deg", "choice", "metadata_json"}
+
+
+def test_choose_is_the_weighted_nearest_state(table_path):
+    t = load_policy_table(table_path)
+    for _ in range(20):
+        x = RNG.normal(0, 1, 10)
+        s = float(RNG.uniform(-10, 10))
+        c, d, i = t.choose(x, s)
+        dist = (((STATES - x) / R) ** 2).sum(axis=1)
+        assert i == int(np.argmin(dist)) and d == pytest.approx(dist.min())
+        assert c == CHOICE[i, terrain.slope_index(s)]
+    X = RNG.normal(0, 1, (7, 10))
+    S = RNG.uniform(-10, 10, 7)
+    cs, ds, idx = t.choose_batch(X, S)
+    assert [t.choose(x, s)[0] for x, s in zip(X, S)] == cs.tolist()
+
+
+def test_choose_rejects_bad_input(table_path):
+    t = load_policy_table(table_path)
+    with pytest.raises(ValueError, match="10 values"):
+        t.choose(np.zeros(9), 0.0)
+    with pytest.raises(ValueError, match="non-finite"):
+        t.choose(np.full(10, np.nan), 0.0)
+    with pytest.raises(ValueError, match="outside the slope set"):
+        t.choose(np.zeros(10), 12.0)
+
+
+def test_bad_files_give_errors_naming_file_and_problem(table_path, tmp_path):
+    with pytest.raises(PolicyTableError, match="missing.npz does not exist"):
+        load_policy_table(tmp_path / "missing.npz")
+    trunc = tmp_path / "trunc.npz"
+    trunc.write_bytes(table_path.read_bytes()[:200])
+    with pytest.raises(PolicyTableError, match="trunc.npz is truncated or corrupt"):
+        load_policy_table(trunc)
+    with pytest.raises(PolicyTableError, match="built for model"):
+        load_policy_table(table_path, expected_model_hash=ModelConfig(mu=0.8).model_hash())
+    z = dict(np.load(table_path))
+    meta = json.loads(str(z["metadata_json"]))
+    meta["format_version"] = 2
+    np.savez(tmp_path / "v2.npz", **{**z, "metadata_json": np.array(json.dumps(meta))})
+    with pytest.raises(PolicyTableError, match="format version 2"):
+        load_policy_table(tmp_path / "v2.npz")
+    np.savez(tmp_path / "c3.npz", **{**z, "choice": np.full((50, 81), 3, np.int8)})
+    with pytest.raises(PolicyTableError, match="choice values must be 1 or 2"):
+        load_policy_table(tmp_path / "c3.npz")
+    np.savez(tmp_path / "shape.npz", **{**z, "mesh_states": STATES[:, :9]})
+    with pytest.raises(PolicyTableError, match=r"shape \(N, 10\)"):
+        load_policy_table(tmp_path / "shape.npz")
+    (tmp_path / "text.npz").write_text("hello")
+    with pytest.raises(PolicyTableError, match="text.npz"):
+        load_policy_table(tmp_path / "text.npz")
+
+
+def test_save_validates(tmp_path):
+    with pytest.raises(PolicyTableError, match="choice must have shape"):
+        save_policy_table(tmp_path / "x.npz", STATES, R, CHOICE[:, :80])
+    with pytest.raises(PolicyTableError, match="weights_r"):
+        save_policy_table(tmp_path / "x.npz", STATES, -R, CHOICE)
