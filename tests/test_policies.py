@@ -140,9 +140,12 @@ def test_value_iteration_stopping_rule_and_scheduling_independence():
         np.testing.assert_array_equal(one.choice(0), full.choice(k))
         assert one.sweeps[0] == full.sweeps[k]
     noreorder = policies.value_iteration(T, means_deg=means[:3], reorder=False)
+    forced = policies.value_iteration(T, means_deg=means[:3], reorder=True)
+    np.testing.assert_array_equal(forced.values, full.values[:3])
     np.testing.assert_array_equal(noreorder.values, full.values[:3])
     for k in range(3):
         np.testing.assert_array_equal(noreorder.choice(k), full.choice(k))
+        np.testing.assert_array_equal(forced.choice(k), full.choice(k))
     # value_tol = 0 disables early stopping: exactly max_sweeps sweeps
     capped = policies.value_iteration(T, means_deg=means[:2], max_sweeps=37, value_tol=0.0)
     np.testing.assert_array_equal(capped.sweeps, 37)

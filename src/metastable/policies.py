@@ -52,8 +52,8 @@ tolerance a greedy choice can only differ from the fixed point's where the two c
 values differ by less than ~1e-10 steps. Eight means iterate side by side in one pass over
 ``T_d`` (numba ``prange`` over states, float64, the 8 means vectorised); a mean that stops hands
 its slot to the next pending mean. Each mean's arithmetic is independent of the others, so the
-results do not depend on this scheduling. States are relabelled internally for
-memory locality (reverse Cuthill-McKee), which does not change a single bit of the result.
+results do not depend on this scheduling. States may be relabelled internally for memory
+locality (reverse Cuthill-McKee), which does not change a single bit of the result.
 
 Note (SPEC.md section 8): with alpha = 0.95 value iteration maximises a discounted survival over
 roughly 20 steps, not the MFPT itself.
@@ -390,6 +390,24 @@ def _locality_order(T: np.ndarray) -> np.ndarray:
     return reverse_cuthill_mckee(A, symmetric_mode=True).astype(np.int64)
 
 
+def _relabel(T: np.ndarray, order: np.ndarray) -> np.ndarray:
+    """T_d in the labels of ``order`` (new position -> old state); failure stays N."""
+    n = T.shape[0]
+    inv = np.empty(n, np.int64)
+    inv[order] = np.arange(n)
+    Tw = T[order]
+    return np.where(Tw < n, inv[np.minimum(Tw, n - 1)], n).astype(np.int32)
+
+
+def _spread(T: np.ndarray, rows: int = 20000) -> float:
+    """Mean |target index - source index| over (a sample of) the non-failing transitions."""
+    n = T.shape[0]
+    sel = np.linspace(0, n - 1, min(n, rows)).astype(np.int64)
+    t = T[sel].reshape(sel.size, -1).astype(np.int64)
+    ok = t < n
+    return float(np.abs(t - sel[:, None])[ok].mean()) if ok.any() else 0.0
+
+
 @dataclasses.dataclass
 class ValueIterationResult:
     """Result of :func:`value_iteration` for one or more terrain means.
@@ -443,7 +461,7 @@ class ValueIterationResult:
 def value_iteration(T_d, slope_probs=None, *, means_deg=None, sigma_deg: float = 1.0,
                     method: str = "pdf", alpha: float = 0.95, max_sweeps: int = 1000,
                     value_tol: float = 1e-10, patience: int = 50, check_every: int = 10,
-                    reorder: bool = True, progress: bool = False) -> ValueIterationResult:
+                    reorder="auto", progress: bool = False) -> ValueIterationResult:
     """Optimal switching zeta_o_mu by value iteration (eqs. 35-36 as corrected in SPEC.md section 8).
 
     ``v_i[0] = 1``, ``v_failure = 0``, ``v_i[n+1] = 1 + alpha sum_j Pr(gamma_j) max_k v[T_d[i, j, k]]``.
@@ -481,9 +499,10 @@ def value_iteration(T_d, slope_probs=None, *, means_deg=None, sigma_deg: float =
     check_every : int
         Sweeps between two recordings of the greedy policy (a recording sweep costs ~1.7 plain
         sweeps).
-    reorder : bool
+    reorder : bool or "auto"
         Relabel the states internally in reverse Cuthill-McKee order of the transition graph for
-        memory locality (faster; results are bitwise identical).
+        memory locality; ``"auto"`` does so only if that shortens the mean index distance of the
+        transitions (a good proxy of the gather cost). Results are bitwise identical either way.
     progress : bool
         Show a tqdm bar (stderr) over the means.
 
@@ -507,14 +526,14 @@ def value_iteration(T_d, slope_probs=None, *, means_deg=None, sigma_deg: float =
         P = np.stack([terrain.slope_probabilities(float(mu), sigma_deg, method) for mu in means])
     m = P.shape[0]
     order = None
+    Tw = T
+    if reorder not in (True, False, "auto"):
+        raise ValueError(f"reorder must be True, False or 'auto', got {reorder!r}")
     if reorder and n > 1:
         order = _locality_order(T)                 # new position -> old state
-        inv = np.empty(n, np.int64)
-        inv[order] = np.arange(n)
-        Tw = T[order]
-        Tw = np.where(Tw < n, inv[np.minimum(Tw, n - 1)], n).astype(np.int32)
-    else:
-        Tw = T
+        Tw = _relabel(T, order)
+        if reorder == "auto" and _spread(Tw) >= _spread(T):
+            order, Tw = None, T
     values = np.empty((m, n))
     sweeps = np.zeros(m, dtype=np.int64)
     early = np.zeros(m, dtype=bool)
