@@ -234,3 +234,61 @@ def test_missing_policy_table_is_a_clear_error(tmp_path):
                           "--out", str(tmp_path / "run2")], env=_env(tmp_path), capture_output=True,
                          text=True, timeout=120)
     assert res.returncode == 2 and str(corrupt) in res.stderr
+
+
+def test_bad_input_into_a_running_loop_changes_nothing(table, tmp_path, ros_graph):
+    """Garbage published into the loop's topics while it walks: every node logs it, none
+    publishes anything for it, and the walk is still exactly the in-process one."""
+    from builtin_interfaces.msg import Time
+    from geometry_msgs.msg import Vector3Stamped
+    from sensor_msgs.msg import JointState
+    from metastable_launch import topics as T
+
+    g = ros_graph
+    out = tmp_path / "run"
+    cmd = _cmd(table, out, 1500, 100)
+    cmd[cmd.index("--domain-id") + 1] = str(g.domain_id)
+    proc = _start_runner(cmd, g.env, tmp_path / "runner.log")
+    qos = T.qos_profile("step")
+    pubs = {t: g.node.create_publisher(ty, t, qos) for t, ty in (
+        ("/biped/pre_impact_state", JointState), ("/terrain/lookahead", Vector3Stamped),
+        ("/terrain/slope", Vector3Stamped), ("/policy/choice", Vector3Stamped))}
+    _wait_walking(out, proc)
+    BOGUS = 10**6  # stamps far beyond the walk's sim time
+
+    def header(i):
+        h = JointState().header
+        h.stamp = Time(sec=BOGUS + i, nanosec=0)
+        h.frame_id = online.format_step_id(10**7 + i, 0, 0)
+        return h
+
+    bad = [("/biped/pre_impact_state", JointState(header=header(0), position=[0.1] * 4, velocity=[0.0] * 4)),
+           ("/biped/pre_impact_state", JointState(header=header(1), position=[float("nan")] * 5,
+                                                  velocity=[0.0] * 5))]
+    for i, (topic, x) in enumerate([("/terrain/lookahead", math.radians(15.0)), ("/terrain/slope", float("nan")),
+                                    ("/policy/choice", 3.0)]):
+        m = Vector3Stamped(header=header(2 + i))
+        m.vector.x = x
+        bad.append((topic, m))
+    for topic, m in bad:
+        pubs[topic].publish(m)
+    assert proc.wait(300) == 0, (tmp_path / "runner.log").read_text()
+    logs = {n: (out / "logs" / f"{n}.log").read_text() for n in ("switching_policy_node", "biped_sim_node")}
+    assert "5 joint positions" in logs["switching_policy_node"]
+    assert "non-finite values" in logs["switching_policy_node"]
+    assert "outside the slope set" in logs["switching_policy_node"]
+    assert "does not belong to the step" in logs["biped_sim_node"]
+    raw = recording.read_recording(out / "bag")
+    # nothing was published in reply to the garbage (the one bogus choice is our own injection)
+    replies = [m.header.stamp.sec for _, m in raw.messages[recording.CHOICE_TOPIC] if m.header.stamp.sec >= BOGUS]
+    assert replies == [BOGUS + 4]
+    assert all(m.header.stamp.sec < BOGUS for _, m in raw.messages[recording.DISTANCE_TOPIC])
+    assert [m.header.stamp.sec for _, m in raw.messages[recording.STATE_TOPIC] if m.header.stamp.sec >= BOGUS] \
+        == [BOGUS, BOGUS + 1]  # only the injected ones; the simulator stepped on none of them
+    tab = recording.step_table(raw)
+    keep = tab.sim_time_ns < BOGUS * 10**9
+    for f in ("step", "walk", "walk_step", "sim_time_ns", "state", "slope_rad", "lookahead_rad", "controller",
+              "mesh_index", "distance", "fell"):
+        setattr(tab, f, getattr(tab, f)[keep])
+    tab.reason = [r for r, k in zip(tab.reason, keep) if k]
+    _assert_same_walk(tab, _reference(table, 1500, 100))

@@ -41,7 +41,7 @@ NUM_JOINTS = 5
 JOINT_NAMES = ("q1_stance_hip", "q2_swing_hip", "q3_stance_knee", "q4_swing_knee", "q5_torso")
 """Names of the five generalised coordinates as published (q5 is the torso's absolute angle)."""
 CONTROLLERS = (1, 2)
-MAX_STEP_INDEX = 10**9
+MAX_STEP_INDEX = 10**8
 """Largest global step index the terrain stream serves (guards against absurd requests)."""
 
 _BLOCK = 1024  # slopes drawn per refill of a stream; fixed so the sequence depends on the seed only
@@ -278,8 +278,8 @@ class TerrainStream:
         child_slopes, child_noise = np.random.SeedSequence(self.seed).spawn(2)
         self._rng = np.random.default_rng(child_slopes)
         self._noise_rng = np.random.default_rng(child_noise)
-        self._slopes = np.empty(0)
-        self._noise = np.empty(0)
+        self._slope_blocks: list[np.ndarray] = []  # indices into S, _BLOCK per block
+        self._noise_blocks: list[np.ndarray] = []
 
     @classmethod
     def from_file(cls, path, *, seed: int = 0, lookahead_noise_deg: float = 0.0,
@@ -310,11 +310,12 @@ class TerrainStream:
             return float(self._replay[i % n])
         if self._probs is None:
             return self._const
-        while self._slopes.size <= i:
+        b = i // _BLOCK
+        while len(self._slope_blocks) <= b:
             idx = _terrain.sample_slope_indices(self._rng, self.mean_deg, self.sigma_deg, _BLOCK,
                                                 self.discretisation)
-            self._slopes = np.concatenate([self._slopes, _terrain.SLOPES_DEG[idx]])
-        return float(self._slopes[i])
+            self._slope_blocks.append(np.asarray(idx, dtype=np.int16))
+        return float(_terrain.SLOPES_DEG[self._slope_blocks[b][i % _BLOCK]])
 
     def lookahead_deg(self, index: int) -> float:
         """Slope [deg] the policy is told for step ``index``: true slope (+ noise, clipped to S's range)."""
@@ -322,9 +323,10 @@ class TerrainStream:
         if self.lookahead_noise_deg == 0.0:
             return true
         i = int(index)
-        while self._noise.size <= i:
-            self._noise = np.concatenate([self._noise, self._noise_rng.standard_normal(_BLOCK)])
-        noisy = true + self.lookahead_noise_deg * float(self._noise[i])
+        b = i // _BLOCK
+        while len(self._noise_blocks) <= b:
+            self._noise_blocks.append(self._noise_rng.standard_normal(_BLOCK))
+        noisy = true + self.lookahead_noise_deg * float(self._noise_blocks[b][i % _BLOCK])
         return float(min(max(noisy, _terrain.SLOPE_MIN_DEG), _terrain.SLOPE_MAX_DEG))
 
     def sample(self, index: int) -> TerrainSample:

@@ -348,16 +348,18 @@ def summary(tab: StepTable) -> dict:
     n = len(tab)
     decided = tab.controller > 0
     lat = tab.latency_s[~np.isnan(tab.latency_s)]
-    wall = (tab.receive_time_ns[-1] - tab.receive_time_ns[0]) * 1e-9 if n > 1 else 0.0
+    recv = tab.receive_time_ns[decided]  # states nobody decided on (rejected input) do not count
+    nd = int(recv.size)
+    wall = (int(recv.max()) - int(recv.min())) * 1e-9 if nd > 1 else 0.0
     done = [w for w in tab.walks if w.get("done") == "true"]
     return {
         "decisions": int(np.count_nonzero(decided)),
         "steps": tab.steps,
         "falls": tab.falls,
         "walks": int(done[-1]["walks"]) if done else (int(tab.walk.max()) + 1 if n else 0),
-        "sim_time_s": float(tab.sim_time_ns[-1] * 1e-9) if n else 0.0,
+        "sim_time_s": float(tab.sim_time_ns[decided].max() * 1e-9) if nd else 0.0,
         "wall_time_s": float(wall),
-        "steps_per_s": float((n - 1) / wall) if wall > 0 else float("nan"),
+        "steps_per_s": float((nd - 1) / wall) if wall > 0 else float("nan"),
         "controller_usage": {str(c): int(np.count_nonzero(tab.controller == c)) for c in (1, 2)},
         "decision_latency_mean_ms": float(lat.mean() * 1e3) if lat.size else float("nan"),
         "decision_latency_p50_ms": float(np.percentile(lat, 50) * 1e3) if lat.size else float("nan"),

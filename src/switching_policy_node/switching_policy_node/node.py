@@ -22,6 +22,7 @@ and the current table is kept.
 from __future__ import annotations
 
 import argparse
+import signal
 import sys
 import time
 from collections import OrderedDict
@@ -208,11 +209,26 @@ def make_executor(kind: str):
     raise ValueError(f"unknown executor {kind!r}")
 
 
+_STOP = []
+
+
+def _on_signal(signum, _frame):
+    _STOP.append(signum)
+
+
+def install_signal_handlers() -> None:
+    """Python-level SIGINT/SIGTERM handlers that only take note, installed *before* rclpy.init so
+    that rclpy's handlers (which shut the context down) chain to them instead of raising
+    KeyboardInterrupt inside executor code (which aborts the EventsExecutor)."""
+    signal.signal(signal.SIGINT, _on_signal)
+    signal.signal(signal.SIGTERM, _on_signal)
+
+
 def spin(ex) -> None:
-    """Spin until the context shuts down (SIGINT/SIGTERM). EventsExecutor.spin() of rclpy 7.1
+    """Spin until SIGINT/SIGTERM (or the context shuts down). EventsExecutor.spin() of rclpy 7.1
     does not dispatch here, so both executors are driven by spin_once."""
-    while rclpy.ok():
-        ex.spin_once(timeout_sec=0.25)
+    while rclpy.ok() and not _STOP:
+        ex.spin_once(timeout_sec=0.1)
 
 
 def parse_args(argv):
@@ -226,6 +242,7 @@ def main(args=None) -> int:
     argv = sys.argv if args is None else args
     try:
         opts = parse_args(remove_ros_args(argv)[1:])
+        install_signal_handlers()
         rclpy.init(args=argv)
     except Exception as exc:  # noqa: BLE001 - malformed --ros-args: say so, no traceback
         print(f"{PROG}: {exc}", file=sys.stderr)

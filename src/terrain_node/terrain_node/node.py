@@ -10,6 +10,7 @@ The slope depends only on the seed and the global step index in the frame_id.
 from __future__ import annotations
 
 import argparse
+import signal
 import sys
 
 import rclpy
@@ -43,7 +44,7 @@ class TerrainNode(Node):
         self._declare()
         p = {n: self.get_parameter(n).value for n in
              ("mean_deg", "sigma_deg", "seed", "discretisation", "slope_file", "replay_loop",
-              "lookahead_noise_deg", "qos_depth")}
+              "lookahead_noise_deg", "qos_depth", "max_jump")}
         if p["slope_file"]:
             self.stream = online.TerrainStream.from_file(
                 p["slope_file"], seed=p["seed"], lookahead_noise_deg=p["lookahead_noise_deg"],
@@ -61,6 +62,8 @@ class TerrainNode(Node):
         self.sub_state = self.create_subscription(JointState, STATE_TOPIC, self.on_state, qos)
         self.published = 0
         self.errors = 0
+        self.max_jump = int(p["max_jump"])
+        self._highest = -1
         self.get_logger().info(f"terrain: {src}; lookahead noise {p['lookahead_noise_deg']:g} deg")
 
     def _declare(self):
@@ -86,6 +89,9 @@ class TerrainNode(Node):
           "published for later steps and the walk stalls with a logged error).")
         d("lookahead_noise_deg", 0.0, "Standard deviation of Gaussian noise added to the lookahead only [deg].",
           fr=(0.0, 10.0))
+        d("max_jump", 100000, "Reject a state whose step index is more than this beyond the largest one "
+          "served so far (a corrupt step id must not make the node draw millions of slopes).",
+          ir=(1, 10**8))
         d("qos_depth", 5000, "History depth of the step-loop topics (reliable, transient local, keep last).",
           ir=(10, 1_000_000))
 
@@ -105,6 +111,9 @@ class TerrainNode(Node):
     def on_state(self, msg: JointState) -> None:
         try:
             g, _, _ = online.parse_step_id(msg.header.frame_id)
+            if g > self._highest + self.max_jump:
+                raise ValueError(f"step {g} is more than max_jump={self.max_jump} beyond the last step "
+                                 f"served ({self._highest})")
             smp = self.stream.sample(g)
         except (ValueError, online.TerrainExhausted) as exc:
             self._error(f"no slope for pre-impact state (frame_id {msg.header.frame_id!r}): {exc}", msg.header)
@@ -118,6 +127,7 @@ class TerrainNode(Node):
         la.vector.x = smp.lookahead_rad
         self.pub_lookahead.publish(la)
         self.published += 1
+        self._highest = max(self._highest, g)
 
 
 def make_executor(kind: str):
@@ -129,11 +139,26 @@ def make_executor(kind: str):
     raise ValueError(f"unknown executor {kind!r}")
 
 
+_STOP = []
+
+
+def _on_signal(signum, _frame):
+    _STOP.append(signum)
+
+
+def install_signal_handlers() -> None:
+    """Python-level SIGINT/SIGTERM handlers that only take note, installed *before* rclpy.init so
+    that rclpy's handlers (which shut the context down) chain to them instead of raising
+    KeyboardInterrupt inside executor code (which aborts the EventsExecutor)."""
+    signal.signal(signal.SIGINT, _on_signal)
+    signal.signal(signal.SIGTERM, _on_signal)
+
+
 def spin(ex) -> None:
-    """Spin until the context shuts down (SIGINT/SIGTERM). EventsExecutor.spin() of rclpy 7.1
+    """Spin until SIGINT/SIGTERM (or the context shuts down). EventsExecutor.spin() of rclpy 7.1
     does not dispatch here, so both executors are driven by spin_once."""
-    while rclpy.ok():
-        ex.spin_once(timeout_sec=0.25)
+    while rclpy.ok() and not _STOP:
+        ex.spin_once(timeout_sec=0.1)
 
 
 def parse_args(argv):
@@ -147,6 +172,7 @@ def main(args=None) -> int:
     argv = sys.argv if args is None else args
     try:
         opts = parse_args(remove_ros_args(argv)[1:])
+        install_signal_handlers()
         rclpy.init(args=argv)
     except Exception as exc:  # noqa: BLE001 - malformed --ros-args: say so, no traceback
         print(f"{PROG}: {exc}", file=sys.stderr)

@@ -64,7 +64,8 @@ def test_terrain_node_serves_the_seeded_stream(ros_graph):
     before = len(got["slope"])
     pub.publish(_state(0, 5, frame_id="base_link"))
     pub.publish(_state(0, 6, frame_id="step/-3/walk/0/walk_step/0"))
-    g.spin_until(lambda: len(got["diag"]) >= 2, 20, "error diagnostics")
+    pub.publish(_state(10**7, 7))  # far beyond anything served: refused, not millions of draws
+    g.spin_until(lambda: len(got["diag"]) >= 3, 20, "error diagnostics")
     assert all("terrain_node" in d.status[0].name for d in got["diag"])
     pub.publish(_state(n, 10**9))
     g.spin_until(lambda: len(got["slope"]) >= before + 1, 20, "slope after bad input")
@@ -72,7 +73,7 @@ def test_terrain_node_serves_the_seeded_stream(ros_graph):
     assert proc.poll() is None
     assert g.stop(proc, signal.SIGINT) == 0
     out = g.output(proc)
-    assert "no slope for pre-impact state" in out and "base_link" in out
+    assert "no slope for pre-impact state" in out and "base_link" in out and "max_jump" in out
 
 
 def test_terrain_node_replays_a_file_and_rejects_bad_files(ros_graph, tmp_path):
