@@ -560,8 +560,13 @@ def quasi_stationary(Q, p_fail, *, phi0=None, rtol: float = 1e-12, phi_tol: floa
     -----
     With several closed classes the uniform start converges to the dominant one (largest lambda),
     i.e. the most metastable part of the mesh, which is the definition of eq. 21 for a walker
-    started anywhere. If ``phi Q`` vanishes (nilpotent block: every path fails in finitely many
+    started anywhere. Two nearly decoupled classes with nearly equal lambda make the iteration
+    crawl (rate ~ 1); the rule then stops on a mixture of their distributions, whose MFPT lies
+    between theirs. If ``phi Q`` vanishes (nilpotent block: every path fails in finitely many
     steps) the last non-zero iterate is returned with ``lambda = 0`` and ``mfpt = 1``.
+
+    Cost: one sparse left product per sweep; a well-mixing mesh converges in 30-60 sweeps
+    (about 1 s for N = 139k on this machine with :func:`mfpt_exact`).
     """
     Q = sp.csr_matrix(Q)
     n = Q.shape[0]
