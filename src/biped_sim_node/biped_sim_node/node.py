@@ -383,6 +383,7 @@ def main(args=None) -> int:
         if node is not None:
             node.destroy_node()
         rclpy.try_shutdown()
+        install_signal_handlers()  # rclpy restores the default disposition: a late second signal must not kill us
     return rc
 
 

@@ -59,12 +59,15 @@ def script_path(name: str) -> str:
 
 
 def stop_process(proc: subprocess.Popen, sig=signal.SIGINT, timeout: float = 10.0) -> int | None:
-    """Signal ``proc`` and wait; escalate to SIGTERM then SIGKILL. Returns its exit code."""
+    """Signal ``proc`` (``sig=None``: it was signalled already) and wait; escalate to SIGTERM, then
+    SIGKILL. Returns its exit code. A second SIGINT is never sent: a process that has finished its
+    rclpy shutdown has the default disposition again and would die of it."""
     if proc.poll() is not None:
         return proc.returncode
     for s, t in ((sig, timeout), (signal.SIGTERM, 3.0), (signal.SIGKILL, 3.0)):
         try:
-            proc.send_signal(s)
+            if s is not None:
+                proc.send_signal(s)
         except ProcessLookupError:
             break
         try:

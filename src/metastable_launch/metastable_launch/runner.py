@@ -242,6 +242,7 @@ def run(a) -> int:
     rclpy.init(signal_handler_options=rclpy.signals.SignalHandlerOptions.NO, domain_id=domain)
     procs: dict[str, subprocess.Popen] = {}
     inproc = []
+    monitor = ex = None
     rc = 0
     exit_codes: dict = {}
     t_start = time.monotonic()
@@ -263,7 +264,7 @@ def run(a) -> int:
         print(f"metastable-walk: error: {exc}", file=sys.stderr)
         rc = exc.code
     finally:
-        codes = _stop_all(procs, inproc)
+        codes = _stop_all(procs, inproc, settle=lambda: _settle(ex, monitor) if monitor is not None else None)
         exit_codes.update(codes)
         for name, code in codes.items():
             if code not in (0, None) and rc == 0 and stop["sig"] is None:
@@ -355,14 +356,32 @@ def _supervise(a, ex, monitor, procs, stop, t_start) -> int:
             _say(a, f"{n_state} decisions recorded")
 
 
-def _stop_all(procs: dict, inproc: list) -> dict:
+def _settle(ex, monitor, quiet_s: float = 0.3, max_s: float = 3.0) -> None:
+    """Spin until the recorder's counts have not changed for ``quiet_s`` (at most ``max_s``)."""
+    end = time.monotonic() + max_s
+    last, since = dict(monitor.recorder_counts), time.monotonic()
+    while time.monotonic() < end:
+        ex.spin_once(timeout_sec=0.05)
+        if monitor.recorder_counts != last:
+            last, since = dict(monitor.recorder_counts), time.monotonic()
+        elif time.monotonic() - since >= quiet_s:
+            return
+
+
+def _stop_all(procs: dict, inproc: list, settle=None) -> dict:
+    """Stop in dependency order: the simulator (no new step starts), then -- once the step in
+    flight has been answered and recorded (``settle``) -- terrain and policy, the recorder last."""
     codes = {}
-    loop = [n for n in ("biped_sim_node", "terrain_node", "switching_policy_node") if n in procs]
-    for n in loop:
+    if "biped_sim_node" in procs:
+        codes["biped_sim_node"] = stop_process(procs["biped_sim_node"], signal.SIGINT, timeout=10.0)
+        if settle is not None:
+            settle()
+    rest = [n for n in ("terrain_node", "switching_policy_node") if n in procs]
+    for n in rest:
         if procs[n].poll() is None:
             procs[n].send_signal(signal.SIGINT)
-    for n in loop:
-        codes[n] = stop_process(procs[n], signal.SIGINT, timeout=10.0)
+    for n in rest:
+        codes[n] = stop_process(procs[n], None, timeout=10.0)
     if "recorder" in procs:
         codes["recorder"] = stop_process(procs["recorder"], signal.SIGINT, timeout=20.0)
     for node in inproc:
