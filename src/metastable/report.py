@@ -1,0 +1,243 @@
+"""Reproduction of the paper's Table III, Table IV and Figures 4-7 from a mesh.
+
+Input: the deterministic transition map ``T_d`` of a mesh (and optionally the full-model
+"Simulation" column from :mod:`metastable.montecarlo`). Output (in one folder): PNG figures, the
+numbers behind every curve as CSV, ``report.json`` and ``report.md`` with the paper's values
+beside ours.
+
+Safe mean range (SMR, Table IV): the interval of terrain means over which the MFPT exceeds 1e6
+steps, around the curve's peak; its ends are interpolated linearly in log10(MFPT) between
+neighbouring means of M (0.25 deg apart), as the paper's non-grid ends (-2.107 ...) suggest.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+import time
+from pathlib import Path
+
+import numpy as np
+
+from . import markov, policies, terrain
+
+SMR_LEVEL = 1e6
+
+PAPER_TABLE_III = [
+    # label, policy, mean, sigma, simulation (mean, std), estimation1 (mean, std), estimation2
+    ("1", 0.0, 3.0, (20.9, 20.5), (21.4, 20.9), 21.5),
+    ("1", 0.0, 2.0, (140.0, 141.8), (141.7, 139.6), 139.2),
+    ("2", 0.0, 1.5, (515.1, 509.0), (471.0, 461.1), 468.4),
+    ("2", 1.0, 3.0, (15.1, 14.5), (15.5, 15.0), 15.4),
+    ("random", -1.0, 2.0, (5.1, 3.9), (5.0, 4.0), 4.6),
+]
+PAPER_TABLE_IV = {
+    "zeta_1": (9.857e5, (-2.107, -0.002), 2.105),
+    "zeta_2": (9.548e4, (0.657, 1.939), 1.282),
+    "zeta_o_mu": (5.118e13, (-2.107, 1.960), 4.067),
+    "zeta_o(0)": (5.118e13, (-2.106, 1.945), 4.051),
+}
+FIG4_THRESHOLDS_DEG = (0.0, 0.25, 3.0)
+
+
+def safe_mean_range(means_deg, mfpt, level: float = SMR_LEVEL):
+    """(low, high) ends of the range around the peak where mfpt > level, or None."""
+    m = np.asarray(means_deg, dtype=float)
+    y = np.log10(np.maximum(np.asarray(mfpt, dtype=float), 1e-300))
+    lv = math.log10(level)
+    k = int(np.argmax(y))
+    if y[k] <= lv:
+        return None
+    lo = k
+    while lo > 0 and y[lo - 1] > lv:
+        lo -= 1
+    hi = k
+    while hi < len(m) - 1 and y[hi + 1] > lv:
+        hi += 1
+
+    def cross(i, j):  # y[i] > lv >= y[j]
+        if not np.isfinite(y[i]):
+            return float(m[i])
+        return float(m[i] + (m[j] - m[i]) * (y[i] - lv) / (y[i] - y[j]))
+
+    low = cross(lo, lo - 1) if lo > 0 else float(m[0])
+    high = cross(hi, hi + 1) if hi < len(m) - 1 else float(m[-1])
+    return low, high
+
+
+def _policy_for(kind: str, n: int, T_d):
+    if kind == "1":
+        return policies.fixed_policy(n, 1)
+    if kind == "2":
+        return policies.fixed_policy(n, 2)
+    if kind == "random":
+        return np.full((n, len(terrain.SLOPES_DEG)), 0.5)
+    raise ValueError(kind)
+
+
+def table3(T_d, simulation=None, *, walkers: int = 20000, seed: int = 0, method: str = "pdf") -> list:
+    """Table III rows: Estimation_1 (Monte Carlo on the chain), Estimation_2 (1/(1 - lambda_2)), the
+    exact MFPT, and the full-model Simulation column when ``simulation`` (list of dicts with
+    mean_steps/std_steps in the same order) is given."""
+    n = np.asarray(T_d).shape[0]
+    rows = []
+    for k, (ctrl, mean, sigma, p_sim, p_est1, p_est2) in enumerate(PAPER_TABLE_III):
+        choice = _policy_for(ctrl, n, T_d)
+        probs = terrain.slope_probabilities(mean, sigma, method)
+        exact = markov.mfpt_exact(T_d, choice, probs)
+        est2 = markov.mfpt_eigs(T_d, choice, probs)
+        mc = markov.mfpt_monte_carlo(T_d, choice, probs, n_walkers=walkers, rng=np.random.default_rng(seed + k))
+        row = {"controller": ctrl, "mean_deg": mean, "sigma_deg": sigma,
+               "estimation1_mean": float(mc.mean), "estimation1_std": float(mc.std),
+               "estimation2": float(est2.mfpt), "exact": float(exact.mfpt),
+               "paper_simulation": p_sim, "paper_estimation1": p_est1, "paper_estimation2": p_est2}
+        if simulation is not None:
+            row["simulation_mean"] = float(simulation[k]["mean_steps"])
+            row["simulation_std"] = float(simulation[k]["std_steps"])
+        rows.append(row)
+    return rows
+
+
+def compute_curves(T_d, *, sigma_deg: float = 1.0, means_deg=None, method: str = "pdf",
+                   thresholds_deg=None, progress: bool = False, vi_kwargs=None) -> dict:
+    """Every MFPT-over-mean curve of Figures 4-7 and the policies behind Table IV."""
+    T = markov.validate_transition_map(T_d)
+    n = T.shape[0]
+    means = np.asarray(terrain.MEANS_DEG if means_deg is None else means_deg, dtype=float)
+    timings = {}
+    curves = {}
+    t0 = time.perf_counter()
+    for c in (1, 2):
+        curves[f"zeta_{c}"] = markov.mfpt_over_means(T, policies.fixed_policy(n, c), means, sigma_deg, method).mfpt
+    for g in FIG4_THRESHOLDS_DEG:
+        curves[f"zeta_s({g:g})"] = markov.mfpt_over_means(T, policies.simple_policy(n, g), means, sigma_deg, method).mfpt
+    timings["fixed_and_simple_s"] = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    simple = policies.threshold_search(T, "simple", means, sigma_deg, thresholds_deg, method, progress=progress)
+    avoid = policies.threshold_search(T, "avoid", means, sigma_deg, thresholds_deg, method, progress=progress)
+    timings["threshold_searches_s"] = time.perf_counter() - t0
+    curves["zeta_s_mu"] = simple.best_mfpt
+    curves["zeta_a_mu"] = avoid.best_mfpt
+    # zeta_a(gamma*) with the single gamma* that is best over all means (largest area under log MFPT)
+    score = np.log10(np.maximum(avoid.mfpt, 1.0)).sum(axis=1)
+    g_best = float(avoid.thresholds_deg[int(np.argmax(score))])
+    curves[f"zeta_a({g_best:g})"] = avoid.mfpt[int(np.argmax(score))]
+    t0 = time.perf_counter()
+    opt = policies.optimal_policies(T, means, sigma_deg, method, progress=progress, vi_kwargs=vi_kwargs)
+    timings["value_iteration_and_mfpt_s"] = time.perf_counter() - t0
+    curves["zeta_o_mu"] = opt.mfpt
+    k0 = int(np.argmin(np.abs(means - 0.0)))
+    curves["zeta_o(0)"] = markov.mfpt_over_means(T, opt.vi.choice(k0), means, sigma_deg, method).mfpt
+    return {"means_deg": means, "sigma_deg": sigma_deg, "curves": curves, "simple": simple, "avoid": avoid,
+            "optimal": opt, "avoid_fixed_threshold_deg": g_best, "timings": timings, "n_states": n}
+
+
+def table4(res: dict) -> dict:
+    means = res["means_deg"]
+    k0 = int(np.argmin(np.abs(means - 0.0)))
+    out = {}
+    for name in ("zeta_1", "zeta_2", "zeta_o_mu", "zeta_o(0)"):
+        y = res["curves"][name]
+        smr = safe_mean_range(means, y)
+        out[name] = {"mfpt_at_0": float(y[k0]), "smr": smr, "smr_length": None if smr is None else smr[1] - smr[0],
+                     "paper": PAPER_TABLE_IV[name]}
+    return out
+
+
+FIGURES = {
+    "fig4_simple_switching": ["zeta_1", "zeta_2"] + [f"zeta_s({g:g})" for g in FIG4_THRESHOLDS_DEG],
+    "fig5_simple_with_mean": ["zeta_1", "zeta_2", "zeta_s_mu"],
+    "fig6_avoid_failure": ["zeta_1", "zeta_2", "zeta_a_mu", None],   # None -> zeta_a(best fixed gamma*)
+    "fig7_optimal": ["zeta_1", "zeta_2", "zeta_o_mu", "zeta_o(0)"],
+}
+
+
+def _figure_series(res, fig):
+    names = []
+    for name in FIGURES[fig]:
+        names.append(name if name is not None else f"zeta_a({res['avoid_fixed_threshold_deg']:g})")
+    return names
+
+
+def write_report(res: dict, out_dir, table3_rows=None, mesh_info: dict | None = None) -> Path:
+    """Write figures (PNG), CSVs, report.json and report.md into out_dir."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    means = res["means_deg"]
+    for fig in FIGURES:
+        names = _figure_series(res, fig)
+        with open(out / f"{fig}.csv", "w", newline="") as fh:
+            w = csv.writer(fh)
+            w.writerow(["mean_deg"] + names)
+            for k, m in enumerate(means):
+                w.writerow([f"{m:g}"] + [f"{res['curves'][n][k]:.10g}" for n in names])
+        f, ax = plt.subplots(figsize=(6.4, 4.2))
+        for name in names:
+            ax.semilogy(means, np.maximum(res["curves"][name], 1.0), label=name.replace("zeta", "ζ"))
+        ax.axhline(SMR_LEVEL, color="0.6", lw=0.8, ls=":")
+        ax.set_xlabel("mean slope μ [deg] (σ = %g deg)" % res["sigma_deg"])
+        ax.set_ylabel("MFPT [steps]")
+        ax.set_title(fig.replace("_", " "))
+        ax.grid(True, which="both", alpha=0.3)
+        ax.legend(fontsize=8)
+        f.tight_layout()
+        f.savefig(out / f"{fig}.png", dpi=110)
+        plt.close(f)
+    t4 = table4(res)
+    summary = {"mesh": mesh_info or {}, "n_states": res["n_states"], "sigma_deg": res["sigma_deg"],
+               "table_iv": t4, "table_iii": table3_rows, "timings_s": res["timings"],
+               "avoid_fixed_threshold_deg": res["avoid_fixed_threshold_deg"],
+               "suggested_gamma_peak_deg": res["optimal"].peak_mean_deg,
+               "simple_best_threshold_deg": res["simple"].best_threshold_deg.tolist(),
+               "avoid_best_threshold_deg": res["avoid"].best_threshold_deg.tolist()}
+    from .cli import jsonable
+
+    (out / "report.json").write_text(json.dumps(jsonable(summary), indent=1))
+    (out / "report.md").write_text(report_markdown(summary))
+    return out
+
+
+def _fmt(x):
+    if x is None:
+        return "—"
+    if isinstance(x, float) and (x >= 1e4 or (0 < x < 1e-2)):
+        return f"{x:.3e}"
+    return f"{x:.4g}" if isinstance(x, float) else str(x)
+
+
+def report_markdown(summary: dict) -> str:
+    lines = ["# Reproduction of Tables III, IV and Figures 4-7", ""]
+    mesh = summary.get("mesh") or {}
+    lines.append(f"Mesh: {summary['n_states']} states" + (f", d_max = {mesh.get('d_max')}" if mesh.get("d_max") is not None else "")
+                 + f"; terrain σ = {summary['sigma_deg']} deg (pdf discretisation onto S). Paper mesh: 139,241 states.")
+    lines += ["", "## Table IV", "", "| policy | MFPT at μ=0 (ours) | (paper) | SMR (ours) | (paper) | length (ours) | (paper) |",
+              "|---|---|---|---|---|---|---|"]
+    for name, row in summary["table_iv"].items():
+        p_mfpt, p_smr, p_len = row["paper"]
+        smr = row["smr"]
+        lines.append(f"| {name} | {_fmt(row['mfpt_at_0'])} | {p_mfpt:.3e} | "
+                     f"{'none' if smr is None else f'({smr[0]:.3f}, {smr[1]:.3f})'} | ({p_smr[0]}, {p_smr[1]}) | "
+                     f"{_fmt(row['smr_length'])} | {p_len} |")
+    if summary.get("table_iii"):
+        lines += ["", "## Table III (steps to failure, including the failing step)", "",
+                  "| controller | (μ, σ) | Simulation (ours) | (paper) | Estimation₁ (ours) | (paper) | Estimation₂ (ours) | (paper) | exact φ·p (ours) |",
+                  "|---|---|---|---|---|---|---|---|---|"]
+        for r in summary["table_iii"]:
+            sim = f"({r['simulation_mean']:.1f}, {r['simulation_std']:.1f})" if "simulation_mean" in r else "—"
+            lines.append(f"| {r['controller']} | ({r['mean_deg']:g}, {r['sigma_deg']:g}) | {sim} | {tuple(r['paper_simulation'])} | "
+                         f"({r['estimation1_mean']:.1f}, {r['estimation1_std']:.1f}) | {tuple(r['paper_estimation1'])} | "
+                         f"{_fmt(r['estimation2'])} | {r['paper_estimation2']} | {_fmt(r['exact'])} |")
+    lines += ["", f"Suggested policy (eq. 37): γ_peak = {summary['suggested_gamma_peak_deg']:g} deg. "
+              f"ζa(γ*) curve of Fig. 6 uses γ* = {summary['avoid_fixed_threshold_deg']:g} deg.", "",
+              "Figures: `fig4_simple_switching.png`, `fig5_simple_with_mean.png`, `fig6_avoid_failure.png`, "
+              "`fig7_optimal.png` (numbers in the CSV files beside them).", ""]
+    t = summary.get("timings_s") or {}
+    if t:
+        lines.append("Timings: " + ", ".join(f"{k} {v:.1f} s" for k, v in t.items()))
+    return "\n".join(lines) + "\n"

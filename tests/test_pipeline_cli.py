@@ -1,0 +1,89 @@
+"""Offline pipeline commands on a small synthetic mesh: mfpt, policy, export, report."""
+
+import json
+
+import numpy as np
+import pytest
+
+from metastable.cli import main
+from metastable.mesh import build_mesh, save_mesh
+from metastable.policy_table import load_policy_table
+
+
+def _step(X, slopes, ctrls, config):
+    """A walker that falls more often on steep slopes and with the 'wrong' controller."""
+    X = np.asarray(X)
+    slopes = np.asarray(slopes)
+    ctrls = np.asarray(ctrls)
+    nxt = 0.5 * X + np.outer(np.degrees(slopes) / 10.0, np.linspace(0.5, 1.0, 10)) + np.outer(ctrls - 1.5, np.full(10, 0.1))
+    wrong = ((ctrls == 1) & (slopes > 0)) | ((ctrls == 2) & (slopes < 0))
+    bad = np.abs(nxt[:, 0]) > np.where(wrong, 0.1, 0.25)
+    codes = np.where(bad, 2, 0).astype(np.int8)
+    nxt[bad] = np.nan
+    return nxt, codes, np.full(len(X), 0.6), np.zeros(len(X))
+
+
+@pytest.fixture(scope="module")
+def mesh_file(tmp_path_factory):
+    m = build_mesh(np.zeros((1, 10)), np.full(10, 0.1), 0.5, step_fn=_step, progress=False)
+    return save_mesh(tmp_path_factory.mktemp("mesh") / "mesh.npz", m), m
+
+
+def run(capsys, *argv):
+    rc = main(list(argv))
+    out, err = capsys.readouterr()
+    return rc, out, err
+
+
+def test_mfpt_command_three_ways(mesh_file, capsys):
+    path, m = mesh_file
+    rc, out, _ = run(capsys, "mfpt", "--mesh", str(path), "--policy", "1", "--mean-deg", "-1", "--walkers", "4000")
+    d = json.loads(out)
+    assert rc == 0 and d["n_states"] == m.n_states
+    assert d["mfpt_exact"] > 1
+    assert d["mfpt_estimation2"] == pytest.approx(d["mfpt_exact"], rel=1e-6)
+    assert d["mfpt_estimation1"] == pytest.approx(d["mfpt_exact"], rel=0.1)
+
+
+def test_policy_and_export_write_loadable_tables(mesh_file, capsys, tmp_path):
+    path, m = mesh_file
+    rc, out, _ = run(capsys, "policy", "--mesh", str(path), "--kind", "optimal", "--out", str(tmp_path / "o.npz"))
+    assert rc == 0
+    t = load_policy_table(tmp_path / "o.npz")
+    assert len(t) == m.n_states and set(np.unique(t.choice)) <= {1, 2}
+    rc, out, _ = run(capsys, "mfpt", "--mesh", str(path), "--policy", str(tmp_path / "o.npz"), "--no-eigs")
+    opt = json.loads(out)["mfpt_exact"]
+    for fixed in ("1", "2", "simple:0"):
+        rc, out, _ = run(capsys, "mfpt", "--mesh", str(path), "--policy", fixed, "--no-eigs")
+        assert json.loads(out)["mfpt_exact"] <= opt * (1 + 1e-9)
+    rc, out, _ = run(capsys, "export", "--mesh", str(path), "--out", str(tmp_path / "d.npz"))
+    assert rc == 0 and "suggested" in load_policy_table(tmp_path / "d.npz").metadata["policy_kind"]
+
+
+def test_report_writes_tables_and_figures(mesh_file, capsys, tmp_path):
+    path, _ = mesh_file
+    rc, out, _ = run(capsys, "report", "--mesh", str(path), "--out", str(tmp_path / "rep"), "--walkers", "500",
+                     "--thresholds-step", "1.0", "--no-progress")
+    assert rc == 0 and "Table IV" in out
+    for f in ("fig4_simple_switching", "fig5_simple_with_mean", "fig6_avoid_failure", "fig7_optimal"):
+        assert (tmp_path / "rep" / f"{f}.png").stat().st_size > 1000
+        rows = (tmp_path / "rep" / f"{f}.csv").read_text().splitlines()
+        assert len(rows) == 66 and rows[0].startswith("mean_deg,")
+    rep = json.loads((tmp_path / "rep" / "report.json").read_text())
+    t4 = rep["table_iv"]
+    assert t4["zeta_o_mu"]["mfpt_at_0"] >= max(t4["zeta_1"]["mfpt_at_0"], t4["zeta_2"]["mfpt_at_0"]) * (1 - 1e-9)
+
+
+def test_bad_mesh_file_is_a_clear_error(tmp_path, capsys):
+    bad = tmp_path / "m.npz"
+    bad.write_text("not a mesh")
+    rc, _, err = run(capsys, "mfpt", "--mesh", str(bad), "--policy", "1")
+    assert rc == 2 and "m.npz is truncated or corrupt" in err
+    rc, _, err = run(capsys, "mfpt", "--mesh", str(tmp_path / "none.npz"), "--policy", "1")
+    assert rc == 2 and "does not exist" in err
+
+
+def test_unknown_policy_spec(mesh_file, capsys):
+    path, _ = mesh_file
+    rc, _, err = run(capsys, "mfpt", "--mesh", str(path), "--policy", "zeta9")
+    assert rc == 2 and "unknown policy" in err
