@@ -143,3 +143,31 @@ def test_small_real_mesh_of_the_biped():
     ok = ~fail
     assert np.all(m.reasons[ok] == 0) and np.all(m.reasons[fail] > 0)
     assert np.all(m.durations[ok] > 0.2)
+
+
+def test_in_wave_buffer_rebuild_path_matches_brute_force(monkeypatch):
+    """Force the KD-tree rebuild after every few additions (tiny buffer): same mesh."""
+    import metastable.mesh as mesh_mod
+
+    d_max = 0.2
+    states, Td = brute_force_mesh(P0, R, d_max)
+    orig = mesh_mod._decide_chunk
+
+    def tiny_buffer(cand_w, tree_d2, tree_idx, d_max_, base, max_buf, out_idx, buf_w, created_by):
+        return orig(cand_w, tree_d2, tree_idx, d_max_, base, 3, out_idx, buf_w, created_by)
+
+    monkeypatch.setattr(mesh_mod, "_decide_chunk", tiny_buffer)
+    m = build_mesh(P0, R, d_max, step_fn=synthetic_step, progress=False, batch_states=50)
+    np.testing.assert_array_equal(m.states, states)
+    np.testing.assert_array_equal(m.T_d, Td)
+
+
+def test_load_mesh_checks_every_array(tmp_path):
+    m = build_mesh(P0, R, 0.2, step_fn=synthetic_step, progress=False)
+    p = save_mesh(tmp_path / "mesh.npz", m)
+    z = dict(np.load(p))
+    for key, bad, msg in (("weights_r", -np.ones(10), "weights_r"), ("reasons", z["reasons"][:, :, :1], "reasons"),
+                          ("durations", z["durations"][:5], "durations"), ("T_d", z["T_d"].astype(np.int64), "T_d")):
+        np.savez(tmp_path / f"bad_{key}.npz", **{**z, key: bad})
+        with pytest.raises(MeshError, match=msg):
+            load_mesh(tmp_path / f"bad_{key}.npz")

@@ -147,7 +147,7 @@ def _decide_chunk(cand_w, tree_d2, tree_idx, d_max, base, max_buf, out_idx, buf_
     return m, n_buf
 
 
-def _process(self, sources, step_fn, config, max_states=None):
+def _process(self: "_Builder", sources, step_fn, config, max_states=None):
     """One batch of Algorithm 1: simulate the sources' candidates, decide them in order."""
     from scipy.spatial import cKDTree
 
@@ -250,6 +250,18 @@ def load_mesh(path, expected_model_hash: str | None = None) -> Mesh:
         raise MeshError(f"mesh {p}: states must be finite with shape (N, 10), got {X.shape}")
     if T.shape != (n, N_SLOPES, N_CONTROLLERS) or T.dtype != np.int32 or T.min() < 0 or T.max() > n:
         raise MeshError(f"mesh {p}: T_d must be int32 (N, 81, 2) with entries in [0, N]")
+    Rw = a["weights_r"]
+    if Rw.shape != (10,) or not np.all(np.isfinite(Rw)) or np.any(Rw <= 0):
+        raise MeshError(f"mesh {p}: weights_r must be 10 finite positive values, got shape {Rw.shape}")
+    if a["reasons"].shape != T.shape or a["reasons"].dtype != np.int8:
+        raise MeshError(f"mesh {p}: reasons must be int8 with the shape of T_d")
+    if a["durations"].shape != T.shape or not np.issubdtype(a["durations"].dtype, np.floating):
+        raise MeshError(f"mesh {p}: durations must be floats with the shape of T_d")
+    if not np.array_equal(a["reasons"] != 0, T == n):
+        raise MeshError(f"mesh {p}: failure reasons and failure entries of T_d disagree")
+    d_max = meta.get("d_max")
+    if not isinstance(d_max, (int, float)) or not (math.isfinite(d_max) and d_max > 0):
+        raise MeshError(f"mesh {p}: d_max must be a positive number, got {d_max!r}")
     return Mesh(X, a["weights_r"], float(meta["d_max"]), T, a["reasons"], a["durations"], meta)
 
 
