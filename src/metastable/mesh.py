@@ -92,6 +92,52 @@ class _Builder:
         self.sims = 0
         self.sim_seconds = 0.0
 
+    def process(self, sources, step_fn, config, max_states=None):
+        """One batch of Algorithm 1: simulate the sources' candidates, decide them in order."""
+        from scipy.spatial import cKDTree
+
+        k = len(sources)
+        X = np.repeat(np.array([self.states[i] for i in sources]), CANDIDATES_PER_STATE, axis=0)
+        slopes = np.tile(np.repeat(np.deg2rad(terrain.SLOPES_DEG), N_CONTROLLERS), k)
+        ctrls = np.tile(np.array([1, 2] * N_SLOPES), k)
+        t0 = time.perf_counter()
+        nxt, codes, dur, _ = step_fn(X, slopes, ctrls, config)
+        self.sim_seconds += time.perf_counter() - t0
+        self.sims += len(X)
+        codes = np.asarray(codes, dtype=np.int8)
+        okidx = np.flatnonzero(codes == 0)
+        inv = 1.0 / self.R
+        cand = np.ascontiguousarray(nxt[okidx] * inv)
+        out = np.full(len(cand), -1, np.int64)
+        done = 0
+        max_buf = 4096
+        buf_w = np.empty((max_buf, 10))
+        created_by = np.empty(max_buf, np.int64)
+        while done < len(cand):
+            tree = cKDTree(np.array(self.states) * inv)
+            d, idx = tree.query(cand[done:])
+            base = len(self.states)
+            n_proc, n_buf = _decide_chunk(cand[done:], d * d, idx.astype(np.int64), self.d_max, base, max_buf,
+                                          out[done:], buf_w, created_by)
+            for b in range(n_buf):
+                self.states.append(nxt[okidx[done + created_by[b]]].copy())
+                self.T.append(np.full((N_SLOPES, N_CONTROLLERS), -1, np.int32))
+                self.reasons.append(np.zeros((N_SLOPES, N_CONTROLLERS), np.int8))
+                self.durations.append(np.zeros((N_SLOPES, N_CONTROLLERS), np.float32))
+            self.next_wave.extend(range(base, base + n_buf))
+            done += n_proc
+            if max_states is not None and len(self.states) > max_states:
+                raise MeshError(f"the mesh grew past max_states = {max_states}; use a larger d_max")
+        targets = np.full(k * CANDIDATES_PER_STATE, -1, np.int64)
+        targets[okidx] = out
+        targets = targets.reshape(k, N_SLOPES, N_CONTROLLERS)
+        codes = codes.reshape(k, N_SLOPES, N_CONTROLLERS)
+        dur = np.asarray(dur, dtype=np.float32).reshape(k, N_SLOPES, N_CONTROLLERS)
+        for r, i in enumerate(sources):
+            self.T[i] = targets[r].astype(np.int32)
+            self.reasons[i] = codes[r]
+            self.durations[i] = dur[r]
+
     def to_arrays(self) -> dict:
         return {"states": np.array(self.states), "R": self.R, "T": np.array(self.T), "reasons": np.array(self.reasons),
                 "durations": np.array(self.durations), "wave": np.array(self.wave, np.int64),
@@ -147,54 +193,6 @@ def _decide_chunk(cand_w, tree_d2, tree_idx, d_max, base, max_buf, out_idx, buf_
     return m, n_buf
 
 
-def _process(self: "_Builder", sources, step_fn, config, max_states=None):
-    """One batch of Algorithm 1: simulate the sources' candidates, decide them in order."""
-    from scipy.spatial import cKDTree
-
-    k = len(sources)
-    X = np.repeat(np.array([self.states[i] for i in sources]), CANDIDATES_PER_STATE, axis=0)
-    slopes = np.tile(np.repeat(np.deg2rad(terrain.SLOPES_DEG), N_CONTROLLERS), k)
-    ctrls = np.tile(np.array([1, 2] * N_SLOPES), k)
-    t0 = time.perf_counter()
-    nxt, codes, dur, _ = step_fn(X, slopes, ctrls, config)
-    self.sim_seconds += time.perf_counter() - t0
-    self.sims += len(X)
-    codes = np.asarray(codes, dtype=np.int8)
-    okidx = np.flatnonzero(codes == 0)
-    inv = 1.0 / self.R
-    cand = np.ascontiguousarray(nxt[okidx] * inv)
-    out = np.full(len(cand), -1, np.int64)
-    done = 0
-    max_buf = 4096
-    buf_w = np.empty((max_buf, 10))
-    created_by = np.empty(max_buf, np.int64)
-    while done < len(cand):
-        tree = cKDTree(np.array(self.states) * inv)
-        d, idx = tree.query(cand[done:])
-        base = len(self.states)
-        n_proc, n_buf = _decide_chunk(cand[done:], d * d, idx.astype(np.int64), self.d_max, base, max_buf,
-                                      out[done:], buf_w, created_by)
-        for b in range(n_buf):
-            self.states.append(nxt[okidx[done + created_by[b]]].copy())
-            self.T.append(np.full((N_SLOPES, N_CONTROLLERS), -1, np.int32))
-            self.reasons.append(np.zeros((N_SLOPES, N_CONTROLLERS), np.int8))
-            self.durations.append(np.zeros((N_SLOPES, N_CONTROLLERS), np.float32))
-        self.next_wave.extend(range(base, base + n_buf))
-        done += n_proc
-        if max_states is not None and len(self.states) > max_states:
-            raise MeshError(f"the mesh grew past max_states = {max_states}; use a larger d_max")
-    targets = np.full(k * CANDIDATES_PER_STATE, -1, np.int64)
-    targets[okidx] = out
-    targets = targets.reshape(k, N_SLOPES, N_CONTROLLERS)
-    codes = codes.reshape(k, N_SLOPES, N_CONTROLLERS)
-    dur = np.asarray(dur, dtype=np.float32).reshape(k, N_SLOPES, N_CONTROLLERS)
-    for r, i in enumerate(sources):
-        self.T[i] = targets[r].astype(np.int32)
-        self.reasons[i] = codes[r]
-        self.durations[i] = dur[r]
-
-
-_Builder.process = _process
 # ----------------------------------------------------------------------------- files
 
 def _atomic_savez(path: Path, **arrays):
