@@ -312,26 +312,31 @@ def point_velocity(th, dth, pv, k):
 
 
 @nb.njit(cache=True, inline="always")
-def stance_force_trig(c, s, dth, ddth, pv):
-    """Ground reaction force on the stance foot, world (Fx, Fy): M_tot (p_com'' + g y)."""
+def stance_force_trig(c, s, dth, acc, row, col, pv):
+    """Ground reaction force on the stance foot, world (Fx, Fy): M_tot (p_com'' + g y).
+
+    c, s: cos/sin of the absolute angles; dth: their rates; the angular accelerations are read
+    from acc[row, col:col + 5] (a 2-D array, so the integrator's stage table needs no view).
+    """
     ax = 0.0
     ay = 0.0
     for i in range(5):
         b = pv[_OFF_MB + i]
         w = dth[i] * dth[i]
+        dd = acc[row, col + i]
         # d2/dt2 e(th) = ddth e'(th) - dth^2 e(th),  e' = (-cos, -sin)
-        ax += b * (-ddth[i] * c[i] + w * s[i])
-        ay += b * (-ddth[i] * s[i] - w * c[i])
+        ax += b * (-dd * c[i] + w * s[i])
+        ay += b * (-dd * s[i] - w * c[i])
     return ax, ay + pv[_OFF_MTOT] * pv[_OFF_G]
 
 
 @nb.njit(cache=True)
 def stance_force(th, dth, ddth, pv):
-    """:func:`stance_force_trig` from the angles."""
+    """:func:`stance_force_trig` from the angles and a 1-D array of accelerations."""
     c = np.empty(5)
     s = np.empty(5)
     trig5(th, c, s)
-    return stance_force_trig(c, s, dth, ddth, pv)
+    return stance_force_trig(c, s, dth, ddth.reshape((1, 5)), 0, 0, pv)
 
 
 @nb.njit(cache=True)

@@ -30,7 +30,7 @@ import numpy as np
 from .config import DEFAULT_CONFIG, ModelConfig
 from .control import GAINS, REFERENCES_RAD, control_law, in_phase_one, validate_controller
 from .model import (P_FOOT2, abs_to_q, accel_abs, accel_trig_row, impact_abs, model_arrays, q_to_abs, relabel_abs,
-                    stance_force, torque_to_abs, trig5, _OFF_G, _OFF_MB, _OFF_MTOT, _OFF_PTS)
+                    stance_force, stance_force_trig, torque_to_abs, trig5, _OFF_PTS)
 
 FAILURE_REASONS = (
     "ok",
@@ -91,19 +91,6 @@ def _rk4(th, dth, c0, s0, tau, hs, pv, D, L, hb, k, tmp_th, tmp_dth, tmp_c, tmp_
         out_th[i] = th[i] + h6 * (k[0, i] + 2.0 * k[1, i] + 2.0 * k[2, i] + k[3, i])
         out_dth[i] = dth[i] + h6 * (k[0, 5 + i] + 2.0 * k[1, 5 + i] + 2.0 * k[2, 5 + i] + k[3, 5 + i])
     trig5(out_th, out_c, out_s)
-
-
-@nb.njit(cache=True, inline="always")
-def stance_force_row(c, s, dth, k, pv):
-    """Stance-foot force (world x, y) with the accelerations read from k[0, 5:10]."""
-    ax = 0.0
-    ay = 0.0
-    for i in range(5):
-        b = pv[_OFF_MB + i]
-        w = dth[i] * dth[i]
-        ax += b * (-k[0, 5 + i] * c[i] + w * s[i])
-        ay += b * (-k[0, 5 + i] * s[i] - w * c[i])
-    return ax, ay + pv[_OFF_MTOT] * pv[_OFF_G]
 
 
 @nb.njit(cache=True, inline="always")
@@ -284,7 +271,7 @@ def step_core(x_pre, slope, z, pv, opts, refs, gains, out_next, out_post,
             _rk4(th, dth, cth, sth, tau, hs, pv, D, L, hb, k, tmp_th, tmp_dth, tmp_c, tmp_s,
                  new_th, new_dth, new_c, new_s)
             # validity condition 1 at the start of the integrator step (k[0] holds the rates there)
-            grf_x, grf_y = stance_force_row(cth, sth, dth, k, pv)
+            grf_x, grf_y = stance_force_trig(cth, sth, dth, k, 0, 5, pv)
             f_n = -sf * grf_x + cf * grf_y
             f_t = cf * grf_x + sf * grf_y
             if record and n_rec < rec_cap:
