@@ -87,9 +87,13 @@ def table3(T_d, simulation=None, *, walkers: int = 20000, seed: int = 0, method:
         probs = terrain.slope_probabilities(mean, sigma, method)
         exact = markov.mfpt_exact(T_d, choice, probs)
         est2 = markov.mfpt_eigs(T_d, choice, probs)
-        mc = markov.mfpt_monte_carlo(T_d, choice, probs, n_walkers=walkers, rng=np.random.default_rng(seed + k))
+        # Monte Carlo on the chain costs walkers x MFPT steps: keep it within ~2e7 chain steps
+        n_walk = int(max(200, min(walkers, 2e7 / max(exact.mfpt, 1.0))))
+        mc = markov.mfpt_monte_carlo(T_d, choice, probs, n_walkers=n_walk, rng=np.random.default_rng(seed + k),
+                                     max_steps=int(min(1e6, max(1e3, 50 * exact.mfpt))))
         row = {"controller": ctrl, "mean_deg": mean, "sigma_deg": sigma,
                "estimation1_mean": float(mc.mean), "estimation1_std": float(mc.std),
+               "estimation1_walkers": int(mc.n_walkers), "estimation1_censored": int(mc.n_censored),
                "estimation2": float(est2.mfpt), "exact": float(exact.mfpt),
                "paper_simulation": p_sim, "paper_estimation1": p_est1, "paper_estimation2": p_est2}
         if simulation is not None:
