@@ -249,11 +249,12 @@ def test_bad_input_into_a_running_loop_changes_nothing(table, tmp_path, ros_grap
     cmd = _cmd(table, out, 1500, 100)
     cmd[cmd.index("--domain-id") + 1] = str(g.domain_id)
     proc = _start_runner(cmd, g.env, tmp_path / "runner.log")
+    ns = _wait_walking(out, proc)["namespace"]  # the run's own namespace
     qos = T.qos_profile("step")
-    pubs = {t: g.node.create_publisher(ty, t, qos) for t, ty in (
+    pubs = {t: g.node.create_publisher(ty, ns + t, qos) for t, ty in (
         ("/biped/pre_impact_state", JointState), ("/terrain/lookahead", Vector3Stamped),
         ("/terrain/slope", Vector3Stamped), ("/policy/choice", Vector3Stamped))}
-    _wait_walking(out, proc)
+    g.spin_until(lambda: all(p.get_subscription_count() >= 2 for p in pubs.values()), 30, "the loop's nodes")
     BOGUS = 10**6  # stamps far beyond the walk's sim time
 
     def header(i):
@@ -280,10 +281,10 @@ def test_bad_input_into_a_running_loop_changes_nothing(table, tmp_path, ros_grap
     assert "does not belong to the step" in logs["biped_sim_node"]
     raw = recording.read_recording(out / "bag")
     # nothing was published in reply to the garbage (the one bogus choice is our own injection)
-    replies = [m.header.stamp.sec for _, m in raw.messages[recording.CHOICE_TOPIC] if m.header.stamp.sec >= BOGUS]
+    replies = [m.header.stamp.sec for _, m in raw.get(recording.CHOICE_TOPIC) if m.header.stamp.sec >= BOGUS]
     assert replies == [BOGUS + 4]
-    assert all(m.header.stamp.sec < BOGUS for _, m in raw.messages[recording.DISTANCE_TOPIC])
-    assert [m.header.stamp.sec for _, m in raw.messages[recording.STATE_TOPIC] if m.header.stamp.sec >= BOGUS] \
+    assert all(m.header.stamp.sec < BOGUS for _, m in raw.get(recording.DISTANCE_TOPIC))
+    assert [m.header.stamp.sec for _, m in raw.get(recording.STATE_TOPIC) if m.header.stamp.sec >= BOGUS] \
         == [BOGUS, BOGUS + 1]  # only the injected ones; the simulator stepped on none of them
     tab = recording.step_table(raw)
     keep = tab.sim_time_ns < BOGUS * 10**9

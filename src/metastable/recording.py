@@ -53,8 +53,26 @@ class RawRecording:
     msgdefs: dict           # message type -> (schema encoding, schema text)
     custom_data: dict
 
-    def count(self, topic: str) -> int:
-        return len(self.messages.get(topic, []))
+    def topic(self, name: str) -> str:
+        """The recorded name of a loop topic given in the root namespace (e.g. ``/policy/choice``).
+
+        metastable-walk runs its nodes in a namespace of their own (``/walk_<pid>/policy/choice``,
+        recorded as ``custom_data.namespace``); a bag of nodes started by hand has root names.
+        """
+        ns = str(self.custom_data.get("namespace", "")).rstrip("/")
+        if ns and ns + name in self.msgtypes:
+            return ns + name
+        if name in self.msgtypes:
+            return name
+        cands = [t for t in self.msgtypes if t.endswith(name)]
+        return cands[0] if len(cands) == 1 else name
+
+    def get(self, name: str) -> list:
+        """Messages of a loop topic (root-namespace name, see :meth:`topic`)."""
+        return self.messages.get(self.topic(name), [])
+
+    def count(self, name: str) -> int:
+        return len(self.get(name))
 
 
 def _mcap_file(path: Path) -> Path:
@@ -279,10 +297,10 @@ def _kv(status) -> dict:
 
 def step_table(rec: RawRecording) -> StepTable:
     """Join the messages of every step by header stamp."""
-    states = rec.messages.get(STATE_TOPIC, [])
+    states = rec.get(STATE_TOPIC)
     by = {}
     for topic in (SLOPE_TOPIC, LOOKAHEAD_TOPIC, CHOICE_TOPIC, DISTANCE_TOPIC, FALL_TOPIC):
-        by[topic] = {_stamp_ns(m): m for _, m in rec.messages.get(topic, [])}
+        by[topic] = {_stamp_ns(m): m for _, m in rec.get(topic)}
     rows = []
     seen = set()
     for t_log, m in states:
@@ -329,10 +347,10 @@ def step_table(rec: RawRecording) -> StepTable:
         if (m := by[FALL_TOPIC].get(key)) is not None:
             tab.fell[i] = True
             tab.reason[i] = m.status[0].message if m.status else "fall"
-    for _, m in rec.messages.get(STATS_TOPIC, []):
+    for _, m in rec.get(STATS_TOPIC):
         for st in m.status:
             tab.walks.append(_kv(st) | {"message": st.message})
-    for _, m in rec.messages.get(DIAGNOSTICS_TOPIC, []):
+    for _, m in rec.get(DIAGNOSTICS_TOPIC):
         for st in m.status:
             if st.level >= 2:
                 tab.errors.append(f"{st.name}: {st.message}")

@@ -124,27 +124,33 @@ class BagWriter:
             self.closed = True
 
 
-def make_recorder_node(out_dir, *, topic_table=T.LOOP_TOPICS, depth: int = T.STEP_QOS_DEPTH,
+def make_recorder_node(out_dir, *, namespace: str = "", topic_table=None, depth: int = T.STEP_QOS_DEPTH,
                        flush_period_s: float = 0.1, custom_data: dict | None = None,
                        node_name: str = "metastable_recorder", context=None):
-    """A node that records ``topic_table`` into ``out_dir`` (must not exist yet)."""
+    """A node that records the loop topics of ``namespace`` (or ``topic_table``) into ``out_dir``
+    (which must not exist yet)."""
     from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
     from rclpy.node import Node
 
+    ns = T.validate_namespace(namespace)
+    table = T.loop_topics(ns) if topic_table is None else tuple(topic_table)
+    state_topic = T.resolve("biped/pre_impact_state", ns)
+    custom = {"namespace": ns or "/", **(custom_data or {})}
+
     class RecorderNode(Node):
         def __init__(self):
-            super().__init__(node_name, context=context)
-            self.bag = BagWriter(out_dir, topic_table, depth, custom_data)
+            super().__init__(node_name, namespace=ns or None, context=context)
+            self.bag = BagWriter(out_dir, table, depth, custom)
             self.last_message = time.monotonic()
             self._last_meta = time.monotonic()
             self.subs = []
-            for topic, msgtype, kind in topic_table:
-                cb = self._make_cb(topic, flush=(topic == T.STATE_TOPIC))
+            for topic, msgtype, kind in table:
+                cb = self._make_cb(topic, flush=(topic == state_topic))
                 self.subs.append(self.create_subscription(
                     T.message_class(msgtype), topic, cb, T.qos_profile(kind, depth), raw=True))
-            self.pub_status = self.create_publisher(DiagnosticArray, T.RECORDER_STATUS_TOPIC, 10)
+            self.pub_status = self.create_publisher(DiagnosticArray, T.resolve(T.RECORDER_STATUS, ns), 10)
             self.timer = self.create_timer(flush_period_s, self._tick)
-            self.get_logger().info(f"recording {len(topic_table)} topics to {self.bag.path}")
+            self.get_logger().info(f"recording {len(table)} topics of namespace {ns or '/'} to {self.bag.path}")
 
         def _make_cb(self, topic, flush):
             bag = self.bag
@@ -200,6 +206,7 @@ def drain(executor, node, quiet_s: float = 0.3, max_s: float = 5.0) -> None:
 def parse_args(argv):
     ap = argparse.ArgumentParser(prog="metastable-record", description=__doc__.splitlines()[0])
     ap.add_argument("out", help="bag directory to create (must not exist)")
+    ap.add_argument("--namespace", default="", help="namespace of the run whose loop topics are recorded")
     ap.add_argument("--qos-depth", type=int, default=T.STEP_QOS_DEPTH)
     ap.add_argument("--flush-period", type=float, default=0.1, help="longest time between flushes [s]")
     ap.add_argument("--custom", action="append", default=[], metavar="KEY=VALUE",
@@ -227,8 +234,8 @@ def main(args=None) -> int:
     try:
         from rclpy.experimental import EventsExecutor
         ex = EventsExecutor()
-        node = make_recorder_node(opts.out, depth=opts.qos_depth, flush_period_s=opts.flush_period,
-                                  custom_data=custom)
+        node = make_recorder_node(opts.out, namespace=opts.namespace, depth=opts.qos_depth,
+                                  flush_period_s=opts.flush_period, custom_data=custom)
         ex.add_node(node)
         while stop["sig"] is None and rclpy.ok():
             ex.spin_once(timeout_sec=0.1)

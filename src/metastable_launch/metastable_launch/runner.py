@@ -80,6 +80,9 @@ def build_parser():
     ap.add_argument("--far-factor", type=float, default=1.0, help="far-from-mesh threshold in units of d_max")
     ap.add_argument("--out", default=None, help="run folder (default runs/walk-<time>-<pid>); the bag is <out>/bag")
     ap.add_argument("--domain-id", type=int, default=None, help="ROS_DOMAIN_ID (0..101; default from the pid)")
+    ap.add_argument("--namespace", default=None,
+                    help="ROS namespace of the run's nodes and topics (default /walk_<pid>: runs sharing a "
+                         "domain stay apart; '/' = the root namespace)")
     ap.add_argument("--single-process", action="store_true", help="run all nodes in this process")
     ap.add_argument("--executor", choices=("events", "single"), default="events")
     ap.add_argument("--timeout", type=float, default=0.0, help="give up after this many seconds (0 = never)")
@@ -154,9 +157,10 @@ def resolve_config(a) -> dict:
     }
 
 
-def write_params_yaml(params: dict, path: Path) -> Path:
-    """A ROS 2 parameters file (JSON is valid YAML; strings stay strings)."""
-    doc = {node: {"ros__parameters": p} for node, p in params.items()}
+def write_params_yaml(params: dict, path: Path, namespace: str = "") -> Path:
+    """A ROS 2 parameters file keyed by fully qualified node names (JSON is valid YAML; strings stay
+    strings)."""
+    doc = {f"{namespace}/{node}": {"ros__parameters": p} for node, p in params.items()}
     path.write_text(json.dumps(doc, indent=2) + "\n")
     return path
 
@@ -168,17 +172,20 @@ def write_params_yaml(params: dict, path: Path) -> Path:
 class Monitor:
     """The runner's own node: watches walk statistics and the recorder's counts."""
 
-    def __init__(self, context=None):
+    def __init__(self, namespace: str = "", context=None):
         import rclpy
         from diagnostic_msgs.msg import DiagnosticArray
 
+        self.ns = T.validate_namespace(namespace)
         self.node = rclpy.create_node(f"metastable_walk_{os.getpid()}", context=context)
         self.done = None
         self.walks = 0
         self.recorder_counts = {}
         self.recorder_closed = False
-        self.node.create_subscription(DiagnosticArray, T.STATS_TOPIC, self._on_stats, T.qos_profile("step"))
-        self.node.create_subscription(DiagnosticArray, T.RECORDER_STATUS_TOPIC, self._on_recorder, 10)
+        self.state_topic = T.resolve("biped/pre_impact_state", self.ns)
+        self.stats_topic = T.resolve("biped/walk_stats", self.ns)
+        self.node.create_subscription(DiagnosticArray, self.stats_topic, self._on_stats, T.qos_profile("step"))
+        self.node.create_subscription(DiagnosticArray, T.resolve(T.RECORDER_STATUS, self.ns), self._on_recorder, 10)
 
     def _on_stats(self, msg):
         for st in msg.status:
@@ -200,9 +207,9 @@ class Monitor:
 
     def recorder_has(self, n: int) -> bool:
         c = self.recorder_counts
-        loop = ("/biped/pre_impact_state", "/terrain/slope", "/terrain/lookahead", "/policy/choice",
-                "/policy/mesh_distance")
-        return bool(c) and all(c.get(t, 0) >= n for t in loop) and c.get(T.STATS_TOPIC, 0) >= 1
+        loop = [T.resolve(t, self.ns) for t in ("biped/pre_impact_state", "terrain/slope", "terrain/lookahead",
+                                                "policy/choice", "policy/mesh_distance")]
+        return bool(c) and all(c.get(t, 0) >= n for t in loop) and c.get(self.stats_topic, 0) >= 1
 
 
 def _say(a, text):
@@ -228,9 +235,14 @@ def run(a) -> int:
     except ValueError as exc:
         print(f"metastable-walk: error: {exc}", file=sys.stderr)
         return 2
+    try:
+        ns = T.validate_namespace(f"/walk_{os.getpid()}" if a.namespace is None else a.namespace)
+    except ValueError as exc:
+        print(f"metastable-walk: error: {exc}", file=sys.stderr)
+        return 2
     env = dds.dds_env(domain, logs / "ros")
     dds.apply_dds_env(domain, logs / "ros")
-    params_file = write_params_yaml(params, out / "params.yaml")
+    params_file = write_params_yaml(params, out / "params.yaml", ns)
     janitor = dds.ShmJanitor()
     stop = {"sig": None}
 
@@ -247,17 +259,18 @@ def run(a) -> int:
     exit_codes: dict = {}
     t_start = time.monotonic()
     try:
-        monitor = Monitor()
+        monitor = Monitor(ns)
         from rclpy.experimental import EventsExecutor
         from rclpy.executors import SingleThreadedExecutor
         ex = EventsExecutor() if a.executor == "events" else SingleThreadedExecutor()
         ex.add_node(monitor.node)
-        _say(a, f"domain {domain}, policy {params['switching_policy_node']['policy_path']}, out {out}")
+        _say(a, f"domain {domain}, namespace {ns or '/'}, policy {params['switching_policy_node']['policy_path']}, "
+                f"out {out}")
         if a.single_process:
-            inproc = _start_in_process(params, bag, a, ex)
+            inproc = _start_in_process(params, bag, a, ex, ns)
         else:
-            procs = _start_processes(params_file, bag, env, logs, a)
-        (out / "pids.json").write_text(json.dumps({"runner": os.getpid(), "domain_id": domain,
+            procs = _start_processes(params_file, bag, env, logs, a, ns)
+        (out / "pids.json").write_text(json.dumps({"runner": os.getpid(), "domain_id": domain, "namespace": ns,
                                                    **{n: p.pid for n, p in procs.items()}}) + "\n")
         rc = _supervise(a, ex, monitor, procs, stop, t_start)
     except RunError as exc:
@@ -278,15 +291,16 @@ def run(a) -> int:
     return _report(a, out, bag, rc, stop, time.monotonic() - t_start, exit_codes)
 
 
-def _start_processes(params_file, bag, env, logs, a) -> dict:
+def _start_processes(params_file, bag, env, logs, a, ns) -> dict:
     procs = {}
     for name, module in NODE_MODULES.items():
         args = [sys.executable, "-m", module]
         if name == "recorder":
-            args += [str(bag), "--qos-depth", str(T.STEP_QOS_DEPTH)]
+            args += [str(bag), "--qos-depth", str(T.STEP_QOS_DEPTH), "--namespace", ns]
+            args += ["--ros-args"]
         else:
             args += ["--executor", a.executor]
-        args += ["--ros-args", "--params-file", str(params_file)]
+            args += ["--ros-args", "--params-file", str(params_file), *T.ros_remap_args(ns)]
         fh = open(logs / f"{name}.log", "wb")
         procs[name] = subprocess.Popen(args, env=env, stdin=subprocess.DEVNULL, stdout=fh, stderr=subprocess.STDOUT,
                                        preexec_fn=pdeathsig_preexec(signal.SIGTERM, nice=RECORDER_NICE if name == "recorder" else 0),
@@ -295,7 +309,7 @@ def _start_processes(params_file, bag, env, logs, a) -> dict:
     return procs
 
 
-def _start_in_process(params, bag, a, ex) -> list:
+def _start_in_process(params, bag, a, ex, ns) -> list:
     from rclpy.parameter import Parameter
 
     from biped_sim_node.node import BipedSimNode
@@ -304,14 +318,17 @@ def _start_in_process(params, bag, a, ex) -> list:
 
     from .recorder import make_recorder_node
 
-    def ov(d):
-        return [Parameter(k, value=v) for k, v in d.items()]
+    def kw(d):
+        k = {"parameter_overrides": [Parameter(n, value=v) for n, v in d.items()]}
+        if ns:  # the same namespace and remaps the separate processes get
+            k["cli_args"] = ["--ros-args", *T.ros_remap_args(ns)]
+        return k
 
     try:
-        rec = make_recorder_node(bag)
-        nodes = [rec, SwitchingPolicyNode(parameter_overrides=ov(params["switching_policy_node"])),
-                 TerrainNode(parameter_overrides=ov(params["terrain_node"])),
-                 BipedSimNode(parameter_overrides=ov(params["biped_sim_node"]))]
+        rec = make_recorder_node(bag, namespace=ns)
+        nodes = [rec, SwitchingPolicyNode(**kw(params["switching_policy_node"])),
+                 TerrainNode(**kw(params["terrain_node"])),
+                 BipedSimNode(**kw(params["biped_sim_node"]))]
     except (ValueError, RuntimeError) as exc:
         raise RunError(f"could not start the nodes: {exc}") from None
     for n in nodes:
@@ -331,7 +348,7 @@ def _supervise(a, ex, monitor, procs, stop, t_start) -> int:
         for name, p in procs.items():
             if p.poll() is not None:
                 raise RunError(f"{name} exited with code {p.returncode} before the walk ended", code=1)
-        n_state = monitor.recorder_counts.get(T.STATE_TOPIC, 0)
+        n_state = monitor.recorder_counts.get(monitor.state_topic, 0)
         if t_first is None and n_state > 0:
             t_first = time.monotonic()
             _say(a, f"discovery done, first step after {t_first - t_start:.2f} s")
@@ -344,7 +361,7 @@ def _supervise(a, ex, monitor, procs, stop, t_start) -> int:
             t_done = t_done or now
             if now - t_done > RECORDER_GRACE_S:
                 raise RunError(f"the walk finished ({n_done} decisions) but the recorder holds only "
-                               f"{monitor.recorder_counts.get(T.STATE_TOPIC, 0)} states after "
+                               f"{monitor.recorder_counts.get(monitor.state_topic, 0)} states after "
                                f"{RECORDER_GRACE_S:g} s", code=1)
         if a.timeout and now - t_start > a.timeout:
             _say(a, f"timeout after {a.timeout:g} s: stopping")

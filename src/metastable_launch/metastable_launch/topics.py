@@ -1,25 +1,61 @@
-"""The topics of the step loop (names as resolved in the root namespace), their types and QoS."""
+"""The topics of the step loop, their types and QoS, resolved in a run's namespace.
+
+The nodes use relative names (``biped/pre_impact_state`` ...) plus the conventional absolute
+``/clock`` and ``/diagnostics``. ``metastable-walk`` starts every node of a run in its own
+namespace (default ``/walk_<pid>``) and remaps ``/clock`` and ``/diagnostics`` into it, so two runs
+that happen to share a ROS_DOMAIN_ID still cannot exchange a single message.
+"""
 
 from __future__ import annotations
 
 STEP_QOS_DEPTH = 5000
 
-# (topic, type, qos) -- qos "step": reliable, transient local, keep last STEP_QOS_DEPTH;
-# "diagnostics": reliable, volatile, keep last 100.
-LOOP_TOPICS = (
-    ("/biped/pre_impact_state", "sensor_msgs/msg/JointState", "step"),
-    ("/terrain/lookahead", "geometry_msgs/msg/Vector3Stamped", "step"),
-    ("/terrain/slope", "geometry_msgs/msg/Vector3Stamped", "step"),
-    ("/policy/choice", "geometry_msgs/msg/Vector3Stamped", "step"),
-    ("/policy/mesh_distance", "geometry_msgs/msg/Vector3Stamped", "step"),
-    ("/biped/fall", "diagnostic_msgs/msg/DiagnosticArray", "step"),
-    ("/biped/walk_stats", "diagnostic_msgs/msg/DiagnosticArray", "step"),
-    ("/clock", "rosgraph_msgs/msg/Clock", "step"),
-    ("/diagnostics", "diagnostic_msgs/msg/DiagnosticArray", "diagnostics"),
+# (name relative to the run namespace, type, qos) -- qos "step": reliable, transient local, keep
+# last STEP_QOS_DEPTH; "diagnostics": reliable, volatile, keep last 100.
+LOOP = (
+    ("biped/pre_impact_state", "sensor_msgs/msg/JointState", "step"),
+    ("terrain/lookahead", "geometry_msgs/msg/Vector3Stamped", "step"),
+    ("terrain/slope", "geometry_msgs/msg/Vector3Stamped", "step"),
+    ("policy/choice", "geometry_msgs/msg/Vector3Stamped", "step"),
+    ("policy/mesh_distance", "geometry_msgs/msg/Vector3Stamped", "step"),
+    ("biped/fall", "diagnostic_msgs/msg/DiagnosticArray", "step"),
+    ("biped/walk_stats", "diagnostic_msgs/msg/DiagnosticArray", "step"),
+    ("clock", "rosgraph_msgs/msg/Clock", "step"),
+    ("diagnostics", "diagnostic_msgs/msg/DiagnosticArray", "diagnostics"),
 )
-STATE_TOPIC = "/biped/pre_impact_state"
-STATS_TOPIC = "/biped/walk_stats"
-RECORDER_STATUS_TOPIC = "/recorder/status"
+GLOBAL_NAMES = ("clock", "diagnostics")  # absolute (/clock, /diagnostics) in the nodes' code
+RECORDER_STATUS = "recorder/status"
+
+
+def validate_namespace(ns: str) -> str:
+    """'' (root) or '/a/b' with ROS name characters; returns it without a trailing slash."""
+    ns = (ns or "").rstrip("/")
+    if ns and not ns.startswith("/"):
+        ns = "/" + ns
+    for part in ns.split("/")[1:]:
+        if not part or not (part[0].isalpha() or part[0] == "_") or not all(c.isalnum() or c == "_" for c in part):
+            raise ValueError(f"invalid ROS namespace {ns!r}")
+    return ns
+
+
+def resolve(name: str, namespace: str = "") -> str:
+    return f"{validate_namespace(namespace)}/{name}"
+
+
+def loop_topics(namespace: str = "") -> tuple:
+    """(absolute topic, type, qos kind) of every loop topic in ``namespace``."""
+    return tuple((resolve(n, namespace), t, k) for n, t, k in LOOP)
+
+
+def ros_remap_args(namespace: str) -> list:
+    """ROS arguments that put a node into ``namespace`` with /clock and /diagnostics inside it."""
+    ns = validate_namespace(namespace)
+    if not ns:
+        return []
+    args = ["-r", f"__ns:={ns}"]
+    for n in GLOBAL_NAMES:
+        args += ["-r", f"/{n}:={ns}/{n}"]
+    return args
 
 
 def qos_profile(kind: str, depth: int = STEP_QOS_DEPTH):
@@ -38,3 +74,10 @@ def message_class(msgtype: str):
     import importlib
     pkg, _, name = msgtype.split("/")
     return getattr(importlib.import_module(f"{pkg}.msg"), name)
+
+
+# root-namespace names (nodes started by hand, tests)
+LOOP_TOPICS = loop_topics("")
+STATE_TOPIC = resolve("biped/pre_impact_state")
+STATS_TOPIC = resolve("biped/walk_stats")
+RECORDER_STATUS_TOPIC = resolve(RECORDER_STATUS)

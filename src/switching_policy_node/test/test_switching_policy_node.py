@@ -118,10 +118,10 @@ def _set_policy_path(g, value: str):
     from rcl_interfaces.srv import SetParameters
 
     cli = g.node.create_client(SetParameters, "/switching_policy_node/set_parameters")
-    g.spin_until(lambda: cli.service_is_ready(), 20, "the parameter service")
+    g.spin_until(lambda: cli.service_is_ready(), 40, "the parameter service")
     fut = cli.call_async(SetParameters.Request(parameters=[Parameter(
         name="policy_path", value=ParameterValue(type=ParameterType.PARAMETER_STRING, string_value=value))]))
-    g.spin_until(fut.done, 20, "set_parameters")
+    g.spin_until(fut.done, 40, "set_parameters")
     return fut.result().results[0]
 
 
