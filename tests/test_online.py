@@ -349,3 +349,16 @@ def test_protocol_helpers():
         online.state_from_joint_arrays([], [1] * 4, [2] * 5)
     with pytest.raises(ValueError, match="joint names"):
         online.state_from_joint_arrays(["a"] * 5, [1] * 5, [2] * 5)
+
+
+def test_predictor_learns_alternation_and_persistence():
+    s = SimulatorSession(X0, object(), step_fn=fake_step)
+    assert s.predict_controller() == (1, 0.5)
+    for k in range(20):
+        s.apply(1 + k % 2, 0.0)
+    c, p = s.predict_controller()
+    assert c == 1 + 20 % 2 and p > 0.9  # alternating: after a 2 comes a 1
+    s2 = SimulatorSession(X0, object(), step_fn=fake_step)
+    for _ in range(10):
+        s2.apply(2, 0.0)
+    assert s2.predict_controller()[0] == 2 and s2.predict_controller()[1] > 0.9

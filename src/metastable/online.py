@@ -433,6 +433,7 @@ class SimulatorSession:
         self._current: PreImpact | None = None
         self._prefetched = None
         self._last_controller = None
+        self._transitions: dict = {}
         self.prefetch_hits = 0
         self.prefetch_misses = 0
         self._next_global = 0
@@ -496,6 +497,18 @@ class SimulatorSession:
         """Controller of the most recent step taken (None before the first step)."""
         return self._last_controller
 
+    def predict_controller(self) -> tuple[int, float]:
+        """Guess the coming decision from the decisions so far: (controller, estimated probability).
+
+        A first-order predictor (like a branch predictor): counts of (previous controller -> next
+        controller) with a Laplace prior. It knows nothing of the policy; a policy that alternates
+        or keeps its controller is learnt within a few steps. Used only to decide what to
+        :meth:`prefetch`.
+        """
+        row = self._transitions.get(self._last_controller, {})
+        n1, n2 = row.get(1, 0) + 1, row.get(2, 0) + 1
+        return (1, n1 / (n1 + n2)) if n1 >= n2 else (2, n2 / (n1 + n2))
+
     def prefetch(self, controller, slope_rad) -> None:
         """Compute the step from the current state for a *guessed* controller ahead of the decision.
 
@@ -524,6 +537,8 @@ class SimulatorSession:
             res = self._step_fn(start.state, s, c, self.config)
             if pre is not None:
                 self.prefetch_misses += 1
+        row = self._transitions.setdefault(self._last_controller, {})
+        row[c] = row.get(c, 0) + 1
         self._last_controller = c
         stats = self.walks[-1]
         stats.controller_counts[c] = stats.controller_counts.get(c, 0) + 1

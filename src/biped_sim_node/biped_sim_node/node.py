@@ -87,7 +87,7 @@ class BipedSimNode(Node):
         self.start_timeout = float(gp("start_timeout_s").value)
         self.stall_warn = float(gp("stall_warn_s").value)
         self.speculate = bool(gp("speculate").value)
-        self._guess_default = int(gp("gait_controller").value)
+        self.min_confidence = float(gp("speculate_min_confidence").value)
         params = {n: gp(n).value for n in ("gait_controller", "gait_slope_deg", "model_config_json",
                                             "max_steps", "max_falls", "reset_on_fall")}
         try:
@@ -161,9 +161,12 @@ class BipedSimNode(Node):
           "time [s]; 0 = wait forever.", fr=(0.0, 1e6))
         d("stall_warn_s", 5.0, "Warn when the inputs of a step have not arrived within this time [s].",
           fr=(0.0, 1e6))
-        d("speculate", True, "When the slope arrives before the choice, compute the step for the previous "
-          "step's controller while waiting (the step map is pure: a correct guess gives the identical "
-          "result sooner, a wrong one is recomputed).")
+        d("speculate", True, "When the slope arrives before the choice, compute the step for the likely "
+          "controller while waiting (the step map is pure: a correct guess gives the identical result "
+          "sooner, a wrong one is recomputed). The guess comes from the decisions so far "
+          "(SimulatorSession.predict_controller).")
+        d("speculate_min_confidence", 0.75, "Guess only when the predicted controller's estimated "
+          "probability is at least this (a wrong guess costs a whole extra step).", fr=(0.5, 1.0))
         d("qos_depth", 5000, "History depth of the step-loop topics (reliable, transient local, keep last).",
           ir=(10, 1_000_000))
 
@@ -276,7 +279,9 @@ class BipedSimNode(Node):
             self._error(f"rejected slope for {msg.header.frame_id!r}: {exc}", msg.header)
             return
         if self._choice is None and self.speculate:
-            self.session.prefetch(self.session.last_controller or self._guess_default, self._slope)
+            guess, p = self.session.predict_controller()
+            if p >= self.min_confidence:
+                self.session.prefetch(guess, self._slope)
         self._try_step()
 
     def on_choice(self, msg: Vector3Stamped) -> None:
