@@ -79,7 +79,8 @@ def build_parser():
                     help="the simulator waits for the choice before computing the step (no guess)")
     ap.add_argument("--far-factor", type=float, default=1.0, help="far-from-mesh threshold in units of d_max")
     ap.add_argument("--out", default=None, help="run folder (default runs/walk-<time>-<pid>); the bag is <out>/bag")
-    ap.add_argument("--domain-id", type=int, default=None, help="ROS_DOMAIN_ID (0..101; default from the pid)")
+    ap.add_argument("--domain-id", type=int, default=None,
+                    help="ROS_DOMAIN_ID (0..101; default: $ROS_DOMAIN_ID if set, else derived from the pid)")
     ap.add_argument("--namespace", default=None,
                     help="ROS namespace of the run's nodes and topics (default /walk_<pid>: runs sharing a "
                          "domain stay apart; '/' = the root namespace)")
@@ -231,7 +232,12 @@ def run(a) -> int:
     logs = out / "logs"
     logs.mkdir(parents=True, exist_ok=True)
     try:
-        domain = dds.validate_domain_id(a.domain_id) if a.domain_id is not None else dds.domain_id_for()
+        if a.domain_id is not None:
+            domain = dds.validate_domain_id(a.domain_id)
+        elif os.environ.get("ROS_DOMAIN_ID", "").strip():
+            domain = dds.validate_domain_id(os.environ["ROS_DOMAIN_ID"])
+        else:
+            domain = dds.domain_id_for()
     except ValueError as exc:
         print(f"metastable-walk: error: {exc}", file=sys.stderr)
         return 2
