@@ -430,10 +430,17 @@ def plot_table(tab: StepTable, out_png, title: str | None = None) -> Path:
         ax[1].plot(x, np.degrees(tab.lookahead_rad), ".", ms=2, label="lookahead")
     ax[1].set_ylabel("slope [deg]")
     ax[1].legend(loc="upper right", fontsize=8)
-    ax[2].step(x, tab.controller, where="post", lw=0.9, color="k")
+    ax[2].plot(x, tab.controller, "|", ms=6, color="k", alpha=0.6)
     ax[2].set_yticks([1, 2])
     ax[2].set_ylim(0.5, 2.5)
     ax[2].set_ylabel("controller")
+    if len(tab) > 1:  # share of zeta_2 over a sliding window: readable when the choice alternates
+        w = max(5, min(50, len(tab) // 20))
+        share = np.convolve((tab.controller == 2).astype(float), np.ones(w) / w, mode="same")
+        tw = ax[2].twinx()
+        tw.plot(x, share, color="tab:red", lw=1.0)
+        tw.set_ylim(-0.05, 1.05)
+        tw.set_ylabel(f"share of 2 ({w} steps)", color="tab:red", fontsize=8)
     ax[2].set_xlabel("decision (pre-impact state) index")
     for a in ax:
         for i in np.flatnonzero(tab.fell):
