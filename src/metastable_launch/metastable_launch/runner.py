@@ -282,6 +282,11 @@ def run(a) -> int:
     except RunError as exc:
         print(f"metastable-walk: error: {exc}", file=sys.stderr)
         rc = exc.code
+    except Exception as exc:  # noqa: BLE001 - e.g. a node's callback failing in --single-process
+        import traceback
+        traceback.print_exc()
+        print(f"metastable-walk: error: {type(exc).__name__}: {exc}", file=sys.stderr)
+        rc = 1
     finally:
         codes = _stop_all(procs, inproc, settle=lambda: _settle(ex, monitor) if monitor is not None else None)
         exit_codes.update(codes)
