@@ -245,6 +245,14 @@ def cmd_identify(a) -> int:
     return 0
 
 
+# ----------------------------------------------------------------------------- inspect
+
+def cmd_inspect(a) -> int:
+    from .recording import inspect_main
+
+    return int(inspect_main(a.args) or 0)
+
+
 # ----------------------------------------------------------------------------- parser
 
 def build_parser() -> argparse.ArgumentParser:
@@ -300,6 +308,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--variants", nargs="*", choices=sorted(VARIANTS))
     p.set_defaults(func=cmd_identify)
 
+    p = sub.add_parser("inspect", help="read a walk recording (MCAP / rosbag2 folder / run folder) back",
+                       description="Per-step table (step, state, slope, choice, fall) of a recorded walk; "
+                       "--plot FILE renders joint angles, slope and controller over steps. All options: "
+                       "metastable inspect RECORDING --help.", add_help=False)
+    p.add_argument("args", nargs=argparse.REMAINDER, help="RECORDING [--plot out.png] [--json] [--all] [--limit N]")
+    p.set_defaults(func=cmd_inspect)
+
     for register in _extra_commands():
         register(sub)
     return ap
@@ -313,15 +328,15 @@ def _extra_commands():
         regs.append(reg_pipeline)
     except ImportError:
         pass
-    try:
-        from .recording import register_cli as reg_recording
-        regs.append(reg_recording)
-    except ImportError:
-        pass
     return regs
 
 
 def main(argv=None) -> int:
+    argv = sys.argv[1:] if argv is None else list(argv)
+    if argv[:1] == ["inspect"]:  # the recording reader has its own parser (and --help)
+        from .recording import inspect_main
+
+        return int(inspect_main(argv[1:]) or 0)
     ap = build_parser()
     a = ap.parse_args(argv)
     try:
