@@ -11,7 +11,7 @@ fi
 .venv/bin/pip install -q --upgrade pip >/dev/null 2>&1 || true
 quiet .venv/bin/pip install -q -r requirements.txt
 quiet .venv/bin/pip install -q --no-deps -e .
-for pkg in src/terrain_node src/biped_sim_node src/switching_policy_node src/metastable_launch; do
+for pkg in src/metastable_node_common src/terrain_node src/biped_sim_node src/switching_policy_node src/metastable_launch; do
   if [ -f "$pkg/setup.py" ]; then
     quiet .venv/bin/pip install -q --no-deps -e "$pkg"
   fi

@@ -9,18 +9,14 @@ The slope depends only on the seed and the global step index in the frame_id.
 
 from __future__ import annotations
 
-import argparse
-import signal
 import sys
 
-import rclpy
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from geometry_msgs.msg import Vector3Stamped
 from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor
-from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 from rclpy.node import Node
+from metastable_node_common.runtime import run_node
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
-from rclpy.utilities import remove_ros_args
 from sensor_msgs.msg import JointState
 
 from metastable import online, terrain
@@ -130,76 +126,8 @@ class TerrainNode(Node):
         self._highest = max(self._highest, g)
 
 
-def make_executor(kind: str):
-    if kind == "events":
-        from rclpy.experimental import EventsExecutor
-        return EventsExecutor()
-    if kind == "single":
-        return SingleThreadedExecutor()
-    raise ValueError(f"unknown executor {kind!r}")
-
-
-_STOP = []
-
-
-def _on_signal(signum, _frame):
-    _STOP.append(signum)
-
-
-def install_signal_handlers() -> None:
-    """Python-level SIGINT/SIGTERM handlers that only take note, installed *before* rclpy.init so
-    that rclpy's handlers (which shut the context down) chain to them instead of raising
-    KeyboardInterrupt inside executor code (which aborts the EventsExecutor)."""
-    signal.signal(signal.SIGINT, _on_signal)
-    signal.signal(signal.SIGTERM, _on_signal)
-
-
-def spin(ex) -> None:
-    """Spin until SIGINT/SIGTERM (or the context shuts down). EventsExecutor.spin() of rclpy 7.1
-    does not dispatch here, so both executors are driven by spin_once."""
-    while rclpy.ok() and not _STOP:
-        ex.spin_once(timeout_sec=0.1)
-
-
-def parse_args(argv):
-    ap = argparse.ArgumentParser(prog="terrain_node", description=__doc__.splitlines()[0])
-    ap.add_argument("--executor", choices=("events", "single"), default="events",
-                    help="rclpy executor: EventsExecutor (default, lowest latency) or SingleThreadedExecutor")
-    return ap.parse_args(argv)
-
-
 def main(args=None) -> int:
-    argv = sys.argv if args is None else args
-    try:
-        opts = parse_args(remove_ros_args(argv)[1:])
-        install_signal_handlers()
-        rclpy.init(args=argv)
-    except Exception as exc:  # noqa: BLE001 - malformed --ros-args: say so, no traceback
-        print(f"{PROG}: {exc}", file=sys.stderr)
-        return 2
-    node = None
-    rc = 0
-    try:
-        node = TerrainNode()
-        ex = make_executor(opts.executor)
-        ex.add_node(node)
-        spin(ex)
-    except (KeyboardInterrupt, ExternalShutdownException):
-        pass
-    except ValueError as exc:  # bad parameters: nothing to run
-        if rclpy.ok():
-            print(f"{PROG}: {exc}", file=sys.stderr)
-            rc = 2
-    except Exception as exc:  # noqa: BLE001
-        if rclpy.ok():
-            raise
-        print(f"{PROG}: stopped during start-up ({type(exc).__name__})", file=sys.stderr)  # SIGINT/SIGTERM
-    finally:
-        if node is not None:
-            node.destroy_node()
-        rclpy.try_shutdown()
-        install_signal_handlers()  # rclpy restores the default disposition: a late second signal must not kill us
-    return rc
+    return run_node(PROG, __doc__.splitlines()[0], TerrainNode, args, config_errors=(ValueError,))
 
 
 if __name__ == "__main__":

@@ -1,0 +1,38 @@
+"""run_node without a ROS graph: argument errors and configuration errors exit 2 in one line."""
+
+import os
+import subprocess
+import sys
+import tempfile
+
+import pytest
+
+CODE = """
+import sys
+from metastable_node_common.runtime import run_node
+def factory():
+    raise ValueError("parameter seed must be >= 0")
+sys.exit(run_node("demo_node", "demo", factory, sys.argv))
+"""
+
+
+def _env():
+    env = dict(os.environ)
+    env.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
+    env.setdefault("FASTDDS_BUILTIN_TRANSPORTS", "SHM")
+    env.setdefault("ROS_DOMAIN_ID", str(os.getpid() % 90 + 5))
+    env["ROS_LOG_DIR"] = tempfile.mkdtemp()
+    return env
+
+
+@pytest.mark.parametrize("extra,msg", [([], "parameter seed must be >= 0"), (["--executor", "bogus"], "invalid choice")])
+def test_run_node_exits_2_with_one_line(extra, msg):
+    p = subprocess.run([sys.executable, "-c", CODE, *extra], capture_output=True, text=True, timeout=120, env=_env())
+    assert p.returncode == 2 and msg in p.stderr
+
+
+def test_make_executor_rejects_unknown_kind():
+    from metastable_node_common.runtime import make_executor
+
+    with pytest.raises(ValueError, match="unknown executor"):
+        make_executor("multi")
