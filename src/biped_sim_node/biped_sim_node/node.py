@@ -29,27 +29,16 @@ from geometry_msgs.msg import Vector3Stamped
 from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor
 from rclpy.exceptions import ParameterUninitializedException
 from rclpy.node import Node
+from metastable_node_common.loop import (
+    STATE_TOPIC, SLOPE_TOPIC, CHOICE_TOPIC, FALL_TOPIC, STATS_TOPIC, CLOCK_TOPIC, DIAGNOSTICS_TOPIC,
+    step_qos)
 from metastable_node_common.runtime import run_node
-from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 from rosgraph_msgs.msg import Clock
 from sensor_msgs.msg import JointState
 
 from metastable import online
 
 PROG = "biped_sim_node"
-STATE_TOPIC = "biped/pre_impact_state"
-SLOPE_TOPIC = "terrain/slope"
-CHOICE_TOPIC = "policy/choice"
-FALL_TOPIC = "biped/fall"
-STATS_TOPIC = "biped/walk_stats"
-CLOCK_TOPIC = "/clock"
-DIAGNOSTICS_TOPIC = "/diagnostics"
-
-
-def step_qos(depth: int) -> QoSProfile:
-    """QoS of the step loop: reliable, transient-local (late matches still get every sample), deep keep-last."""
-    return QoSProfile(reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.TRANSIENT_LOCAL,
-                      history=HistoryPolicy.KEEP_LAST, depth=depth)
 
 
 def _key(header) -> int:

@@ -8,22 +8,24 @@ that happen to share a ROS_DOMAIN_ID still cannot exchange a single message.
 
 from __future__ import annotations
 
+from metastable_node_common import loop
+
 STEP_QOS_DEPTH = 5000
 
 # (name relative to the run namespace, type, qos) -- qos "step": reliable, transient local, keep
 # last STEP_QOS_DEPTH; "diagnostics": reliable, volatile, keep last 100.
 LOOP = (
-    ("biped/pre_impact_state", "sensor_msgs/msg/JointState", "step"),
-    ("terrain/lookahead", "geometry_msgs/msg/Vector3Stamped", "step"),
-    ("terrain/slope", "geometry_msgs/msg/Vector3Stamped", "step"),
-    ("policy/choice", "geometry_msgs/msg/Vector3Stamped", "step"),
-    ("policy/mesh_distance", "geometry_msgs/msg/Vector3Stamped", "step"),
-    ("biped/fall", "diagnostic_msgs/msg/DiagnosticArray", "step"),
-    ("biped/walk_stats", "diagnostic_msgs/msg/DiagnosticArray", "step"),
-    ("clock", "rosgraph_msgs/msg/Clock", "step"),
-    ("diagnostics", "diagnostic_msgs/msg/DiagnosticArray", "diagnostics"),
+    (loop.STATE_TOPIC, "sensor_msgs/msg/JointState", "step"),
+    (loop.LOOKAHEAD_TOPIC, "geometry_msgs/msg/Vector3Stamped", "step"),
+    (loop.SLOPE_TOPIC, "geometry_msgs/msg/Vector3Stamped", "step"),
+    (loop.CHOICE_TOPIC, "geometry_msgs/msg/Vector3Stamped", "step"),
+    (loop.DISTANCE_TOPIC, "geometry_msgs/msg/Vector3Stamped", "step"),
+    (loop.FALL_TOPIC, "diagnostic_msgs/msg/DiagnosticArray", "step"),
+    (loop.STATS_TOPIC, "diagnostic_msgs/msg/DiagnosticArray", "step"),
+    (loop.CLOCK_TOPIC.lstrip("/"), "rosgraph_msgs/msg/Clock", "step"),
+    (loop.DIAGNOSTICS_TOPIC.lstrip("/"), "diagnostic_msgs/msg/DiagnosticArray", "diagnostics"),
 )
-GLOBAL_NAMES = ("clock", "diagnostics")  # absolute (/clock, /diagnostics) in the nodes' code
+GLOBAL_NAMES = (loop.CLOCK_TOPIC.lstrip("/"), loop.DIAGNOSTICS_TOPIC.lstrip("/"))  # absolute (/clock, /diagnostics) in the nodes' code
 RECORDER_STATUS = "recorder/status"
 
 
@@ -78,6 +80,6 @@ def message_class(msgtype: str):
 
 # root-namespace names (nodes started by hand, tests)
 LOOP_TOPICS = loop_topics("")
-STATE_TOPIC = resolve("biped/pre_impact_state")
-STATS_TOPIC = resolve("biped/walk_stats")
+STATE_TOPIC = resolve(loop.STATE_TOPIC)
+STATS_TOPIC = resolve(loop.STATS_TOPIC)
 RECORDER_STATUS_TOPIC = resolve(RECORDER_STATUS)

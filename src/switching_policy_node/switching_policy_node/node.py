@@ -29,25 +29,15 @@ from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from geometry_msgs.msg import Vector3Stamped
 from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor, SetParametersResult
 from rclpy.node import Node
+from metastable_node_common.loop import (
+    STATE_TOPIC, LOOKAHEAD_TOPIC, CHOICE_TOPIC, DISTANCE_TOPIC, DIAGNOSTICS_TOPIC, step_qos)
 from metastable_node_common.runtime import run_node
-from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 from sensor_msgs.msg import JointState
 
 from metastable import online
 
 PROG = "switching_policy_node"
-STATE_TOPIC = "biped/pre_impact_state"
-LOOKAHEAD_TOPIC = "terrain/lookahead"
-CHOICE_TOPIC = "policy/choice"
-DISTANCE_TOPIC = "policy/mesh_distance"
-DIAGNOSTICS_TOPIC = "/diagnostics"
 MAX_PENDING = 1000  # unmatched inputs kept per topic (oldest dropped first)
-
-
-def step_qos(depth: int) -> QoSProfile:
-    """QoS of the step loop: reliable, transient-local (late matches still get every sample), deep keep-last."""
-    return QoSProfile(reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.TRANSIENT_LOCAL,
-                      history=HistoryPolicy.KEEP_LAST, depth=depth)
 
 
 def _key(header) -> int:

@@ -15,23 +15,14 @@ from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from geometry_msgs.msg import Vector3Stamped
 from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor
 from rclpy.node import Node
+from metastable_node_common.loop import (
+    STATE_TOPIC, SLOPE_TOPIC, LOOKAHEAD_TOPIC, DIAGNOSTICS_TOPIC, step_qos)
 from metastable_node_common.runtime import run_node
-from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 from sensor_msgs.msg import JointState
 
 from metastable import online, terrain
 
 PROG = "terrain_node"
-STATE_TOPIC = "biped/pre_impact_state"
-SLOPE_TOPIC = "terrain/slope"
-LOOKAHEAD_TOPIC = "terrain/lookahead"
-DIAGNOSTICS_TOPIC = "/diagnostics"
-
-
-def step_qos(depth: int) -> QoSProfile:
-    """QoS of the step loop: reliable, transient-local (late matches still get every sample), deep keep-last."""
-    return QoSProfile(reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.TRANSIENT_LOCAL,
-                      history=HistoryPolicy.KEEP_LAST, depth=depth)
 
 
 class TerrainNode(Node):

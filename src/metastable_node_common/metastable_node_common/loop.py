@@ -1,0 +1,25 @@
+"""Names and QoS of the step loop's topics, the one definition the three nodes share.
+
+Names are relative (resolved in the run's namespace, see metastable_launch.topics) except the
+conventional absolute /clock and /diagnostics. Types, units and fields: docs/ros.md.
+"""
+
+from __future__ import annotations
+
+from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+
+STATE_TOPIC = "biped/pre_impact_state"
+SLOPE_TOPIC = "terrain/slope"
+LOOKAHEAD_TOPIC = "terrain/lookahead"
+CHOICE_TOPIC = "policy/choice"
+DISTANCE_TOPIC = "policy/mesh_distance"
+FALL_TOPIC = "biped/fall"
+STATS_TOPIC = "biped/walk_stats"
+CLOCK_TOPIC = "/clock"
+DIAGNOSTICS_TOPIC = "/diagnostics"
+
+
+def step_qos(depth: int) -> QoSProfile:
+    """QoS of the step loop: reliable, transient-local (late matches still get every sample), deep keep-last."""
+    return QoSProfile(reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.TRANSIENT_LOCAL,
+                      history=HistoryPolicy.KEEP_LAST, depth=depth)
