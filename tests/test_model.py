@@ -19,7 +19,7 @@ def _pin_model(cfg: ModelConfig):
     psi = [-(theta_t1 + pi), q3, q1 + pi, q1 - q2 + pi, -q4] (a rotation about +y by beta is a
     counter-clockwise rotation by -beta in this project's x-y convention).
     """
-    p = cfg.params
+    p = cfg.link_parameters
     Lt, Lf = p["L_tibia"], p["L_femur"]
     m = pin.Model()
 
@@ -167,7 +167,7 @@ def _angular_momentum_about(x, point, cfg=DEFAULT_CONFIG):
     """Angular momentum (z) of the robot about a fixed world point, stance foot at the origin
     moving with velocity v_foot (given inside x as a tuple)."""
     q, dq, v_foot = x
-    com, masses, inertias, _ = model._link_tables(cfg.params)
+    com, masses, inertias, _ = model._link_tables(cfg.link_parameters)
     th = T_Q_TO_ABS @ q
     dth = T_Q_TO_ABS @ dq
     H = 0.0

@@ -10,6 +10,9 @@ from metastable.config import DEFAULT_CONFIG, ModelConfig
 from metastable.step import FAILURE_REASONS, step, step_batch
 
 OFF = ModelConfig(friction_check="off")
+# Friction and posture unenforced: only contact-type failures remain.
+OFF_ALL = ModelConfig(friction_check="off", knee_hyperextension_deg=180.0, hip_range_deg=(0.0, 360.0),
+                      torso_limit_deg=90.0)
 DEG = math.radians
 
 # A pre-impact state of controller 1's gait on -2 deg (rounded) and crafted variations of it.
@@ -32,9 +35,21 @@ CRAFTED = [
      0.0, 1, DEFAULT_CONFIG),                                            # found by search: old stance foot pushed down
     ("swing_foot_behind", np.concatenate([model.RELABEL @ G1[:5], G1[5:]]), 0.0, 1, DEFAULT_CONFIG),
     ("body_contact", np.array([2.826, 3.666, -0.007, -0.368, -0.07, -6.747, 0.174, -0.248, -3.52, -6.815]),
-     -2.0, 1, OFF),                                                      # robot thrown down (friction unenforced)
+     -2.0, 1, OFF_ALL),                                                  # robot thrown down (friction, posture unenforced)
     ("scuffing", _with(G1, i7=2.0), -2.0, 1, OFF),                       # lifting foot driven back into the ground
     ("timeout", G1, -2.0, 1, ModelConfig(max_step_time=0.2)),
+    # posture and joint ranges (issue V), during the swing ...
+    ("knee_hyperextension", _with(G1, i5=-6.0), -2.0, 1, OFF),          # stance knee driven past straight
+    ("hip_range", _with(G1, i5=-3.0), -2.0, 1, ModelConfig(friction_check="off", hip_range_deg=(160.0, 305.0))),
+    ("torso_fall", _with(G1, i9=-5.0), -2.0, 1, OFF),                   # torso thrown forward
+    ("hip_low", G1, -2.0, 1, ModelConfig(hip_min_height_m=0.76)),       # gait's hip is ~0.75 m high
+]
+
+# ... and at the impact: the incoming pre-impact state itself is a fallen robot.
+CRAFTED_AT_IMPACT = [
+    ("knee_hyperextension", _with(G1, i2=math.radians(10) - G1[2])),    # stance knee 10 deg hyperextended
+    ("hip_range", _with(G1, i1=math.radians(315) - G1[1])),            # swing femur folded up to the torso
+    ("torso_fall", _with(G1, i4=math.radians(-70) - G1[4])),           # torso 70 deg forward
 ]
 
 
@@ -42,6 +57,39 @@ CRAFTED = [
 def test_every_failure_reason_from_a_crafted_state(reason, state, slope_deg, controller, cfg):
     r = step(state, DEG(slope_deg), controller, cfg)
     assert r.failed and r.reason == reason and r.next_state is None
+
+
+@pytest.mark.parametrize("reason,state", CRAFTED_AT_IMPACT, ids=[c[0] for c in CRAFTED_AT_IMPACT])
+def test_posture_is_checked_at_the_impact(reason, state):
+    r = step(state, DEG(-2.0), 1)
+    assert r.failed and r.reason == reason and r.duration_s == 0.0 and r.post_impact_state is None
+
+
+@pytest.mark.parametrize("reason,state,slope_deg,controller,cfg",
+                         [c for c in CRAFTED if c[0] in ("knee_hyperextension", "hip_range", "torso_fall")],
+                         ids=["knee_hyperextension", "hip_range", "torso_fall"])
+def test_posture_is_checked_densely_during_the_swing(reason, state, slope_deg, controller, cfg):
+    r = step(state, DEG(slope_deg), controller, cfg)
+    assert r.failed and r.reason == reason and 0.0 < r.duration_s < 0.3
+    # the same state with the condition disabled walks on past that instant
+    off = cfg.replace(**{"knee_hyperextension": {"knee_hyperextension_deg": 180.0},
+                         "hip_range": {"hip_range_deg": (0.0, 360.0)},
+                         "torso_fall": {"torso_limit_deg": 90.0}}[reason])
+    r_off = step(state, DEG(slope_deg), controller, off)
+    assert r_off.reason != reason and r_off.duration_s > r.duration_s
+
+
+def test_posture_limits_leave_normal_gaits_bit_identical():
+    """The gaits never come near the bounds: disabling the posture checks changes nothing."""
+    off = ModelConfig(knee_hyperextension_deg=180.0, hip_range_deg=(0.0, 360.0), torso_limit_deg=90.0)
+    rng = np.random.default_rng(7)
+    X = np.tile(G1, (40, 1))
+    X[:, 5:] += rng.normal(0, 0.02, (40, 5))
+    slopes = np.deg2rad(rng.uniform(-3, 3, 40))
+    a = step_batch(X, slopes, 1 + (np.arange(40) % 2))
+    b = step_batch(X, slopes, 1 + (np.arange(40) % 2), off)
+    for u, v in zip(a, b):
+        assert np.array_equal(u, v, equal_nan=True)
 
 
 def test_non_finite_state_fails_in_batch_and_is_rejected_by_step():

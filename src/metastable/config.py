@@ -25,12 +25,18 @@ PARAMETER_SETS = {
                 m_femur=6.8, L_femur=0.40, I_femur=1.08, c_femur=0.163,
                 m_tibia=3.2, L_tibia=0.40, I_tibia=0.93, c_tibia=0.128),
 }
+PARAMETER_NAMES = tuple(PARAMETER_SETS["rabbit"])
+_PARAM_LINK = {name: name.split("_", 1)[1] for name in PARAMETER_NAMES}  # "c_tibia" -> "tibia"
 PHASE_RULES = ("walking", "literal")
 SATURATIONS = ("clip", "none")
 IMPACT_GROUNDS = ("struck", "next")
 FRICTION_CHECKS = ("dense", "off")
 SLIDING_LAWS = ("implicit", "explicit")
 REFLECTED_ROTOR_INERTIA = 50.0**2 * 3.32e-4  # kg m^2, gear ratio 50, rotor 3.32e-4 kg m^2
+# Posture validity defaults (issue V; docs/model_identification.md, "Posture and joint ranges").
+KNEE_HYPEREXTENSION_DEG = 5.0
+HIP_RANGE_DEG = (135.0, 305.0)
+TORSO_LIMIT_DEG = 60.0
 
 
 @dataclasses.dataclass(frozen=True)
@@ -76,6 +82,26 @@ class ModelConfig:
     impact_ground : {"struck", "next"}
         Ground whose normal is used for the impact checks: ``"struck"`` = the ground line the
         swing foot hit (through both feet), ``"next"`` = the slope of the coming step.
+    params : dict or tuple of (name, value) pairs
+        Per-parameter overrides of the named ``parameter_set`` (names of :data:`PARAMETER_NAMES`:
+        ``m_*`` [kg], ``L_*`` [m], ``I_*`` about the link's own COM [kg m^2], ``c_*`` COM offset
+        from the proximal joint [m]), e.g. ``{"c_tibia": 0.16}``. Stored sorted by name; validated
+        (positive masses, lengths and inertias, every COM inside its link).
+    knee_hyperextension_deg : float
+        Posture validity (issue V): a knee (q3 or q4) more than this beyond straight, i.e.
+        q > +limit, is a fall (``knee_hyperextension``). q = 0 is a straight knee and flexion is
+        negative (SPEC.md section 2). 180 disables the check.
+    hip_range_deg : (float, float)
+        Mechanical range of the relative hip angles q1, q2 (femur relative to torso) [deg]; 180
+        is the femur along the torso's downward line, larger is flexion (femur forward). Outside
+        it is a fall (``hip_range``). (0, 360) disables the check.
+    torso_limit_deg : float
+        A torso further than this from upright, |q5| > limit, is a fall (``torso_fall``); at most
+        90 (horizontal).
+    hip_min_height_m : float
+        A hip lower than this above the ground (along the normal of the ground under it) is a
+        fall (``hip_low``); 0 disables the check (the hip touching the ground is always
+        ``body_contact``).
     """
 
     parameter_set: str = "rabbit"
@@ -91,10 +117,17 @@ class ModelConfig:
     max_step_time: float = 2.0
     impact_ground: str = "struck"
     friction_check: str = "dense"
+    params: tuple = ()
+    knee_hyperextension_deg: float = KNEE_HYPEREXTENSION_DEG
+    hip_range_deg: tuple = HIP_RANGE_DEG
+    torso_limit_deg: float = TORSO_LIMIT_DEG
+    hip_min_height_m: float = 0.0
 
     def __post_init__(self):
         if self.parameter_set not in PARAMETER_SETS:
             raise ValueError(f"unknown parameter_set {self.parameter_set!r}; expected one of {sorted(PARAMETER_SETS)}")
+        self._normalise_params()
+        self._validate_posture()
         if self.phase_rule not in PHASE_RULES:
             raise ValueError(f"unknown phase_rule {self.phase_rule!r}; expected one of {PHASE_RULES}")
         if self.saturation not in SATURATIONS:
@@ -118,19 +151,82 @@ class ModelConfig:
         if not (0.1 <= self.max_step_time <= 20):
             raise ValueError(f"max_step_time must be in [0.1, 20] s, got {self.max_step_time}")
 
+    def _normalise_params(self):
+        raw = self.params
+        if isinstance(raw, dict):
+            items = list(raw.items())
+        else:
+            try:
+                items = [tuple(kv) for kv in raw]
+            except TypeError:
+                raise ValueError(f"params must be a mapping of parameter name to value, got {raw!r}") from None
+        clean = {}
+        for item in items:
+            if len(item) != 2:
+                raise ValueError(f"params must be (name, value) pairs, got {item!r}")
+            name, val = item
+            if name not in PARAMETER_NAMES:
+                raise ValueError(f"unknown physical parameter {name!r} in params; known: {list(PARAMETER_NAMES)}")
+            if isinstance(val, bool) or not isinstance(val, (int, float)) or not math.isfinite(val):
+                raise ValueError(f"params[{name!r}] must be a finite number, got {val!r}")
+            if name in clean:
+                raise ValueError(f"params names {name!r} twice")
+            clean[name] = float(val)
+        object.__setattr__(self, "params", tuple(sorted(clean.items())))
+        p = self.link_parameters
+        for name in PARAMETER_NAMES:
+            kind = name.split("_", 1)[0]
+            if p[name] <= 0:
+                what = {"m": "mass", "L": "length", "I": "inertia", "c": "COM offset"}[kind]
+                raise ValueError(f"{name} = {p[name]:g}: the {_PARAM_LINK[name]}'s {what} must be positive")
+        for link in ("torso", "femur", "tibia"):
+            c, L = p["c_" + link], p["L_" + link]
+            if not c < L:
+                raise ValueError(f"c_{link} = {c:g} m puts the {link}'s COM outside its link (length {L:g} m)")
+
+    def _validate_posture(self):
+        for name in ("knee_hyperextension_deg", "torso_limit_deg", "hip_min_height_m"):
+            val = getattr(self, name)
+            if isinstance(val, bool) or not (isinstance(val, (int, float)) and math.isfinite(val)):
+                raise ValueError(f"{name} must be a finite number, got {val!r}")
+        if not 0.0 <= self.knee_hyperextension_deg <= 180.0:
+            raise ValueError(f"knee_hyperextension_deg must be in [0, 180], got {self.knee_hyperextension_deg}")
+        if not 0.0 < self.torso_limit_deg <= 90.0:
+            raise ValueError(f"torso_limit_deg must be in (0, 90] (at most horizontal), got {self.torso_limit_deg}")
+        if not 0.0 <= self.hip_min_height_m < 2.0:
+            raise ValueError(f"hip_min_height_m must be in [0, 2) m, got {self.hip_min_height_m}")
+        try:
+            lo, hi = (float(v) for v in self.hip_range_deg)
+        except (TypeError, ValueError):
+            raise ValueError(f"hip_range_deg must be two numbers (low, high) in degrees, got {self.hip_range_deg!r}") from None
+        if not (math.isfinite(lo) and math.isfinite(hi) and 0.0 <= lo < 180.0 < hi <= 360.0):
+            raise ValueError(f"hip_range_deg must satisfy 0 <= low < 180 < high <= 360, got ({lo:g}, {hi:g})")
+        object.__setattr__(self, "hip_range_deg", (lo, hi))
+
     @property
-    def params(self) -> dict:
-        return dict(PARAMETER_SETS[self.parameter_set])
+    def link_parameters(self) -> dict:
+        """Physical parameters in use: the named set with the ``params`` overrides applied."""
+        p = dict(PARAMETER_SETS[self.parameter_set])
+        p.update(dict(self.params))
+        return p
 
     def to_dict(self) -> dict:
-        return dataclasses.asdict(self)
+        d = dataclasses.asdict(self)
+        d["params"] = dict(self.params)
+        d["hip_range_deg"] = list(self.hip_range_deg)
+        return d
 
     @classmethod
     def from_dict(cls, d: dict) -> "ModelConfig":
+        if not isinstance(d, dict):
+            raise ValueError(f"a model config must be a JSON object, got {type(d).__name__}")
         known = {f.name for f in dataclasses.fields(cls)}
         unknown = set(d) - known
         if unknown:
             raise ValueError(f"unknown model option(s) {sorted(unknown)}; known: {sorted(known)}")
+        d = dict(d)
+        if isinstance(d.get("hip_range_deg"), list):
+            d["hip_range_deg"] = tuple(d["hip_range_deg"])
         return cls(**d)
 
     @classmethod

@@ -363,8 +363,25 @@ def build_mesh(initial_states, weights_r, d_max: float, config: ModelConfig = DE
             "wall_s": round(wall, 3),
             "step_simulations_per_s": round(builder.sims / builder.sim_seconds, 1) if builder.sim_seconds else None,
             "failure_fraction": float(np.mean(T == n))}
-    return Mesh(np.array(builder.states), R.copy(), float(d_max), T, np.array(builder.reasons, dtype=np.int8),
+    reasons = np.array(builder.reasons, dtype=np.int8)
+    meta["candidate_outcomes"] = outcome_shares(reasons)
+    return Mesh(np.array(builder.states), R.copy(), float(d_max), T, reasons,
                 np.array(builder.durations, dtype=np.float32), meta)
+
+
+def outcome_shares(reasons) -> dict:
+    """Share of the (state, slope, controller) candidates ending in each outcome.
+
+    ``reasons``: int8 codes of :data:`metastable.step.FAILURE_REASONS`, any shape. Returns
+    {reason name: fraction} for every reason that occurs ("ok" for the candidates that walked),
+    in code order; the fractions sum to 1.
+    """
+    from .step import FAILURE_REASONS
+
+    r = np.asarray(reasons).ravel()
+    counts = np.bincount(r.astype(np.int64), minlength=len(FAILURE_REASONS))
+    total = max(int(r.size), 1)
+    return {FAILURE_REASONS[k]: round(float(c) / total, 6) for k, c in enumerate(counts) if c}
 
 
 def two_pass_mesh(initial_states, d_max: float, config: ModelConfig = DEFAULT_CONFIG, *, d_max_first: float | None = None,

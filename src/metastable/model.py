@@ -105,7 +105,7 @@ def _link_tables(p: dict):
 @functools.lru_cache(maxsize=64)
 def model_arrays(config: ModelConfig = DEFAULT_CONFIG) -> np.ndarray:
     """Packed parameter vector (float64, read-only) used by every numba kernel."""
-    com, masses, inertias, pts = _link_tables(config.params)
+    com, masses, inertias, pts = _link_tables(config.link_parameters)
     Mm = (com * masses[:, None]).T @ com
     Jr = T_ABS_TO_Q.T @ np.diag([config.rotor_inertia] * 4 + [0.0]) @ T_ABS_TO_Q
     Dc = np.diag(inertias) + Jr

@@ -68,7 +68,10 @@ def cmd_mesh(a) -> int:
     cli._print_json({"mesh": str(p), "n_states": final.n_states, "d_max": final.d_max,
                      "first_pass_states": first.n_states, "wall_s": final.metadata["total_wall_s"],
                      "step_simulations_per_s": final.metadata["step_simulations_per_s"],
-                     "failure_fraction": final.metadata["failure_fraction"]})
+                     "failure_fraction": final.metadata["failure_fraction"],
+                     "candidate_outcomes": final.metadata["candidate_outcomes"]})
+    print("candidate outcomes (share of state x slope x controller simulations): " +
+          ", ".join(f"{k} {v:.2%}" for k, v in final.metadata["candidate_outcomes"].items()), file=sys.stderr)
     return 0
 
 

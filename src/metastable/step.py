@@ -29,7 +29,7 @@ import numpy as np
 
 from .config import DEFAULT_CONFIG, ModelConfig
 from .control import GAINS, REFERENCES_RAD, control_law, in_phase_one, validate_controller
-from .model import (P_FOOT2, abs_to_q, accel_abs, accel_trig_row, impact_abs, model_arrays, q_to_abs, relabel_abs,
+from .model import (P_FOOT2, P_HIP, abs_to_q, accel_abs, accel_trig_row, impact_abs, model_arrays, q_to_abs, relabel_abs,
                     stance_force, stance_force_trig, torque_to_abs, trig5, _OFF_PTS)
 
 FAILURE_REASONS = (
@@ -43,12 +43,17 @@ FAILURE_REASONS = (
     "scuffing",            # 7: swing foot below the ground behind the stance foot / before lift-off
     "timeout",             # 8: no impact within max_step_time
     "non_finite",          # 9: non-finite state
+    "knee_hyperextension",  # 10: a knee (q3, q4) beyond straight by more than knee_hyperextension_deg
+    "hip_range",           # 11: a relative hip angle (q1, q2) outside hip_range_deg
+    "torso_fall",          # 12: torso further than torso_limit_deg from upright
+    "hip_low",             # 13: hip lower than hip_min_height_m above the ground
 )
 OK, STANCE_SLIP, STANCE_LIFTOFF, IMPACT_FRICTION, NO_LIFTOFF, SWING_FOOT_BEHIND, BODY_CONTACT, \
-    SCUFFING, TIMEOUT, NON_FINITE = range(len(FAILURE_REASONS))
+    SCUFFING, TIMEOUT, NON_FINITE, KNEE_HYPEREXTENSION, HIP_RANGE, TORSO_FALL, HIP_LOW = range(len(FAILURE_REASONS))
+POSTURE_REASONS = ("knee_hyperextension", "hip_range", "torso_fall", "hip_low")
 FAILURE_CODES = {name: code for code, name in enumerate(FAILURE_REASONS)}
 
-_N_OPTS = 10
+_N_OPTS = 15
 _SCUFF_TOL = 1e-12  # m: the lifting foot starts exactly on the ground line
 
 
@@ -59,7 +64,39 @@ def _opts(config: ModelConfig) -> np.ndarray:
         1.0 if config.saturation == "clip" else 0.0, 0.0 if config.impact_ground == "struck" else 1.0,
         1.0 if config.friction_check == "dense" else 0.0,
         config.control_dt if config.sliding_law == "implicit" else 0.0,
+        math.radians(config.knee_hyperextension_deg), math.radians(config.hip_range_deg[0]),
+        math.radians(config.hip_range_deg[1]), math.radians(config.torso_limit_deg), config.hip_min_height_m,
     ])
+
+
+@nb.njit(cache=True)
+def _posture_code(th, opts, pv, sf, cf, sb, cb):
+    """Posture and joint-range validity (issue V) of the configuration with absolute angles th.
+
+    Returns 0 when valid, else KNEE_HYPEREXTENSION, HIP_RANGE, TORSO_FALL or HIP_LOW. Thresholds
+    come from opts[10:15] (radians, metres): knee limit, hip range low/high, torso limit, minimum
+    hip height (0 = unchecked).
+    """
+    knee_lim = opts[10]
+    # q3 = theta_t1 - theta_1 (stance knee), q4 = theta_t2 - theta_2 (swing knee)
+    if th[0] - th[1] > knee_lim or th[4] - th[3] > knee_lim:
+        return KNEE_HYPEREXTENSION
+    q1 = th[1] - th[2]
+    q2 = th[3] - th[2]
+    if q1 < opts[11] or q1 > opts[12] or q2 < opts[11] or q2 > opts[12]:
+        return HIP_RANGE
+    if abs(th[2]) > opts[13]:
+        return TORSO_FALL
+    if opts[14] > 0.0:
+        px = 0.0
+        py = 0.0
+        for i in range(5):
+            a = pv[_OFF_PTS + 5 * P_HIP + i]
+            px -= a * math.sin(th[i])
+            py += a * math.cos(th[i])
+        if _ground_height(px, py, sf, cf, sb, cb) < opts[14]:
+            return HIP_LOW
+    return 0
 
 
 def record_capacity(config: ModelConfig) -> int:
@@ -199,6 +236,11 @@ def step_core(x_pre, slope, z, pv, opts, refs, gains, out_next, out_post,
     if not fx > 0.0:
         return SWING_FOOT_BEHIND, 0.0, 0.0, 0
     slope_struck = math.atan2(fy, fx)
+    # posture at the impact (both feet on the struck ground line)
+    code = _posture_code(th, opts, pv, math.sin(slope_struck), math.cos(slope_struck),
+                         math.sin(slope_struck), math.cos(slope_struck))
+    if code != 0:
+        return code, 0.0, 0.0, 0
     g_imp = slope if impact_next else slope_struck
     dth_plus = np.empty(5)
     fv = np.empty(2)
@@ -331,6 +373,11 @@ def step_core(x_pre, slope, z, pv, opts, refs, gains, out_next, out_post,
                         for i in range(10):
                             if not math.isfinite(out_next[i]):
                                 return NON_FINITE, t_imp, 0.0, n_rec
+                        code = _posture_code(new_th, opts, pv, sf, cf, sb, cb)
+                        if code != 0:
+                            for i in range(10):
+                                out_next[i] = np.nan
+                            return code, t_imp, 0.0, n_rec
                         if record and n_rec < rec_cap:
                             rec_t[n_rec] = t_imp
                             for i in range(10):
@@ -350,6 +397,10 @@ def step_core(x_pre, slope, z, pv, opts, refs, gains, out_next, out_post,
                         return SCUFFING, t + hs, 0.0, n_rec
                 elif hgt <= 0.0:
                     return BODY_CONTACT, t + hs, 0.0, n_rec
+            # posture and joint ranges, densely (at the end of every integrator step)
+            code = _posture_code(new_th, opts, pv, sf, cf, sb, cb)
+            if code != 0:
+                return code, t + hs, 0.0, n_rec
             for i in range(5):
                 th[i] = new_th[i]
                 dth[i] = new_dth[i]
