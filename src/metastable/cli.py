@@ -11,6 +11,7 @@ import argparse
 import json
 import math
 import sys
+from pathlib import Path
 
 import numpy as np
 
@@ -240,8 +241,33 @@ def cmd_walk(a) -> int:
 def cmd_identify(a) -> int:
     from .identify import run_study, summary_markdown
 
+    if a.fit:
+        return cmd_identify_fit(a)
     res = run_study(a.variants, a.out)
     print(summary_markdown(res))
+    return 0
+
+
+def cmd_identify_fit(a) -> int:
+    """``identify --fit``: evaluate the candidate readings against the paper's facts (resumable)."""
+    from .identify import default_fit_candidates, fit
+
+    if a.runs < 1 or a.max_steps < 1:
+        raise CliError("--runs and --max-steps must be >= 1")
+    if a.candidates:
+        try:
+            cands = json.loads(Path(a.candidates).read_text())
+        except (OSError, json.JSONDecodeError) as exc:
+            raise CliError(f"--candidates {a.candidates}: cannot read a JSON list of candidates ({exc})") from None
+        if not isinstance(cands, list) or not all(isinstance(c, dict) for c in cands):
+            raise CliError(f"--candidates {a.candidates} must hold a JSON list of objects (ModelConfig changes)")
+    else:
+        cands = default_fit_candidates()
+    out = Path(a.out if a.out != "identification.json" else "identification_fit.jsonl")
+    results = fit(cands, out, runs=a.runs, seed=a.seed, max_steps=a.max_steps, progress=not a.no_progress)
+    rows = [{"changes": r["changes"], "objective": r["objective"], "initial_set_size": r.get("initial_set_size"),
+             "table3": [t["mean_steps"] for t in r.get("table3", [])]} for r in results[:a.top]]
+    _print_json({"results_file": str(out), "evaluated": len(results), "best": rows})
     return 0
 
 
@@ -306,6 +332,17 @@ def build_parser() -> argparse.ArgumentParser:
                        description="Scan the named model variants and both controllers' gaits over constant slopes.")
     p.add_argument("--out", default="identification.json", metavar="FILE")
     p.add_argument("--variants", nargs="*", choices=sorted(VARIANTS))
+    p.add_argument("--fit", action="store_true",
+                   help="identification as estimation: score candidate readings of the published parameters "
+                   "against the paper's facts (flat gaits, |P_i| = 65, Table III); resumable, results as JSON lines "
+                   "in --out (default identification_fit.jsonl)")
+    p.add_argument("--candidates", metavar="FILE", help="with --fit: JSON list of ModelConfig changes to score "
+                   "(default: the built-in search of docs/model_identification.md)")
+    p.add_argument("--runs", type=int, default=100, metavar="N", help="with --fit: walks per Table III case")
+    p.add_argument("--seed", type=int, default=2013, metavar="K")
+    p.add_argument("--max-steps", type=int, default=3000, metavar="L", help="with --fit: censoring limit per walk")
+    p.add_argument("--top", type=int, default=5, metavar="N", help="with --fit: candidates to print")
+    p.add_argument("--no-progress", action="store_true")
     p.set_defaults(func=cmd_identify)
 
     p = sub.add_parser("inspect", help="read a walk recording (MCAP / rosbag2 folder / run folder) back",

@@ -177,3 +177,252 @@ def main(argv=None) -> int:
 
 if __name__ == "__main__":  # pragma: no cover
     raise SystemExit(main())
+
+
+# ============================================================================= identification as estimation
+#
+# Issue F: the paper's unpublished model [11] is estimated from the paper's own facts. A candidate
+# is a set of ModelConfig changes (named readings of the published numbers, or free values); its
+# residuals against the facts below are combined into one weighted objective.
+
+PAPER_INITIAL_SET_SIZE = 65
+"""|P_i| of Section IV: walks of 100 steps per (controller, slope of S) that did not fall."""
+
+OBJECTIVE_WEIGHTS = {
+    # fact: (weight, tolerance) -- a residual within its tolerance counts as met
+    "flat_gaits": (4.0, 0.0),        # 1 per controller whose flat-ground gait is missing, invalid or unstable
+    "initial_set": (1.0, 0.1),       # |log(|P_i| / 65)|
+    "table3": (1.0, 0.2),            # |log(simulated mean / paper mean)| per Table III row
+}
+"""Weights and tolerances of the identification objective (docs/model_identification.md).
+
+objective = 4 * (number of controllers without a valid, stable flat gait)
+            + 1 * max(0, |log(|P_i| / 65)| - 0.1)^2 * 10
+            + 1 * mean over the five Table III rows of max(0, |log(sim / paper)| - 0.2)^2
+
+The flat-gait fact is the paper's plainest statement (Section III) and dominates; |P_i| and the
+Table III means are graded by their log ratio beyond a tolerance of about 10 % and 20 % (the
+Monte Carlo error of 100-200 runs is 7-10 %).
+"""
+
+
+def _parse_reading_set(s: str) -> dict:
+    return json.loads(s)
+
+
+def published_readings() -> dict:
+    """Named readings of the published RABBIT numbers (SPEC.md section 1), as parameter overrides.
+
+    - ``com_<link>_from_distal``: the COM offset measured from the link's other end
+      (c -> L - c);
+    - ``inertia_about_joint``: the published inertias taken about the proximal joint, so the
+      inertia about the COM is I - m c^2 (with the reading's c).
+    """
+    from .config import PARAMETER_SETS
+
+    p = PARAMETER_SETS["rabbit"]
+    return {
+        "com_torso_from_distal": {"c_torso": round(p["L_torso"] - p["c_torso"], 6)},
+        "com_femur_from_distal": {"c_femur": round(p["L_femur"] - p["c_femur"], 6)},
+        "com_tibia_from_distal": {"c_tibia": round(p["L_tibia"] - p["c_tibia"], 6)},
+    }
+
+
+def inertia_about_joint(params: dict) -> dict:
+    """Overrides I_k -> I_k - m_k c_k^2 (published inertia read about the proximal joint)."""
+    from .config import PARAMETER_SETS
+
+    p = dict(PARAMETER_SETS["rabbit"])
+    p.update(params)
+    out = dict(params)
+    for link in ("torso", "femur", "tibia"):
+        out["I_" + link] = round(p["I_" + link] - p["m_" + link] * p["c_" + link] ** 2, 6)
+    return out
+
+
+def candidate_config(changes: dict):
+    """ModelConfig of a candidate: DEFAULT_CONFIG with ``changes`` (ModelConfig fields; ``params``
+    merged with any the default has)."""
+    return DEFAULT_CONFIG.replace(**changes)
+
+
+def evaluate_candidate(changes: dict, *, runs: int = 100, seed: int = 2013, max_steps: int = 3000,
+                       facts=("flat_gaits", "initial_set", "table3")) -> dict:
+    """The paper's facts under one candidate model, each with its residual.
+
+    Returns a JSON-able dict: ``flat_gaits`` (per controller: found, valid, stable, friction ratio),
+    ``initial_set_size``, ``table3`` rows (simulated mean and std, censored count, ratio to the
+    paper), and ``residuals`` / ``objective`` (see :data:`OBJECTIVE_WEIGHTS`). A candidate whose
+    parameters are invalid gets ``objective = inf`` and the error.
+    """
+    from .gait import GaitNotFound, find_gait_continued, initial_mesh_states
+    from .montecarlo import walk_monte_carlo
+
+    t0 = time.time()
+    out = {"changes": changes}
+    try:
+        cfg = candidate_config(changes)
+    except ValueError as exc:
+        out.update(error=str(exc), objective=math.inf)
+        return out
+    res = {}
+    if "flat_gaits" in facts:
+        gaits = {}
+        missing = 0
+        for c in (1, 2):
+            try:
+                g = find_gait_continued(c, 0.0, cfg, perturbation_trials=4, perturbation_steps=60)
+                gaits[str(c)] = {"found": True, "valid": bool(g.valid), "stable": bool(g.stable),
+                                 "failure_reason": g.failure_reason,
+                                 "max_friction_ratio": round(float(g.max_friction_ratio), 4),
+                                 "step_length_m": round(float(g.step_length_m), 4)}
+                missing += 0 if (g.valid and g.stable) else 1
+            except GaitNotFound:
+                gaits[str(c)] = {"found": False}
+                missing += 1
+        out["flat_gaits"] = gaits
+        res["flat_gaits"] = float(missing)
+    if "initial_set" in facts:
+        try:
+            P0, _ = initial_mesh_states(cfg)
+            n0 = int(len(P0))
+        except GaitNotFound:
+            n0 = 0
+        out["initial_set_size"] = n0
+        res["initial_set"] = abs(math.log(max(n0, 1) / PAPER_INITIAL_SET_SIZE))
+    if "table3" in facts:
+        rows = []
+        for ctrl, mean, sigma, p_mean, p_std in TABLE3_ROWS:
+            try:
+                st = walk_monte_carlo(ctrl, mean, sigma, runs, seed, max_steps, cfg)
+                m = st.mean_steps
+                rows.append({"controller": ctrl, "mean_deg": mean, "sigma_deg": sigma, "mean_steps": round(m, 2),
+                             "std_steps": round(st.std_steps, 2), "censored": int(st.censored.sum()), "runs": runs,
+                             "paper_mean": p_mean, "log_ratio": round(math.log(m / p_mean), 4),
+                             "failure_reasons": st.reasons})
+            except GaitNotFound:
+                rows.append({"controller": ctrl, "mean_deg": mean, "sigma_deg": sigma, "mean_steps": None,
+                             "paper_mean": p_mean, "log_ratio": None})
+        out["table3"] = rows
+        res["table3"] = [abs(r["log_ratio"]) if r["log_ratio"] is not None else 5.0 for r in rows]
+    out["residuals"] = res
+    out["objective"] = objective(res)
+    out["wall_s"] = round(time.time() - t0, 1)
+    return out
+
+
+def objective(residuals: dict) -> float:
+    """Weighted objective of :data:`OBJECTIVE_WEIGHTS` from a candidate's residuals."""
+    total = 0.0
+    if "flat_gaits" in residuals:
+        w, _ = OBJECTIVE_WEIGHTS["flat_gaits"]
+        total += w * residuals["flat_gaits"]
+    if "initial_set" in residuals:
+        w, tol = OBJECTIVE_WEIGHTS["initial_set"]
+        total += w * 10.0 * max(0.0, residuals["initial_set"] - tol) ** 2
+    if "table3" in residuals:
+        w, tol = OBJECTIVE_WEIGHTS["table3"]
+        r = residuals["table3"]
+        total += w * float(np.mean([max(0.0, v - tol) ** 2 for v in r]))
+    return round(total, 6)
+
+
+def candidate_key(changes: dict) -> str:
+    """Canonical key of a candidate (for the resumable results file)."""
+    return json.dumps(changes, sort_keys=True)
+
+
+def default_fit_candidates() -> list:
+    """The search of issue F, on a stated budget (about 30 evaluations).
+
+    1. Discrete readings of the published numbers: each COM offset from either end (2^3), the
+       inertias about the COM or about the proximal joint (x2).
+    2. The two most sensitive free values on a grid: the tibia's COM offset (knee -> COM,
+       0.12 ... 0.24 m) and the reflected rotor inertia (0, 0.1, 0.25, 0.5 kg m^2; full = 0.83).
+    """
+    import itertools
+
+    reads = published_readings()
+    cands = []
+    for flips in itertools.product((False, True), repeat=3):
+        params = {}
+        for flip, name in zip(flips, ("com_torso_from_distal", "com_femur_from_distal", "com_tibia_from_distal")):
+            if flip:
+                params.update(reads[name])
+        for about_joint in (False, True):
+            pp = inertia_about_joint(params) if about_joint else dict(params)
+            cands.append({"params": pp} if pp else {})
+    for ct in (0.12, 0.14, 0.16, 0.18, 0.20, 0.24):
+        for rot in (0.0, 0.1, 0.25, 0.5):
+            c = {"params": {"c_tibia": ct}} if ct != 0.24 else {}
+            if rot:
+                c["rotor_inertia"] = rot
+            cands.append(c)
+    seen = set()
+    uniq = []
+    for c in cands:
+        k = candidate_key(c)
+        if k not in seen:
+            seen.add(k)
+            uniq.append(c)
+    return uniq
+
+
+def load_fit_results(path) -> list:
+    """Results saved so far by :func:`fit` (one JSON object per line; a torn last line is ignored)."""
+    from pathlib import Path
+
+    p = Path(path)
+    if not p.exists():
+        return []
+    out = []
+    for line in p.read_text().splitlines():
+        try:
+            out.append(json.loads(line))
+        except json.JSONDecodeError:
+            continue
+    return out
+
+
+def fit(candidates, results_path, *, runs: int = 100, seed: int = 2013, max_steps: int = 3000,
+        screen: bool = True, progress: bool = True, evaluate=None) -> list:
+    """Evaluate every candidate (resuming from ``results_path``), best first.
+
+    Each evaluation is appended to ``results_path`` as one JSON line and flushed to disk at once,
+    so an interrupted fit resumes where it stopped. With ``screen``, a candidate whose flat-ground
+    gaits both fail is not walked further (its objective is then at least 8). ``evaluate`` replaces
+    :func:`evaluate_candidate` (tests).
+    """
+    import os
+
+    evaluate = evaluate or evaluate_candidate
+    done = {candidate_key(r["changes"]): r for r in load_fit_results(results_path)}
+    todo = [c for c in candidates if candidate_key(c) not in done]
+    bar = None
+    if progress:
+        from tqdm import tqdm
+
+        bar = tqdm(total=len(candidates), initial=len(candidates) - len(todo), desc="identify --fit",
+                   unit="candidate", file=sys.stderr, dynamic_ncols=True)
+    for c in todo:
+        if screen:
+            r = evaluate(c, runs=runs, seed=seed, max_steps=max_steps, facts=("flat_gaits",))
+            if r.get("residuals", {}).get("flat_gaits", 2.0) < 2.0:
+                r = evaluate(c, runs=runs, seed=seed, max_steps=max_steps)
+            else:
+                r["screened_out"] = "neither flat-ground gait is valid and stable"
+        else:
+            r = evaluate(c, runs=runs, seed=seed, max_steps=max_steps)
+        done[candidate_key(c)] = r
+        with open(results_path, "a") as fh:
+            fh.write(json.dumps(r, sort_keys=True) + "\n")
+            fh.flush()
+            os.fsync(fh.fileno())
+        if bar is not None:
+            bar.update(1)
+            best = min(done.values(), key=lambda v: v["objective"])
+            bar.set_postfix(best=f"{best['objective']:.3g}")
+    if bar is not None:
+        bar.close()
+    wanted = {candidate_key(c) for c in candidates}
+    return sorted((r for k, r in done.items() if k in wanted), key=lambda v: v["objective"])

@@ -193,6 +193,126 @@ def cmd_report(a) -> int:
     return 0
 
 
+# ----------------------------------------------------------------------------- transitions, validate
+
+def _transition_map(mesh, mesh_path, method: str, cfg, progress: bool):
+    """The mesh's transition map by ``method``; non-paper maps are cached beside the mesh file."""
+    from .transitions import build_transition_map, load_transition_map, parse_method, save_transition_map
+
+    try:
+        name, k = parse_method(method)
+    except ValueError as exc:
+        raise _cli().CliError(str(exc)) from None
+    if name == "paper":
+        return build_transition_map(mesh, cfg, "paper")
+    cache = Path(mesh_path).with_name(Path(mesh_path).stem + f".transitions-{name}{k}.npz")
+    if cache.exists():
+        try:
+            return load_transition_map(cache, cfg.model_hash(), mesh.n_states)
+        except ValueError as exc:
+            print(f"ignoring cached transition map: {exc}", file=sys.stderr)
+    tmap = build_transition_map(mesh, cfg, method, progress=progress)
+    try:
+        save_transition_map(cache, tmap, cfg.model_hash(), mesh.n_states)
+    except OSError as exc:
+        print(f"could not cache the transition map at {cache}: {exc}", file=sys.stderr)
+    return tmap
+
+
+def _policy_on_map(spec: str, mesh, tmap, mean_deg: float, sigma_deg: float, progress: bool):
+    """Like :func:`_policy_from_spec`, with optimal/suggested computed on a stochastic map."""
+    from .transitions import optimal_on_map, suggested_on_map
+
+    if tmap.method == "paper" or spec not in ("optimal", "suggested"):
+        if tmap.method != "paper" and spec.split(":")[0] in ("avoid", "simple_mu", "avoid_mu"):
+            raise _cli().CliError(f"policy {spec!r} is defined on the paper's deterministic map only; "
+                                  "use --transitions paper")
+        return _policy_from_spec(spec, mesh, mean_deg, sigma_deg)
+    if spec == "optimal":
+        return optimal_on_map(tmap, mean_deg, sigma_deg), f"optimal zeta_o(mean {mean_deg:g}) on {tmap.method}"
+    choice, peak, _ = suggested_on_map(tmap, sigma_deg, progress=progress)
+    return choice, f"suggested (eq. 37) on {tmap.method}: optimal at gamma_peak = {peak:g}"
+
+
+def cmd_validate(a) -> int:
+    from .policy_table import PolicyTableError, load_policy_table
+    from .validation import jsonable, plot_survival, validate_policy
+
+    cli = _cli()
+    if a.walkers < 1:
+        raise cli.CliError(f"--walkers must be a positive integer, got {a.walkers}")
+    if a.max_steps < 1:
+        raise cli.CliError(f"--max-steps must be a positive integer, got {a.max_steps}")
+    for name in ("mean_deg", "sigma_deg", "lookahead_noise_deg"):
+        v = getattr(a, name)
+        if v is not None and not math.isfinite(v):
+            raise cli.CliError(f"--{name.replace('_', '-')} must be finite, got {v}")
+    if a.sigma_deg is not None and a.sigma_deg <= 0:
+        raise cli.CliError(f"--sigma-deg must be > 0, got {a.sigma_deg}")
+    if a.lookahead_noise_deg < 0:
+        raise cli.CliError(f"--lookahead-noise-deg must be >= 0, got {a.lookahead_noise_deg}")
+    table = None
+    if a.table:
+        try:
+            table = load_policy_table(a.table)
+        except (PolicyTableError, OSError, ValueError) as exc:
+            raise cli.CliError(str(exc)) from None
+    if table is not None and a.config is None:
+        from .config import ModelConfig
+
+        try:
+            cfg = ModelConfig.from_dict(table.metadata.get("model_config", {}))
+        except (TypeError, ValueError) as exc:
+            raise cli.CliError(f"policy table {a.table}: its model_config is unusable ({exc})") from None
+    else:
+        cfg = cli._load_config(a.config)
+    if table is not None and table.metadata.get("model_hash") != cfg.model_hash():
+        raise cli.CliError(f"policy table {a.table} was built for model {table.metadata.get('model_hash')!r}, "
+                           f"not {cfg.model_hash()!r} (hash mismatch)")
+    mesh_path = a.mesh or (table.metadata.get("mesh_file") if table is not None else None)
+    if not mesh_path:
+        raise cli.CliError("--mesh is needed (the chain's prediction comes from the mesh's transition map)")
+    mesh = _load_mesh(mesh_path, cfg)
+    mean = a.mean_deg if a.mean_deg is not None else float((table.metadata if table else {}).get("mean_deg", 0.0))
+    sigma = a.sigma_deg if a.sigma_deg is not None else float((table.metadata if table else {}).get("sigma_deg", 1.0))
+    method = a.transitions or ((table.metadata.get("transitions") if table is not None else None) or "paper")
+    tmap = _transition_map(mesh, mesh_path, method, cfg, not a.no_progress)
+    if table is not None:
+        if table.mesh_states.shape != mesh.states.shape or not np.array_equal(table.mesh_states, mesh.states):
+            raise cli.CliError(f"policy table {a.table} was made for another mesh than {mesh_path}")
+        choice, desc = table.choice, str(table.metadata.get("policy_kind", a.table))
+    else:
+        if not a.policy:
+            raise cli.CliError("give a policy table file or --policy 1|2|random|simple:G|optimal|suggested")
+        choice, desc = _policy_on_map(a.policy, mesh, tmap, mean, sigma, not a.no_progress)
+    start = None
+    if a.start_state:
+        start = cli._parse_state(a.start_state)
+    try:
+        res = validate_policy(mesh, tmap, choice, cfg, mean_deg=mean, sigma_deg=sigma, walkers=a.walkers,
+                              max_steps=a.max_steps, seed=a.seed, start_state=start,
+                              lookahead_noise_deg=a.lookahead_noise_deg, discretisation=a.discretisation,
+                              progress=not a.no_progress, policy_name=desc)
+    except ValueError as exc:
+        raise cli.CliError(str(exc)) from None
+    if a.plot:
+        plot_survival(res, a.plot)
+    out = jsonable(res)
+    if a.json:
+        cli._print_json(out)
+    else:
+        sim = out["simulated"]
+        lb = "≥ " if sim["lower_bound"] else ""
+        print(f"policy {desc} on N({mean:g}, {sigma:g}^2) deg, transitions {tmap.method}, {mesh.n_states} states")
+        print(f"  chain:      MFPT {out['predicted_mfpt']:.6g} steps from mesh state {out['start_mesh_index']} "
+              f"(distance {out['start_distance']:.3g})")
+        print(f"  full model: mean {lb}{sim['mean_steps']:.6g} steps [{sim['ci_low']:.4g}, {sim['ci_high']:.4g}], "
+              f"{sim['runs']} walkers, {sim['censored']} censored at {a.max_steps}, {sim['falls']} falls in "
+              f"{sim['walker_steps']} walker-steps (rate estimate {sim['rate_mfpt']:.4g})")
+        print(f"  verdict:    {out['verdict']} (ratio chain/model {out['ratio']:.3g}, {out['verdict_detail']['mode']})")
+    return 0
+
+
 # ----------------------------------------------------------------------------- registration
 
 def register(sub) -> None:
@@ -244,6 +364,28 @@ def register(sub) -> None:
     p.add_argument("--kind", default=None)
     p.add_argument("--out", default="policies/default.npz", metavar="FILE")
     p.set_defaults(func=cmd_export)
+
+    p = sub.add_parser("validate", help="check a policy's chain prediction against closed-loop walks of the full model",
+                       description="The chain's MFPT from the start state's nearest mesh state, K closed-loop walks "
+                       "of the full model with the policy node's lookup, and a verdict (consistent, optimistic, "
+                       "pessimistic).")
+    p.add_argument("table", nargs="?", help="policy table .npz (or use --mesh with --policy)")
+    p.add_argument("--mesh", metavar="FILE", help="mesh.npz (default: the table's mesh_file)")
+    p.add_argument("--policy", help="1, 2, random, simple:G, avoid:G, optimal, suggested")
+    p.add_argument("--transitions", help="chain's transition map: paper (default), knn:K or cell:K")
+    p.add_argument("--mean-deg", type=float, default=None, help="terrain mean (default: the table's, else 0)")
+    p.add_argument("--sigma-deg", type=float, default=None, help="terrain std (default: the table's, else 1)")
+    p.add_argument("--discretisation", choices=("pdf", "cdf"), default="pdf")
+    p.add_argument("--lookahead-noise-deg", type=float, default=0.0)
+    p.add_argument("--start-state", metavar="Q1,...,DQ5", help="default: the runner's start state")
+    p.add_argument("--walkers", type=int, default=200)
+    p.add_argument("--max-steps", type=int, default=2000, metavar="CAP")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--json", action="store_true", help="one JSON object")
+    p.add_argument("--plot", metavar="FILE.png", help="both survival curves")
+    p.add_argument("--no-progress", action="store_true")
+    add_config(p)
+    p.set_defaults(func=cmd_validate)
 
     p = sub.add_parser("report", help="Tables III, IV and Figures 4-7 from a mesh (PNG, CSV, markdown)",
                        description="Regenerate the paper's tables and figures from a mesh.")
