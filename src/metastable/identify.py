@@ -426,3 +426,48 @@ def fit(candidates, results_path, *, runs: int = 100, seed: int = 2013, max_step
         bar.close()
     wanted = {candidate_key(c) for c in candidates}
     return sorted((r for k, r in done.items() if k in wanted), key=lambda v: v["objective"])
+
+
+def switch_hazard(config=None, *, mean_deg: float = -1.0, sigma_deg: float = 2.0, runs: int = 200,
+                  seed: int = 2013, max_steps: int = 2000) -> dict:
+    """Why random switching is worse than either controller: per-step failure probability of a
+    random-switching walk (Table III's last row), split by whether the step's controller differs
+    from the previous step's (the first step after a switch) or not.
+
+    Returns {"switch": {...}, "same": {...}, "1->1": ..., "1->2": ..., "2->1": ..., "2->2": ...}
+    (previous -> current controller), each with steps, falls, hazard and the failure reasons.
+    """
+    from .gait import default_start_state
+    from .step import FAILURE_REASONS, step_batch
+    from .terrain import snap_slope_deg
+
+    cfg = config or DEFAULT_CONFIG
+    rngs = [np.random.default_rng(s) for s in np.random.SeedSequence(seed).spawn(runs)]
+    X = np.tile(default_start_state(1, cfg, float(snap_slope_deg(mean_deg))), (runs, 1))
+    prev = np.ones(runs, np.int64)
+    alive = np.ones(runs, bool)
+    stats = {k: {"steps": 0, "falls": 0, "reasons": {}} for k in ("switch", "same", "1->1", "1->2", "2->1", "2->2")}
+    for _ in range(max_steps):
+        idx = np.flatnonzero(alive)
+        if idx.size == 0:
+            break
+        sl = np.array([rngs[i].normal(mean_deg, sigma_deg) for i in idx])
+        c = np.array([int(rngs[i].integers(1, 3)) for i in idx])
+        nxt, codes, _, _ = step_batch(X[idx], np.deg2rad(snap_slope_deg(sl)), c, cfg)
+        sw = c != prev[idx]
+        pairs = [(f"{a}->{b}", (prev[idx] == a) & (c == b)) for a in (1, 2) for b in (1, 2)]
+        for key, mask in [("switch", sw), ("same", ~sw)] + pairs:
+            st = stats[key]
+            st["steps"] += int(mask.sum())
+            fell = mask & (codes != 0)
+            st["falls"] += int(fell.sum())
+            for code in codes[fell]:
+                name = FAILURE_REASONS[int(code)]
+                st["reasons"][name] = st["reasons"].get(name, 0) + 1
+        ok = codes == 0
+        X[idx[ok]] = nxt[ok]
+        prev[idx] = c
+        alive[idx[~ok]] = False
+    for st in stats.values():
+        st["hazard"] = st["falls"] / st["steps"] if st["steps"] else float("nan")
+    return stats

@@ -288,6 +288,8 @@ def cmd_validate(a) -> int:
     start = None
     if a.start_state:
         start = cli._parse_state(a.start_state)
+    if a.suite:
+        return _run_suite(a, mesh, tmap, choice, desc, cfg, start)
     try:
         res = validate_policy(mesh, tmap, choice, cfg, mean_deg=mean, sigma_deg=sigma, walkers=a.walkers,
                               max_steps=a.max_steps, seed=a.seed, start_state=start,
@@ -310,6 +312,25 @@ def cmd_validate(a) -> int:
               f"{sim['runs']} walkers, {sim['censored']} censored at {a.max_steps}, {sim['falls']} falls in "
               f"{sim['walker_steps']} walker-steps (rate estimate {sim['rate_mfpt']:.4g})")
         print(f"  verdict:    {out['verdict']} (ratio chain/model {out['ratio']:.3g}, {out['verdict_detail']['mode']})")
+    return 0
+
+
+def _run_suite(a, mesh, tmap, choice, desc, cfg, start) -> int:
+    from .validation import suite_markdown, validation_suite
+
+    cli = _cli()
+    if choice.dtype.kind == "f":
+        raise cli.CliError("--suite needs a deterministic policy (a table or 1, 2, simple:G, optimal, suggested)")
+    try:
+        rows = validation_suite(mesh, tmap, choice, cfg, walkers=a.walkers, max_steps=a.max_steps,
+                                design_walkers=a.design_walkers, seed=a.seed, start_state=start, table_name=desc,
+                                progress=not a.no_progress, log=sys.stderr)
+    except ValueError as exc:
+        raise cli.CliError(str(exc)) from None
+    meta = {"mesh": str(a.mesh or ""), "n_states": mesh.n_states, "d_max": mesh.d_max, "transitions": tmap.method,
+            "policy": desc, "walkers": a.walkers, "max_steps": a.max_steps, "seed": a.seed}
+    Path(a.suite).write_text(json.dumps(cli.jsonable({"suite": meta, "rows": rows}), indent=1) + "\n")
+    print(suite_markdown(rows))
     return 0
 
 
@@ -383,6 +404,10 @@ def register(sub) -> None:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--json", action="store_true", help="one JSON object")
     p.add_argument("--plot", metavar="FILE.png", help="both survival curves")
+    p.add_argument("--suite", metavar="FILE.json", help="run the validation suite of docs/mesh_fidelity.md instead "
+                   "(fixed controllers, random switching, and the policy on four terrains) and write it here")
+    p.add_argument("--design-walkers", type=int, default=None, metavar="K",
+                   help="with --suite: walkers for the policy at N(0, 1^2) (default --walkers)")
     p.add_argument("--no-progress", action="store_true")
     add_config(p)
     p.set_defaults(func=cmd_validate)

@@ -352,3 +352,65 @@ def jsonable(result: dict) -> dict:
     """``result`` without the survival arrays (for --json), numbers as plain floats."""
     out = {k: v for k, v in result.items() if not k.startswith("survival")}
     return out
+
+
+# --------------------------------------------------------------------------------------------
+# the validation suite of issue D
+# --------------------------------------------------------------------------------------------
+
+SUITE = (
+    # (policy, mean_deg, sigma_deg)
+    ("1", 0.0, 2.0),
+    ("1", -1.0, 2.0),
+    ("2", 1.0, 2.0),
+    ("2", 0.0, 1.5),
+    ("random", -1.0, 2.0),
+    ("table", 0.0, 2.0),
+    ("table", 0.0, 3.0),
+    ("table", 1.0, 2.5),
+    ("table", 0.0, 1.0),
+)
+"""Cases of the validation suite: the fixed controllers and random switching on Table III-like
+terrain, and the policy table (the default policy) around and at its design point N(0, 1^2)."""
+
+
+def validation_suite(mesh, tmap, table_choice, config, *, walkers: int = 200, max_steps: int = 2000,
+                     design_walkers: int | None = None, seed: int = 0, start_state=None, cases=SUITE,
+                     table_name: str = "table", progress: bool = False, log=None) -> list:
+    """Run :func:`validate_policy` on every case of ``cases`` (see :data:`SUITE`).
+
+    ``table_choice`` is the (N, 81) choice of the policy table on ``mesh``; ``design_walkers``
+    (default ``walkers``) is used for the table at N(0, 1^2), where at least 300,000 walker-steps
+    are asked for.
+    """
+    n = mesh.n_states
+    out = []
+    for pol, mean, sigma in cases:
+        if pol == "table":
+            choice, name = table_choice, table_name
+        elif pol == "random":
+            choice, name = np.full((n, len(terrain.SLOPES_DEG)), 0.5), "random"
+        else:
+            choice, name = np.full((n, len(terrain.SLOPES_DEG)), int(pol), np.int8), f"zeta_{pol}"
+        k = design_walkers if (pol == "table" and mean == 0.0 and sigma == 1.0 and design_walkers) else walkers
+        r = validate_policy(mesh, tmap, choice, config, mean_deg=mean, sigma_deg=sigma, walkers=k,
+                            max_steps=max_steps, seed=seed, start_state=start_state, progress=progress,
+                            policy_name=name)
+        row = jsonable(r)
+        out.append(row)
+        if log is not None:
+            print(suite_markdown([row]).splitlines()[-1], file=log, flush=True)
+    return out
+
+
+def suite_markdown(rows: list) -> str:
+    """A markdown table of suite results (chain, full model, ratio, verdict)."""
+    lines = ["| policy | terrain | chain MFPT | full model mean [95 % CI] | censored | falls / walker-steps | ratio | verdict |",
+             "|---|---|---|---|---|---|---|---|"]
+    for r in rows:
+        s = r["simulated"]
+        lb = "≥ " if s["lower_bound"] else ""
+        lines.append(f"| {r['policy']} | N({r['mean_deg']:g}, {r['sigma_deg']:g}²) | {r['predicted_mfpt']:.4g} | "
+                     f"{lb}{s['mean_steps']:.4g} [{s['ci_low']:.4g}, {s['ci_high']:.4g}] | {s['censored']}/{s['runs']} | "
+                     f"{s['falls']} / {s['walker_steps']} | {r['ratio']:.3g} | {r['verdict']} |")
+    return "\n".join(lines)
