@@ -10,16 +10,24 @@ from metastable.config import DEFAULT_CONFIG, PARAMETER_SETS, ModelConfig
 from metastable.model import model_arrays
 from metastable.step import step_batch
 
+RABBIT = ModelConfig(parameter_set="rabbit")
 G1 = np.array([2.8265, 3.6657, -0.0071, -0.3684, -0.0705, -2.291, -0.7284, 0.0705, 0.0376, 0.38])
 
 
 def test_override_replaces_one_parameter_and_changes_the_hash():
-    cfg = ModelConfig(params={"c_tibia": 0.16})
-    assert cfg.link_parameters["c_tibia"] == 0.16
+    cfg = ModelConfig(parameter_set="rabbit", params={"c_tibia": 0.18})
+    assert cfg.link_parameters["c_tibia"] == 0.18
     assert all(cfg.link_parameters[k] == v for k, v in PARAMETER_SETS["rabbit"].items() if k != "c_tibia")
-    assert cfg.model_hash() != DEFAULT_CONFIG.model_hash()
-    assert ModelConfig(params={"c_tibia": 0.17}).model_hash() != cfg.model_hash()
-    assert not np.array_equal(model_arrays(cfg), model_arrays(DEFAULT_CONFIG))
+    assert cfg.model_hash() != RABBIT.model_hash()
+    assert ModelConfig(parameter_set="rabbit", params={"c_tibia": 0.17}).model_hash() != cfg.model_hash()
+    assert not np.array_equal(model_arrays(cfg), model_arrays(RABBIT))
+
+
+def test_default_set_is_the_published_set_with_the_tibia_read_from_the_foot():
+    assert DEFAULT_CONFIG.parameter_set == "rabbit_tibia_distal"
+    p = PARAMETER_SETS["rabbit"]
+    same = ModelConfig(parameter_set="rabbit", params={"c_tibia": round(p["L_tibia"] - p["c_tibia"], 12)})
+    assert np.array_equal(model_arrays(same), model_arrays(DEFAULT_CONFIG))
 
 
 def test_override_round_trips_through_json_and_is_order_free():
@@ -33,7 +41,7 @@ def test_override_round_trips_through_json_and_is_order_free():
 
 
 def test_override_equal_to_the_base_value_leaves_the_map_bit_identical():
-    same = ModelConfig(params={"c_tibia": PARAMETER_SETS["rabbit"]["c_tibia"], "m_torso": 12.0})
+    same = ModelConfig(params={"c_tibia": PARAMETER_SETS["rabbit_tibia_distal"]["c_tibia"], "m_torso": 12.0})
     assert np.array_equal(model_arrays(same), model_arrays(DEFAULT_CONFIG))
     X = np.tile(G1, (6, 1))
     X[:, 5:] += np.linspace(-0.02, 0.02, 6)[:, None]
@@ -73,4 +81,4 @@ def test_bad_posture_options_are_rejected(changes, match):
 def test_config_file_with_overrides(tmp_path):
     p = tmp_path / "m.json"
     p.write_text(json.dumps({"parameter_set": "rabbit", "params": {"c_tibia": 0.16}}))
-    assert ModelConfig.from_file(p) == ModelConfig(params={"c_tibia": 0.16})
+    assert ModelConfig.from_file(p) == ModelConfig(parameter_set="rabbit", params={"c_tibia": 0.16})

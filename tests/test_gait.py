@@ -5,6 +5,7 @@ import math
 import numpy as np
 import pytest
 
+from metastable.config import ModelConfig
 from metastable.gait import GaitNotFound, find_gait
 from metastable.montecarlo import walk_monte_carlo
 from metastable.step import step_batch
@@ -32,14 +33,27 @@ def test_controller2_uphill_gait_is_stable_and_walks(gait2):
     assert _walk_constant(gait2.state, 2.0, 2, 100)
 
 
-def test_flat_ground_facts_of_the_default_model():
-    """Measured, documented model facts (README "Model identification"): on flat ground the
-    controller-1 gait exists but its stance foot slips (friction ratio > mu = 0.6 for ~4 ms in
-    early swing) and controller 2 has no gait. The paper claims both walk; this model does not."""
-    g = find_gait(1, 0.0, perturbation_trials=0)
+def test_flat_ground_facts_of_the_published_set():
+    """Measured facts of the literal published RABBIT set (docs/model_identification.md): on flat
+    ground the controller-1 gait exists but its stance foot slips (friction ratio > mu = 0.6 for
+    ~4 ms in early swing) and controller 2 has no gait. The paper says both walk."""
+    rabbit = ModelConfig(parameter_set="rabbit")
+    g = find_gait(1, 0.0, rabbit, perturbation_trials=0)
     assert not g.valid and g.failure_reason == "stance_slip" and 0.6 < g.max_friction_ratio < 0.9
     with pytest.raises(GaitNotFound):
-        find_gait(2, 0.0, perturbation_trials=0)
+        find_gait(2, 0.0, rabbit, perturbation_trials=0)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("controller", [1, 2])
+def test_default_model_walks_stably_on_flat_ground(controller):
+    """The identified default (tibia COM read from the foot) reproduces the paper's Section III fact:
+    both controllers have valid, stable period-one gaits on flat ground."""
+    from metastable.gait import find_gait_continued
+
+    g = find_gait_continued(controller, 0.0, perturbation_trials=4, perturbation_steps=60)
+    assert g.valid and g.stable and g.max_friction_ratio < 0.45
+    assert _walk_constant(g.state, 0.0, controller, 100)
 
 
 def test_monte_carlo_is_seeded_and_reproducible(gait1):

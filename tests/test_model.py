@@ -56,7 +56,8 @@ def _random_configs(n, seed=1):
     return q, dq
 
 
-@pytest.mark.parametrize("cfg", [DEFAULT_CONFIG, ModelConfig(parameter_set="hzd")], ids=["rabbit", "hzd"])
+@pytest.mark.parametrize("cfg", [DEFAULT_CONFIG, ModelConfig(parameter_set="rabbit"), ModelConfig(parameter_set="hzd")],
+                         ids=["default_rabbit_tibia_distal", "rabbit", "hzd"])
 def test_mass_matrix_bias_and_jacobian_match_pinocchio(cfg):
     m, fid, K, c = _pin_model(cfg)
     data = m.createData()

@@ -9,10 +9,11 @@ from metastable import model
 from metastable.config import DEFAULT_CONFIG, ModelConfig
 from metastable.step import FAILURE_REASONS, step, step_batch
 
-OFF = ModelConfig(friction_check="off")
+# The crafted states below were found on the literal published set (parameter_set "rabbit").
+RABBIT = ModelConfig(parameter_set="rabbit")
+OFF = RABBIT.replace(friction_check="off")
 # Friction and posture unenforced: only contact-type failures remain.
-OFF_ALL = ModelConfig(friction_check="off", knee_hyperextension_deg=180.0, hip_range_deg=(0.0, 360.0),
-                      torso_limit_deg=90.0)
+OFF_ALL = OFF.replace(knee_hyperextension_deg=180.0, hip_range_deg=(0.0, 360.0), torso_limit_deg=90.0)
 DEG = math.radians
 
 # A pre-impact state of controller 1's gait on -2 deg (rounded) and crafted variations of it.
@@ -28,21 +29,21 @@ def _with(x, **changes):
 
 CRAFTED = [
     # (reason, state, slope_deg, controller, config)
-    ("stance_slip", _with(G1, i6=-2.0), -2.0, 1, DEFAULT_CONFIG),        # swing femur thrown backwards
-    ("stance_liftoff", _with(G1, i5=-2.0), -2.0, 1, DEFAULT_CONFIG),     # stance hip spun fast
-    ("impact_friction", _with(G1, i5=2.0), -2.0, 1, DEFAULT_CONFIG),     # swing foot not pressing into the ground
+    ("stance_slip", _with(G1, i6=-2.0), -2.0, 1, RABBIT),        # swing femur thrown backwards
+    ("stance_liftoff", _with(G1, i5=-2.0), -2.0, 1, RABBIT),     # stance hip spun fast
+    ("impact_friction", _with(G1, i5=2.0), -2.0, 1, RABBIT),     # swing foot not pressing into the ground
     ("no_liftoff", np.array([2.449, 4.2992, -0.0833, -0.479, 0.0396, -2.0542, -0.7939, -0.072, -2.5216, 1.4235]),
-     0.0, 1, DEFAULT_CONFIG),                                            # found by search: old stance foot pushed down
-    ("swing_foot_behind", np.concatenate([model.RELABEL @ G1[:5], G1[5:]]), 0.0, 1, DEFAULT_CONFIG),
+     0.0, 1, RABBIT),                                            # found by search: old stance foot pushed down
+    ("swing_foot_behind", np.concatenate([model.RELABEL @ G1[:5], G1[5:]]), 0.0, 1, RABBIT),
     ("body_contact", np.array([2.826, 3.666, -0.007, -0.368, -0.07, -6.747, 0.174, -0.248, -3.52, -6.815]),
      -2.0, 1, OFF_ALL),                                                  # robot thrown down (friction, posture unenforced)
     ("scuffing", _with(G1, i7=2.0), -2.0, 1, OFF),                       # lifting foot driven back into the ground
-    ("timeout", G1, -2.0, 1, ModelConfig(max_step_time=0.2)),
+    ("timeout", G1, -2.0, 1, RABBIT.replace(max_step_time=0.2)),
     # posture and joint ranges (issue V), during the swing ...
     ("knee_hyperextension", _with(G1, i5=-6.0), -2.0, 1, OFF),          # stance knee driven past straight
-    ("hip_range", _with(G1, i5=-3.0), -2.0, 1, ModelConfig(friction_check="off", hip_range_deg=(160.0, 305.0))),
+    ("hip_range", _with(G1, i5=-3.0), -2.0, 1, OFF.replace(hip_range_deg=(160.0, 305.0))),
     ("torso_fall", _with(G1, i9=-5.0), -2.0, 1, OFF),                   # torso thrown forward
-    ("hip_low", G1, -2.0, 1, ModelConfig(hip_min_height_m=0.76)),       # gait's hip is ~0.75 m high
+    ("hip_low", G1, -2.0, 1, RABBIT.replace(hip_min_height_m=0.76)),       # gait's hip is ~0.75 m high
 ]
 
 # ... and at the impact: the incoming pre-impact state itself is a fallen robot.
@@ -61,7 +62,7 @@ def test_every_failure_reason_from_a_crafted_state(reason, state, slope_deg, con
 
 @pytest.mark.parametrize("reason,state", CRAFTED_AT_IMPACT, ids=[c[0] for c in CRAFTED_AT_IMPACT])
 def test_posture_is_checked_at_the_impact(reason, state):
-    r = step(state, DEG(-2.0), 1)
+    r = step(state, DEG(-2.0), 1, RABBIT)
     assert r.failed and r.reason == reason and r.duration_s == 0.0 and r.post_impact_state is None
 
 
@@ -81,12 +82,12 @@ def test_posture_is_checked_densely_during_the_swing(reason, state, slope_deg, c
 
 def test_posture_limits_leave_normal_gaits_bit_identical():
     """The gaits never come near the bounds: disabling the posture checks changes nothing."""
-    off = ModelConfig(knee_hyperextension_deg=180.0, hip_range_deg=(0.0, 360.0), torso_limit_deg=90.0)
+    off = RABBIT.replace(knee_hyperextension_deg=180.0, hip_range_deg=(0.0, 360.0), torso_limit_deg=90.0)
     rng = np.random.default_rng(7)
     X = np.tile(G1, (40, 1))
     X[:, 5:] += rng.normal(0, 0.02, (40, 5))
     slopes = np.deg2rad(rng.uniform(-3, 3, 40))
-    a = step_batch(X, slopes, 1 + (np.arange(40) % 2))
+    a = step_batch(X, slopes, 1 + (np.arange(40) % 2), RABBIT)
     b = step_batch(X, slopes, 1 + (np.arange(40) % 2), off)
     for u, v in zip(a, b):
         assert np.array_equal(u, v, equal_nan=True)

@@ -20,12 +20,20 @@ PARAMETER_SETS = {
     "rabbit": dict(m_torso=12.0, L_torso=0.625, I_torso=1.33, c_torso=0.24,
                    m_femur=6.8, L_femur=0.40, I_femur=0.47, c_femur=0.11,
                    m_tibia=3.2, L_tibia=0.40, I_tibia=0.20, c_tibia=0.24),
+    # Identified reading (issue F, docs/model_identification.md): the RABBIT set with the tibia's
+    # published COM offset (0.24 m) measured from the foot, i.e. 0.16 m from the knee. The only
+    # reading of the published numbers under which both controllers walk stably on flat ground.
+    "rabbit_tibia_distal": dict(m_torso=12.0, L_torso=0.625, I_torso=1.33, c_torso=0.24,
+                                m_femur=6.8, L_femur=0.40, I_femur=0.47, c_femur=0.11,
+                                m_tibia=3.2, L_tibia=0.40, I_tibia=0.20, c_tibia=0.16),
     # The parameter set of the HZD papers (Westervelt, Grizzle, Koditschek 2003).
     "hzd": dict(m_torso=20.0, L_torso=0.625, I_torso=2.22, c_torso=0.20,
                 m_femur=6.8, L_femur=0.40, I_femur=1.08, c_femur=0.163,
                 m_tibia=3.2, L_tibia=0.40, I_tibia=0.93, c_tibia=0.128),
 }
 PARAMETER_NAMES = tuple(PARAMETER_SETS["rabbit"])
+DEFAULT_PARAMETER_SET = "rabbit_tibia_distal"
+"""The default model's parameter set (issue F); ``"rabbit"`` is the literal published set."""
 _PARAM_LINK = {name: name.split("_", 1)[1] for name in PARAMETER_NAMES}  # "c_tibia" -> "tibia"
 PHASE_RULES = ("walking", "literal")
 SATURATIONS = ("clip", "none")
@@ -45,8 +53,11 @@ class ModelConfig:
 
     Attributes
     ----------
-    parameter_set : {"rabbit", "hzd"}
-        Link masses, lengths, inertias and COM offsets (SPEC.md section 1).
+    parameter_set : {"rabbit_tibia_distal", "rabbit", "hzd"}
+        Link masses, lengths, inertias and COM offsets (SPEC.md section 1). The default,
+        ``"rabbit_tibia_distal"``, is the published RABBIT set read with the tibia's COM offset
+        measured from the foot (identified in docs/model_identification.md); ``"rabbit"`` is the
+        literal published set.
     rotor_inertia : float
         Reflected rotor inertia added on each actuated relative joint q1..q4 [kg m^2]
         (0 = none; ``REFLECTED_ROTOR_INERTIA`` = 0.83 is the full RABBIT value).
@@ -104,7 +115,7 @@ class ModelConfig:
         ``body_contact``).
     """
 
-    parameter_set: str = "rabbit"
+    parameter_set: str = DEFAULT_PARAMETER_SET
     rotor_inertia: float = 0.0
     gravity: float = 9.81
     mu: float = 0.6

@@ -241,9 +241,11 @@ def inertia_about_joint(params: dict) -> dict:
 
 
 def candidate_config(changes: dict):
-    """ModelConfig of a candidate: DEFAULT_CONFIG with ``changes`` (ModelConfig fields; ``params``
-    merged with any the default has)."""
-    return DEFAULT_CONFIG.replace(**changes)
+    """ModelConfig of a candidate: the literal published RABBIT set (``parameter_set="rabbit"``)
+    with the default's other options, then ``changes`` (ModelConfig fields)."""
+    base = {"parameter_set": "rabbit"}
+    base.update(changes)
+    return DEFAULT_CONFIG.replace(**base)
 
 
 def evaluate_candidate(changes: dict, *, runs: int = 100, seed: int = 2013, max_steps: int = 3000,

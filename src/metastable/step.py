@@ -417,6 +417,33 @@ def step_core(x_pre, slope, z, pv, opts, refs, gains, out_next, out_post,
             next_sample = (sample + 1) * control_dt
 
 
+@nb.njit(cache=True)
+def _posture_codes_kernel(states, opts, pv, out):
+    th = np.empty(5)
+    for j in range(states.shape[0]):
+        q_to_abs(states[j, :5], th)
+        fx = 0.0
+        fy = 0.0
+        for i in range(5):
+            a = pv[_OFF_PTS + 5 * P_FOOT2 + i]
+            fx -= a * math.sin(th[i])
+            fy += a * math.cos(th[i])
+        g = math.atan2(fy, fx) if fx != 0.0 or fy != 0.0 else 0.0
+        out[j] = _posture_code(th, opts, pv, math.sin(g), math.cos(g), math.sin(g), math.cos(g))
+
+
+def posture_failures(states, config: ModelConfig = DEFAULT_CONFIG) -> np.ndarray:
+    """Posture and joint-range validity (issue V) of pre-impact states, as the step map checks it
+    at the impact: int8 codes (K,), 0 = valid, else KNEE_HYPEREXTENSION, HIP_RANGE, TORSO_FALL or
+    HIP_LOW (names in :data:`FAILURE_REASONS`)."""
+    X = np.ascontiguousarray(np.atleast_2d(np.asarray(states, dtype=float)))
+    if X.ndim != 2 or X.shape[1] != 10:
+        raise ValueError(f"states must have shape (K, 10), got {X.shape}")
+    out = np.zeros(X.shape[0], np.int8)
+    _posture_codes_kernel(X, _opts(config), model_arrays(config), out)
+    return out
+
+
 @nb.njit(cache=True, parallel=True)
 def _step_batch_kernel(states, slopes, zs, pv, opts, refs, gains, out_next, codes, durations, lengths):
     n = states.shape[0]
