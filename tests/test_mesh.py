@@ -143,6 +143,12 @@ def test_small_real_mesh_of_the_biped():
     ok = ~fail
     assert np.all(m.reasons[ok] == 0) and np.all(m.reasons[fail] > 0)
     assert np.all(m.durations[ok] > 0.2)
+    # no mesh state is a fallen robot (issue V), and the metadata has the candidates' outcome shares
+    from metastable.step import posture_failures
+
+    assert not posture_failures(m.states).any()
+    shares = m.metadata["candidate_outcomes"]
+    assert abs(sum(shares.values()) - 1.0) < 1e-5 and shares["ok"] == pytest.approx(1 - fail.mean(), abs=1e-5)
 
 
 def test_in_wave_buffer_rebuild_path_matches_brute_force(monkeypatch):

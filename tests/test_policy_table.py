@@ -88,3 +88,17 @@ def test_save_validates(tmp_path):
         save_policy_table(tmp_path / "x.npz", STATES, R, CHOICE[:, :80])
     with pytest.raises(PolicyTableError, match="weights_r"):
         save_policy_table(tmp_path / "x.npz", STATES, -R, CHOICE)
+
+
+def test_committed_default_policy_holds_only_walking_postures():
+    """Issue V: every mesh state behind policies/default.npz satisfies the posture and joint-range
+    conditions of the model the table was built for."""
+    from metastable.config import ModelConfig
+    from metastable.online import default_policy_path
+    from metastable.step import FAILURE_REASONS, posture_failures
+
+    t = load_policy_table(default_policy_path())
+    cfg = ModelConfig.from_dict(t.metadata["model_config"])
+    codes = posture_failures(t.mesh_states, cfg)
+    bad = {FAILURE_REASONS[c]: int((codes == c).sum()) for c in set(codes.tolist()) if c}
+    assert not bad, f"{len(t)} mesh states, fallen ones: {bad}"

@@ -411,7 +411,7 @@ def fit(candidates, results_path, *, runs: int = 100, seed: int = 2013, max_step
             r = evaluate(c, runs=runs, seed=seed, max_steps=max_steps, facts=("flat_gaits",))
             if r.get("residuals", {}).get("flat_gaits", 2.0) < 2.0:
                 r = evaluate(c, runs=runs, seed=seed, max_steps=max_steps)
-            else:
+            elif "error" not in r:
                 r["screened_out"] = "neither flat-ground gait is valid and stable"
         else:
             r = evaluate(c, runs=runs, seed=seed, max_steps=max_steps)
@@ -473,3 +473,73 @@ def switch_hazard(config=None, *, mean_deg: float = -1.0, sigma_deg: float = 2.0
     for st in stats.values():
         st["hazard"] = st["falls"] / st["steps"] if st["steps"] else float("nan")
     return stats
+
+
+def plot_objective_grid(results: list, path, *, x="c_tibia", y="rotor_inertia") -> None:
+    """Figure of the fit's objective over its two most sensitive parameters (tibia COM offset from
+    the knee [m], reflected rotor inertia [kg m^2]) from :func:`fit` results; other candidates are
+    left out. Screened-out or invalid candidates are drawn at the top of the colour scale."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from .config import PARAMETER_SETS
+
+    base = PARAMETER_SETS["rabbit"]
+    pts = []
+    for r in results:
+        ch = r["changes"]
+        params = ch.get("params", {})
+        if set(params) - {x} or set(ch) - {"params", y}:
+            continue
+        xv = params.get(x, base[x])
+        yv = ch.get(y, 0.0)
+        pts.append((xv, yv, r["objective"]))
+    if not pts:
+        raise ValueError("no grid candidates in the results")
+    xs = sorted({p[0] for p in pts})
+    ys = sorted({p[1] for p in pts})
+    Z = np.full((len(ys), len(xs)), np.nan)
+    for xv, yv, o in pts:
+        Z[ys.index(yv), xs.index(xv)] = o
+    top = 8.0
+    Zc = np.where(np.isfinite(Z), np.minimum(Z, top), top)
+    fig, ax = plt.subplots(figsize=(6.4, 3.8))
+    im = ax.imshow(Zc, origin="lower", aspect="auto", cmap="viridis_r", vmin=0, vmax=top)
+    for i in range(len(ys)):
+        for j in range(len(xs)):
+            if np.isfinite(Z[i, j]):
+                ax.text(j, i, f"{Z[i, j]:.2f}" if Z[i, j] < 100 else f"{Z[i, j]:.0f}", ha="center", va="center",
+                        color="white" if Zc[i, j] > top / 2 else "black", fontsize=8)
+    ax.set_xticks(range(len(xs)), [f"{v:g}" for v in xs])
+    ax.set_yticks(range(len(ys)), [f"{v:g}" for v in ys])
+    ax.set_xlabel("tibia COM offset from the knee c_tibia [m] (published 0.24; from the foot 0.16)")
+    ax.set_ylabel("rotor inertia [kg m²]")
+    ax.set_title("identification objective (lower is better; each missing or invalid flat-ground gait adds 4)", fontsize=9)
+    fig.colorbar(im, ax=ax, label="objective (clipped at 8)")
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
+def fit_markdown(results: list, top: int = 10) -> str:
+    """Table of the best candidates with every fact's residual."""
+    lines = ["| # | candidate (changes from the published set) | objective | ζ1 / ζ2 flat gait (friction ratio) | |P_i| (65) | "
+             + " | ".join(f"{'ζ' + c if c != 'random' else 'random'} N({m:g},{s:g}²) ({pm:g})" for c, m, s, pm, _ in TABLE3_ROWS)
+             + " |", "|---|---|---|---|---|" + "---|" * len(TABLE3_ROWS)]
+    for k, r in enumerate(results[:top], 1):
+        fg = r.get("flat_gaits", {})
+        cells = []
+        for c in ("1", "2"):
+            g = fg.get(c, {})
+            if not g.get("found"):
+                cells.append("none")
+            else:
+                ok = "stable" if g.get("valid") and g.get("stable") else (g.get("failure_reason") or "unstable")
+                cells.append(f"{ok} ({g.get('max_friction_ratio', float('nan')):.2f})")
+        t3 = r.get("table3", [])
+        t3c = [f"{t['mean_steps']:g}" if t.get("mean_steps") is not None else "–" for t in t3] or ["–"] * len(TABLE3_ROWS)
+        lines.append(f"| {k} | `{json.dumps(r['changes'], sort_keys=True)}` | {r['objective']:.3g} | {' / '.join(cells)} | "
+                     f"{r.get('initial_set_size', '–')} | " + " | ".join(t3c) + " |")
+    return "\n".join(lines)

@@ -147,12 +147,17 @@ def cmd_policy(a) -> int:
     cli = _cli()
     cfg = cli._load_config(a.config)
     mesh = _load_mesh(a.mesh, cfg)
-    choice, desc = _policy_from_spec(a.kind, mesh, a.mean_deg, a.sigma_deg)
+    method = getattr(a, "transitions", None) or "paper"
+    if method == "paper":
+        choice, desc = _policy_from_spec(a.kind, mesh, a.mean_deg, a.sigma_deg)
+    else:
+        tmap = _transition_map(mesh, a.mesh, method, cfg, True)
+        choice, desc = _policy_on_map(a.kind, mesh, tmap, a.mean_deg, a.sigma_deg, True)
     if choice.dtype.kind == "f":
         raise cli.CliError("a random policy cannot be written as a table")
     p = save_policy_table(a.out, mesh.states, mesh.weights_r, choice,
                           {"policy_kind": desc, "mean_deg": a.mean_deg, "sigma_deg": a.sigma_deg, "d_max": mesh.d_max,
-                           "mesh_file": str(a.mesh)}, cfg)
+                           "mesh_file": str(a.mesh), "transitions": method}, cfg)
     cli._print_json({"policy_table": str(p), "policy_kind": desc, "n_states": mesh.n_states,
                      "controller_2_fraction": float(np.mean(choice == 2))})
     return 0
@@ -377,6 +382,9 @@ def register(sub) -> None:
     add_policy_args(p)
     p.add_argument("--kind", required=True, help="1, 2, simple:G, avoid:G, simple_mu, avoid_mu, optimal, suggested")
     p.add_argument("--out", required=True, metavar="FILE")
+    p.add_argument("--transitions", default="paper",
+                   help="chain the policy is optimised on: paper (T_d of Algorithm 1), knn:K or cell:K "
+                   "(docs/mesh_fidelity.md); non-paper maps are cached beside the mesh")
     p.set_defaults(func=cmd_policy)
 
     p = sub.add_parser("export", help="write the policy table the policy node loads (default: suggested policy)",
@@ -384,6 +392,7 @@ def register(sub) -> None:
     add_policy_args(p)
     p.add_argument("--kind", default=None)
     p.add_argument("--out", default="policies/default.npz", metavar="FILE")
+    p.add_argument("--transitions", default="paper", help="as for policy")
     p.set_defaults(func=cmd_export)
 
     p = sub.add_parser("validate", help="check a policy's chain prediction against closed-loop walks of the full model",
