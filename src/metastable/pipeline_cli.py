@@ -210,18 +210,42 @@ def _transition_map(mesh, mesh_path, method: str, cfg, progress: bool):
         raise _cli().CliError(str(exc)) from None
     if name == "paper":
         return build_transition_map(mesh, cfg, "paper")
-    cache = Path(mesh_path).with_name(Path(mesh_path).stem + f".transitions-{name}{k}.npz")
+    cache = Path(mesh_path).with_name(Path(mesh_path).stem + f".transitions-{name}{k:g}.npz")
     if cache.exists():
         try:
             return load_transition_map(cache, cfg.model_hash(), mesh.n_states)
         except ValueError as exc:
             print(f"ignoring cached transition map: {exc}", file=sys.stderr)
-    tmap = build_transition_map(mesh, cfg, method, progress=progress)
+    tmap = build_transition_map(mesh, cfg, method, progress=progress, raw=_raw_successors(mesh, mesh_path, cfg, progress))
     try:
         save_transition_map(cache, tmap, cfg.model_hash(), mesh.n_states)
     except OSError as exc:
         print(f"could not cache the transition map at {cache}: {exc}", file=sys.stderr)
     return tmap
+
+
+def _raw_successors(mesh, mesh_path, cfg, progress: bool):
+    """The mesh's raw (unsnapped) successors, cached beside the mesh file (one pass of N x 162
+    step simulations, reused by every knn/kernel/cell map)."""
+    from .mesh import MeshError, _atomic_savez, _load_npz
+    from .transitions import raw_successors
+
+    cache = Path(mesh_path).with_name(Path(mesh_path).stem + ".raw-successors.npz")
+    if cache.exists():
+        try:
+            a = _load_npz(cache, "raw successors")
+            meta = json.loads(str(a["metadata_json"]))
+            if meta.get("model_hash") == cfg.model_hash() and a["next_states"].shape == (mesh.n_states, 81, 2, 10):
+                return a["next_states"]
+        except (MeshError, KeyError, ValueError):
+            pass
+        print(f"ignoring stale raw successors {cache}", file=sys.stderr)
+    raw, _ = raw_successors(mesh, cfg, progress=progress)
+    try:
+        _atomic_savez(cache, next_states=raw, metadata_json=np.array(json.dumps({"model_hash": cfg.model_hash()})))
+    except OSError as exc:
+        print(f"could not cache the raw successors at {cache}: {exc}", file=sys.stderr)
+    return raw
 
 
 def _policy_on_map(spec: str, mesh, tmap, mean_deg: float, sigma_deg: float, progress: bool):

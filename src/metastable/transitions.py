@@ -20,6 +20,8 @@ Methods (``--transitions`` of ``metastable validate``/``policy``):
 - ``knn:k``: the raw (unsnapped) successor of every entry spread over its ``k`` nearest mesh
   states, weights proportional to 1/d^2 in the R-scaled distance of eq. 15 (an exact hit gets all
   the weight).
+- ``kernel:H``: like ``knn``, over the 16 nearest mesh states with Gaussian weights
+  exp(-d^2 / (H d_max)): a spread tied to the cell size (H -> 0 is the paper's snap).
 - ``cell:K``: *cell-aware* transitions. The cell of mesh state i is represented by the raw
   successors that Algorithm 1 snapped to i (re-simulated here: the states the dynamics actually
   delivers into that cell) together with x_i itself. For each entry (i, s, zeta), K members of the
@@ -47,17 +49,26 @@ from . import terrain
 from .markov import TransientChain, validate_choice, validate_slope_probs, validate_transition_map
 
 N_SLOPES = len(terrain.SLOPES_DEG)
-METHODS = ("paper", "knn", "cell")
+METHODS = ("paper", "knn", "kernel", "cell")
 
 
-def parse_method(spec: str) -> tuple[str, int]:
-    """``"paper"`` -> ("paper", 1); ``"knn:8"`` -> ("knn", 8); ``"cell:8"`` -> ("cell", 8)."""
+def parse_method(spec: str) -> tuple[str, float]:
+    """``"paper"`` -> ("paper", 1); ``"knn:8"`` -> ("knn", 8); ``"cell:8"`` -> ("cell", 8);
+    ``"kernel:0.25"`` -> ("kernel", 0.25)."""
     s = str(spec).strip()
     if s == "paper":
         return "paper", 1
     name, _, k = s.partition(":")
-    if name not in ("knn", "cell"):
-        raise ValueError(f"unknown transition method {spec!r}; expected paper, knn:K or cell:K")
+    if name not in ("knn", "cell", "kernel"):
+        raise ValueError(f"unknown transition method {spec!r}; expected paper, knn:K, cell:K or kernel:H")
+    if name == "kernel":
+        try:
+            h = float(k)
+        except ValueError:
+            raise ValueError(f"transition method {spec!r}: H must be a number, e.g. kernel:0.25") from None
+        if not (h > 0 and h <= 100):
+            raise ValueError(f"transition method {spec!r}: H must be in (0, 100]")
+        return name, h
     try:
         kk = int(k)
     except ValueError:
@@ -225,6 +236,35 @@ def knn_map(mesh, raw_next, k: int) -> TransitionMap:
     return TransitionMap(succ.reshape(n, N_SLOPES, 2, k), weight.reshape(n, N_SLOPES, 2, k), f"knn:{k}")
 
 
+KERNEL_NEIGHBOURS = 16
+
+
+def kernel_map(mesh, raw_next, h: float) -> TransitionMap:
+    """``kernel:H``: each raw successor spread over its 16 nearest mesh states with Gaussian
+    weights exp(-d^2 / (H d_max)) in the squared weighted distance of eq. 15, i.e. a bandwidth tied
+    to the cell size (H -> 0 is the paper's snap; neighbours beyond a few H d_max get no weight)."""
+    from scipy.spatial import cKDTree
+
+    n = mesh.n_states
+    k = min(KERNEL_NEIGHBOURS, n)
+    inv = 1.0 / mesh.weights_r
+    tree = cKDTree(mesh.states * inv)
+    flat = raw_next.reshape(-1, 10)
+    ok = np.all(np.isfinite(flat), axis=1)
+    succ = np.full((flat.shape[0], k), n, np.int32)
+    weight = np.zeros((flat.shape[0], k))
+    weight[:, 0] = 1.0
+    if ok.any():
+        d, idx = tree.query(flat[ok] * inv, k=k)
+        d2 = np.asarray(d).reshape(-1, k) ** 2
+        idx = np.asarray(idx).reshape(-1, k)
+        w = np.exp(-(d2 - d2[:, :1]) / (h * mesh.d_max))   # relative to the nearest: no underflow
+        w /= w.sum(axis=1, keepdims=True)
+        succ[ok] = idx
+        weight[ok] = w
+    return TransitionMap(succ.reshape(n, N_SLOPES, 2, k), weight.reshape(n, N_SLOPES, 2, k), f"kernel:{h:g}")
+
+
 def cell_populations(mesh, raw_next) -> list:
     """For each mesh state i, the raw successors whose nearest mesh state is i (its cell's states
     as the dynamics delivers them), as arrays (M_i, 10); mesh states that joined the mesh are
@@ -298,15 +338,21 @@ def cell_map(mesh, config, raw_next, samples: int, *, seed: int = 0, step_fn=Non
 
 
 def build_transition_map(mesh, config, method: str = "paper", *, seed: int = 0, step_fn=None,
-                         progress: bool = True) -> TransitionMap:
-    """The transition map of ``mesh`` by ``method`` (``paper``, ``knn:k``, ``cell:K``)."""
+                         progress: bool = True, raw=None) -> TransitionMap:
+    """The transition map of ``mesh`` by ``method`` (``paper``, ``knn:K``, ``kernel:H``, ``cell:K``).
+
+    ``raw``: the mesh's raw successors from :func:`raw_successors`, if already computed.
+    """
     name, k = parse_method(method)
     if name == "paper":
         return TransitionMap.from_deterministic(mesh.T_d)
-    raw, _ = raw_successors(mesh, config, step_fn=step_fn, progress=progress)
+    if raw is None:
+        raw, _ = raw_successors(mesh, config, step_fn=step_fn, progress=progress)
     if name == "knn":
-        return knn_map(mesh, raw, k)
-    return cell_map(mesh, config, raw, k, seed=seed, step_fn=step_fn, progress=progress)
+        return knn_map(mesh, raw, int(k))
+    if name == "kernel":
+        return kernel_map(mesh, raw, float(k))
+    return cell_map(mesh, config, raw, int(k), seed=seed, step_fn=step_fn, progress=progress)
 
 
 def save_transition_map(path, tmap: TransitionMap, model_hash: str, mesh_size: int):
@@ -470,7 +516,7 @@ def suggested_on_map(tmap: TransitionMap, sigma_deg: float = 1.0, means_deg=None
     return best[1], best[2], curve
 
 
-__all__ = ["TransitionMap", "parse_method", "build_transition_map", "raw_successors", "knn_map", "cell_map",
+__all__ = ["TransitionMap", "parse_method", "build_transition_map", "raw_successors", "knn_map", "kernel_map", "cell_map",
            "cell_populations", "value_iteration_map", "passage_time_from", "survival_curve",
            "save_transition_map", "load_transition_map", "mfpt_on_map", "optimal_on_map", "suggested_on_map",
            "METHODS"]

@@ -1,0 +1,81 @@
+#!/usr/bin/env python
+"""Chain predictions of many transition maps against the same full-model walks (docs/mesh_fidelity.md).
+
+For fixed policies (zeta_1, zeta_2, random) the full model's walks do not depend on the mesh or
+the map, so they are run once (``metastable.validation.closed_loop_walks``, cached in --walks) and
+every (mesh, map) pair is judged against them; only the chain prediction is recomputed.
+
+    .venv/bin/python scripts/map_scan.py --meshes meshes/default_d1.0 meshes/default_d0.7 \
+        --maps paper knn:4 kernel:0.25 cell:4 --walks docs/mesh_fidelity_walks.json
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+
+CASES = (("1", 0.0, 2.0), ("2", 0.0, 1.5), ("random", -1.0, 2.0))
+
+
+def main(argv=None) -> int:
+    from metastable.cli import jsonable
+    from metastable.config import DEFAULT_CONFIG
+    from metastable.mesh import load_mesh
+    from metastable.online import gait_initial_state
+    from metastable.pipeline_cli import _transition_map
+    from metastable.policy_table import PolicyTable
+    from metastable import terrain
+    from metastable.validation import censored_mean, chain_prediction, closed_loop_walks, nearest_mesh_state, verdict
+
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--meshes", nargs="+", required=True)
+    ap.add_argument("--maps", nargs="+", default=["paper"])
+    ap.add_argument("--walkers", type=int, default=100)
+    ap.add_argument("--max-steps", type=int, default=2000)
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--walks", required=True, help="JSON cache of the full-model walks")
+    ap.add_argument("--out", help="JSON results")
+    a = ap.parse_args(argv)
+    cfg = DEFAULT_CONFIG
+    x0 = gait_initial_state(1, 0.0, cfg)
+    wpath = Path(a.walks)
+    walks = json.loads(wpath.read_text()) if wpath.exists() else {}
+    for pol, mean, sigma in CASES:
+        key = f"{pol}|{mean:g}|{sigma:g}|{a.walkers}|{a.max_steps}|{a.seed}"
+        if key not in walks:
+            fixed = 1 if pol == "random" else int(pol)      # random: the table's choice is ignored
+            table = PolicyTable(x0[None], np.ones(10), np.full((1, 81), fixed, np.int8), {"d_max": 1.0})
+            w = closed_loop_walks(table, mean, sigma, a.walkers, a.max_steps, a.seed, x0, cfg,
+                                  random_choice=(pol == "random"), progress=True)
+            walks[key] = jsonable(censored_mean(w.steps, w.censored))
+            wpath.write_text(json.dumps(walks, indent=1))
+    rows = []
+    for mdir in a.meshes:
+        mpath = Path(mdir) / "mesh.npz"
+        mesh = load_mesh(mpath, expected_model_hash=cfg.model_hash())
+        i0, _ = nearest_mesh_state(mesh.states, mesh.weights_r, x0)
+        for method in a.maps:
+            tmap = _transition_map(mesh, mpath, method, cfg, True)
+            for pol, mean, sigma in CASES:
+                sim = walks[f"{pol}|{mean:g}|{sigma:g}|{a.walkers}|{a.max_steps}|{a.seed}"]
+                n = mesh.n_states
+                choice = np.full((n, 81), 0.5) if pol == "random" else np.full((n, 81), int(pol), np.int8)
+                pred = chain_prediction(tmap, choice, terrain.slope_probabilities(mean, sigma), i0, 1)
+                v = verdict(pred["predicted_mfpt"], sim)
+                row = {"mesh": str(mdir), "n_states": n, "transitions": method, "policy": pol, "mean_deg": mean,
+                       "sigma_deg": sigma, "predicted_mfpt": pred["predicted_mfpt"], "simulated_mean": sim["mean_steps"],
+                       "ci": [sim["ci_low"], sim["ci_high"]], "ratio": v["ratio"], "verdict": v["verdict"]}
+                rows.append(row)
+                print(f"{mdir} ({n}) {method:12s} {pol:6s} N({mean:g},{sigma:g}^2): chain {row['predicted_mfpt']:.4g} "
+                      f"model {sim['mean_steps']:.4g}  ratio {v['ratio']:.3g} {v['verdict']}", flush=True)
+    if a.out:
+        Path(a.out).write_text(json.dumps(jsonable(rows), indent=1))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
