@@ -69,7 +69,7 @@ def test_step_jsonl_keeps_order_and_reports_bad_lines(tmp_path, capsys):
     f.write_text("\n".join(lines) + "\n")
     rc, out, _ = run(capsys, "step", "--jsonl", str(f))
     rows = [json.loads(x) for x in out.splitlines()]
-    assert rc == 0 and len(rows) == 6
+    assert rc == 2 and len(rows) == 6  # non-zero: some lines failed (issue 12)
     assert rows[0]["failed"] is False and rows[5]["failed"] is False
     assert rows[0]["next_state"] != rows[5]["next_state"]
     assert "malformed JSON" in rows[1]["error"] and rows[1]["line"] == 2

@@ -10,6 +10,8 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import os
+import re
 import sys
 
 import numpy as np
@@ -19,25 +21,79 @@ class CliError(Exception):
     """A user error: printed as one line, exit status 2."""
 
 
+EXIT_OK, EXIT_FAILED, EXIT_BAD_INPUT = 0, 1, 2  # documented in README.md ("Exit codes")
+
+# A decimal number as people write it: no digit-group underscores ("1_0" is not 10), no hex.
+_NUMBER = re.compile(r"[+-]?(\d+\.?\d*|\.\d+)([eE][+-]?\d+)?")
+
+
+class OneLineParser(argparse.ArgumentParser):
+    """argparse with the project's error contract: a bad argument is one line on stderr (no usage
+    block) and exit status 2; sub-command parsers inherit it."""
+
+    def error(self, message):
+        self.exit(EXIT_BAD_INPUT, f"{self.prog}: error: {message} (see {self.prog} --help)\n")
+
+
+def parse_number(text: str, name: str = "value", *, finite: bool = True) -> float:
+    """A float from ``text`` or ValueError naming ``name``: plain decimal notation only (``1_0``,
+    ``0x1``, empty text are refused); with ``finite`` also nan and inf."""
+    t = str(text).strip()
+    if not _NUMBER.fullmatch(t):
+        if not finite and t.lower().lstrip("+-") in ("nan", "inf", "infinity"):
+            return float(t)
+        raise ValueError(f"{name} must be a finite number, got {text!r}")
+    v = float(t)
+    if finite and not math.isfinite(v):
+        raise ValueError(f"{name} must be a finite number, got {text!r}")
+    return v
+
+
+def number_arg(text: str) -> float:
+    """argparse ``type=``: a finite decimal number (see :func:`parse_number`)."""
+    try:
+        return parse_number(text, "the value")
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None
+
+
+def integer_arg(text: str) -> int:
+    """argparse ``type=``: a decimal integer without digit-group underscores."""
+    t = str(text).strip()
+    if not re.fullmatch(r"[+-]?\d+", t) or len(t) > 19:
+        raise argparse.ArgumentTypeError(f"expected an integer, got {text!r}")
+    return int(t)
+
+
 def _load_config(path):
     from .config import DEFAULT_CONFIG, ModelConfig
+    from .safeio import PathError, check_input_file
 
     if path is None:
         return DEFAULT_CONFIG
     try:
+        check_input_file(path, "model config file")
         return ModelConfig.from_file(path)
-    except (ValueError, TypeError) as exc:
+    except UnicodeDecodeError:
+        raise CliError(f"model config file {path} is not text (not UTF-8 JSON)") from None
+    except (PathError, ValueError, TypeError) as exc:
         raise CliError(str(exc)) from None
 
 
 def _parse_state(text: str) -> np.ndarray:
     from .step import validate_state
 
-    parts = [p for p in text.replace(" ", "").split(",") if p != ""]
-    try:
-        vals = [float(p) for p in parts]
-    except ValueError:
-        raise CliError(f"--state must be 10 comma-separated numbers, got {text!r}") from None
+    parts = text.replace(" ", "").split(",")
+    if len(parts) != 10:
+        raise CliError(f"--state must have 10 values (comma-separated numbers), got {len(parts)} field(s) "
+                       f"in {text!r}")
+    vals = []
+    for i, p in enumerate(parts):
+        try:
+            vals.append(parse_number(p, "", finite=False))
+        except ValueError:
+            raise CliError(f"--state field {i + 1} is {p!r}, not a number (10 comma-separated numbers "
+                           "expected)") from None
     try:
         return validate_state(vals, "--state")
     except ValueError as exc:
@@ -94,33 +150,149 @@ def _step_result_dict(res, trajectory: bool) -> dict:
 
 # ----------------------------------------------------------------------------- step
 
-def _jsonl_request(line: str):
+JSONL_MAX_LINE_BYTES = 1 << 20   # a request is ~300 bytes; longer lines are refused, not parsed
+JSONL_BATCH = 256                # requests simulated together (all cores) at most
+
+
+def _is_number(v) -> bool:
+    return isinstance(v, (int, float)) and not isinstance(v, bool)
+
+
+def _jsonl_request(line):
+    """(state, slope [rad], controller) of one request line, or ValueError with the reason.
+
+    ``line`` is the line's bytes (or text). Whatever the line holds -- invalid UTF-8, deep
+    nesting, a 400-digit integer, NaN -- the answer is a value or a ValueError, never another
+    exception.
+    """
+    if isinstance(line, bytes):
+        try:
+            line = line.decode("utf-8")
+        except UnicodeDecodeError as exc:
+            raise ValueError(f"line is not valid UTF-8 (byte {exc.start})") from None
     try:
         obj = json.loads(line)
     except json.JSONDecodeError as exc:
         raise ValueError(f"malformed JSON: {exc.msg}") from None
+    except RecursionError:
+        raise ValueError("malformed JSON: nested too deeply") from None
+    except ValueError as exc:  # e.g. an integer of more digits than Python converts
+        raise ValueError(f"malformed JSON: {exc}") from None
     if not isinstance(obj, dict):
         raise ValueError("each line must be a JSON object with keys state, slope_deg, controller")
     missing = [k for k in ("state", "slope_deg", "controller") if k not in obj]
     if missing:
         raise ValueError(f"missing key(s) {missing}")
-    from .control import validate_controller
     from .step import validate_state
     from .terrain import validate_slope_deg
 
     state = obj["state"]
-    if not isinstance(state, list) or not all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in state):
+    if not isinstance(state, list) or not all(_is_number(v) for v in state):
         raise ValueError("state must be a list of 10 numbers")
-    x = validate_state(state, "state")
-    if isinstance(obj["slope_deg"], bool) or not isinstance(obj["slope_deg"], (int, float)):
+    try:
+        x = validate_state([float(v) for v in state], "state")
+    except OverflowError:
+        raise ValueError("state has a number too large for a float") from None
+    slope = obj["slope_deg"]
+    if not _is_number(slope):
         raise ValueError("slope_deg must be a number")
-    s = math.radians(validate_slope_deg(obj["slope_deg"]))
-    c = validate_controller(obj["controller"])
+    try:
+        s = math.radians(validate_slope_deg(float(slope)))
+    except OverflowError:
+        raise ValueError(f"slope_deg {slope} is outside the slope set [-10, 10] deg") from None
+    c = obj["controller"]
+    if not isinstance(c, int) or isinstance(c, bool) or c not in (1, 2):
+        raise ValueError(f"unknown controller {c!r}; expected 1 or 2")
     return x, s, c
 
 
-def cmd_step(a) -> int:
+def _jsonl_lines(fd: int):
+    """Lines (bytes, without the newline) of a file descriptor as they arrive; only b"\\n" ends a
+    line (U+2028 inside a string does not). Yields lists: every complete line available at once,
+    so a slow producer gets its answers line by line. Over-long lines come as None."""
+    buf = b""
+    skipping = False  # inside an over-long line: drop bytes up to its newline
+    while True:
+        chunk = os.read(fd, 1 << 16)
+        if not chunk:
+            if buf or skipping:
+                yield [None if skipping else buf]
+            return
+        buf += chunk
+        out = []
+        while True:
+            i = buf.find(b"\n")
+            if i < 0:
+                break
+            out.append(None if skipping else buf[:i])
+            skipping = False
+            buf = buf[i + 1:]
+        if len(buf) > JSONL_MAX_LINE_BYTES:
+            buf, skipping = b"", True
+        if out:
+            yield out
+
+
+def _step_jsonl(a, cfg) -> int:
+    """``step --jsonl``: one answer line per request line, in order, streamed as lines arrive."""
+    from .safeio import PathError, check_input_file
     from .step import FAILURE_REASONS, step, step_batch
+
+    if a.jsonl == "-":
+        fd, close = sys.stdin.buffer.fileno(), False
+    else:
+        try:
+            fd, close = os.open(check_input_file(a.jsonl, "--jsonl file"), os.O_RDONLY), True
+        except PathError as exc:
+            raise CliError(str(exc)) from None
+        except OSError as exc:
+            raise CliError(f"cannot read {a.jsonl}: {exc.strerror}") from None
+    n = 0
+    any_error = False
+    try:
+        for lines in _jsonl_lines(fd):
+            for b0 in range(0, len(lines), JSONL_BATCH):
+                batch = []
+                for line in lines[b0:b0 + JSONL_BATCH]:
+                    n += 1
+                    if line is None:
+                        batch.append((n, None, f"line longer than {JSONL_MAX_LINE_BYTES} bytes"))
+                    elif line.strip():
+                        try:
+                            batch.append((n, _jsonl_request(line), None))
+                        except ValueError as exc:
+                            batch.append((n, None, str(exc)))
+                good = [r for r in batch if r[1] is not None]
+                results = {}
+                if good and not a.trajectory:
+                    X = np.array([r[1][0] for r in good])
+                    S = np.array([r[1][1] for r in good])
+                    C = np.array([r[1][2] for r in good])
+                    nxt, codes, dur, lengths = step_batch(X, S, C, cfg)
+                    for k, (m, _, _) in enumerate(good):
+                        failed = bool(codes[k] != 0)
+                        results[m] = {"failed": failed, "reason": FAILURE_REASONS[int(codes[k])] if failed else None,
+                                      "next_state": None if failed else [float(v) for v in nxt[k]],
+                                      "duration_s": float(dur[k]), "step_length_m": float(lengths[k])}
+                elif good:
+                    for m, (x, s, c), _ in good:
+                        results[m] = _step_result_dict(step(x, s, c, cfg, trajectory=True), True)
+                for m, req, err in batch:
+                    if req is None:
+                        any_error = True
+                        _print_json({"line": m, "error": err})
+                    else:
+                        _print_json(results[m])
+    except OSError as exc:
+        raise CliError(f"cannot read {a.jsonl}: {exc.strerror}") from None
+    finally:
+        if close:
+            os.close(fd)
+    return EXIT_BAD_INPUT if any_error else EXIT_OK
+
+
+def cmd_step(a) -> int:
+    from .step import step
 
     cfg = _load_config(a.config)
     if a.jsonl is None:
@@ -130,43 +302,7 @@ def cmd_step(a) -> int:
                    trajectory=a.trajectory)
         _print_json(_step_result_dict(res, a.trajectory))
         return 0
-    if a.jsonl == "-":
-        lines = sys.stdin.read().splitlines()
-    else:
-        try:
-            with open(a.jsonl) as fh:
-                lines = fh.read().splitlines()
-        except OSError as exc:
-            raise CliError(f"cannot read {a.jsonl}: {exc.strerror}") from None
-    requests = []
-    for n, line in enumerate(lines, start=1):
-        if not line.strip():
-            continue
-        try:
-            requests.append((n, _jsonl_request(line), None))
-        except ValueError as exc:
-            requests.append((n, None, str(exc)))
-    good = [r for r in requests if r[1] is not None]
-    results = {}
-    if good and not a.trajectory:
-        X = np.array([r[1][0] for r in good])
-        S = np.array([r[1][1] for r in good])
-        C = np.array([r[1][2] for r in good])
-        nxt, codes, dur, lengths = step_batch(X, S, C, cfg)
-        for k, (n, _, _) in enumerate(good):
-            failed = bool(codes[k] != 0)
-            results[n] = {"failed": failed, "reason": FAILURE_REASONS[int(codes[k])] if failed else None,
-                          "next_state": None if failed else [float(v) for v in nxt[k]],
-                          "duration_s": float(dur[k]), "step_length_m": float(lengths[k])}
-    elif good:
-        for n, (x, s, c), _ in good:
-            results[n] = _step_result_dict(step(x, s, c, cfg, trajectory=True), True)
-    for n, req, err in requests:
-        if req is None:
-            _print_json({"line": n, "error": err})
-        else:
-            _print_json(results[n])
-    return 0
+    return _step_jsonl(a, cfg)
 
 
 # ----------------------------------------------------------------------------- gait
@@ -239,7 +375,9 @@ def cmd_walk(a) -> int:
 
 def cmd_identify(a) -> int:
     from .identify import run_study, summary_markdown
+    from .safeio import check_output_file
 
+    check_output_file(a.out, "--out")
     res = run_study(a.variants, a.out)
     print(summary_markdown(res))
     return 0
@@ -258,7 +396,7 @@ def cmd_inspect(a) -> int:
 def build_parser() -> argparse.ArgumentParser:
     from . import __version__
 
-    ap = argparse.ArgumentParser(prog="metastable", description="Switching policies for metastable walking "
+    ap = OneLineParser(prog="metastable", description="Switching policies for metastable walking "
                                  "of a five-link biped: step map, gaits, Monte Carlo, meshing, MFPT, policies.")
     ap.add_argument("--version", action="version", version=f"metastable {__version__}")
     sub = ap.add_subparsers(dest="command", metavar="COMMAND")
@@ -270,7 +408,7 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("step", help="one step of the full-model map x[n+1] = h(x[n], slope, controller)",
                        description="One step of the full-model map. Prints one JSON object per step.")
     p.add_argument("--state", metavar="Q1,...,DQ5", help="pre-impact state: 10 comma-separated values [rad, rad/s]")
-    p.add_argument("--slope-deg", type=float, metavar="G", help="slope of the step [deg], in [-10, 10]")
+    p.add_argument("--slope-deg", type=number_arg, metavar="G", help="slope of the step [deg], in [-10, 10]")
     p.add_argument("--controller", metavar="{1,2}", help="controller 1 or 2")
     p.add_argument("--jsonl", metavar="FILE", help="read one request per line ({state, slope_deg, controller}); '-' = stdin")
     p.add_argument("--trajectory", action="store_true",
@@ -281,7 +419,7 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("gait", help="period-one gait of a controller on a constant slope",
                        description="Fixed point of the step map by walking and Newton's method; prints JSON.")
     p.add_argument("--controller", required=True, metavar="{1,2}")
-    p.add_argument("--slope-deg", type=float, metavar="G")
+    p.add_argument("--slope-deg", type=number_arg, metavar="G")
     p.add_argument("--scan", action="store_true",
                    help="every slope of S by continuation: prints the stable slopes and per-slope gaits")
     add_config(p)
@@ -291,11 +429,11 @@ def build_parser() -> argparse.ArgumentParser:
                        description="Steps to failure (including the failing step) when each step's slope is "
                        "N(mean, sigma^2) deg snapped to the slope set. Prints JSON; progress on stderr.")
     p.add_argument("--controller", required=True, metavar="{1,2,random}")
-    p.add_argument("--mean-deg", type=float, required=True, metavar="M")
-    p.add_argument("--sigma-deg", type=float, required=True, metavar="S")
-    p.add_argument("--runs", type=int, default=100, metavar="N")
-    p.add_argument("--seed", type=int, default=0, metavar="K")
-    p.add_argument("--max-steps", type=int, default=100_000, metavar="L", help="censoring limit per run")
+    p.add_argument("--mean-deg", type=number_arg, required=True, metavar="M")
+    p.add_argument("--sigma-deg", type=number_arg, required=True, metavar="S")
+    p.add_argument("--runs", type=integer_arg, default=100, metavar="N")
+    p.add_argument("--seed", type=integer_arg, default=0, metavar="K")
+    p.add_argument("--max-steps", type=integer_arg, default=100_000, metavar="L", help="censoring limit per run")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     add_config(p)
     p.set_defaults(func=cmd_walk)
@@ -336,16 +474,47 @@ def main(argv=None) -> int:
     if argv[:1] == ["inspect"]:  # the recording reader has its own parser (and --help)
         from .recording import inspect_main
 
-        return int(inspect_main(argv[1:]) or 0)
+        return run_command("metastable inspect", inspect_main, argv[1:])
     ap = build_parser()
-    a = ap.parse_args(argv)
     try:
-        return a.func(a)
-    except CliError as exc:
-        print(f"metastable {a.command}: error: {exc}", file=sys.stderr)
-        return 2
+        a = ap.parse_args(argv)
+    except SystemExit as exc:  # --help, --version, or a bad argument (already reported in one line)
+        return int(exc.code or 0)
+    return run_command(f"metastable {a.command}", a.func, a)
+
+
+def run_command(prog: str, func, *args) -> int:
+    """Run a command's function and turn every way it can end into an exit code (README.md).
+
+    0 ok; 2 bad input or environment (CliError, an unusable path, a file system that refuses
+    the write -- read-only, full, missing -- reported in one line); 1 anything else, also in one
+    line (``METASTABLE_TRACEBACK=1`` prints the traceback as well, for bug reports).
+    """
+    from .safeio import PathError, os_error_line
+
+    try:
+        return int(func(*args) or 0)
+    except (CliError, PathError) as exc:
+        print(f"{prog}: error: {exc}", file=sys.stderr)
+        return EXIT_BAD_INPUT
     except BrokenPipeError:
-        return 0
+        return EXIT_OK
+    except KeyboardInterrupt:
+        print(f"{prog}: interrupted", file=sys.stderr)
+        return 130
+    except OSError as exc:
+        print(f"{prog}: error: {os_error_line(exc)}", file=sys.stderr)
+        return EXIT_BAD_INPUT
+    except MemoryError:
+        print(f"{prog}: error: out of memory", file=sys.stderr)
+        return EXIT_FAILED
+    except Exception as exc:  # noqa: BLE001 - a bug: still one line, the traceback on request
+        if os.environ.get("METASTABLE_TRACEBACK"):
+            import traceback
+            traceback.print_exc()
+        print(f"{prog}: internal error: {type(exc).__name__}: {exc} (METASTABLE_TRACEBACK=1 shows where)",
+              file=sys.stderr)
+        return EXIT_FAILED
 
 
 if __name__ == "__main__":  # pragma: no cover

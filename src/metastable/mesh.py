@@ -205,8 +205,12 @@ def _atomic_savez(path: Path, **arrays):
 
 
 def _load_npz(path: Path, what: str) -> dict:
-    if not path.is_file():
-        raise MeshError(f"{what} {path} does not exist")
+    from .safeio import PathError, check_input_file
+
+    try:
+        check_input_file(path, what)
+    except PathError as exc:
+        raise MeshError(str(exc)) from None
     try:
         with np.load(path, allow_pickle=False) as z:
             return {k: z[k] for k in z.files}
@@ -236,7 +240,9 @@ def load_mesh(path, expected_model_hash: str | None = None) -> Mesh:
         meta = json.loads(str(a["metadata_json"]))
     except json.JSONDecodeError as exc:
         raise MeshError(f"mesh {p}: metadata is not valid JSON ({exc.msg})") from None
-    if meta.get("format") != FORMAT:
+    except (RecursionError, ValueError):
+        raise MeshError(f"mesh {p}: metadata is not valid JSON") from None
+    if not isinstance(meta, dict) or meta.get("format") != FORMAT:
         raise MeshError(f"mesh {p}: not a {FORMAT} file")
     if meta.get("format_version") != FORMAT_VERSION:
         raise MeshError(f"mesh {p}: format version {meta.get('format_version')!r}, this library reads {FORMAT_VERSION}")

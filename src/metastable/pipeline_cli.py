@@ -17,6 +17,8 @@ from pathlib import Path
 
 import numpy as np
 
+from .safeio import check_output_dir, check_output_file
+
 
 def _cli():
     from . import cli
@@ -31,6 +33,32 @@ def _load_mesh(path, cfg):
         return load_mesh(path, expected_model_hash=cfg.model_hash())
     except MeshError as exc:
         raise _cli().CliError(str(exc)) from None
+    except (ValueError, TypeError, KeyError, IndexError, AttributeError) as exc:  # arrays of odd shapes/types
+        raise _cli().CliError(f"mesh {path} is not a usable mesh file ({type(exc).__name__}: {exc})") from None
+
+
+def _check_terrain_args(a) -> None:
+    """--mean-deg, --sigma-deg (and --walkers) as the chain's slope law needs them: one line if not."""
+    cli = _cli()
+    if not -10.0 <= a.mean_deg <= 10.0:
+        raise cli.CliError(f"--mean-deg must be within [-10, 10], got {a.mean_deg:g}")
+    if not a.sigma_deg > 0:
+        raise cli.CliError(f"--sigma-deg must be > 0, got {a.sigma_deg:g}")
+    if getattr(a, "walkers", 0) < 0:
+        raise cli.CliError(f"--walkers must be >= 0, got {a.walkers}")
+
+
+def _threshold(spec: str) -> float:
+    """G of simple:G / avoid:G, a slope in degrees within [-10, 10.25]."""
+    cli = _cli()
+    text = spec.split(":", 1)[1]
+    try:
+        g = cli.parse_number(text, f"the threshold of {spec.split(':', 1)[0]}:G")
+    except ValueError as exc:
+        raise cli.CliError(str(exc)) from None
+    if not -10.0 <= g <= 10.25:
+        raise cli.CliError(f"the threshold of {spec!r} must be within [-10, 10.25] deg")
+    return g
 
 
 # ----------------------------------------------------------------------------- mesh
@@ -43,8 +71,11 @@ def cmd_mesh(a) -> int:
     cfg = cli._load_config(a.config)
     if not (a.d_max > 0 and math.isfinite(a.d_max)):
         raise cli.CliError(f"--d-max must be a positive number, got {a.d_max}")
-    out = Path(a.out)
-    out.mkdir(parents=True, exist_ok=True)
+    if a.d_max_first is not None and not a.d_max_first > 0:
+        raise cli.CliError(f"--d-max-first must be a positive number, got {a.d_max_first}")
+    if a.initial_steps < 1 or a.max_states < 1 or not a.checkpoint_every > 0:
+        raise cli.CliError("--initial-steps, --max-states and --checkpoint-every must be positive")
+    out = check_output_dir(a.out, "--out folder")
     t0 = time.time()
     init_file = out / "initial_states.npz"
     if init_file.exists():
@@ -84,10 +115,10 @@ def _policy_from_spec(spec: str, mesh, mean_deg: float, sigma_deg: float):
     if spec == "random":
         return np.full((n, 81), 0.5), "random (each controller with probability 1/2)"
     if spec.startswith("simple:"):
-        g = float(spec.split(":", 1)[1])
+        g = _threshold(spec)
         return policies.simple_policy(n, g), f"simple threshold zeta_s({g:g})"
     if spec.startswith("avoid:"):
-        g = float(spec.split(":", 1)[1])
+        g = _threshold(spec)
         return policies.avoid_policy(mesh.T_d, g), f"avoid-failure zeta_a({g:g})"
     if spec == "simple_mu" or spec == "avoid_mu":
         kind = spec.split("_")[0]
@@ -106,6 +137,8 @@ def _policy_from_spec(spec: str, mesh, mean_deg: float, sigma_deg: float):
             t = load_policy_table(p)
         except PolicyTableError as exc:
             raise _cli().CliError(str(exc)) from None
+        except (ValueError, TypeError, KeyError, IndexError, AttributeError) as exc:
+            raise _cli().CliError(f"policy table {p} is not usable ({type(exc).__name__}: {exc})") from None
         if t.mesh_states.shape != mesh.states.shape or not np.array_equal(t.mesh_states, mesh.states):
             raise _cli().CliError(f"policy table {p} was made for another mesh")
         return t.choice, t.metadata.get("policy_kind", str(p))
@@ -117,6 +150,7 @@ def cmd_mfpt(a) -> int:
     from . import markov, terrain
 
     cli = _cli()
+    _check_terrain_args(a)
     cfg = cli._load_config(a.config)
     mesh = _load_mesh(a.mesh, cfg)
     choice, desc = _policy_from_spec(a.policy, mesh, a.mean_deg, a.sigma_deg)
@@ -142,6 +176,10 @@ def cmd_policy(a) -> int:
     from .policy_table import save_policy_table
 
     cli = _cli()
+    _check_terrain_args(a)
+    out = check_output_file(a.out, "--out")
+    if out.suffix != ".npz":
+        check_output_file(out.with_suffix(out.suffix + ".npz") if out.suffix else out.with_suffix(".npz"), "--out")
     cfg = cli._load_config(a.config)
     mesh = _load_mesh(a.mesh, cfg)
     choice, desc = _policy_from_spec(a.kind, mesh, a.mean_deg, a.sigma_deg)
@@ -164,16 +202,15 @@ def cmd_report(a) -> int:
     from .report import compute_curves, table3, write_report
 
     cli = _cli()
+    if a.walkers < 1 or a.simulate < 0:
+        raise cli.CliError("--walkers must be >= 1 and --simulate >= 0")
+    if a.thresholds_step is not None and not a.thresholds_step > 0:
+        raise cli.CliError(f"--thresholds-step must be > 0, got {a.thresholds_step:g}")
     cfg = cli._load_config(a.config)
+    sim = _read_simulation(a.simulation) if a.simulation else None
+    out_dir = check_output_dir(a.out, "--out folder")
     mesh = _load_mesh(a.mesh, cfg)
-    sim = None
-    if a.simulation:
-        try:
-            data = json.loads(Path(a.simulation).read_text())
-        except (OSError, json.JSONDecodeError) as exc:
-            raise cli.CliError(f"cannot read --simulation {a.simulation}: {exc}") from None
-        sim = data[0]["rows"] if isinstance(data, list) else data["rows"]
-    elif a.simulate:
+    if sim is None and a.simulate:
         from .identify import TABLE3_ROWS
         from .montecarlo import walk_monte_carlo
 
@@ -184,10 +221,45 @@ def cmd_report(a) -> int:
     rows = table3(mesh.T_d, sim, walkers=a.walkers)
     thr = None if a.thresholds_step is None else np.round(np.arange(-10, 10.25 + 1e-9, a.thresholds_step), 6)
     res = compute_curves(mesh.T_d, sigma_deg=1.0, thresholds_deg=thr, progress=not a.no_progress)
-    out = write_report(res, a.out, rows, {"file": str(a.mesh), "n_states": mesh.n_states, "d_max": mesh.d_max,
+    out = write_report(res, out_dir, rows, {"file": str(a.mesh), "n_states": mesh.n_states, "d_max": mesh.d_max,
                                           "metadata": mesh.metadata})
     print((out / "report.md").read_text())
     return 0
+
+
+def _read_simulation(path) -> list:
+    """The Table III "Simulation" rows of ``--simulation FILE``: a list of objects with mean_steps
+    and std_steps (numbers), as ``metastable identify`` writes them ({"rows": [...]} or a
+    list whose first element is that)."""
+    from . import identify
+    from .safeio import PathError, check_input_file
+
+    cli = _cli()
+    where = f"--simulation {path}"
+    try:
+        data = json.loads(check_input_file(path, "--simulation file").read_bytes().decode("utf-8"))
+    except PathError as exc:
+        raise cli.CliError(str(exc)) from None
+    except OSError as exc:
+        raise cli.CliError(f"cannot read {where}: {exc.strerror}") from None
+    except UnicodeDecodeError:
+        raise cli.CliError(f"{where} is not UTF-8 text") from None
+    except (ValueError, RecursionError) as exc:
+        raise cli.CliError(f"{where} is not valid JSON ({exc})") from None
+    if isinstance(data, list):
+        data = data[0] if data else None
+    rows = data.get("rows") if isinstance(data, dict) else None
+    n = len(identify.TABLE3_ROWS)
+    if not isinstance(rows, list) or len(rows) != n:
+        raise cli.CliError(f"{where} must hold \"rows\": a list of {n} objects (the rows of Table III)")
+    for i, r in enumerate(rows):
+        if not isinstance(r, dict):
+            raise cli.CliError(f"{where}: row {i} must be an object with mean_steps and std_steps")
+        for k in ("mean_steps", "std_steps"):
+            v = r.get(k)
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
+                raise cli.CliError(f"{where}: row {i} {k} must be a finite number, got {v!r}")
+    return rows
 
 
 # ----------------------------------------------------------------------------- registration
@@ -201,20 +273,20 @@ def register(sub) -> None:
     p = sub.add_parser("mesh", help="Algorithm 1 meshing (two passes), checkpointed and resumable",
                        description="Build the mesh of pre-impact states and the transition map T_d. Re-running the "
                        "same command after an interruption resumes from the checkpoints in --out.")
-    p.add_argument("--d-max", type=float, required=True, help="threshold of eq. 15 for the final pass (R = std)")
-    p.add_argument("--d-max-first", type=float, help="threshold of the first pass (R = 1, raw units); default --d-max")
+    p.add_argument("--d-max", type=cli.number_arg, required=True, help="threshold of eq. 15 for the final pass (R = std)")
+    p.add_argument("--d-max-first", type=cli.number_arg, help="threshold of the first pass (R = 1, raw units); default --d-max")
     p.add_argument("--out", required=True, metavar="DIR", help="output folder (mesh.npz, checkpoints)")
-    p.add_argument("--initial-steps", type=int, default=100, help="steps walked per (controller, slope) for P_i")
-    p.add_argument("--max-states", type=int, default=400_000, help="stop with an error beyond this mesh size")
-    p.add_argument("--checkpoint-every", type=float, default=120.0, metavar="S", help="seconds between checkpoints")
+    p.add_argument("--initial-steps", type=cli.integer_arg, default=100, help="steps walked per (controller, slope) for P_i")
+    p.add_argument("--max-states", type=cli.integer_arg, default=400_000, help="stop with an error beyond this mesh size")
+    p.add_argument("--checkpoint-every", type=cli.number_arg, default=120.0, metavar="S", help="seconds between checkpoints")
     p.add_argument("--no-progress", action="store_true")
     add_config(p)
     p.set_defaults(func=cmd_mesh)
 
     def add_policy_args(p, required_kind=True):
         p.add_argument("--mesh", required=True, metavar="FILE", help="mesh.npz from metastable mesh")
-        p.add_argument("--mean-deg", type=float, default=0.0)
-        p.add_argument("--sigma-deg", type=float, default=1.0)
+        p.add_argument("--mean-deg", type=cli.number_arg, default=0.0)
+        p.add_argument("--sigma-deg", type=cli.number_arg, default=1.0)
         add_config(p)
 
     p = sub.add_parser("mfpt", help="MFPT of a policy on a mesh (exact, 1/(1-lambda2), Monte Carlo)",
@@ -223,8 +295,8 @@ def register(sub) -> None:
     p.add_argument("--policy", required=True,
                    help="1, 2, random, simple:G, avoid:G, simple_mu, avoid_mu, optimal, suggested, or a table .npz")
     p.add_argument("--discretisation", choices=("pdf", "cdf"), default="pdf")
-    p.add_argument("--walkers", type=int, default=0, help="Monte Carlo walkers on the chain (0 = skip)")
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--walkers", type=cli.integer_arg, default=0, help="Monte Carlo walkers on the chain (0 = skip)")
+    p.add_argument("--seed", type=cli.integer_arg, default=0)
     p.add_argument("--no-eigs", action="store_true", help="skip the eigensolver estimate")
     p.set_defaults(func=cmd_mfpt)
 
@@ -247,9 +319,9 @@ def register(sub) -> None:
     p.add_argument("--mesh", required=True, metavar="FILE")
     p.add_argument("--out", required=True, metavar="DIR")
     p.add_argument("--simulation", metavar="FILE", help="Table III full-model results (metastable identify --table3 JSON)")
-    p.add_argument("--simulate", type=int, default=0, metavar="RUNS", help="run the full-model Table III walks here")
-    p.add_argument("--walkers", type=int, default=20000, help="Monte Carlo walkers on the chain for Estimation 1")
-    p.add_argument("--thresholds-step", type=float, default=None, metavar="DEG",
+    p.add_argument("--simulate", type=cli.integer_arg, default=0, metavar="RUNS", help="run the full-model Table III walks here")
+    p.add_argument("--walkers", type=cli.integer_arg, default=20000, help="Monte Carlo walkers on the chain for Estimation 1")
+    p.add_argument("--thresholds-step", type=cli.number_arg, default=None, metavar="DEG",
                    help="grid of candidate gamma* (default: every slope of S)")
     p.add_argument("--no-progress", action="store_true")
     add_config(p)

@@ -23,6 +23,7 @@ the slope snapped to S, and the table entry there. Errors are :class:`PolicyTabl
 
 from __future__ import annotations
 
+import io
 import json
 import math
 import zipfile
@@ -31,6 +32,7 @@ from pathlib import Path
 import numpy as np
 
 from . import __version__, terrain
+from .safeio import PathError, atomic_write_bytes, check_input_file, check_output_file
 
 FORMAT = "metastable-policy-table"
 FORMAT_VERSION = 1
@@ -63,15 +65,14 @@ def save_policy_table(path, mesh_states, weights_r, choice, metadata: dict | Non
                  "model_hash": cfg.model_hash(), "model_config": cfg.to_dict(), "mesh_size": int(X.shape[0])})
     for key in ("policy_kind", "mean_deg", "sigma_deg", "d_max"):
         meta.setdefault(key, None)
-    p = Path(path)
+    p = check_output_file(path, "policy table")  # not a folder or device; its folder must exist
     if p.suffix != ".npz":
-        p = p.with_suffix(p.suffix + ".npz") if p.suffix else p.with_suffix(".npz")
-    tmp = p.with_name(p.name + ".tmp.npz")
-    p.parent.mkdir(parents=True, exist_ok=True)
-    np.savez_compressed(tmp, mesh_states=X, weights_r=R, slopes_deg=terrain.SLOPES_DEG.astype(np.float64),
+        p = check_output_file(p.with_suffix(p.suffix + ".npz") if p.suffix else p.with_suffix(".npz"),
+                              "policy table")
+    buf = io.BytesIO()
+    np.savez_compressed(buf, mesh_states=X, weights_r=R, slopes_deg=terrain.SLOPES_DEG.astype(np.float64),
                         choice=C.astype(np.int8), metadata_json=np.array(json.dumps(meta, sort_keys=True)))
-    tmp.replace(p)
-    return p
+    return atomic_write_bytes(p, buf.getvalue())
 
 
 def _validate_arrays(X, R, S, C, where):
@@ -150,8 +151,10 @@ def load_policy_table(path, expected_model_hash: str | None = None) -> PolicyTab
     """Load and validate a policy table; raise PolicyTableError naming the file and the problem."""
     p = Path(path)
     where = f"policy table {p}"
-    if not p.is_file():
-        raise PolicyTableError(f"{where} does not exist")
+    try:
+        check_input_file(p, "policy table")
+    except PathError as exc:
+        raise PolicyTableError(str(exc)) from None
     try:
         with np.load(p, allow_pickle=False) as z:
             missing = [k for k in _ARRAYS if k not in z.files]
@@ -166,6 +169,8 @@ def load_policy_table(path, expected_model_hash: str | None = None) -> PolicyTab
         meta = json.loads(str(arrays["metadata_json"]))
     except json.JSONDecodeError as exc:
         raise PolicyTableError(f"{where}: metadata is not valid JSON ({exc.msg})") from None
+    except (RecursionError, ValueError):
+        raise PolicyTableError(f"{where}: metadata is not valid JSON") from None
     if not isinstance(meta, dict) or meta.get("format") != FORMAT:
         raise PolicyTableError(f"{where}: not a {FORMAT} file")
     if meta.get("format_version") != FORMAT_VERSION:
