@@ -52,6 +52,7 @@ class RawRecording:
     msgtypes: dict          # topic -> message type name
     msgdefs: dict           # message type -> (schema encoding, schema text)
     custom_data: dict
+    damage: list = dataclasses.field(default_factory=list)  # one line per damaged region (read_mcap_records)
 
     def topic(self, name: str) -> str:
         """The recorded name of a loop topic given in the root namespace (e.g. ``/policy/choice``).
@@ -115,52 +116,303 @@ def _custom_data(path: Path) -> dict:
         return {}
 
 
+MCAP_MAGIC = b"\x89MCAP0\r\n"
+_OP_HEADER, _OP_FOOTER, _OP_SCHEMA, _OP_CHANNEL, _OP_MESSAGE, _OP_CHUNK, _OP_DATA_END = 1, 2, 3, 4, 5, 6, 15
+_MAX_OPCODE = 15
+
+
+class _Bad(Exception):
+    """A record that does not parse (damaged bytes)."""
+
+
+@dataclasses.dataclass
+class McapScan:
+    """What :func:`read_mcap_records` found in an .mcap file, record by record.
+
+    ``messages``: (channel id, log time [ns], publish time [ns], data) in file order; ``damage``:
+    (start offset, end offset, reason) of every region that does not parse and is followed by
+    valid data (bytes lost in the middle); ``truncated_at``: offset of an incomplete record at the
+    end of the file (what a killed recorder leaves), else None; ``closed``: the data section ended
+    and the footer and closing magic are present.
+    """
+
+    schemas: dict
+    channels: dict
+    messages: list
+    damage: list
+    truncated_at: int | None
+    closed: bool
+    size: int
+
+    def damage_lines(self, name) -> list:
+        return [f"{name}: {b - a} damaged bytes at offsets {a}..{b} ({why}); the valid records after them were read"
+                for a, b, why in self.damage]
+
+
+def _u16(b, o):
+    if o + 2 > len(b):
+        raise _Bad("short record")
+    return int.from_bytes(b[o:o + 2], "little"), o + 2
+
+
+def _u32(b, o):
+    if o + 4 > len(b):
+        raise _Bad("short record")
+    return int.from_bytes(b[o:o + 4], "little"), o + 4
+
+
+def _u64(b, o):
+    if o + 8 > len(b):
+        raise _Bad("short record")
+    return int.from_bytes(b[o:o + 8], "little"), o + 8
+
+
+def _blob(b, o, n_len):
+    n, o = (_u32 if n_len == 4 else _u64)(b, o)
+    if o + n > len(b):
+        raise _Bad("length beyond the record")
+    return bytes(b[o:o + n]), o + n
+
+
+def _text(b, o):
+    raw, o = _blob(b, o, 4)
+    try:
+        return raw.decode("utf-8"), o
+    except UnicodeDecodeError:
+        raise _Bad("string is not UTF-8") from None
+
+
+def _parse_schema(c):
+    sid, o = _u16(c, 0)
+    name, o = _text(c, o)
+    enc, o = _text(c, o)
+    data, o = _blob(c, o, 4)
+    return sid, (name, enc, data)
+
+
+def _parse_channel(c):
+    cid, o = _u16(c, 0)
+    schema_id, o = _u16(c, o)
+    topic, o = _text(c, o)
+    enc, o = _text(c, o)
+    meta_raw, o = _blob(c, o, 4)
+    meta, m = {}, 0
+    while m < len(meta_raw):
+        k, m = _text(meta_raw, m)
+        v, m = _text(meta_raw, m)
+        meta[k] = v
+    return cid, {"schema_id": schema_id, "topic": topic, "encoding": enc, "metadata": meta}
+
+
+def _parse_message(c):
+    cid, o = _u16(c, 0)
+    _, o = _u32(c, o)
+    log_time, o = _u64(c, o)
+    pub_time, o = _u64(c, o)
+    return cid, log_time, pub_time, bytes(c[o:])
+
+
+def _records(buf, start=0, end=None):
+    """(opcode, content, next offset) of the records in buf[start:end]; _Bad at the first bad one."""
+    end = len(buf) if end is None else end
+    o = start
+    while o < end:
+        if o + 9 > end:
+            raise _Bad("short record header")
+        op = buf[o]
+        n = int.from_bytes(buf[o + 1:o + 9], "little")
+        if op == 0 or op > _MAX_OPCODE:
+            raise _Bad(f"unknown record opcode 0x{op:02x}")
+        if o + 9 + n > end:
+            raise _Bad("record length beyond the end")
+        yield op, buf[o + 9:o + 9 + n], o + 9 + n
+        o += 9 + n
+
+
+def _parse_chunk(c):
+    """Schemas, channels and messages of a chunk record; _Bad if anything in it is damaged."""
+    _, o = _u64(c, 0)
+    _, o = _u64(c, o)
+    usize, o = _u64(c, o)
+    _, o = _u32(c, o)  # uncompressed CRC (0 = not computed, as rosbags writes it)
+    comp, o = _text(c, o)
+    data, o = _blob(c, o, 8)
+    if comp == "zstd":
+        import zstandard
+        try:
+            data = zstandard.ZstdDecompressor().decompress(data, max_output_size=max(usize, 1))
+        except zstandard.ZstdError as exc:
+            raise _Bad(f"zstd: {exc}") from None
+    elif comp == "lz4":
+        import lz4.frame
+        try:
+            data = lz4.frame.decompress(data)
+        except RuntimeError as exc:
+            raise _Bad(f"lz4: {exc}") from None
+    elif comp != "":
+        raise _Bad(f"unknown chunk compression {comp!r}")
+    if len(data) != usize:
+        raise _Bad("chunk size does not match its header")
+    out = []
+    for op, content, _ in _records(data):
+        if op == _OP_SCHEMA:
+            out.append((op, _parse_schema(content)))
+        elif op == _OP_CHANNEL:
+            out.append((op, _parse_channel(content)))
+        elif op == _OP_MESSAGE:
+            out.append((op, _parse_message(content)))
+    return out
+
+
+def read_mcap_records(path) -> McapScan:
+    """Every readable record of an .mcap file, also past damage in the middle.
+
+    Records are walked from the start. At a record that does not parse the reader searches
+    forward for the next chunk (or the end of the data section) that parses completely and
+    continues there; the bytes between are reported in ``damage``. An incomplete record at the
+    very end is the normal trace of a killed recorder (``truncated_at``), not damage.
+    """
+    buf = Path(path).read_bytes()
+    n = len(buf)
+    sc = McapScan({}, {}, [], [], None, False, n)
+    if buf[:8] != MCAP_MAGIC:
+        sc.truncated_at = 0 if n < 8 else None
+        if n >= 8:
+            o = _resync(buf, 0)
+            if o is None:
+                raise RecordingError(f"{path} is not an MCAP file (no MCAP magic at its start)")
+            sc.damage.append((0, o, "no MCAP magic at the start"))
+        else:
+            return sc
+    else:
+        o = 8
+    data_end = False
+    while o < n:
+        if data_end and buf[o:o + 8] == MCAP_MAGIC and o + 8 == n:
+            sc.closed = True
+            break
+        try:
+            op, content, nxt = next(_records(buf, o))
+            if op == _OP_CHUNK:
+                items = _parse_chunk(content)
+            elif op == _OP_SCHEMA:
+                items = [(op, _parse_schema(content))]
+            elif op == _OP_CHANNEL:
+                items = [(op, _parse_channel(content))]
+            elif op == _OP_MESSAGE:
+                items = [(op, _parse_message(content))]
+            else:
+                items = []
+        except _Bad as exc:
+            r = _resync(buf, o + 1)
+            if r is None:
+                sc.truncated_at = o
+                if not _looks_truncated(buf, o):
+                    sc.damage.append((o, n, str(exc)))
+                break
+            sc.damage.append((o, r, str(exc)))
+            o = r
+            continue
+        for kind, item in items:
+            if kind == _OP_SCHEMA:
+                sc.schemas.setdefault(item[0], item[1])
+            elif kind == _OP_CHANNEL:
+                sc.channels.setdefault(item[0], item[1])
+            else:
+                sc.messages.append(item)
+        if op == _OP_DATA_END:
+            data_end = True
+        elif op == _OP_FOOTER and data_end:
+            pass
+        o = nxt
+    return sc
+
+
+def _looks_truncated(buf, o) -> bool:
+    """The bad record at ``o`` is one cut short by the end of the file (not garbage)."""
+    n = len(buf)
+    if o + 9 > n:
+        return True
+    op = buf[o]
+    length = int.from_bytes(buf[o + 1:o + 9], "little")
+    return 1 <= op <= _MAX_OPCODE and o + 9 + length > n
+
+
+def _resync(buf, start):
+    """Offset >= start of the next chunk record that parses completely (or of a data-end record
+    followed by valid records), else None."""
+    n = len(buf)
+    o = start
+    while True:
+        cands = [i for i in (buf.find(bytes([_OP_CHUNK]), o), buf.find(bytes([_OP_DATA_END]), o)) if i >= 0]
+        if not cands:
+            return None
+        i = min(cands)
+        if i + 9 <= n:
+            length = int.from_bytes(buf[i + 1:i + 9], "little")
+            if i + 9 + length <= n:
+                content = buf[i + 9:i + 9 + length]
+                try:
+                    if buf[i] == _OP_CHUNK:
+                        if length >= 8 * 3 + 4 + 4 + 8:
+                            _parse_chunk(content)
+                            return i
+                    elif length == 4:
+                        after = i + 13
+                        if after == n or buf[after:after + 8] == MCAP_MAGIC or next(_records(buf, after), None):
+                            return i
+                except (_Bad, StopIteration):
+                    pass
+        o = i + 1
+
+
 def _read_stream(path: Path) -> RawRecording:
-    """Record-by-record read of an .mcap without (or with) summary, stopping at a truncated tail."""
-    from mcap.records import Channel, Chunk, Message, Schema
-    from mcap.stream_reader import StreamReader
+    """Record-by-record read of an .mcap (see :func:`read_mcap_records`): a bag without summary
+    (recorder killed) or with damaged bytes somewhere inside."""
     from rosbags.typesys import Stores, get_types_from_msg, get_typestore
 
     f = _mcap_file(path)
-    schemas, channels, msgs = {}, {}, []
-    with open(f, "rb") as fh:
-        reader = StreamReader(fh, skip_magic=False)
-        try:
-            for rec in reader.records:
-                if isinstance(rec, Schema):
-                    schemas[rec.id] = rec
-                elif isinstance(rec, Channel):
-                    channels[rec.id] = rec
-                elif isinstance(rec, Message):
-                    msgs.append(rec)
-                elif isinstance(rec, Chunk):  # pragma: no cover - records are expanded by default
-                    pass
-        except Exception:  # noqa: BLE001 - a truncated record ends the readable part
-            pass
+    sc = read_mcap_records(f)
     typestore = get_typestore(Stores.EMPTY)
     types, defs = {}, {}
-    for ch in channels.values():
-        sc = schemas.get(ch.schema_id)
-        if sc is None:
+    for ch in sc.channels.values():
+        sch = sc.schemas.get(ch["schema_id"])
+        if sch is None:
             continue
-        text = sc.data.decode()
-        types[ch.topic] = sc.name
-        defs[sc.name] = (sc.encoding, text)
+        name, enc, data = sch
+        types[ch["topic"]] = name
+        try:
+            defs[name] = (enc, data.decode())
+        except UnicodeDecodeError:
+            continue
     regs = {}
     for name, (enc, text) in defs.items():
         if enc != "ros2msg":
             raise RecordingError(f"{f}: schema encoding {enc!r} of {name} is not supported")
-        regs.update(get_types_from_msg(text, name))
+        try:
+            regs.update(get_types_from_msg(text, name))
+        except Exception as exc:  # noqa: BLE001 - a damaged schema text
+            raise RecordingError(f"{f}: schema of {name} does not parse ({exc})") from None
     typestore.register(regs)
     out = {}
-    for m in msgs:
-        ch = channels.get(m.channel_id)
-        if ch is None or ch.topic not in types:
+    undecodable = 0
+    for cid, log_time, _, data in sc.messages:
+        ch = sc.channels.get(cid)
+        if ch is None or ch["topic"] not in types:
+            undecodable += 1
             continue
-        out.setdefault(ch.topic, []).append((m.log_time, typestore.deserialize_cdr(m.data, types[ch.topic])))
+        try:
+            msg = typestore.deserialize_cdr(data, types[ch["topic"]])
+        except Exception:  # noqa: BLE001 - bytes that survived decompression but are not the type
+            undecodable += 1
+            continue
+        out.setdefault(ch["topic"], []).append((log_time, msg))
     for v in out.values():
         v.sort(key=lambda tm: tm[0])
-    return RawRecording(Path(path), out, False, types, defs, _custom_data(Path(path)))
+    damage = sc.damage_lines(f.name)
+    if undecodable:
+        damage.append(f"{f.name}: {undecodable} message(s) could not be decoded (unknown channel or damaged bytes)")
+    return RawRecording(Path(path), out, sc.closed and not damage, types, defs, _custom_data(Path(path)), damage)
 
 
 def resolve_recording(path) -> Path:
@@ -194,10 +446,10 @@ def read_recording(path) -> RawRecording:
 def recover_recording(path, out=None) -> Path:
     """Rewrite a recording (e.g. one whose recorder was killed) as a complete rosbag2 bag.
 
-    ``out`` defaults to ``<path>-recovered``. Messages keep their log times and wire bytes.
+    ``out`` defaults to ``<path>-recovered`` and must not exist. Messages keep their log times
+    and wire bytes; valid chunks after a damaged region are kept (:func:`read_mcap_records`).
     """
     from mcap.records import Channel, Message, Schema
-    from mcap.stream_reader import StreamReader
     from rosbags.rosbag2 import StoragePlugin, Writer
     from rosbags.rosbag2.enums import CompressionFormat, CompressionMode
     from rosbags.typesys import Stores, get_types_from_msg, get_typestore
@@ -205,18 +457,17 @@ def recover_recording(path, out=None) -> Path:
     src = resolve_recording(path)
     f = _mcap_file(src)
     dst = Path(out) if out is not None else src.with_name(src.name.removesuffix(".mcap") + "-recovered")
-    schemas, channels, msgs = {}, {}, []
-    with open(f, "rb") as fh:
-        try:
-            for rec in StreamReader(fh).records:
-                if isinstance(rec, Schema):
-                    schemas[rec.id] = rec
-                elif isinstance(rec, Channel):
-                    channels[rec.id] = rec
-                elif isinstance(rec, Message):
-                    msgs.append(rec)
-        except Exception:  # noqa: BLE001 - truncated tail
-            pass
+    if dst.exists() or dst.is_symlink():
+        raise RecordingError(f"cannot recover into {dst}: it exists (the source is never overwritten)")
+    if not dst.parent.is_dir():
+        raise RecordingError(f"cannot recover into {dst}: folder {dst.parent} does not exist")
+    sc = read_mcap_records(f)  # also past damage in the middle
+    schemas = {sid: Schema(id=sid, name=name, encoding=enc, data=data) for sid, (name, enc, data) in sc.schemas.items()}
+    channels = {cid: Channel(id=cid, schema_id=ch["schema_id"], topic=ch["topic"], message_encoding=ch["encoding"],
+                             metadata=ch["metadata"])
+                for cid, ch in sc.channels.items() if ch["schema_id"] in schemas}
+    msgs = [Message(channel_id=cid, sequence=0, log_time=lt, publish_time=pt, data=data)
+            for cid, lt, pt, data in sc.messages]
     ts = get_typestore(Stores.EMPTY)
     w = Writer(dst, version=9, storage_plugin=StoragePlugin.MCAP)
     w.set_compression(CompressionMode.STORAGE, CompressionFormat.ZSTD)
@@ -266,6 +517,8 @@ class StepTable:
     walks: list                 # per-walk statistics (dicts from biped/walk_stats)
     complete: bool
     errors: list                # error diagnostics recorded from the nodes
+    invalid: dict = dataclasses.field(default_factory=dict)  # topic -> messages with values out of domain
+    damage: list = dataclasses.field(default_factory=list)   # damaged regions of the file (RawRecording)
 
     def __len__(self) -> int:
         return int(self.step.size)
@@ -295,14 +548,48 @@ def _kv(status) -> dict:
     return {kv.key: kv.value for kv in status.values}
 
 
+def _as_int(v, allowed=None, minimum=None):
+    """``v`` as an int if it is a finite whole number (in ``allowed`` / >= ``minimum``), else None.
+
+    Recorded values come from the wire: a NaN, an infinity or 1e300 in a choice must not break
+    the table (issue 12), it is an invalid value, counted as such.
+    """
+    try:
+        f = float(v)
+    except (TypeError, ValueError):
+        return None
+    if not math.isfinite(f) or f != round(f) or abs(f) > 2**62:
+        return None
+    i = int(f)
+    if allowed is not None and i not in allowed:
+        return None
+    if minimum is not None and i < minimum:
+        return None
+    return i
+
+
+def _stat_int(d: dict, key: str, default=None):
+    """An integer field of a walk_stats key/value list (strings on the wire), or ``default``."""
+    v = d.get(key)
+    if isinstance(v, str) and v.strip().lstrip("-").isdigit() and len(v) < 19:
+        return int(v)
+    return default
+
+
 def step_table(rec: RawRecording) -> StepTable:
-    """Join the messages of every step by header stamp."""
+    """Join the messages of every step by header stamp.
+
+    Values outside their domain (a controller that is not 1 or 2, a NaN mesh index, a state of
+    the wrong size or with non-finite entries) leave the field missing and are counted per topic
+    in ``invalid``; they never raise.
+    """
     states = rec.get(STATE_TOPIC)
     by = {}
     for topic in (SLOPE_TOPIC, LOOKAHEAD_TOPIC, CHOICE_TOPIC, DISTANCE_TOPIC, FALL_TOPIC):
         by[topic] = {_stamp_ns(m): m for _, m in rec.get(topic)}
     rows = []
     seen = set()
+    invalid: dict = {}
     for t_log, m in states:
         key = _stamp_ns(m)
         if key in seen:
@@ -313,7 +600,8 @@ def step_table(rec: RawRecording) -> StepTable:
         except ValueError:
             g, w, k = -1, -1, -1
         x = np.concatenate([np.asarray(m.position, dtype=float), np.asarray(m.velocity, dtype=float)])
-        if x.size != STATE_DIM:
+        if x.size != STATE_DIM or not np.all(np.isfinite(x)):
+            invalid[STATE_TOPIC] = invalid.get(STATE_TOPIC, 0) + 1
             x = np.full(STATE_DIM, np.nan)
         rows.append((key, g, w, k, x, t_log))
     rows.sort(key=lambda r: r[0])
@@ -330,7 +618,11 @@ def step_table(rec: RawRecording) -> StepTable:
         distance=nan.copy(), far=np.zeros(n, dtype=bool), latency_s=nan.copy(),
         fell=np.zeros(n, dtype=bool), reason=[""] * n,
         receive_time_ns=np.array([r[5] for r in rows], dtype=np.int64),
-        walks=[], complete=rec.complete, errors=[])
+        walks=[], complete=rec.complete, errors=[], invalid=invalid, damage=list(rec.damage))
+
+    def bad(topic):
+        invalid[topic] = invalid.get(topic, 0) + 1
+
     for i, r in enumerate(rows):
         key = r[0]
         if (m := by[SLOPE_TOPIC].get(key)) is not None:
@@ -338,8 +630,13 @@ def step_table(rec: RawRecording) -> StepTable:
         if (m := by[LOOKAHEAD_TOPIC].get(key)) is not None:
             tab.lookahead_rad[i] = m.vector.x
         if (m := by[CHOICE_TOPIC].get(key)) is not None:
-            tab.controller[i] = int(round(m.vector.x))
-            tab.mesh_index[i] = int(round(m.vector.y))
+            c = _as_int(m.vector.x, allowed=(1, 2))
+            j = _as_int(m.vector.y, minimum=-1)
+            if c is None or j is None:
+                bad(CHOICE_TOPIC)
+            else:
+                tab.controller[i] = c
+                tab.mesh_index[i] = j
         if (m := by[DISTANCE_TOPIC].get(key)) is not None:
             tab.distance[i] = m.vector.x
             tab.far[i] = m.vector.y > 0.5
@@ -369,12 +666,12 @@ def summary(tab: StepTable) -> dict:
     recv = tab.receive_time_ns[decided]  # states nobody decided on (rejected input) do not count
     nd = int(recv.size)
     wall = (int(recv.max()) - int(recv.min())) * 1e-9 if nd > 1 else 0.0
-    done = [w for w in tab.walks if w.get("done") == "true"]
+    done = [w for w in tab.walks if w.get("done") == "true" and _stat_int(w, "walks") is not None]
     return {
         "decisions": int(np.count_nonzero(decided)),
         "steps": tab.steps,
         "falls": tab.falls,
-        "walks": int(done[-1]["walks"]) if done else (int(tab.walk.max()) + 1 if n else 0),
+        "walks": _stat_int(done[-1], "walks") if done else (int(tab.walk.max()) + 1 if n else 0),
         "sim_time_s": float(tab.sim_time_ns[decided].max() * 1e-9) if nd else 0.0,
         "wall_time_s": float(wall),
         "steps_per_s": float((nd - 1) / wall) if wall > 0 else float("nan"),
@@ -387,6 +684,8 @@ def summary(tab: StepTable) -> dict:
         "complete_recording": bool(tab.complete),
         "missing": tab.missing(),
         "node_errors": len(tab.errors),
+        "invalid_values": dict(sorted(tab.invalid.items())),
+        "damaged_regions": len(tab.damage),
     }
 
 
@@ -466,12 +765,17 @@ def inspect_main(argv=None) -> int:
     ap.add_argument("--recover", metavar="OUT", nargs="?", const="",
                     help="rewrite an incomplete recording as a complete bag (default <recording>-recovered)")
     a = ap.parse_args(argv)
+    from .safeio import PathError, check_output_file
+
     try:
+        if a.plot:
+            check_output_file(a.plot, "--plot")
         if a.recover is not None:
             dst = recover_recording(a.recording, a.recover or None)
             print(f"recovered bag written to {dst}")
-        tab = load_step_table(a.recording)
-    except RecordingError as exc:
+        raw = read_recording(a.recording)
+        tab = step_table(raw)
+    except (RecordingError, PathError) as exc:
         print(f"metastable inspect: {exc}", file=sys.stderr)
         return 2
     s = summary(tab)
@@ -480,12 +784,15 @@ def inspect_main(argv=None) -> int:
     else:
         print(format_table(tab, None if a.all else a.limit))
         print()
-        if not tab.complete:
+        if not tab.complete and not raw.damage:
             print("note: the recording is incomplete (recorder stopped without closing it); "
                   "every complete chunk was read. Use --recover to rewrite it.")
         print(" ".join(f"{k}={v}" for k, v in s.items() if k not in ("missing",)))
     if a.plot:
         print(f"plot written to {plot_table(tab, a.plot)}")
+    if raw.damage:  # data was lost: say where, and fail
+        print(f"metastable inspect: damaged recording: {'; '.join(raw.damage)}", file=sys.stderr)
+        return 1
     return 0
 
 
