@@ -159,6 +159,38 @@ def slope_deg_to_rad(slope_deg: float) -> float:
 # Terrain stream
 # --------------------------------------------------------------------------------------------
 
+class StepIndexGuard:
+    """Which step indices a terrain serves: it must not be made to draw millions of slopes.
+
+    The simulator asks for indices 0, 1, 2, ... (one more per step). An index up to ``max_jump``
+    beyond the largest one served so far is admitted, but the indices *skipped over* count
+    against a budget of ``max_jump`` for the whole run: thirty requests each 100,000 beyond the
+    last are not admitted one by one. So the slopes drawn stay below (indices served) + max_jump,
+    and so does the memory of the stream's cache. Indices at or below the largest served (repeats,
+    a restarted simulator) are always admitted: they draw nothing new.
+    """
+
+    def __init__(self, max_jump: int = 100_000):
+        if isinstance(max_jump, bool) or int(max_jump) != max_jump or max_jump < 1:
+            raise ValueError(f"max_jump must be a positive integer, got {max_jump!r}")
+        self.max_jump = int(max_jump)
+        self.highest = -1
+        self.skipped = 0  # indices jumped over so far (never served)
+
+    def check(self, index: int) -> None:
+        """Raise ValueError if ``index`` may not be served; nothing is recorded (see :meth:`served`)."""
+        gap = index - self.highest - 1
+        if gap > 0 and self.skipped + gap > self.max_jump:
+            raise ValueError(f"step {index} would skip {gap} steps beyond the last served ({self.highest}); "
+                             f"{self.skipped} of the run's max_jump={self.max_jump} are used already")
+
+    def served(self, index: int) -> None:
+        gap = index - self.highest - 1
+        if gap > 0:
+            self.skipped += gap
+        self.highest = max(self.highest, index)
+
+
 class TerrainExhausted(IndexError):
     """A replayed slope sequence has no slope for the requested step (and does not loop)."""
 

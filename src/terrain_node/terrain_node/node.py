@@ -50,7 +50,7 @@ class TerrainNode(Node):
         self.published = 0
         self.errors = 0
         self.max_jump = int(p["max_jump"])
-        self._highest = -1
+        self.guard = online.StepIndexGuard(self.max_jump)
         self.get_logger().info(f"terrain: {src}; lookahead noise {p['lookahead_noise_deg']:g} deg")
 
     def _declare(self):
@@ -76,9 +76,10 @@ class TerrainNode(Node):
           "published for later steps and the walk stalls with a logged error).")
         d("lookahead_noise_deg", 0.0, "Standard deviation of Gaussian noise added to the lookahead only [deg].",
           fr=(0.0, 10.0))
-        d("max_jump", 100000, "Reject a state whose step index is more than this beyond the largest one "
-          "served so far (a corrupt step id must not make the node draw millions of slopes).",
-          ir=(1, 10**8))
+        d("max_jump", 100000, "Budget of step indices that may be skipped over in the whole run: a state "
+          "whose step index jumps beyond the largest one served counts its gap against it, and is "
+          "rejected once the total would exceed this (corrupt or forged step ids must not make the node "
+          "draw millions of slopes; metastable.online.StepIndexGuard).", ir=(1, 10**8))
         d("qos_depth", 5000, "History depth of the step-loop topics (reliable, transient local, keep last).",
           ir=(10, 1_000_000))
 
@@ -98,9 +99,7 @@ class TerrainNode(Node):
     def on_state(self, msg: JointState) -> None:
         try:
             g, _, _ = online.parse_step_id(msg.header.frame_id)
-            if g > self._highest + self.max_jump:
-                raise ValueError(f"step {g} is more than max_jump={self.max_jump} beyond the last step "
-                                 f"served ({self._highest})")
+            self.guard.check(g)
             smp = self.stream.sample(g)
         except (ValueError, online.TerrainExhausted) as exc:
             self._error(f"no slope for pre-impact state (frame_id {msg.header.frame_id!r}): {exc}", msg.header)
@@ -114,7 +113,7 @@ class TerrainNode(Node):
         la.vector.x = smp.lookahead_rad
         self.pub_lookahead.publish(la)
         self.published += 1
-        self._highest = max(self._highest, g)
+        self.guard.served(g)
 
 
 def main(args=None) -> int:

@@ -98,3 +98,41 @@ def test_terrain_node_replays_a_file_and_rejects_bad_files(ros_graph, tmp_path):
     proc = g.start(["terrain_node", "--ros-args", "-p", f"slope_file:={bad}"], name="terrain-bad")
     assert proc.wait(30) == 2
     assert "not in the slope set" in g.output(proc)
+
+
+def test_max_jump_bounds_the_total_not_each_jump(ros_graph):
+    """Issue 12, defect 4: thirty states each max_jump beyond the last were all served (and the
+    stream's cache grew by 46 MB); the indices skipped over now count against one budget."""
+    from rclpy.parameter import Parameter
+    from terrain_node.node import TerrainNode
+
+    node = TerrainNode(context=ros_graph.context, parameter_overrides=[Parameter("max_jump", value=5000)])
+    try:
+        for g in range(3):
+            node.on_state(_state(g, g * 10**9))
+        assert node.published == 3 and node.errors == 0
+        for k in range(1, 31):  # each 4,000 beyond the last: within max_jump one by one
+            g = 2 + 4000 * k
+            node.on_state(_state(g, g * 10**9))
+        assert node.published == 4 and node.errors == 29  # only the first jump fits the budget
+        assert len(node.stream._slope_blocks) <= (3 + 5000) // 1024 + 1
+        node.on_state(_state(4003, 4003 * 10**9))  # the walk goes on from there
+        node.on_state(_state(5, 5 * 10**9))       # a repeat or a restarted simulator: no new slopes
+        assert node.published == 6
+    finally:
+        node.destroy_node()
+
+
+def test_step_index_guard_unit():
+    guard = online.StepIndexGuard(10)
+    for g in (0, 1, 5, 6):  # skips 3
+        guard.check(g)
+        guard.served(g)
+    guard.check(13)  # skips 6 more: 9 in total
+    guard.served(13)
+    with pytest.raises(ValueError, match="max_jump=10"):
+        guard.check(16)  # would make 11
+    guard.check(14)
+    guard.check(2)
+    with pytest.raises(ValueError):
+        online.StepIndexGuard(0)
