@@ -236,10 +236,14 @@ def test_missing_policy_table_is_a_clear_error(tmp_path):
     assert res.returncode == 2 and str(corrupt) in res.stderr
 
 
-def test_bad_input_into_a_running_loop_changes_nothing(table, tmp_path, ros_graph):
-    """Garbage published into the loop's topics while it walks: every node logs it, none
-    publishes anything for it, and the walk is still exactly the in-process one."""
+def test_injected_messages_are_counted_apart_and_change_nothing(table, tmp_path, ros_graph):
+    """Issue 12, defect 2: a stranger on the run's domain and namespace publishes garbage and
+    forged plausible messages (states, slopes, choices, a fall for a real step, a walk_stats
+    "done") into a running walk. The walk, its step table, its summary and ``inspect`` equal the
+    clean run's (the in-process loop with the same seeds); every foreign message is recorded apart
+    and counted as foreign."""
     from builtin_interfaces.msg import Time
+    from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
     from geometry_msgs.msg import Vector3Stamped
     from sensor_msgs.msg import JointState
     from metastable_launch import topics as T
@@ -253,43 +257,133 @@ def test_bad_input_into_a_running_loop_changes_nothing(table, tmp_path, ros_grap
     qos = T.qos_profile("step")
     pubs = {t: g.node.create_publisher(ty, ns + t, qos) for t, ty in (
         ("/biped/pre_impact_state", JointState), ("/terrain/lookahead", Vector3Stamped),
-        ("/terrain/slope", Vector3Stamped), ("/policy/choice", Vector3Stamped))}
-    g.spin_until(lambda: all(p.get_subscription_count() >= 2 for p in pubs.values()), 30, "the loop's nodes")
-    BOGUS = 10**6  # stamps far beyond the walk's sim time
+        ("/terrain/slope", Vector3Stamped), ("/policy/choice", Vector3Stamped),
+        ("/policy/mesh_distance", Vector3Stamped), ("/biped/fall", DiagnosticArray),
+        ("/biped/walk_stats", DiagnosticArray))}
+    real = []
+    g.node.create_subscription(JointState, ns + "/biped/pre_impact_state", real.append, qos)
+    g.spin_until(lambda: all(p.get_subscription_count() >= 1 for p in pubs.values()) and len(real) > 20, 30,
+                 "the loop's nodes and some real states")
+    BOGUS = 1_999_999_999  # the sim time the forged states claim (s)
 
-    def header(i):
+    def header(i, step=None):
         h = JointState().header
-        h.stamp = Time(sec=BOGUS + i, nanosec=0)
-        h.frame_id = online.format_step_id(10**7 + i, 0, 0)
+        h.stamp = Time(sec=BOGUS - i, nanosec=0)
+        h.frame_id = online.format_step_id(10**7 + i if step is None else step, 0, 0)
         return h
 
-    bad = [("/biped/pre_impact_state", JointState(header=header(0), position=[0.1] * 4, velocity=[0.0] * 4)),
-           ("/biped/pre_impact_state", JointState(header=header(1), position=[float("nan")] * 5,
-                                                  velocity=[0.0] * 5))]
+    sent = {}
+
+    def send(topic, m):
+        pubs[topic].publish(m)
+        sent[topic] = sent.get(topic, 0) + 1
+
+    # garbage
+    send("/biped/pre_impact_state", JointState(header=header(0), position=[0.1] * 4, velocity=[0.0] * 4))
+    send("/biped/pre_impact_state", JointState(header=header(1), position=[float("nan")] * 5, velocity=[0.0] * 5))
     for i, (topic, x) in enumerate([("/terrain/lookahead", math.radians(15.0)), ("/terrain/slope", float("nan")),
-                                    ("/policy/choice", 3.0)]):
+                                    ("/policy/choice", float("nan")), ("/policy/choice", 3.0)]):
         m = Vector3Stamped(header=header(2 + i))
         m.vector.x = x
-        bad.append((topic, m))
-    for topic, m in bad:
-        pubs[topic].publish(m)
+        send(topic, m)
+    # forged plausible messages: 32 states copied from the real walk under far-away stamps and
+    # step ids the terrain will serve, and decisions for them
+    src = real[10]
+    for i in range(32):
+        h = header(10 + i, step=2100 + i)
+        send("/biped/pre_impact_state", JointState(header=h, name=list(src.name), position=list(src.position),
+                                                   velocity=list(src.velocity)))
+        m = Vector3Stamped(header=h)
+        m.vector.x, m.vector.y, m.vector.z = 2.0, 0.0, 1e-4
+        send("/policy/choice", m)
+        m = Vector3Stamped(header=h)
+        m.vector.x, m.vector.y, m.vector.z = 1e-3, 1.0, 1e-4  # "far from the mesh"
+        send("/policy/mesh_distance", m)
+    # a fall and a wrong choice for a step the walk really took, and a walk_stats saying "done"
+    old = real[5].header
+    send("/biped/fall", DiagnosticArray(header=old, status=[DiagnosticStatus(level=2, name="biped_sim_node: fall",
+                                                                             message="stance_slip")]))
+    m = Vector3Stamped(header=old)
+    m.vector.x = 2.0
+    send("/policy/choice", m)
+    done = {"walk": "0", "steps": "5", "fell": "false", "total_steps": "5", "total_falls": "0", "walks": "1",
+            "done": "true"}
+    send("/biped/walk_stats", DiagnosticArray(header=old, status=[DiagnosticStatus(
+        level=0, name="biped_sim_node: walk", message="walk 0 ended",
+        values=[KeyValue(key=k, value=v) for k, v in done.items()])]))
+    g.spin_for(0.5)
     assert proc.wait(300) == 0, (tmp_path / "runner.log").read_text()
-    logs = {n: (out / "logs" / f"{n}.log").read_text() for n in ("switching_policy_node", "biped_sim_node")}
-    assert "5 joint positions" in logs["switching_policy_node"]
-    assert "non-finite values" in logs["switching_policy_node"]
-    assert "outside the slope set" in logs["switching_policy_node"]
-    assert "does not belong to the step" in logs["biped_sim_node"]
+
+    ref = _reference(table, 1500, 100)
     raw = recording.read_recording(out / "bag")
-    # nothing was published in reply to the garbage (the one bogus choice is our own injection)
-    replies = [m.header.stamp.sec for _, m in raw.get(recording.CHOICE_TOPIC) if m.header.stamp.sec >= BOGUS]
-    assert replies == [BOGUS + 4]
-    assert all(m.header.stamp.sec < BOGUS for _, m in raw.get(recording.DISTANCE_TOPIC))
-    assert [m.header.stamp.sec for _, m in raw.get(recording.STATE_TOPIC) if m.header.stamp.sec >= BOGUS] \
-        == [BOGUS, BOGUS + 1]  # only the injected ones; the simulator stepped on none of them
+    assert raw.complete and raw.provenance == "publisher GIDs checked"
     tab = recording.step_table(raw)
-    keep = tab.sim_time_ns < BOGUS * 10**9
-    for f in ("step", "walk", "walk_step", "sim_time_ns", "state", "slope_rad", "lookahead_rad", "controller",
-              "mesh_index", "distance", "fell"):
-        setattr(tab, f, getattr(tab, f)[keep])
-    tab.reason = [r for r, k in zip(tab.reason, keep) if k]
-    _assert_same_walk(tab, _reference(table, 1500, 100))
+    _assert_same_walk(tab, ref)  # the walk and its table are the clean run's
+    summary = json.loads((out / "summary.json").read_text())
+    clean = {"decisions": len(ref), "steps": ref.steps, "falls": ref.falls, "walks": len(ref.walks),
+             "sim_time_s": float(ref.sim_time_ns.max() * 1e-9),
+             "controller_usage": {"1": int(np.sum(ref.controller == 1)), "2": int(np.sum(ref.controller == 2))},
+             "far_from_mesh": int(np.count_nonzero(ref.far)),
+             "fall_reasons": {r: ref.reason.count(r) for r in sorted({x for x in ref.reason if x})},
+             "missing": {"slope": 0, "lookahead": 0, "choice": 0, "mesh_distance": 0}, "invalid_values": {}}
+    assert {k: summary[k] for k in clean} == clean
+    foreign = {ns + t: n for t, n in sent.items()}
+    assert summary["foreign_messages"] == foreign
+    assert summary["foreign_status_messages"] == 1  # the forged "done" did not end the run
+    # inspect reads the same from the bag
+    res = subprocess.run([sys.executable, "-m", "metastable.cli", "inspect", str(out), "--json"],
+                         capture_output=True, text=True, timeout=120, env=g.env)
+    assert res.returncode == 0, res.stderr
+    ins = json.loads(res.stdout)
+    assert {k: ins[k] for k in clean} == clean and ins["foreign_messages"] == foreign
+    # the foreign messages are kept as evidence, apart
+    assert len(raw.messages[recording.FOREIGN_PREFIX + ns + "/biped/pre_impact_state"]) == 34
+    assert all(m.header.stamp.sec < 10**6 for _, m in raw.get(recording.STATE_TOPIC))
+
+
+def test_a_sigkilled_runners_shared_memory_is_cleaned_by_the_next_run(table, tmp_path, _session_shm_janitor):
+    """Issue 12, defect 9: a SIGKILLed runner left its Fast DDS files in /dev/shm (28 files,
+    2.2 MB); the next run's start-up removes what dead runs left, and nothing a live process holds."""
+    before = set(os.listdir("/dev/shm"))
+    out = tmp_path / "run"
+    proc = _start_runner(_cmd(table, out, 10**6, 10**6), _env(tmp_path), tmp_path / "runner.log")
+    pids = _wait_walking(out, proc)
+    proc.send_signal(signal.SIGKILL)
+    proc.wait(10)
+    assert _wait_gone([pids[k] for k in ("biped_sim_node", "terrain_node", "switching_policy_node",
+                                         "recorder")], 30) == []
+    time.sleep(2.5)  # clean_dead_shm leaves files younger than 2 s alone
+    held_groups = {dds._shm_group(n) for n in dds._open_shm_files()}  # a port's semaphore goes with its port
+    left = {n for n in set(os.listdir("/dev/shm")) - before if dds._shm_group(n) not in held_groups
+            and "fastrtps" in n}
+    assert left, "the killed runner should have left shared-memory files (else nothing is tested)"
+    res = subprocess.run(_cmd(table, tmp_path / "run2", 5, 5), env=_env(tmp_path), capture_output=True, text=True,
+                         timeout=600)
+    assert res.returncode == 0, res.stdout + res.stderr
+    assert left.isdisjoint(os.listdir("/dev/shm")), sorted(left & set(os.listdir("/dev/shm")))
+
+
+def test_clean_dead_shm_removes_only_dead_old_unheld_segments(tmp_path):
+    import fcntl
+
+    d = tmp_path / "shm"
+    d.mkdir()
+    for base in ("fastrtps_dead", "fastrtps_live", "fastrtps_port7777", "fastrtps_young"):
+        (d / base).write_bytes(b"x" * 64)
+        (d / f"{base}_el").write_bytes(b"")
+    (d / "sem.fastrtps_port7777_mutex").write_bytes(b"s")
+    (d / "someone_elses_file").write_bytes(b"keep")
+    old = time.time() - 60
+    for f in d.iterdir():
+        if "young" not in f.name:
+            os.utime(f, (old, old))
+    lock = os.open(d / "fastrtps_live_el", os.O_RDONLY)  # a live owner holds its lock (and the file)
+    fcntl.flock(lock, fcntl.LOCK_EX)
+    try:
+        removed = dds.clean_dead_shm(d)
+    finally:
+        os.close(lock)
+    assert sorted(removed) == ["fastrtps_dead", "fastrtps_dead_el", "fastrtps_port7777", "fastrtps_port7777_el",
+                               "sem.fastrtps_port7777_mutex"]
+    assert sorted(p.name for p in d.iterdir()) == ["fastrtps_live", "fastrtps_live_el", "fastrtps_young",
+                                                   "fastrtps_young_el", "someone_elses_file"]

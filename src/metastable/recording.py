@@ -36,6 +36,7 @@ FALL_TOPIC = "/biped/fall"
 STATS_TOPIC = "/biped/walk_stats"
 CLOCK_TOPIC = "/clock"
 DIAGNOSTICS_TOPIC = "/diagnostics"
+FOREIGN_PREFIX = "/_foreign"  # metastable-walk records other publishers' messages on /_foreign<topic>
 
 
 class RecordingError(ValueError):
@@ -65,7 +66,7 @@ class RawRecording:
             return ns + name
         if name in self.msgtypes:
             return name
-        cands = [t for t in self.msgtypes if t.endswith(name)]
+        cands = [t for t in self.msgtypes if t.endswith(name) and not t.startswith(FOREIGN_PREFIX)]
         return cands[0] if len(cands) == 1 else name
 
     def get(self, name: str) -> list:
@@ -74,6 +75,17 @@ class RawRecording:
 
     def count(self, name: str) -> int:
         return len(self.get(name))
+
+    def foreign(self) -> dict:
+        """{topic: messages} of publishers that were not the run's own (recorded on /_foreign<topic>
+        by metastable-walk; never part of the step table or the summary's counts)."""
+        n = len(FOREIGN_PREFIX)
+        return {t[n:]: len(v) for t, v in sorted(self.messages.items()) if t.startswith(FOREIGN_PREFIX)}
+
+    @property
+    def provenance(self) -> str:
+        """'publisher GIDs checked' (metastable-walk), 'unchecked', or '' (unknown: older bags)."""
+        return str(self.custom_data.get("provenance", ""))
 
 
 def _mcap_file(path: Path) -> Path:
@@ -519,6 +531,8 @@ class StepTable:
     errors: list                # error diagnostics recorded from the nodes
     invalid: dict = dataclasses.field(default_factory=dict)  # topic -> messages with values out of domain
     damage: list = dataclasses.field(default_factory=list)   # damaged regions of the file (RawRecording)
+    foreign: dict = dataclasses.field(default_factory=dict)  # topic -> messages of other publishers
+    provenance: str = ""
 
     def __len__(self) -> int:
         return int(self.step.size)
@@ -618,7 +632,8 @@ def step_table(rec: RawRecording) -> StepTable:
         distance=nan.copy(), far=np.zeros(n, dtype=bool), latency_s=nan.copy(),
         fell=np.zeros(n, dtype=bool), reason=[""] * n,
         receive_time_ns=np.array([r[5] for r in rows], dtype=np.int64),
-        walks=[], complete=rec.complete, errors=[], invalid=invalid, damage=list(rec.damage))
+        walks=[], complete=rec.complete, errors=[], invalid=invalid, damage=list(rec.damage),
+        foreign=rec.foreign(), provenance=rec.provenance)
 
     def bad(topic):
         invalid[topic] = invalid.get(topic, 0) + 1
@@ -686,6 +701,8 @@ def summary(tab: StepTable) -> dict:
         "node_errors": len(tab.errors),
         "invalid_values": dict(sorted(tab.invalid.items())),
         "damaged_regions": len(tab.damage),
+        "foreign_messages": dict(tab.foreign),
+        "provenance": tab.provenance or "unknown",
     }
 
 

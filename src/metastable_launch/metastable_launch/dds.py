@@ -142,3 +142,78 @@ class ShmJanitor:
             except OSError:
                 pass
         return removed
+
+
+_FASTDDS_PREFIXES = ("fastrtps_", "fastdds_", "fast_datasharing", "sem.fastrtps_", "sem.fastdds_")
+
+
+def _shm_group(name: str) -> str:
+    """The segment a Fast DDS /dev/shm file belongs to: ``fastrtps_X`` for ``fastrtps_X``,
+    ``fastrtps_X_el``/``_sl`` (its lock files) and ``sem.fastrtps_X_mutex`` (its semaphore)."""
+    if name.startswith("sem."):
+        name = name[4:].removesuffix("_mutex")
+    for suffix in ("_el", "_sl"):
+        if name.endswith(suffix):
+            return name[: -len(suffix)]
+    return name
+
+
+def _lock_is_free(path: Path) -> bool:
+    """True if nobody holds the Fast DDS lock file ``path`` (a live segment's owner keeps an
+    flock on it); the probe lock is released at once."""
+    import fcntl
+
+    try:
+        fd = os.open(path, os.O_RDONLY)
+    except OSError:
+        return True
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except OSError:
+        return False
+    finally:
+        os.close(fd)  # closing drops the probe lock
+    return True
+
+
+def clean_dead_shm(shm_dir: Path = SHM_DIR, min_age_s: float = 2.0) -> list[str]:
+    """Remove the /dev/shm files of Fast DDS participants that are dead (a SIGKILLed run's).
+
+    A segment counts as dead only if no live process has any of its files open or mapped
+    (/proc/*/fd, /proc/*/maps), nobody holds its ``_el`` lock, and all its files are older than
+    ``min_age_s`` (a participant being created right now is left alone). Returns the removed
+    names. ``metastable-walk`` calls this at start-up, so a run cleans up what killed runs left
+    (what ``fastdds shm clean`` does; that tool is not in the pip wheels).
+    """
+    import time
+
+    d = Path(shm_dir)
+    try:
+        names = [p.name for p in d.iterdir() if p.name.startswith(_FASTDDS_PREFIXES)]
+    except OSError:
+        return []
+    if not names:
+        return []
+    groups: dict[str, list[str]] = {}
+    for n in names:
+        groups.setdefault(_shm_group(n), []).append(n)
+    held = _open_shm_files(shm_dir=d)
+    now = time.time()
+    removed = []
+    for base, members in sorted(groups.items()):
+        if any(m in held for m in members):
+            continue
+        try:
+            if any(now - (d / m).stat().st_mtime < min_age_s for m in members):
+                continue
+        except OSError:
+            continue
+        if (d / f"{base}_el").exists() and not _lock_is_free(d / f"{base}_el"):
+            continue
+        for m in sorted(members):
+            try:
+                (d / m).unlink()
+                removed.append(m)
+            except OSError:
+                pass
+    return removed

@@ -24,7 +24,11 @@ import sys
 import time
 from pathlib import Path
 
+from metastable_node_common import provenance
+
 from . import msgdefs, topics as T
+
+FOREIGN_PREFIX = "/_foreign"  # messages of publishers that are not the run's own: /_foreign<topic>
 
 INFINITE = (9223372036, 854775807)  # rosbag2's "infinite" duration (sec, nsec)
 
@@ -59,6 +63,9 @@ class BagWriter:
                 topic, msgtype, msgdef=msgdefs.msgdef(msgtype), rihs01=msgdefs.rihs01(msgtype),
                 serialization_format="cdr", offered_qos_profiles=[_qos_for_metadata(kind, depth)])
         self.counts = {t: 0 for t in self.connections}
+        self._types = {topic: (msgtype, kind) for topic, msgtype, kind in topic_table}
+        self._depth = depth
+        self.foreign_publishers: dict = {}  # GID hex -> messages
         self.unflushed = 0
         self.closed = False
         storage = self.writer.storage
@@ -69,6 +76,26 @@ class BagWriter:
         self.writer.write(self.connections[topic], int(log_time_ns), data)
         self.counts[topic] += 1
         self.unflushed += 1
+
+    def write_foreign(self, topic: str, log_time_ns: int, data: bytes, gid: str) -> None:
+        """Record a message of a publisher that is not the run's own on ``/_foreign<topic>``, apart
+        from the run's messages (readers never mix them in) but kept as evidence."""
+        ftopic = FOREIGN_PREFIX + topic
+        if ftopic not in self.connections:
+            msgtype, kind = self._types[topic]
+            self.connections[ftopic] = self.writer.add_connection(
+                ftopic, msgtype, msgdef=msgdefs.msgdef(msgtype), rihs01=msgdefs.rihs01(msgtype),
+                serialization_format="cdr", offered_qos_profiles=[_qos_for_metadata(kind, self._depth)])
+            self.counts[ftopic] = 0
+        self.write(ftopic, log_time_ns, data)
+        self.foreign_publishers[gid] = self.foreign_publishers.get(gid, 0) + 1
+
+    def set_provenance(self, trust) -> None:
+        """Note in custom_data how the messages were attributed (see metastable_launch.provenance)."""
+        w = self.writer
+        w.set_custom_data("provenance", "publisher GIDs checked" if trust.checked else "unchecked")
+        w.set_custom_data("trusted_publishers", ",".join(sorted(trust.gids)))
+        w.set_custom_data("foreign_publishers", ",".join(f"{g}:{n}" for g, n in sorted(self.foreign_publishers.items())))
 
     def flush(self) -> None:
         """Close the open chunk (if any) and flush the file: what is written so far survives a kill."""
@@ -120,15 +147,27 @@ class BagWriter:
 
     def close(self) -> None:
         if not self.closed:
+            if self.writer.storage is None:  # never opened
+                self.closed = True
+                return
             self.writer.close()  # final chunk, summary, footer and the final metadata.yaml
             self.closed = True
 
 
 def make_recorder_node(out_dir, *, namespace: str = "", topic_table=None, depth: int = T.STEP_QOS_DEPTH,
                        flush_period_s: float = 0.1, custom_data: dict | None = None,
-                       node_name: str = "metastable_recorder", context=None):
+                       node_name: str = "metastable_recorder", context=None, trust=None,
+                       poll_period_s: float = 0.005):
     """A node that records the loop topics of ``namespace`` (or ``topic_table``) into ``out_dir``
-    (which must not exist yet)."""
+    (which must not exist yet).
+
+    Messages are taken with their publisher GID (:class:`metastable_launch.provenance.GidTap`,
+    every ``poll_period_s``). ``trust`` (a :class:`~metastable_launch.provenance.TrustList`) says
+    which publishers are the run's own: their messages go to the loop topics, every other
+    publisher's to ``/_foreign<topic>``; messages of publishers not yet known are held until the
+    list is complete. ``trust=None``: every publisher counts as the run's own (unchecked).
+    """
+    import rclpy
     from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
     from rclpy.node import Node
 
@@ -141,28 +180,55 @@ def make_recorder_node(out_dir, *, namespace: str = "", topic_table=None, depth:
         def __init__(self):
             super().__init__(node_name, namespace=ns or None, context=context)
             self.bag = BagWriter(out_dir, table, depth, custom)
+            self.trust = trust if trust is not None else provenance.TrustList()
             self.last_message = time.monotonic()
             self._last_meta = time.monotonic()
+            self._pending = []  # (receive time, topic, data, gid) of publishers not known yet
+            self._tap = provenance.GidTap()
+            # the subscriptions live on a node no executor spins: only the tap takes their messages
+            self._tap_node = rclpy.create_node(f"{node_name}_tap", namespace=ns or None, context=context)
             self.subs = []
             for topic, msgtype, kind in table:
-                cb = self._make_cb(topic, flush=(topic == state_topic))
-                self.subs.append(self.create_subscription(
-                    T.message_class(msgtype), topic, cb, T.qos_profile(kind, depth), raw=True))
+                sub = self._tap_node.create_subscription(
+                    T.message_class(msgtype), topic, lambda _m: None, T.qos_profile(kind, depth), raw=True)
+                self.subs.append((topic, sub))
             self.pub_status = self.create_publisher(DiagnosticArray, T.resolve(T.RECORDER_STATUS, ns), 10)
             self.timer = self.create_timer(flush_period_s, self._tick)
-            self.get_logger().info(f"recording {len(table)} topics of namespace {ns or '/'} to {self.bag.path}")
+            self.poll_timer = self.create_timer(poll_period_s, self.poll)
+            self.get_logger().info(f"recording {len(table)} topics of namespace {ns or '/'} to {self.bag.path} "
+                                   f"({'own publishers only' if self.trust.checked else 'every publisher'})")
 
-        def _make_cb(self, topic, flush):
+        def poll(self) -> int:
+            """Take and record every waiting message; returns how many."""
             bag = self.bag
-
-            def cb(data: bytes):
-                if bag.closed:
-                    return
-                if flush and bag.unflushed:
-                    bag.flush()  # a new step begins: everything of the previous steps is on disk
-                bag.write(topic, time.time_ns(), data)
+            if bag.closed:
+                return 0
+            got = []
+            for topic, sub in self.subs:
+                for data, t_ns, gid in self._tap.take(sub):
+                    got.append((t_ns, topic, data, gid))
+            if not got and not self._pending:
+                return 0
+            fresh = len(got)
+            got.sort(key=lambda r: r[0])
+            if self._pending:
+                self.trust.refresh()
+                if self.trust.complete or any(self.trust.trusted(r[3]) is not None for r in self._pending):
+                    got = sorted(self._pending + got, key=lambda r: r[0])
+                    self._pending = []
+            for t_ns, topic, data, gid in got:
+                verdict = self.trust.trusted(gid)
+                if verdict is None:
+                    self._pending.append((t_ns, topic, data, gid))
+                elif verdict:
+                    if topic == state_topic and bag.unflushed:
+                        bag.flush()  # a new step begins: everything of the previous steps is on disk
+                    bag.write(topic, t_ns, data)
+                else:
+                    bag.write_foreign(topic, t_ns, data, gid)
+            if fresh:
                 self.last_message = time.monotonic()
-            return cb
+            return fresh
 
         def _tick(self):
             if self.bag.closed:
@@ -187,10 +253,21 @@ def make_recorder_node(out_dir, *, namespace: str = "", topic_table=None, depth:
 
         def matched(self) -> int:
             """Number of recorded topics with at least one matched publisher."""
-            return sum(1 for s in self.subs if s.get_publisher_count() > 0)
+            return sum(1 for _, s in self.subs if s.get_publisher_count() > 0)
 
         def close(self):
+            if not self.bag.closed:
+                self.poll()
+                for t_ns, topic, data, gid in self._pending:  # still unknown at the end: not the run's
+                    self.bag.write_foreign(topic, t_ns, data, gid)
+                self._pending = []
+                self.bag.set_provenance(self.trust)
             self.bag.close()
+
+        def destroy_node(self):
+            self._tap_node.destroy_node()
+            self._tap.close()
+            return super().destroy_node()
 
     return RecorderNode()
 
@@ -211,6 +288,9 @@ def parse_args(argv):
     ap.add_argument("--flush-period", type=float, default=0.1, help="longest time between flushes [s]")
     ap.add_argument("--custom", action="append", default=[], metavar="KEY=VALUE",
                     help="custom_data entry of metadata.yaml (repeatable)")
+    ap.add_argument("--trust-dir", default="", help="trust folder of the run (metastable_launch.provenance): only "
+                    "the publishers listed there are the run's own; others are recorded as foreign")
+    ap.add_argument("--expect", default="", help="comma-separated node names whose trust files complete the list")
     return ap.parse_args(argv)
 
 
@@ -234,8 +314,13 @@ def main(args=None) -> int:
     try:
         from rclpy.experimental import EventsExecutor
         ex = EventsExecutor()
+        trust = None
+        if opts.trust_dir:
+            trust = provenance.TrustList(opts.trust_dir, [n for n in opts.expect.split(",") if n])
         node = make_recorder_node(opts.out, namespace=opts.namespace, depth=opts.qos_depth,
-                                  flush_period_s=opts.flush_period, custom_data=custom)
+                                  flush_period_s=opts.flush_period, custom_data=custom, trust=trust)
+        if opts.trust_dir:
+            provenance.write_trust_file(node, opts.trust_dir)  # the runner trusts the recorder's status
         ex.add_node(node)
         while stop["sig"] is None and rclpy.ok():
             ex.spin_once(timeout_sec=0.1)

@@ -8,8 +8,14 @@ one. The simulator waits for its peers (discovery) before the first step; the wa
 nodes first, the recorder last once it holds every step), the recording is read back and a
 summary printed: steps, falls, steps per second, controller usage, decision latency.
 
-Exit codes: 0 = finished or stopped by SIGINT/SIGTERM; 1 = a node died or the recording is
-incomplete; 2 = bad arguments or no policy table; 3 = ``--timeout`` expired.
+Only the run's own publishers count: every node writes its publisher GIDs into ``<out>/trust``
+(metastable_node_common.provenance) and the recorder and this runner keep only their messages;
+messages of any other publisher on the run's topics are recorded apart (``/_foreign/...``) and
+counted in the summary as ``foreign_messages``.
+
+Exit codes: 0 = finished or stopped by SIGINT/SIGTERM; 1 = a failed run (a node died, the
+recording is incomplete, ``--timeout`` expired); 2 = bad arguments or environment (no policy table,
+an unwritable ``--out``, a full disk), reported in one line.
 """
 
 from __future__ import annotations
@@ -24,8 +30,13 @@ import sys
 import time
 from pathlib import Path
 
+from metastable_node_common import provenance
+
 from . import dds, topics as T
 from .procs import pdeathsig_preexec, stop_process
+
+LOOP_NODES = ("terrain_node", "switching_policy_node", "biped_sim_node")
+RECORDER_NODE = "metastable_recorder"
 
 NODE_MODULES = {
     "recorder": "metastable_launch.recorder",
@@ -101,6 +112,22 @@ def resolve_config(a) -> dict:
         raise RunError("--steps and --max-falls must be >= 0")
     if a.steps == 0 and a.max_falls == 0 and not a.no_reset_on_fall:
         raise RunError("the run needs an end: --steps, --max-falls or --no-reset-on-fall")
+    if not -10.0 <= a.gait_slope_deg <= 10.0 or not math.isfinite(a.gait_slope_deg):
+        raise RunError(f"--gait-slope-deg must be within [-10, 10], got {a.gait_slope_deg:g}")
+    for name in ("mean_deg", "sigma_deg", "lookahead_noise_deg", "far_factor", "timeout", "discovery_timeout"):
+        v = getattr(a, name)
+        if v is not None and not math.isfinite(v):
+            raise RunError(f"--{name.replace('_', '-')} must be a finite number, got {v}")
+    if a.mean_deg is not None and not -10.0 <= a.mean_deg <= 10.0:
+        raise RunError(f"--mean-deg must be within [-10, 10], got {a.mean_deg:g}")
+    if a.sigma_deg is not None and not 0.0 <= a.sigma_deg <= 10.0:
+        raise RunError(f"--sigma-deg must be within [0, 10], got {a.sigma_deg:g}")
+    if not 0.0 <= a.lookahead_noise_deg <= 10.0:
+        raise RunError(f"--lookahead-noise-deg must be within [0, 10], got {a.lookahead_noise_deg:g}")
+    if not a.far_factor > 0 or a.timeout < 0 or not a.discovery_timeout > 0:
+        raise RunError("--far-factor and --discovery-timeout must be > 0, --timeout >= 0")
+    if not 0 <= a.seed <= 2**31 - 1:
+        raise RunError(f"--seed must be within [0, 2^31 - 1], got {a.seed}")
     try:
         policy = Path(a.policy) if a.policy else online.default_policy_path()
     except FileNotFoundError as exc:
@@ -112,8 +139,14 @@ def resolve_config(a) -> dict:
     except (ValueError, OSError) as exc:
         raise RunError(str(exc)) from None
     meta = agent.metadata
-    mean = a.mean_deg if a.mean_deg is not None else float(meta.get("mean_deg", 0.0) or 0.0)
-    sigma = a.sigma_deg if a.sigma_deg is not None else float(meta.get("sigma_deg", 1.0) or 1.0)
+    try:
+        mean = a.mean_deg if a.mean_deg is not None else float(meta.get("mean_deg", 0.0) or 0.0)
+        sigma = a.sigma_deg if a.sigma_deg is not None else float(meta.get("sigma_deg", 1.0) or 1.0)
+    except (TypeError, ValueError):
+        raise RunError(f"policy table {policy}: mean_deg/sigma_deg in its metadata are not numbers; "
+                       "give --mean-deg and --sigma-deg") from None
+    if not (math.isfinite(mean) and -10 <= mean <= 10 and math.isfinite(sigma) and 0 <= sigma <= 10):
+        raise RunError(f"terrain N({mean:g}, {sigma:g}^2) deg is outside [-10, 10] x [0, 10]")
     if a.model_config == "table":
         mc = meta.get("model_config")
         model_json = json.dumps(mc, sort_keys=True) if isinstance(mc, dict) else ""
@@ -128,9 +161,13 @@ def resolve_config(a) -> dict:
         model_json = ""
     else:
         from metastable.config import ModelConfig
+        from metastable.safeio import PathError, check_input_file
         try:
+            check_input_file(a.model_config, "--model-config file")
             model_json = json.dumps(ModelConfig.from_file(a.model_config).to_dict(), sort_keys=True)
-        except ValueError as exc:
+        except UnicodeDecodeError:
+            raise RunError(f"--model-config file {a.model_config} is not text (not UTF-8 JSON)") from None
+        except (PathError, ValueError, TypeError) as exc:
             raise RunError(str(exc)) from None
     if a.slope_file:
         try:
@@ -173,20 +210,51 @@ def write_params_yaml(params: dict, path: Path, namespace: str = "") -> Path:
 class Monitor:
     """The runner's own node: watches walk statistics and the recorder's counts."""
 
-    def __init__(self, namespace: str = "", context=None):
+    def __init__(self, namespace: str = "", context=None, trust=None):
+        """``trust``: the run's own publishers (provenance.TrustList); walk statistics and recorder
+        counts of any other publisher are ignored (a forged "done" must not end the run)."""
         import rclpy
         from diagnostic_msgs.msg import DiagnosticArray
 
         self.ns = T.validate_namespace(namespace)
         self.node = rclpy.create_node(f"metastable_walk_{os.getpid()}", context=context)
+        self.trust = trust if trust is not None else provenance.TrustList()
+        self.foreign = 0
         self.done = None
         self.walks = 0
         self.recorder_counts = {}
         self.recorder_closed = False
         self.state_topic = T.resolve("biped/pre_impact_state", self.ns)
         self.stats_topic = T.resolve("biped/walk_stats", self.ns)
-        self.node.create_subscription(DiagnosticArray, self.stats_topic, self._on_stats, T.qos_profile("step"))
-        self.node.create_subscription(DiagnosticArray, T.resolve(T.RECORDER_STATUS, self.ns), self._on_recorder, 10)
+        # taken with their publisher GIDs by poll(), never by the executor (provenance.GidTap)
+        self._tap = provenance.GidTap()
+        self._tap_node = rclpy.create_node(f"metastable_walk_{os.getpid()}_tap", context=context)
+        self._subs = [
+            (self._tap_node.create_subscription(DiagnosticArray, self.stats_topic, lambda _m: None,
+                                                T.qos_profile("step"), raw=True), self._on_stats),
+            (self._tap_node.create_subscription(DiagnosticArray, T.resolve(T.RECORDER_STATUS, self.ns),
+                                                lambda _m: None, 10, raw=True), self._on_recorder)]
+
+    def poll(self) -> None:
+        """Handle the waiting messages of the run's own publishers (others are counted only)."""
+        from diagnostic_msgs.msg import DiagnosticArray
+        from rclpy.serialization import deserialize_message
+
+        for sub, handler in self._subs:
+            for data, _, gid in self._tap.take(sub):
+                if self.trust.trusted(gid) is not True:
+                    self.foreign += 1
+                    continue
+                try:
+                    msg = deserialize_message(data, DiagnosticArray)
+                except Exception:  # noqa: BLE001 - bytes that are not the type
+                    self.foreign += 1
+                    continue
+                handler(msg)
+
+    def close(self) -> None:
+        self._tap_node.destroy_node()
+        self._tap.close()
 
     def _on_stats(self, msg):
         for st in msg.status:
@@ -198,13 +266,16 @@ class Monitor:
     def _on_recorder(self, msg):
         for st in msg.status:
             kv = {v.key: v.value for v in st.values}
-            self.recorder_counts = {k: int(v) for k, v in kv.items() if k.startswith("/")}
+            self.recorder_counts = {k: int(v) for k, v in kv.items() if k.startswith("/") and v.isdigit()}
             self.recorder_closed = kv.get("closed") == "true"
 
     def decisions_done(self) -> int | None:
         if self.done is None:
             return None
-        return int(self.done["total_steps"]) + int(self.done["total_falls"])
+        try:
+            return int(self.done["total_steps"]) + int(self.done["total_falls"])
+        except (KeyError, ValueError):
+            return None
 
     def recorder_has(self, n: int) -> bool:
         c = self.recorder_counts
@@ -230,7 +301,18 @@ def run(a) -> int:
         print(f"metastable-walk: error: {bag} exists already", file=sys.stderr)
         return 2
     logs = out / "logs"
-    logs.mkdir(parents=True, exist_ok=True)
+    trust_dir = out / "trust"
+    from metastable.safeio import PathError, check_output_dir, os_error_line
+    try:
+        check_output_dir(out, "--out folder")
+        logs.mkdir(exist_ok=True)
+        trust_dir.mkdir(exist_ok=True)
+        for old in trust_dir.glob("*.json"):  # a previous attempt's files are not this run's
+            old.unlink()
+    except (PathError, OSError) as exc:
+        msg = str(exc) if isinstance(exc, PathError) else os_error_line(exc)
+        print(f"metastable-walk: error: {msg}", file=sys.stderr)
+        return 2
     try:
         if a.domain_id is not None:
             domain = dds.validate_domain_id(a.domain_id)
@@ -247,8 +329,14 @@ def run(a) -> int:
         print(f"metastable-walk: error: {exc}", file=sys.stderr)
         return 2
     env = dds.dds_env(domain, logs / "ros")
+    env[provenance.TRUST_ENV] = str(trust_dir)
     dds.apply_dds_env(domain, logs / "ros")
-    params_file = write_params_yaml(params, out / "params.yaml", ns)
+    try:
+        params_file = write_params_yaml(params, out / "params.yaml", ns)
+    except OSError as exc:
+        print(f"metastable-walk: error: {os_error_line(exc)}", file=sys.stderr)
+        return 2
+    dds.clean_dead_shm()  # what SIGKILLed runs left in /dev/shm (issue 12)
     janitor = dds.ShmJanitor()
     stop = {"sig": None}
 
@@ -265,7 +353,9 @@ def run(a) -> int:
     exit_codes: dict = {}
     t_start = time.monotonic()
     try:
-        monitor = Monitor(ns)
+        trust = (provenance.TrustList(checked=True) if a.single_process   # filled in by _start_in_process
+                 else provenance.TrustList(trust_dir, (*LOOP_NODES, RECORDER_NODE)))
+        monitor = Monitor(ns, trust=trust)
         from rclpy.experimental import EventsExecutor
         from rclpy.executors import SingleThreadedExecutor
         ex = EventsExecutor() if a.executor == "events" else SingleThreadedExecutor()
@@ -273,18 +363,22 @@ def run(a) -> int:
         _say(a, f"domain {domain}, namespace {ns or '/'}, policy {params['switching_policy_node']['policy_path']}, "
                 f"out {out}")
         if a.single_process:
-            inproc = _start_in_process(params, bag, a, ex, ns)
+            inproc = _start_in_process(params, bag, a, ex, ns, trust, monitor)
         else:
-            procs = _start_processes(params_file, bag, env, logs, a, ns)
+            procs = _start_processes(params_file, bag, env, logs, a, ns, trust_dir)
         (out / "pids.json").write_text(json.dumps({"runner": os.getpid(), "domain_id": domain, "namespace": ns,
                                                    **{n: p.pid for n, p in procs.items()}}) + "\n")
         rc = _supervise(a, ex, monitor, procs, stop, t_start)
     except RunError as exc:
         print(f"metastable-walk: error: {exc}", file=sys.stderr)
         rc = exc.code
+    except OSError as exc:  # e.g. the disk filled up while writing pids.json
+        print(f"metastable-walk: error: {os_error_line(exc)}", file=sys.stderr)
+        rc = 2
     except Exception as exc:  # noqa: BLE001 - e.g. a node's callback failing in --single-process
-        import traceback
-        traceback.print_exc()
+        if os.environ.get("METASTABLE_TRACEBACK"):
+            import traceback
+            traceback.print_exc()
         print(f"metastable-walk: error: {type(exc).__name__}: {exc}", file=sys.stderr)
         rc = 1
     finally:
@@ -295,19 +389,23 @@ def run(a) -> int:
                 print(f"metastable-walk: {name} exited with code {code} (log: {logs / (name + '.log')})",
                       file=sys.stderr)
                 rc = 1
+        if monitor is not None:
+            monitor.close()
         rclpy.try_shutdown()
         for s, h in old.items():
             signal.signal(s, h)
         janitor.clean(exiting=True)
-    return _report(a, out, bag, rc, stop, time.monotonic() - t_start, exit_codes)
+    return _report(a, out, bag, rc, stop, time.monotonic() - t_start, exit_codes,
+                   foreign_status=monitor.foreign if monitor is not None else 0)
 
 
-def _start_processes(params_file, bag, env, logs, a, ns) -> dict:
+def _start_processes(params_file, bag, env, logs, a, ns, trust_dir) -> dict:
     procs = {}
     for name, module in NODE_MODULES.items():
         args = [sys.executable, "-m", module]
         if name == "recorder":
-            args += [str(bag), "--qos-depth", str(T.STEP_QOS_DEPTH), "--namespace", ns]
+            args += [str(bag), "--qos-depth", str(T.STEP_QOS_DEPTH), "--namespace", ns,
+                     "--trust-dir", str(trust_dir), "--expect", ",".join(LOOP_NODES)]
             args += ["--ros-args"]
         else:
             args += ["--executor", a.executor]
@@ -320,7 +418,7 @@ def _start_processes(params_file, bag, env, logs, a, ns) -> dict:
     return procs
 
 
-def _start_in_process(params, bag, a, ex, ns) -> list:
+def _start_in_process(params, bag, a, ex, ns, trust, monitor) -> list:
     from rclpy.parameter import Parameter
 
     from biped_sim_node.node import BipedSimNode
@@ -336,10 +434,14 @@ def _start_in_process(params, bag, a, ex, ns) -> list:
         return k
 
     try:
-        rec = make_recorder_node(bag, namespace=ns)
-        nodes = [rec, SwitchingPolicyNode(**kw(params["switching_policy_node"])),
-                 TerrainNode(**kw(params["terrain_node"])),
-                 BipedSimNode(**kw(params["biped_sim_node"]))]
+        loop_nodes = [SwitchingPolicyNode(**kw(params["switching_policy_node"])),
+                      TerrainNode(**kw(params["terrain_node"])),
+                      BipedSimNode(**kw(params["biped_sim_node"]))]
+        for n in loop_nodes:  # the run's own publishers, known before anything is published
+            trust.gids.update(provenance.node_publisher_gids(n))
+        rec = make_recorder_node(bag, namespace=ns, trust=trust)
+        trust.gids.update(provenance.node_publisher_gids(rec))
+        nodes = [rec, *loop_nodes]
     except (ValueError, RuntimeError) as exc:
         raise RunError(f"could not start the nodes: {exc}") from None
     for n in nodes:
@@ -352,7 +454,8 @@ def _supervise(a, ex, monitor, procs, stop, t_start) -> int:
     t_first = None
     t_done = None
     while True:
-        ex.spin_once(timeout_sec=0.05)
+        ex.spin_once(timeout_sec=0.02)
+        monitor.poll()
         if stop["sig"] is not None:
             _say(a, f"signal {signal.Signals(stop['sig']).name}: stopping")
             return 0
@@ -376,7 +479,7 @@ def _supervise(a, ex, monitor, procs, stop, t_start) -> int:
                                f"{RECORDER_GRACE_S:g} s", code=1)
         if a.timeout and now - t_start > a.timeout:
             _say(a, f"timeout after {a.timeout:g} s: stopping")
-            return 3
+            return 1
         if t_first is None and now - t_start > a.discovery_timeout + 30:
             raise RunError("the walk did not start (discovery or startup failed); see the logs", code=1)
         if not a.quiet and now - last > 2.0:
@@ -390,6 +493,7 @@ def _settle(ex, monitor, quiet_s: float = 0.3, max_s: float = 3.0) -> None:
     last, since = dict(monitor.recorder_counts), time.monotonic()
     while time.monotonic() < end:
         ex.spin_once(timeout_sec=0.05)
+        monitor.poll()
         if monitor.recorder_counts != last:
             last, since = dict(monitor.recorder_counts), time.monotonic()
         elif time.monotonic() - since >= quiet_s:
@@ -422,8 +526,9 @@ def _stop_all(procs: dict, inproc: list, settle=None) -> dict:
     return codes
 
 
-def _report(a, out, bag, rc, stop, wall, exit_codes) -> int:
+def _report(a, out, bag, rc, stop, wall, exit_codes, foreign_status: int = 0) -> int:
     from metastable import recording
+    from metastable.safeio import atomic_write_text, os_error_line
 
     if not bag.exists():
         return rc or 1
@@ -432,10 +537,19 @@ def _report(a, out, bag, rc, stop, wall, exit_codes) -> int:
     except recording.RecordingError as exc:
         print(f"metastable-walk: the recording could not be read: {exc}", file=sys.stderr)
         return rc or 1
+    except OSError as exc:
+        print(f"metastable-walk: the recording could not be read: {os_error_line(exc)}", file=sys.stderr)
+        return rc or 1
     s = recording.summary(tab)
     s.update({"recording": str(bag), "exit_code": rc, "run_wall_time_s": wall, "node_exit_codes": exit_codes,
-              "stopped_by_signal": signal.Signals(stop["sig"]).name if stop["sig"] else None})
-    (out / "summary.json").write_text(json.dumps(s, indent=2) + "\n")
+              "stopped_by_signal": signal.Signals(stop["sig"]).name if stop["sig"] else None,
+              "foreign_status_messages": int(foreign_status)})
+    try:  # atomically: a full disk leaves no empty or half summary.json, and the bag stays as recorded
+        atomic_write_text(out / "summary.json", json.dumps(s, indent=2) + "\n")
+    except OSError as exc:
+        print(f"metastable-walk: error: cannot write the summary: {os_error_line(exc, out / 'summary.json')}; "
+              f"the recording {bag} is kept", file=sys.stderr)
+        return 2
     if a.json:
         print(json.dumps(s, indent=2))
     else:
@@ -446,6 +560,8 @@ def _report(a, out, bag, rc, stop, wall, exit_codes) -> int:
               f"decision latency  mean {lat:.3f} ms  p50 {s['decision_latency_p50_ms']:.3f} ms  "
               f"p99 {s['decision_latency_p99_ms']:.3f} ms\n"
               f"far from mesh {s['far_from_mesh']}  fall reasons {s['fall_reasons'] or '-'}\n"
+              + (f"foreign messages (not the run's publishers; recorded apart, not counted above) "
+                 f"{s['foreign_messages']}\n" if s.get("foreign_messages") else "") +
               f"recording {bag}" + ("" if s["complete_recording"] else " (incomplete)"))
     if rc == 0 and stop["sig"] is None and not s["complete_recording"]:
         return 1

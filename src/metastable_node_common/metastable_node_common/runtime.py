@@ -80,6 +80,8 @@ def run_node(prog: str, description: str, node_factory, args=None, config_errors
     rc = 0
     try:
         node = node_factory()
+        from .provenance import write_trust_file
+        write_trust_file(node)  # $METASTABLE_TRUST_DIR: the runner learns this node's publisher GIDs
         ex = make_executor(opts.executor)
         ex.add_node(node)
         spin(ex)
