@@ -33,7 +33,6 @@ import math
 import os
 import sys
 import time
-import zipfile
 from pathlib import Path
 
 import numba as nb
@@ -214,7 +213,7 @@ def _load_npz(path: Path, what: str) -> dict:
     try:
         with np.load(path, allow_pickle=False) as z:
             return {k: z[k] for k in z.files}
-    except (zipfile.BadZipFile, OSError, EOFError, ValueError) as exc:
+    except Exception as exc:  # noqa: BLE001 - any way the bytes fail to read (zlib.error, a bad .npy header, ...)
         raise MeshError(f"{what} {path} is truncated or corrupt ({type(exc).__name__}: {exc})") from None
 
 

@@ -26,7 +26,6 @@ from __future__ import annotations
 import io
 import json
 import math
-import zipfile
 from pathlib import Path
 
 import numpy as np
@@ -163,7 +162,7 @@ def load_policy_table(path, expected_model_hash: str | None = None) -> PolicyTab
             arrays = {k: z[k] for k in _ARRAYS}
     except PolicyTableError:
         raise
-    except (zipfile.BadZipFile, OSError, EOFError, ValueError) as exc:
+    except Exception as exc:  # noqa: BLE001 - any way the bytes fail to read (zlib.error, a bad .npy header, ...)
         raise PolicyTableError(f"{where} is truncated or corrupt ({type(exc).__name__}: {exc})") from None
     try:
         meta = json.loads(str(arrays["metadata_json"]))

@@ -61,8 +61,10 @@ class RunError(Exception):
 # --------------------------------------------------------------------------------------------
 
 def build_parser():
-    ap = argparse.ArgumentParser(prog="metastable-walk", description=__doc__.split("\n\n")[0],
-                                 formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    from metastable.cli import OneLineParser  # a bad argument is one line and exit status 2
+
+    ap = OneLineParser(prog="metastable-walk", description=__doc__.split("\n\n")[0],
+                       formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     ap.add_argument("--steps", type=int, default=1000, help="stop after this many successful steps (0 = no limit)")
     ap.add_argument("--max-falls", type=int, default=100, help="stop after this many falls (0 = no limit)")
     ap.add_argument("--no-reset-on-fall", action="store_true", help="end the run at the first fall")
