@@ -189,10 +189,43 @@ def test_full_disk_during_a_command_is_one_line(mesh_file, capsys, tmp_path, mon
         raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC), str(tmp_path / "rep" / "report.md"))
 
     monkeypatch.setattr(report, "write_report", full)
+    monkeypatch.setattr(report, "table3", lambda *a, **k: [])          # the chain's numbers are not under test
+    monkeypatch.setattr(report, "compute_curves", lambda *a, **k: None)
     rc, _, err = run(capsys, "report", "--mesh", str(mesh_file), "--out", str(tmp_path / "rep"), "--walkers", "100",
                      "--thresholds-step", "5", "--no-progress")
     one_line_error(rc, err)
     assert "No space left on device" in err and "report.md" in err
+
+
+@pytest.mark.parametrize("code", [errno.EROFS, errno.ENOSPC, errno.EACCES])
+def test_unwritable_policy_out_is_one_line_and_leaves_nothing(mesh_file, capsys, tmp_path, monkeypatch, code):
+    import metastable.safeio as sio
+
+    real_open = open
+
+    def failing_open(path, mode="r", *a, **k):
+        if "w" in mode and str(path).startswith(str(tmp_path)):
+            raise OSError(code, os.strerror(code), str(path))
+        return real_open(path, mode, *a, **k)
+
+    monkeypatch.setattr(sio, "open", failing_open, raising=False)
+    rc, out, err = run(capsys, "policy", "--mesh", str(mesh_file), "--kind", "1", "--out", str(tmp_path / "t.npz"))
+    one_line_error(rc, err)
+    assert os.strerror(code).split()[0] in err and out == "" and list(tmp_path.iterdir()) == []
+
+
+def test_a_missing_parent_of_an_output_folder_is_announced(mesh_file, capsys, tmp_path, monkeypatch):
+    import metastable.report as report
+
+    def written(res, out, rows, meta):
+        (out / "report.md").write_text("# report\n")
+        return out
+
+    monkeypatch.setattr(report, "write_report", written)
+    monkeypatch.setattr(report, "table3", lambda *a, **k: [])
+    monkeypatch.setattr(report, "compute_curves", lambda *a, **k: None)
+    rc, _, err = run(capsys, "report", "--mesh", str(mesh_file), "--out", str(tmp_path / "new" / "deep" / "rep"))
+    assert rc == 0 and f"creating {tmp_path / 'new'}" in err and (tmp_path / "new" / "deep" / "rep").is_dir()
 
 
 def test_atomic_write_keeps_the_old_file_when_the_disk_is_full(tmp_path, monkeypatch):

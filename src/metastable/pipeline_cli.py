@@ -37,6 +37,10 @@ def _load_mesh(path, cfg):
         raise _cli().CliError(f"mesh {path} is not a usable mesh file ({type(exc).__name__}: {exc})") from None
 
 
+def _note(command: str):
+    return lambda text: print(f"metastable {command}: note: {text}", file=sys.stderr, flush=True)
+
+
 def _check_terrain_args(a) -> None:
     """--mean-deg, --sigma-deg (and --walkers) as the chain's slope law needs them: one line if not."""
     cli = _cli()
@@ -75,7 +79,7 @@ def cmd_mesh(a) -> int:
         raise cli.CliError(f"--d-max-first must be a positive number, got {a.d_max_first}")
     if a.initial_steps < 1 or a.max_states < 1 or not a.checkpoint_every > 0:
         raise cli.CliError("--initial-steps, --max-states and --checkpoint-every must be positive")
-    out = check_output_dir(a.out, "--out folder")
+    out = check_output_dir(a.out, "--out folder", note=_note("mesh"))
     t0 = time.time()
     init_file = out / "initial_states.npz"
     if init_file.exists():
@@ -208,7 +212,7 @@ def cmd_report(a) -> int:
         raise cli.CliError(f"--thresholds-step must be > 0, got {a.thresholds_step:g}")
     cfg = cli._load_config(a.config)
     sim = _read_simulation(a.simulation) if a.simulation else None
-    out_dir = check_output_dir(a.out, "--out folder")
+    out_dir = check_output_dir(a.out, "--out folder", note=_note("report"))
     mesh = _load_mesh(a.mesh, cfg)
     if sim is None and a.simulate:
         from .identify import TABLE3_ROWS

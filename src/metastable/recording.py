@@ -772,7 +772,9 @@ def plot_table(tab: StepTable, out_png, title: str | None = None) -> Path:
 
 def inspect_main(argv=None) -> int:
     """``metastable inspect RECORDING [--plot out.png] [--limit N] [--all] [--json] [--recover]``."""
-    ap = argparse.ArgumentParser(prog="metastable inspect",
+    from .cli import OneLineParser  # a bad argument is one line, exit status 2
+
+    ap = OneLineParser(prog="metastable inspect",
                                  description="Print the per-step table of a walk recording (and plot it).")
     ap.add_argument("recording", help="bag directory (metadata.yaml + .mcap), .mcap file, or a metastable-walk run folder")
     ap.add_argument("--plot", metavar="PNG", help="render joint angles, slope and controller over steps")

@@ -74,16 +74,25 @@ def check_output_file(path, what: str = "output") -> Path:
     return p
 
 
-def check_output_dir(path, what: str = "output folder") -> Path:
-    """A folder outputs may be written into (created with its parents if missing), or PathError."""
+def check_output_dir(path, what: str = "output folder", note=None) -> Path:
+    """A folder outputs may be written into (created with its parents if missing), or PathError.
+
+    ``note(text)`` (e.g. a print to stderr) is told when folders above the output folder itself
+    had to be created, so that a typo in an absolute path does not silently create folders at
+    the root.
+    """
     p = Path(path)
     if p.exists() and not p.is_dir():
         raise PathError(f"{what} {p} exists and is not a folder")
+    missing_parents = []
     for anc in p.parents:  # the first existing ancestor must be a folder
         if anc.exists():
             if not anc.is_dir():
                 raise PathError(f"{what} {p}: {anc} is not a folder")
             break
+        missing_parents.append(anc)
+    if missing_parents and note is not None:
+        note(f"creating {missing_parents[-1]} (did not exist) for {what} {p}")
     try:
         p.mkdir(parents=True, exist_ok=True)
     except OSError as exc:
