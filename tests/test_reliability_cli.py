@@ -89,17 +89,35 @@ def test_jsonl_u2028_inside_a_string_does_not_split_the_line(tmp_path, capsys):
     assert rc == 0 and len(rows) == 1 and rows[0]["failed"] is False
 
 
+def _readline(stream, timeout=120.0) -> bytes:
+    """One line of a child's stdout, or AssertionError after ``timeout`` (a batch that waits for
+    EOF would otherwise hang the test)."""
+    import select
+
+    end = time.monotonic() + timeout
+    buf = b""
+    while not buf.endswith(b"\n"):
+        left = end - time.monotonic()
+        assert left > 0, f"no answer line within {timeout:g} s (output waits for EOF?)"
+        ready, _, _ = select.select([stream], [], [], left)
+        if ready:
+            c = os.read(stream.fileno(), 1)
+            assert c, "the child closed its output"
+            buf += c
+    return buf
+
+
 def test_jsonl_streams_answers_as_lines_arrive():
     p = subprocess.Popen([sys.executable, "-m", "metastable.cli", "step", "--jsonl", "-"], stdin=subprocess.PIPE,
                          stdout=subprocess.PIPE, stderr=subprocess.PIPE)
     try:
         p.stdin.write((json.dumps(GOOD) + "\n").encode())
         p.stdin.flush()
-        first = p.stdout.readline()  # must come before stdin is closed
+        first = _readline(p.stdout)  # must come before stdin is closed
         assert json.loads(first)["failed"] is False
         p.stdin.write(b"not json\n")
         p.stdin.flush()
-        second = json.loads(p.stdout.readline())
+        second = json.loads(_readline(p.stdout, 30))
         assert second == {"line": 2, "error": second["error"]} and "malformed JSON" in second["error"]
         p.stdin.close()
         assert p.wait(120) == 2

@@ -325,6 +325,11 @@ def main(args=None) -> int:
         while stop["sig"] is None and rclpy.ok():
             ex.spin_once(timeout_sec=0.1)
         drain(ex, node)
+    except OSError as exc:  # a full or read-only disk: what is flushed so far stays readable
+        from metastable.safeio import os_error_line
+        print(f"metastable-record: error: {os_error_line(exc)}; the chunks written so far are kept "
+              "(metastable inspect --recover)", file=sys.stderr)
+        rc = 2
     except Exception as exc:  # noqa: BLE001
         print(f"metastable-record: {type(exc).__name__}: {exc}", file=sys.stderr)
         rc = 1
@@ -333,6 +338,10 @@ def main(args=None) -> int:
             try:
                 node.close()
                 node.publish_status()
+            except Exception as exc:  # noqa: BLE001 - e.g. the disk is still full: one line, keep the rest
+                if rc == 0:
+                    print(f"metastable-record: closing the bag failed: {type(exc).__name__}: {exc}", file=sys.stderr)
+                    rc = 2 if isinstance(exc, OSError) else 1
             finally:
                 node.destroy_node()
         rclpy.try_shutdown()
