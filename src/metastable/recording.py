@@ -16,7 +16,6 @@ Command line: :func:`inspect_main` (``metastable inspect RECORDING [--plot out.p
 
 from __future__ import annotations
 
-import argparse
 import dataclasses
 import json
 import math
