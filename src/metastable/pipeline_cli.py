@@ -160,6 +160,9 @@ def cmd_mfpt(a) -> int:
     _check_terrain_args(a)
     cfg = cli._load_config(a.config)
     mesh = _load_mesh(a.mesh, cfg)
+    method = getattr(a, "transitions", None) or "paper"
+    if method != "paper":
+        return _mfpt_on_map(a, mesh, method, cfg)
     choice, desc = _policy_from_spec(a.policy, mesh, a.mean_deg, a.sigma_deg)
     probs = terrain.slope_probabilities(a.mean_deg, a.sigma_deg, a.discretisation)
     t0 = time.perf_counter()
@@ -176,6 +179,23 @@ def cmd_mfpt(a) -> int:
         mc = markov.mfpt_monte_carlo(mesh.T_d, choice, probs, n_walkers=a.walkers, rng=a.seed)
         out.update({"mfpt_estimation1": mc.mean, "estimation1_std": mc.std, "estimation1_censored": mc.n_censored})
     cli._print_json(out)
+    return 0
+
+
+def _mfpt_on_map(a, mesh, method, cfg) -> int:
+    """``mfpt --transitions knn:K|kernel:H|cell:K``: the exact MFPT on a stochastic map."""
+    from . import terrain
+    from .transitions import mfpt_on_map
+
+    cli = _cli()
+    tmap = _transition_map(mesh, a.mesh, method, cfg, True)
+    choice, desc = _policy_on_map(a.policy, mesh, tmap, a.mean_deg, a.sigma_deg, True)
+    probs = terrain.slope_probabilities(a.mean_deg, a.sigma_deg, a.discretisation)
+    t0 = time.perf_counter()
+    res = mfpt_on_map(tmap, choice, probs)
+    cli._print_json({"policy": desc, "transitions": tmap.method, "mean_deg": a.mean_deg, "sigma_deg": a.sigma_deg,
+                     "n_states": mesh.n_states, "mfpt_exact": res.mfpt, "one_minus_lambda": res.one_minus_lambda,
+                     "sweeps": res.sweeps, "exact_time_s": time.perf_counter() - t0})
     return 0
 
 
@@ -478,6 +498,8 @@ def register(sub) -> None:
     p.add_argument("--walkers", type=cli.integer_arg, default=0, help="Monte Carlo walkers on the chain (0 = skip)")
     p.add_argument("--seed", type=cli.integer_arg, default=0)
     p.add_argument("--no-eigs", action="store_true", help="skip the eigensolver estimate")
+    p.add_argument("--transitions", default="paper",
+                   help="chain: paper (T_d), knn:K, kernel:H or cell:K (exact MFPT only; docs/mesh_fidelity.md)")
     p.set_defaults(func=cmd_mfpt)
 
     p = sub.add_parser("policy", help="compute a switching policy on a mesh and write it as a policy table",
