@@ -8,10 +8,12 @@ that grows with the distance of the slope from its comfortable range.
 
 Prints (no assertions):
 * exact MFPT of one policy (zeta_1 at mean 0): pattern build, power-iteration sweeps, total;
-* MFPT over all 65 means for one policy (pattern reused, warm starts), unless --quick;
-* value iteration: the time of one sweep of a block of 8 means (measured over --vi-sweeps
-  sweeps), its extrapolation to 65 means x 1000 sweeps, and optionally (--vi-full) a real
-  early-stopped run of --vi-means means.
+* MFPT over all 65 means for one policy: the block iteration against the previous mean-by-mean
+  iteration in the same run (ratio and largest difference), unless --quick;
+* value iteration of 65 means x 1000 sweeps: the previous implementation (8 means per pass over
+  T_d) and the current one (all means in one pass over the compacted T_d), per-sweep costs timed
+  alternately in the same run and extrapolated, their ratio; with --vi-full also the current
+  implementation's real run with the default stopping rule.
 
 Usage: ``python benchmarks/bench_markov.py [--n-states 139241] [--threads 2] [--quick]``.
 The machine has 2 cores shared with other work: numbers vary with its load (printed).
@@ -56,9 +58,10 @@ def main(argv=None):
     ap.add_argument("--n-states", type=int, default=139241)
     ap.add_argument("--threads", type=int, default=None, help="NUMBA_NUM_THREADS (default: numba's)")
     ap.add_argument("--quick", action="store_true", help="skip the 65-mean MFPT curve")
-    ap.add_argument("--vi-sweeps", type=int, default=60, help="sweeps timed for the extrapolation")
-    ap.add_argument("--vi-full", action="store_true", help="also run an early-stopped value iteration")
-    ap.add_argument("--vi-means", type=int, default=8, help="means of the --vi-full run")
+    ap.add_argument("--vi-sweeps", type=int, default=30, help="sweeps timed for the extrapolation")
+    ap.add_argument("--repeats", type=int, default=2, help="alternating repetitions of each timing")
+    ap.add_argument("--vi-full", action="store_true", help="also run the default (early-stopped) value "
+                    "iteration of all 65 means")
     ap.add_argument("--eigs", action="store_true", help="also time the paper's 1/(1-lambda2) (ARPACK)")
     args = ap.parse_args(argv)
     if args.threads:
@@ -104,36 +107,59 @@ def main(argv=None):
         e = markov.mfpt_eigs(T, c1, p)
         print(f"MFPT 1/(1-lambda2) (ARPACK): {e.mfpt:.6g} in {time.perf_counter() - t0:.2f} s", flush=True)
     if not args.quick:
+        # all 65 means of one policy: the previous mean-by-mean iteration (warm starts) against
+        # the block iteration (one pass over the pattern per sweep for every mean), same run
+        t0 = time.perf_counter()
+        prev = markov.mfpt_over_means(T, c1, terrain.MEANS_DEG, block=False)
+        dt_prev = time.perf_counter() - t0
         t0 = time.perf_counter()
         curve = markov.mfpt_over_means(T, c1, terrain.MEANS_DEG)
         dt = time.perf_counter() - t0
-        print(f"MFPT over 65 means (zeta_1, warm starts): {dt:.2f} s, {dt / 65:.3f} s per mean, "
-              f"{curve.sweeps.mean():.0f} sweeps on average", flush=True)
+        rel = np.max(np.abs(curve.mfpt - prev.mfpt) / prev.mfpt)
+        print(f"MFPT over 65 means (zeta_1): block iteration {dt:.2f} s ({curve.sweeps.max()} sweeps at most), "
+              f"previous mean-by-mean {dt_prev:.2f} s ({prev.sweeps.mean():.0f} sweeps on average): "
+              f"{dt_prev / dt:.1f}x faster; largest relative MFPT difference {rel:.1e}", flush=True)
 
-    # value iteration: time per block sweep (8 means side by side), extrapolated
+    # value iteration: the previous implementation (8 means per pass over the full T_d) against
+    # the current one (all means in one pass over the compacted T_d), timed alternately so that
+    # both see the same load. A run of s sweeps with value_tol = 0 does exactly s sweeps (check
+    # sweeps included); the per-sweep cost is the difference of runs of 10 and 10 + k sweeps.
     k = args.vi_sweeps
     means8 = terrain.MEANS_DEG[:8]
-    t0 = time.perf_counter()
-    policies.value_iteration(T, means_deg=means8, max_sweeps=10, value_tol=0.0)
-    t_short = time.perf_counter() - t0
-    t0 = time.perf_counter()
-    policies.value_iteration(T, means_deg=means8, max_sweeps=10 + k, value_tol=0.0)
-    t_long = time.perf_counter() - t0
-    per_block_sweep = (t_long - t_short) / k
-    setup = t_short - 10 * per_block_sweep
-    blocks = -(-65 // 8)
-    print(f"value iteration: {per_block_sweep * 1e3:.1f} ms per sweep of 8 means "
-          f"({per_block_sweep / 8 * 1e3:.2f} ms per mean-sweep; difference of runs of 10 and {10 + k} "
-          f"sweeps; setup incl. locality reordering {setup:.1f} s)", flush=True)
-    print(f"  extrapolated: 65 means x 1000 sweeps = {blocks} slot generations x 1000 sweeps "
-          f"= {blocks * 1000 * per_block_sweep + setup:.0f} s", flush=True)
-    if args.vi_full:
-        m = args.vi_means
+    means = terrain.MEANS_DEG
+
+    def timed(fn, *a, **kw):
         t0 = time.perf_counter()
-        vi = policies.value_iteration(T, means_deg=terrain.MEANS_DEG[32 - m // 2:32 - m // 2 + m])
-        dt = time.perf_counter() - t0
-        print(f"  early-stopped run of {m} means: {dt:.1f} s, sweeps {vi.sweeps.tolist()}, "
-              f"extrapolated to 65 means: {dt * 65 / m:.0f} s", flush=True)
+        r = fn(*a, **kw)
+        return time.perf_counter() - t0, r
+
+    old_runs, new_runs = [], []
+    for _ in range(args.repeats):
+        old_runs.append((timed(policies._value_iteration_slots, T, means_deg=means8, max_sweeps=10, value_tol=0.0)[0],
+                         timed(policies._value_iteration_slots, T, means_deg=means8, max_sweeps=10 + k,
+                               value_tol=0.0)[0]))
+        new_runs.append((timed(policies.value_iteration, T, means_deg=means, max_sweeps=10, value_tol=0.0)[0],
+                         timed(policies.value_iteration, T, means_deg=means, max_sweeps=10 + k, value_tol=0.0)[0]))
+    blocks = -(-65 // 8)
+
+    def per_sweep(runs):
+        best = min(runs, key=lambda r: r[1] - r[0])
+        return (best[1] - best[0]) / k, best[0] - 10 * (best[1] - best[0]) / k
+
+    old_sweep, old_setup = per_sweep(old_runs)
+    new_sweep, new_setup = per_sweep(new_runs)
+    old_total = blocks * 1000 * old_sweep + old_setup
+    new_total = 1000 * new_sweep + new_setup
+    print(f"value iteration, 65 means x 1000 sweeps (no early stop), best of {args.repeats} alternating runs:", flush=True)
+    print(f"  previous (8 means per pass over T_d): {old_sweep * 1e3:7.1f} ms per sweep of 8 means "
+          f"-> {blocks} x 1000 sweeps = {old_total:6.0f} s", flush=True)
+    print(f"  current (65 means, one compacted pass): {new_sweep * 1e3:7.1f} ms per sweep of 65 means "
+          f"-> 1000 sweeps = {new_total:6.0f} s   ({old_total / new_total:.2f}x faster)", flush=True)
+    if args.vi_full:
+        dt, vi = timed(policies.value_iteration, T, means_deg=means)
+        print(f"  current, default stopping rule (what the pipeline runs): {dt:.1f} s for 65 means, sweeps "
+              f"{vi.sweeps.min()}-{vi.sweeps.max()} (mean {vi.sweeps.mean():.0f}); the previous implementation "
+              f"at its measured rate would need {np.ceil(vi.sweeps.sum() / 8) * old_sweep:.0f} s or more", flush=True)
     print(f"load average at the end {os.getloadavg()[0]:.2f}")
     return 0
 

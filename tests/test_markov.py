@@ -339,3 +339,45 @@ def test_validation_errors():
         markov.mfpt_exact(T, ones(3), P0 * 2)
     with pytest.raises(ValueError, match="shape"):
         markov.mfpt_exact(T, ones(4), P0)
+
+
+def test_mfpt_over_means_block_iteration_matches_mean_by_mean():
+    """One policy for all means: the block power iteration (all means per pass) agrees with the
+    mean-by-mean iteration, for deterministic and stochastic policies, and keeps the special
+    cases (nilpotent, failure unreachable for some means only, periodic -> damped fallback)."""
+    rng = np.random.default_rng(11)
+    n = 120
+    T = rng.integers(0, n, size=(n, 81, 2)).astype(np.int32)
+    T[:, 55:, 0] = n
+    T[:, :30, 1] = n
+    T[rng.random((n, 81, 2)) < 0.02] = n
+    means = terrain.MEANS_DEG[::4]
+    for choice in (np.where(S < 0.5, 1, 2).astype(np.int8)[None].repeat(n, 0), rng.random((n, 81))):
+        block = markov.mfpt_over_means(T, choice, means)
+        single = markov.mfpt_over_means(T, choice, means, block=False)
+        np.testing.assert_allclose(block.mfpt, single.mfpt, rtol=1e-10)
+        np.testing.assert_allclose(block.one_minus_lambda, single.one_minus_lambda, rtol=1e-10)
+        assert block.converged.all()
+    # nilpotent: 0 -> 1 -> failure
+    Tn = np.empty((2, 81, 2), dtype=np.int32)
+    Tn[0] = 1
+    Tn[1] = 2
+    np.testing.assert_array_equal(markov.mfpt_over_means(Tn, ones(2), means[:3]).mfpt, 1.0)
+    # failure reachable only on slopes >= 5 deg: with cdf bins the far means put no mass there
+    Tu = np.zeros((3, 81, 2), dtype=np.int32)
+    Tu[:, S >= 5.0, :] = 3
+    mu3 = np.array([-8.0, 0.0, 6.0])
+    b = markov.mfpt_over_means(Tu, ones(3), mu3, method="cdf")
+    s = markov.mfpt_over_means(Tu, ones(3), mu3, method="cdf", block=False)
+    np.testing.assert_array_equal(np.isinf(b.mfpt), np.isinf(s.mfpt))
+    np.testing.assert_allclose(b.mfpt[np.isfinite(s.mfpt)], s.mfpt[np.isfinite(s.mfpt)], rtol=1e-10)
+    # periodic 0 <-> 1: plain power iteration oscillates; the column falls back to the damped one
+    Tp = np.empty((2, 81, 2), dtype=np.int32)
+    Tp[0] = 1
+    Tp[1] = 0
+    Tp[0, S > 2.0, :] = 2
+    Tp[1, S < -1.5, :] = 2
+    bp = markov.mfpt_over_means(Tp, ones(2), [0.0, 0.5], max_sweeps=200)
+    sp_ = [markov.mfpt_exact(Tp, ones(2), terrain.slope_probabilities(mu, 1.0), max_sweeps=200) for mu in (0.0, 0.5)]
+    assert bp.converged.all() and bp.sweeps.min() > 200
+    np.testing.assert_allclose(bp.mfpt, [r.mfpt for r in sp_], rtol=1e-10)

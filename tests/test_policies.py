@@ -193,3 +193,39 @@ def test_optimal_policies_and_suggested():
     np.testing.assert_array_equal(choice, opt.vi.choice_for_mean(peak))
     zeta_o0 = policies.optimal_policy(T, 0.0)
     np.testing.assert_array_equal(zeta_o0, opt.vi.choice_for_mean(0.0))
+
+
+def _vi_fields_equal(a, b):
+    np.testing.assert_array_equal(a.values, b.values)            # bitwise
+    for f in ("sweeps", "stopped_early", "policy_stable_sweeps", "value_bound"):
+        np.testing.assert_array_equal(getattr(a, f), getattr(b, f), err_msg=f)
+    for k in range(len(a)):
+        np.testing.assert_array_equal(a.choice(k), b.choice(k))
+
+
+@pytest.mark.parametrize("n,seed", [(1, 0), (7, 1), (200, 2)])
+def test_value_iteration_bitwise_equals_previous_implementation(n, seed):
+    """All means in one pass over the compacted T_d = the previous 8-means-per-pass implementation,
+    bit for bit: values, policies, sweeps, stopping flags, bounds; with both-fail, one-fails and
+    identical-next-state entries, for every stopping option."""
+    rng = np.random.default_rng(seed)
+    T = random_map(n, seed, fail1_above=1.5, fail2_below=-1.0)
+    T[rng.random((n, 81, 2)) < 0.15] = n
+    same = rng.random((n, 81)) < 0.2
+    T[same, 1] = T[same, 0]
+    means = terrain.MEANS_DEG[::3]
+    for kw in ({}, {"check_every": 1}, {"check_every": 7, "patience": 20}, {"max_sweeps": 37, "value_tol": 0.0},
+               {"reorder": True}):
+        _vi_fields_equal(policies.value_iteration(T, means_deg=means, **kw),
+                         policies._value_iteration_slots(T, means_deg=means, **kw))
+    P = np.stack([terrain.slope_probabilities(mu, 0.5, "cdf") for mu in (-3.0, 0.0, 2.5)])
+    _vi_fields_equal(policies.value_iteration(T, P), policies._value_iteration_slots(T, P))
+
+
+def test_value_iteration_several_passes(monkeypatch):
+    """More means than MAX_COLUMNS: several passes, the same result as one."""
+    T = random_map(90, 8, fail1_above=1.0, fail2_below=-0.5)
+    means = terrain.MEANS_DEG[10:30]
+    one = policies.value_iteration(T, means_deg=means)
+    monkeypatch.setattr(policies, "MAX_COLUMNS", 3)
+    _vi_fields_equal(policies.value_iteration(T, means_deg=means), one)

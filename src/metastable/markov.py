@@ -677,6 +677,156 @@ def _mfpt_pattern(pat: "_Pattern", p: np.ndarray, phi0, rtol, phi_tol, max_sweep
     return _power_iteration(pat.sweeper(p, pf), pf, pat.n, phi0, reach, rtol, phi_tol, max_sweeps)
 
 
+# Block power iteration: the quasi-stationary distributions of one policy's chain for many slope
+# distributions at once. Column c of phi (N, K) iterates phi_c <- phi_c Q(p_c) / sum(phi_c Q(p_c))
+# with the pattern read once per sweep for all columns; each column follows the stopping rule of
+# :func:`_power_iteration` on its own and leaves the block when it stops.
+
+MFPT_BLOCK = 128   # slope distributions per block: memory 3 x 8 B per state and column
+
+
+@nb.njit(parallel=True, cache=True)
+def _left_product_block(indptr, src, slope, wt, weighted, phi, P, out):
+    """out[:, c] = phi[:, c] Q(P[:, c]) for every column (phi, out (N, K); P (81, K))."""
+    n = indptr.size - 1
+    K = phi.shape[1]
+    for k in nb.prange(n):
+        for c in range(K):
+            out[k, c] = 0.0
+        if weighted:
+            for e in range(indptr[k], indptr[k + 1]):
+                s = src[e]
+                j = slope[e]
+                w = wt[e]
+                for c in range(K):
+                    out[k, c] += phi[s, c] * P[j, c] * w
+        else:
+            for e in range(indptr[k], indptr[k + 1]):
+                s = src[e]
+                j = slope[e]
+                for c in range(K):
+                    out[k, c] += phi[s, c] * P[j, c]
+
+
+@nb.njit(parallel=True, cache=True)
+def _normalise_stats_block(y, phi, pf, part):
+    """Column-wise :func:`_normalise_stats` without damping; returns (sums, y.pf, ||y - phi||_1), each (K,).
+
+    part : (chunks, 3, K) scratch; the partial sums are added in a fixed order (deterministic).
+    A column whose sum is 0 is left unnormalised.
+    """
+    n, K = y.shape
+    nchunk = part.shape[0]
+    step = (n + nchunk - 1) // nchunk
+    for t in nb.prange(nchunk):
+        for c in range(K):
+            part[t, 0, c] = 0.0
+        for i in range(t * step, min(n, (t + 1) * step)):
+            for c in range(K):
+                part[t, 0, c] += y[i, c]
+    s = np.zeros(K)
+    for t in range(nchunk):
+        for c in range(K):
+            s[c] += part[t, 0, c]
+    inv = np.empty(K)
+    for c in range(K):
+        inv[c] = 1.0 / s[c] if s[c] != 0.0 else 1.0
+    for t in nb.prange(nchunk):
+        for c in range(K):
+            part[t, 1, c] = 0.0
+            part[t, 2, c] = 0.0
+        for i in range(t * step, min(n, (t + 1) * step)):
+            for c in range(K):
+                v = y[i, c] * inv[c]
+                y[i, c] = v
+                part[t, 1, c] += v * pf[i, c]
+                part[t, 2, c] += abs(v - phi[i, c])
+    eps = np.zeros(K)
+    d = np.zeros(K)
+    for t in range(nchunk):
+        for c in range(K):
+            eps[c] += part[t, 1, c]
+            d[c] += part[t, 2, c]
+    return s, eps, d
+
+
+def _mfpt_block(pat: "_Pattern", probs, rtol: float, phi_tol: float, max_sweeps: int) -> list:
+    """Exact MFPT of one policy's chain for every slope distribution of ``probs`` (M, 81).
+
+    Each column starts from the uniform distribution and stops by the rule of
+    :func:`_power_iteration` (same tolerances); a column that has not stopped after ``max_sweeps``
+    continues alone in :func:`_power_iteration` (with its damped fallback) from where it is, its
+    sweeps counted on. Returns one :class:`MFPTResult` per distribution.
+    """
+    n = pat.n
+    m = len(probs)
+    results: list = [None] * m
+    pfs = [pat.p_fail(p) for p in probs]
+    todo = []
+    for k in range(m):
+        reach = pat.reach(probs[k], pfs[k])
+        if reach.all():
+            todo.append(k)
+        else:
+            results[k] = _power_iteration(pat.sweeper(probs[k], pfs[k]), pfs[k], n, None, reach, rtol, phi_tol,
+                                          max_sweeps)
+    nchunk = max(1, min(256, n))
+    for g0 in range(0, len(todo), MFPT_BLOCK):
+        cols = np.array(todo[g0:g0 + MFPT_BLOCK], dtype=np.int64)     # column -> distribution
+        K = cols.size
+        phi = np.full((n, K), 1.0 / n)
+        y = np.empty_like(phi)
+        PF = np.ascontiguousarray(np.stack([pfs[k] for k in cols], axis=1))
+        Pc = np.ascontiguousarray(np.stack([probs[k] for k in cols], axis=1))
+        part = np.empty((nchunk, 3, K))
+        eps_prev = (phi * PF).sum(axis=0)
+        dphi_prev = np.full(K, math.nan)
+        rate = np.full(K, math.nan)
+        it = 0
+        while cols.size:
+            it += 1
+            _left_product_block(pat.indptr, pat.src, pat.slope, pat.wt, pat.stochastic, phi, Pc, y)
+            s, eps, dphi = _normalise_stats_block(y, phi, PF, part)
+            done = np.zeros(cols.size, dtype=bool)
+            for c in range(cols.size):
+                k = int(cols[c])
+                if s[c] == 0.0:
+                    results[k] = MFPTResult(1.0, 1.0, 0.0, phi[:, c].copy(), it, True, 0.0, 0.0, "nilpotent")
+                    done[c] = True
+                    continue
+                if dphi[c] == 0.0:
+                    results[k] = _qsd_result(y[:, c].copy(), float(eps[c]), it, True, 0.0, 0.0, "converged")
+                    done[c] = True
+                    continue
+                if it >= 2 and dphi_prev[c] > 0:
+                    rate[c] = min(max(dphi[c] / dphi_prev[c], 0.0), 0.99)
+                if it >= 3 and not math.isnan(rate[c]):
+                    e, ep = float(eps[c]), float(eps_prev[c])
+                    deps = abs(e - ep) / e if e > 0 else (0.0 if ep == 0 else math.inf)
+                    if deps <= rtol * (1.0 - rate[c]) and dphi[c] <= phi_tol * (1.0 - rate[c]):
+                        results[k] = _qsd_result(y[:, c].copy(), e, it, True, 0.0, float(rate[c]), "converged")
+                        done[c] = True
+                        continue
+                if it >= max_sweeps:
+                    res = _power_iteration(pat.sweeper(probs[k], pfs[k]), pfs[k], n, y[:, c], None, rtol,
+                                           phi_tol, max_sweeps)
+                    res.sweeps += it
+                    results[k] = res
+                    done[c] = True
+            eps_prev, dphi_prev = eps, dphi
+            phi, y = y, phi
+            if done.any():
+                live = ~done
+                cols = cols[live]
+                phi = np.ascontiguousarray(phi[:, live])
+                y = np.empty_like(phi)
+                PF = np.ascontiguousarray(PF[:, live])
+                Pc = np.ascontiguousarray(Pc[:, live])
+                part = np.empty((nchunk, 3, cols.size))
+                eps_prev, dphi_prev, rate = eps_prev[live], dphi_prev[live], rate[live]
+    return results
+
+
 # --------------------------------------------------------------------------------------------
 # (b) the paper's Estimation_2: 1 / (1 - lambda_2)
 # --------------------------------------------------------------------------------------------
@@ -1074,7 +1224,7 @@ class MFPTCurve:
 
 
 def mfpt_over_means(T_d, choice, means_deg=None, sigma_deg: float = 1.0, method: str = "pdf", *,
-                    warm_start: bool = True, rtol: float = 1e-12, phi_tol: float = 1e-10,
+                    warm_start: bool = True, block: bool = True, rtol: float = 1e-12, phi_tol: float = 1e-10,
                     max_sweeps: int = 5000) -> MFPTCurve:
     """Exact MFPT for many terrain means N(mean, sigma^2) (Figures 4-7).
 
@@ -1094,6 +1244,12 @@ def mfpt_over_means(T_d, choice, means_deg=None, sigma_deg: float = 1.0, method:
     warm_start : bool
         Start each power iteration from the previous mean's phi (plus 1e-6 of the uniform vector,
         so that no state is excluded). The fixed point does not depend on the start.
+    block : bool
+        For one policy for every mean: iterate all means side by side, one pass over the chain
+        pattern per sweep serving every mean (:func:`_mfpt_block`), each mean from the uniform start
+        and with its own stopping rule (``warm_start`` then does not apply). The MFPTs agree with
+        the mean-by-mean iteration to the tolerances (~1e-12 relative); ``False`` gives the
+        mean-by-mean iteration.
     rtol, phi_tol, max_sweeps
         See :func:`quasi_stationary`.
 
@@ -1124,6 +1280,11 @@ def mfpt_over_means(T_d, choice, means_deg=None, sigma_deg: float = 1.0, method:
     eps = np.empty(m)
     sweeps = np.zeros(m, dtype=np.int64)
     conv = np.zeros(m, dtype=bool)
+    if fixed and block:
+        probs = [terrain.slope_probabilities(float(mu), sigma_deg, method) for mu in means]
+        for k, res in enumerate(_mfpt_block(pattern, probs, rtol, phi_tol, max_sweeps)):
+            out[k], eps[k], sweeps[k], conv[k] = res.mfpt, res.one_minus_lambda, res.sweeps, res.converged
+        return MFPTCurve(means, float(sigma_deg), out, eps, sweeps, conv)
     phi_prev = None
     for k, mu in enumerate(means):
         p = terrain.slope_probabilities(float(mu), sigma_deg, method)

@@ -49,11 +49,14 @@ otherwise stop after ``max_sweeps`` (default 1000, the paper's count). The retur
 sweep. From ``v[0] = 1`` the bound needs roughly 500 sweeps at the default tolerance; after 1000
 sweeps (the paper) ``v`` equals the fixed point to double precision, and with the default
 tolerance a greedy choice can only differ from the fixed point's where the two controllers'
-values differ by less than ~1e-10 steps. Eight means iterate side by side in one pass over
-``T_d`` (numba ``prange`` over states, float64, the 8 means vectorised); a mean that stops hands
-its slot to the next pending mean. Each mean's arithmetic is independent of the others, so the
-results do not depend on this scheduling. States may be relabelled internally for memory
-locality (reverse Cuthill-McKee), which does not change a single bit of the result.
+values differ by less than ~1e-10 steps. All means (up to ``MAX_COLUMNS`` = 128) iterate side
+by side in one pass over a compacted ``T_d`` that leaves out the (state, slope) pairs where both
+controllers fail (numba ``prange`` over states, float64, vectorised over the means); a mean that
+stops leaves the pass. Each mean's arithmetic is independent of the others and is the same, in
+the same order, as in the previous implementation (8 means per pass over the full ``T_d``, kept
+as ``_value_iteration_slots``), so the results are bitwise the same as its and do not depend on
+this scheduling. States may be relabelled internally for memory locality (reverse Cuthill-McKee),
+which does not change a single bit of the result.
 
 Note (SPEC.md section 8): with alpha = 0.95 value iteration maximises a discounted survival over
 roughly 20 steps, not the MFPT itself.
@@ -458,11 +461,43 @@ class ValueIterationResult:
         return self.choice(_mean_index(self.means_deg, mean_deg))
 
 
-def value_iteration(T_d, slope_probs=None, *, means_deg=None, sigma_deg: float = 1.0,
-                    method: str = "pdf", alpha: float = 0.95, max_sweeps: int = 1000,
-                    value_tol: float = 1e-10, patience: int = 50, check_every: int = 10,
-                    reorder="auto", progress: bool = False) -> ValueIterationResult:
-    """Optimal switching zeta_o_mu by value iteration (eqs. 35-36 as corrected in SPEC.md section 8).
+def _vi_setup(T_d, slope_probs, means_deg, sigma_deg, method, alpha, max_sweeps, value_tol, patience,
+              check_every, reorder):
+    """Validated arguments of value iteration: (T, N, P (M, 81), means or None, order or None, T relabelled)."""
+    T = markov.validate_transition_map(T_d)
+    n = T.shape[0]
+    if not (0.0 < alpha < 1.0):
+        raise ValueError(f"alpha must lie in (0, 1), got {alpha}")
+    if max_sweeps < 1 or patience < 0 or value_tol < 0 or check_every < 1:
+        raise ValueError("need max_sweeps >= 1, patience >= 0, value_tol >= 0, check_every >= 1")
+    if slope_probs is not None:
+        P = np.atleast_2d(np.asarray(slope_probs, dtype=np.float64))
+        P = np.stack([markov.validate_slope_probs(row) for row in P])
+        means = None
+    else:
+        means = np.asarray(terrain.MEANS_DEG if means_deg is None else means_deg, dtype=np.float64).reshape(-1)
+        P = np.stack([terrain.slope_probabilities(float(mu), sigma_deg, method) for mu in means])
+    m = P.shape[0]
+    order = None
+    Tw = T
+    if reorder not in (True, False, "auto"):
+        raise ValueError(f"reorder must be True, False or 'auto', got {reorder!r}")
+    if reorder and n > 1:
+        order = _locality_order(T)                 # new position -> old state
+        Tw = _relabel(T, order)
+        if reorder == "auto" and _spread(Tw) >= _spread(T):
+            order, Tw = None, T
+    return T, n, P, means, order, Tw
+
+
+def _value_iteration_slots(T_d, slope_probs=None, *, means_deg=None, sigma_deg: float = 1.0,
+                           method: str = "pdf", alpha: float = 0.95, max_sweeps: int = 1000,
+                           value_tol: float = 1e-10, patience: int = 50, check_every: int = 10,
+                           reorder="auto", progress: bool = False) -> ValueIterationResult:
+    """The previous implementation of :func:`value_iteration`: 8 means per pass over the full T_d.
+
+    Kept as the reference that the tests and ``benchmarks/bench_markov.py`` compare
+    :func:`value_iteration` with (same arguments, bitwise the same result).
 
     ``v_i[0] = 1``, ``v_failure = 0``, ``v_i[n+1] = 1 + alpha sum_j Pr(gamma_j) max_k v[T_d[i, j, k]]``.
 
@@ -511,29 +546,9 @@ def value_iteration(T_d, slope_probs=None, *, means_deg=None, sigma_deg: float =
     ValueIterationResult
         ``result.choice(k)`` is the policy of the k-th mean.
     """
-    T = markov.validate_transition_map(T_d)
-    n = T.shape[0]
-    if not (0.0 < alpha < 1.0):
-        raise ValueError(f"alpha must lie in (0, 1), got {alpha}")
-    if max_sweeps < 1 or patience < 0 or value_tol < 0 or check_every < 1:
-        raise ValueError("need max_sweeps >= 1, patience >= 0, value_tol >= 0, check_every >= 1")
-    if slope_probs is not None:
-        P = np.atleast_2d(np.asarray(slope_probs, dtype=np.float64))
-        P = np.stack([markov.validate_slope_probs(row) for row in P])
-        means = None
-    else:
-        means = np.asarray(terrain.MEANS_DEG if means_deg is None else means_deg, dtype=np.float64).reshape(-1)
-        P = np.stack([terrain.slope_probabilities(float(mu), sigma_deg, method) for mu in means])
+    T, n, P, means, order, Tw = _vi_setup(T_d, slope_probs, means_deg, sigma_deg, method, alpha, max_sweeps,
+                                          value_tol, patience, check_every, reorder)
     m = P.shape[0]
-    order = None
-    Tw = T
-    if reorder not in (True, False, "auto"):
-        raise ValueError(f"reorder must be True, False or 'auto', got {reorder!r}")
-    if reorder and n > 1:
-        order = _locality_order(T)                 # new position -> old state
-        Tw = _relabel(T, order)
-        if reorder == "auto" and _spread(Tw) >= _spread(T):
-            order, Tw = None, T
     values = np.empty((m, n))
     sweeps = np.zeros(m, dtype=np.int64)
     early = np.zeros(m, dtype=bool)
@@ -620,6 +635,289 @@ def value_iteration(T_d, slope_probs=None, *, means_deg=None, sigma_deg: float =
             if stop or local[c] >= max_sweeps:
                 finish(c, stop and local[c] < max_sweeps)
                 fill(c)
+    if bar is not None:
+        bar.close()
+    return ValueIterationResult(means, values, sweeps, early, stable, bound, float(alpha),
+                                float(value_tol), int(patience), int(check_every), int(max_sweeps),
+                                n, packed)
+
+
+# All means in one pass over a compacted T_d (the default since issue 9). Per state i the list of
+# the slopes where at least one controller survives, in slope order: (j, a, b) with a, b the next
+# states of controllers 1 and 2; where one of them fails the survivor stands in for both
+# (max(v_fail, v) = max(0, v) = v since every mesh value is >= 1), and ``force2`` marks the
+# entries where controller 1 fails and 2 survives (the greedy choice is then 2). Slopes where both
+# fail would add P * 0 = +0.0 to the sum, which leaves every bit of it unchanged, so they are
+# dropped. Every value is therefore computed with the same operations in the same order as in
+# :func:`_vi_sweep` (acc += P[j] * max(x, y) over the surviving j ascending, then 1 + alpha * acc):
+# the result is bitwise that of :func:`_value_iteration_slots`.
+
+MAX_COLUMNS = 128  # means iterated side by side in one pass; memory 16 B per state and mean
+_VI_CHUNKS = 256   # row chunks of the parallel sweeps (each has its own scratch and partial maxima)
+
+
+@nb.njit(cache=True)
+def _vi_entries(T):
+    """Compacted T_d: (ptr int64 (N + 1), slope uint8 (E,), a int32 (E,), b int32 (E,), force2 bool (E,))."""
+    n = T.shape[0]
+    ns = T.shape[1]
+    ptr = np.zeros(n + 1, np.int64)
+    for i in range(n):
+        c = 0
+        for j in range(ns):
+            if T[i, j, 0] < n or T[i, j, 1] < n:
+                c += 1
+        ptr[i + 1] = ptr[i] + c
+    ne = ptr[n]
+    slope = np.empty(ne, np.uint8)
+    ea = np.empty(ne, np.int32)
+    eb = np.empty(ne, np.int32)
+    force2 = np.zeros(ne, np.bool_)
+    e = 0
+    for i in range(n):
+        for j in range(ns):
+            a = T[i, j, 0]
+            b = T[i, j, 1]
+            if a < n or b < n:
+                if a == n:
+                    a = b
+                    force2[e] = True
+                elif b == n:
+                    b = a
+                slope[e] = j
+                ea[e] = a
+                eb[e] = b
+                e += 1
+    return ptr, slope, ea, eb, force2
+
+
+@nb.njit(parallel=True, cache=True)
+def _vi_sweep_all(ptr, slope, ea, eb, P, V, Vnew, alpha, dpart):
+    """One sweep of eq. 36 for every column of V (float64 (N + 1, K), row N = failure = 0).
+
+    P : (81, K) slope probabilities of the columns. dpart : (chunks, K) <- per chunk of rows the
+    largest |Vnew - V| of each column.
+    """
+    n = ptr.size - 1
+    K = V.shape[1]
+    nchunk = dpart.shape[0]
+    step = (n + nchunk - 1) // nchunk
+    for t in nb.prange(nchunk):
+        acc = np.empty(K)
+        for c in range(K):
+            dpart[t, c] = 0.0
+        for i in range(t * step, min(n, (t + 1) * step)):
+            for c in range(K):
+                acc[c] = 0.0
+            for e in range(ptr[i], ptr[i + 1]):
+                j = slope[e]
+                a = ea[e]
+                b = eb[e]
+                for c in range(K):
+                    acc[c] += P[j, c] * max(V[a, c], V[b, c])
+            for c in range(K):
+                v = 1.0 + alpha * acc[c]
+                d = abs(v - V[i, c])
+                if d > dpart[t, c]:
+                    dpart[t, c] = d
+                Vnew[i, c] = v
+    for c in range(K):
+        Vnew[n, c] = 0.0
+
+
+@nb.njit(parallel=True, cache=True)
+def _vi_sweep_all_greedy(ptr, slope, ea, eb, force2, P, V, Vnew, alpha, dpart, cols, bits, cpart):
+    """:func:`_vi_sweep_all` that also records the greedy choices of V (ties -> controller 1).
+
+    cols : int64 (K,), the bit position of each column. bits : uint8 (N, 81, W); bit p of
+    ``bits[i, j, p >> 3]`` (p = cols[c]) is set if controller 2 is strictly better for column c;
+    only the bits of ``cols`` are rewritten. cpart : int64 (chunks, W) <- per chunk the OR of the
+    bits that changed.
+    """
+    n = ptr.size - 1
+    K = V.shape[1]
+    ns = bits.shape[1]
+    W = bits.shape[2]
+    nchunk = dpart.shape[0]
+    step = (n + nchunk - 1) // nchunk
+    keep = np.full(W, 255, np.int64)
+    for c in range(K):
+        keep[cols[c] >> 3] &= 255 - (1 << (cols[c] & 7))
+    for t in nb.prange(nchunk):
+        acc = np.empty(K)
+        nbits = np.empty((ns, W), np.int64)
+        for c in range(K):
+            dpart[t, c] = 0.0
+        for w in range(W):
+            cpart[t, w] = 0
+        for i in range(t * step, min(n, (t + 1) * step)):
+            for j in range(ns):
+                for w in range(W):
+                    nbits[j, w] = bits[i, j, w] & keep[w]
+            for c in range(K):
+                acc[c] = 0.0
+            for e in range(ptr[i], ptr[i + 1]):
+                j = slope[e]
+                a = ea[e]
+                b = eb[e]
+                f2 = force2[e]
+                for c in range(K):
+                    x = V[a, c]
+                    y = V[b, c]
+                    if f2 or y > x:
+                        nbits[j, cols[c] >> 3] |= 1 << (cols[c] & 7)
+                    acc[c] += P[j, c] * max(x, y)
+            for j in range(ns):
+                for w in range(W):
+                    old = np.int64(bits[i, j, w])
+                    cpart[t, w] |= old ^ nbits[j, w]
+                    bits[i, j, w] = np.uint8(nbits[j, w])
+            for c in range(K):
+                v = 1.0 + alpha * acc[c]
+                d = abs(v - V[i, c])
+                if d > dpart[t, c]:
+                    dpart[t, c] = d
+                Vnew[i, c] = v
+    for c in range(K):
+        Vnew[n, c] = 0.0
+
+
+def value_iteration(T_d, slope_probs=None, *, means_deg=None, sigma_deg: float = 1.0,
+                    method: str = "pdf", alpha: float = 0.95, max_sweeps: int = 1000,
+                    value_tol: float = 1e-10, patience: int = 50, check_every: int = 10,
+                    reorder="auto", progress: bool = False) -> ValueIterationResult:
+    """Optimal switching zeta_o_mu by value iteration (eqs. 35-36 as corrected in SPEC.md section 8).
+
+    ``v_i[0] = 1``, ``v_failure = 0``, ``v_i[n+1] = 1 + alpha sum_j Pr(gamma_j) max_k v[T_d[i, j, k]]``.
+
+    Stopping rule (exact, per mean): the greedy policy ``pi_n`` (the argmax used by sweep n, i.e.
+    greedy for ``v[n-1]``, ties -> controller 1) is recorded at the check sweeps n = ``check_every``,
+    ``2 check_every``, ... and ``max_sweeps``; ``pi_0`` is "controller 1 everywhere". Iteration stops
+    at a check sweep n when ``pi`` last changed (relative to the previous check) at a check sweep
+    ``<= n - patience`` and ``alpha / (1 - alpha) * max_i |v_i[n] - v_i[n-1]| <= value_tol``;
+    otherwise after ``max_sweeps`` sweeps. With ``check_every = 1`` the policy is compared at every
+    sweep. Returned: ``v[n]`` and ``pi_n``.
+
+    Implementation: up to :data:`MAX_COLUMNS` means iterate side by side in one pass over a
+    compacted T_d that leaves out the (state, slope) pairs where both controllers fail (exactly:
+    they add +0.0 to the sum); a mean that stops leaves the pass. Every mean's arithmetic is the
+    same as in the previous implementation (:func:`_value_iteration_slots`, 8 means per pass over
+    the full T_d) in the same order, so values and policies are bitwise the same as its, and do not
+    depend on which means run together.
+
+    Parameters
+    ----------
+    T_d : array_like of int, shape (N, 81, 2)
+        Deterministic transition map, failure index N.
+    slope_probs : array_like (81,) or (M, 81), optional
+        Explicit slope distributions; otherwise built from ``means_deg`` and ``sigma_deg``.
+    means_deg : array_like (M,), optional
+        Terrain means [deg] (default ``terrain.MEANS_DEG`` when ``slope_probs`` is None).
+    sigma_deg : float
+        Terrain standard deviation [deg].
+    method : {"pdf", "cdf"}
+        Discretisation of the normal onto S.
+    alpha : float
+        Discount factor, 0 < alpha < 1.
+    max_sweeps : int
+        Sweep limit (the paper: 1000).
+    value_tol : float
+        Tolerance of the contraction bound [steps]; 0 disables early stopping.
+    patience : int
+        Sweeps over which the greedy policy must not have changed.
+    check_every : int
+        Sweeps between two recordings of the greedy policy (a recording sweep costs about two
+        plain sweeps).
+    reorder : bool or "auto"
+        Relabel the states internally in reverse Cuthill-McKee order of the transition graph for
+        memory locality; ``"auto"`` does so only if that shortens the mean index distance of the
+        transitions. Results are bitwise identical either way.
+    progress : bool
+        Show a tqdm bar (stderr) over the means.
+
+    Returns
+    -------
+    ValueIterationResult
+        ``result.choice(k)`` is the policy of the k-th mean.
+
+    Notes
+    -----
+    Memory: 16 bytes per state and mean of a pass (two value arrays) plus 81 bits per state and
+    mean for the greedy choices, about 0.3 GB for 65 means on 139k states.
+    """
+    T, n, P, means, order, Tw = _vi_setup(T_d, slope_probs, means_deg, sigma_deg, method, alpha, max_sweeps,
+                                          value_tol, patience, check_every, reorder)
+    m = P.shape[0]
+    values = np.empty((m, n))
+    sweeps = np.zeros(m, dtype=np.int64)
+    early = np.zeros(m, dtype=bool)
+    stable = np.zeros(m, dtype=np.int64)
+    bound = np.zeros(m)
+    packed: list = [None] * m
+    bar = None
+    if progress:
+        from tqdm import tqdm
+
+        bar = tqdm(total=m, desc="value iteration", unit="mean")
+    factor = alpha / (1.0 - alpha)
+    ptr, slope, ea, eb, force2 = _vi_entries(Tw)
+    nchunk = max(1, min(_VI_CHUNKS, n))
+    for g0 in range(0, m, MAX_COLUMNS):
+        ks = np.arange(g0, min(m, g0 + MAX_COLUMNS))     # means of this pass
+        K = ks.size
+        cols = np.arange(K, dtype=np.int64)              # column -> bit position (index into ks)
+        V = np.ones((n + 1, K))
+        V[n] = 0.0
+        Vn = np.empty_like(V)
+        Pc = np.ascontiguousarray(P[ks].T)               # (81, K)
+        bits = np.zeros((n, N_SLOPES, (K + 7) // 8), dtype=np.uint8)   # pi_0 = controller 1
+        dpart = np.empty((nchunk, K))
+        cpart = np.zeros((nchunk, bits.shape[2]), dtype=np.int64)
+        last_change = np.zeros(K, dtype=np.int64)
+        local = 0
+        while cols.size:
+            local += 1
+            upd = local % check_every == 0 or local == max_sweeps
+            if upd:
+                _vi_sweep_all_greedy(ptr, slope, ea, eb, force2, Pc, V, Vn, alpha, dpart, cols, bits, cpart)
+            else:
+                _vi_sweep_all(ptr, slope, ea, eb, Pc, V, Vn, alpha, dpart)
+            diff = dpart.max(axis=0)
+            V, Vn = Vn, V
+            bound[ks[cols]] = factor * diff
+            if not upd:
+                continue
+            orbits = np.bitwise_or.reduce(cpart, axis=0)
+            changed = ((orbits[cols >> 3] >> (cols & 7)) & 1).astype(bool)
+            last_change[cols[changed]] = local
+            stop = (value_tol > 0) & (local - last_change[cols] >= patience) & (factor * diff <= value_tol)
+            done = stop | (local >= max_sweeps)
+            for c in np.flatnonzero(done):
+                pos = int(cols[c])
+                k = int(ks[pos])
+                v = V[:n, c]
+                bc = ((bits[:, :, pos >> 3] >> (pos & 7)) & 1).astype(np.uint8)
+                if order is not None:
+                    v_out = np.empty(n)
+                    v_out[order] = v
+                    b_out = np.empty_like(bc)
+                    b_out[order] = bc
+                else:
+                    v_out, b_out = v.copy(), bc
+                values[k] = v_out
+                sweeps[k] = local
+                early[k] = bool(stop[c]) and local < max_sweeps
+                stable[k] = local - last_change[pos]
+                packed[k] = np.packbits(b_out.reshape(-1))
+                if bar is not None:
+                    bar.update(1)
+            if done.any():
+                live = ~done
+                cols = cols[live]
+                V = np.ascontiguousarray(V[:, live])
+                Vn = np.empty_like(V)
+                Pc = np.ascontiguousarray(Pc[:, live])
+                dpart = np.empty((nchunk, cols.size))
     if bar is not None:
         bar.close()
     return ValueIterationResult(means, values, sweeps, early, stable, bound, float(alpha),
