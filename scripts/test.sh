@@ -9,6 +9,9 @@ export FASTDDS_BUILTIN_TRANSPORTS=SHM
 export ROS_DOMAIN_ID=${ROS_DOMAIN_ID:-$(( $$ % 90 + 5 ))}
 export ROS_LOG_DIR=${ROS_LOG_DIR:-$(mktemp -d)}
 export MPLBACKEND=Agg
+# Ray (metastable.engine) binds to loopback only and sends no usage statistics (SPEC.md section 10)
+export RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER=0
+export RAY_USAGE_STATS_ENABLED=0
 set +e
 .venv/bin/python -m pytest "$@"
 rc=$?

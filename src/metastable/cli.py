@@ -212,6 +212,16 @@ def _gait_scan(a, cfg) -> int:
 
 # ----------------------------------------------------------------------------- walk
 
+def _engine(a):
+    """The step engine chosen by --engine/--ray-address (metastable.engine); CliError if unusable."""
+    from .engine import EngineError, engine_from_args
+
+    try:
+        return engine_from_args(a)
+    except (ValueError, EngineError) as exc:
+        raise CliError(str(exc)) from None
+
+
 def cmd_walk(a) -> int:
     from .montecarlo import parse_controller_choice, walk_monte_carlo
 
@@ -226,8 +236,9 @@ def cmd_walk(a) -> int:
         raise CliError(f"--sigma-deg must be >= 0, got {a.sigma_deg}")
     if a.runs < 1 or a.max_steps < 1:
         raise CliError("--runs and --max-steps must be >= 1")
-    stats = walk_monte_carlo(c, a.mean_deg, a.sigma_deg, a.runs, a.seed, a.max_steps, cfg,
-                             progress=not a.no_progress)
+    with _engine(a) as engine:
+        stats = walk_monte_carlo(c, a.mean_deg, a.sigma_deg, a.runs, a.seed, a.max_steps, cfg,
+                                 progress=not a.no_progress, step_fn=engine)
     d = stats.to_dict()
     d.update({"controller": c, "mean_deg": a.mean_deg, "sigma_deg": a.sigma_deg, "seed": a.seed,
               "max_steps": a.max_steps})
@@ -257,6 +268,7 @@ def cmd_inspect(a) -> int:
 
 def build_parser() -> argparse.ArgumentParser:
     from . import __version__
+    from .engine import add_engine_arguments
 
     ap = argparse.ArgumentParser(prog="metastable", description="Switching policies for metastable walking "
                                  "of a five-link biped: step map, gaits, Monte Carlo, meshing, MFPT, policies.")
@@ -298,6 +310,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--max-steps", type=int, default=100_000, metavar="L", help="censoring limit per run")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     add_config(p)
+    add_engine_arguments(p)
     p.set_defaults(func=cmd_walk)
 
     from .identify import VARIANTS

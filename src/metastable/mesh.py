@@ -275,6 +275,9 @@ def build_mesh(initial_states, weights_r, d_max: float, config: ModelConfig = DE
     R and d_max must match). ``max_states``: raise MeshError if the mesh grows beyond it (a guard
     against a too-small d_max). ``stop_after_batches`` simulates an
     interruption (returns None after that many batches, leaving the checkpoint) for tests.
+    ``step_fn``: where the step simulations run, with the signature of ``step_batch`` (default), e.g.
+    a :class:`metastable.engine.RayEngine`; the mesh does not depend on it, and a checkpoint made
+    with one engine resumes with another.
     """
     from .step import step_batch
 
@@ -329,7 +332,8 @@ def build_mesh(initial_states, weights_r, d_max: float, config: ModelConfig = DE
             if bar is not None:
                 bar.update(len(sources) * CANDIDATES_PER_STATE)
                 rate = builder.sims / builder.sim_seconds if builder.sim_seconds > 0 else 0.0
-                bar.set_postfix(states=len(builder.states), queue=len(builder.next_wave), sims_per_s=f"{rate:.0f}")
+                bar.set_postfix(states=len(builder.states), queue=len(builder.next_wave), sims_per_s=f"{rate:.0f}",
+                                workers=getattr(step_fn, "workers", "all cores"))
             if time.time() - last_ck >= checkpoint_every_s:
                 save_checkpoint()
                 last_ck = time.time()

@@ -57,7 +57,7 @@ def parse_controller_choice(controller) -> str:
 
 def walk_monte_carlo(controller, mean_deg: float, sigma_deg: float, runs: int, seed: int,
                      max_steps: int = 100_000, config: ModelConfig = DEFAULT_CONFIG,
-                     start_state=None, progress: bool = False) -> WalkStats:
+                     start_state=None, progress: bool = False, step_fn=None) -> WalkStats:
     """Steps to failure of ``runs`` independent walks of the full model.
 
     Parameters
@@ -69,6 +69,9 @@ def walk_monte_carlo(controller, mean_deg: float, sigma_deg: float, runs: int, s
     start_state : pre-impact state to start every run from (default: the period-one gait of the
         controller (controller 1 for "random") on the mean slope snapped to S, see
         :func:`metastable.gait.default_start_state`)
+    step_fn : callable, optional
+        Engine for the steps, with the signature of :func:`metastable.step.step_batch` (default);
+        e.g. a :class:`metastable.engine.RayEngine`. Results do not depend on it.
     """
     c = parse_controller_choice(controller)
     if not (math.isfinite(mean_deg) and math.isfinite(sigma_deg)) or sigma_deg < 0:
@@ -101,7 +104,7 @@ def walk_monte_carlo(controller, mean_deg: float, sigma_deg: float, runs: int, s
             slopes_deg[k] = r.normal(mean_deg, sigma_deg)
             ctrls[k] = int(c) if c != "random" else int(r.integers(1, 3))
         slopes_deg = snap_slope_deg(slopes_deg)
-        nxt, codes, _, _ = step_batch(states[idx], np.deg2rad(slopes_deg), ctrls, config)
+        nxt, codes, _, _ = (step_fn or step_batch)(states[idx], np.deg2rad(slopes_deg), ctrls, config)
         steps[idx] += 1
         usage[1] += int((ctrls == 1).sum())
         usage[2] += int((ctrls == 2).sum())

@@ -43,6 +43,7 @@ def cmd_mesh(a) -> int:
     cfg = cli._load_config(a.config)
     if not (a.d_max > 0 and math.isfinite(a.d_max)):
         raise cli.CliError(f"--d-max must be a positive number, got {a.d_max}")
+    engine = cli._engine(a)   # first: a bad --ray-address fails in seconds, not after the initial set
     out = Path(a.out)
     out.mkdir(parents=True, exist_ok=True)
     t0 = time.time()
@@ -55,12 +56,14 @@ def cmd_mesh(a) -> int:
         P0, meta = initial_mesh_states(cfg, steps=a.initial_steps)
         np.savez(init_file, states=P0)
     print(f"initial set: {len(P0)} states ({time.time() - t0:.0f} s)", file=sys.stderr, flush=True)
-    try:
-        first, final = two_pass_mesh(P0, a.d_max, cfg, d_max_first=a.d_max_first, checkpoint_dir=out,
-                                     progress=not a.no_progress, max_states=a.max_states,
-                                     checkpoint_every_s=a.checkpoint_every)
-    except MeshError as exc:
-        raise cli.CliError(str(exc)) from None
+    with engine:
+        try:
+            first, final = two_pass_mesh(P0, a.d_max, cfg, d_max_first=a.d_max_first, checkpoint_dir=out,
+                                         progress=not a.no_progress, max_states=a.max_states,
+                                         checkpoint_every_s=a.checkpoint_every, step_fn=engine)
+        except MeshError as exc:
+            raise cli.CliError(str(exc)) from None
+        final.metadata["engine"] = engine.describe()
     final.metadata["initial_set_size"] = int(len(P0))
     final.metadata["total_wall_s"] = round(time.time() - t0, 1)
     save_mesh(out / "mesh_pass1.npz", first)
@@ -68,7 +71,7 @@ def cmd_mesh(a) -> int:
     cli._print_json({"mesh": str(p), "n_states": final.n_states, "d_max": final.d_max,
                      "first_pass_states": first.n_states, "wall_s": final.metadata["total_wall_s"],
                      "step_simulations_per_s": final.metadata["step_simulations_per_s"],
-                     "failure_fraction": final.metadata["failure_fraction"]})
+                     "failure_fraction": final.metadata["failure_fraction"], "engine": final.metadata["engine"]})
     return 0
 
 
@@ -209,6 +212,9 @@ def register(sub) -> None:
     p.add_argument("--checkpoint-every", type=float, default=120.0, metavar="S", help="seconds between checkpoints")
     p.add_argument("--no-progress", action="store_true")
     add_config(p)
+    from .engine import add_engine_arguments
+
+    add_engine_arguments(p)
     p.set_defaults(func=cmd_mesh)
 
     def add_policy_args(p, required_kind=True):
