@@ -89,6 +89,12 @@ def test_ray_mesh_walks_and_resume_equal_local_on_two_nodes(P, local_mesh, clust
 
 
 @pytest.mark.slow
+def test_more_workers_than_cpus_is_a_clear_error(two_node_cluster):
+    with pytest.raises(EngineError, match="has 2 CPUs; cannot run 3 workers"):
+        RayEngine(two_node_cluster.address, workers=3)
+
+
+@pytest.mark.slow
 def test_ray_worker_killed_mid_mesh_is_retried(P, local_mesh, cluster_engine):
     eng = cluster_engine
     victim = eng.worker_info()[0]["pid"]

@@ -223,14 +223,24 @@ class RayEngine:
             self._owns = True
         cpus = int(ray.cluster_resources().get("CPU", 0))
         n = int(workers) if workers is not None else cpus
-        if n < 1:
+        self._actors = []
+        if n < 1 or n > cpus:
             self.close()
-            raise EngineError("the Ray cluster has no CPUs")
+            raise EngineError(f"the Ray cluster has {cpus} CPUs; cannot run {n} workers of one CPU each")
         self._max_task_retries = int(max_task_retries)
         self._actor_cls = ray.remote(num_cpus=1, max_restarts=self._max_task_retries,
                                      max_task_retries=self._max_task_retries)(_StepWorker)
         self._actors = [self._actor_cls.remote() for _ in range(n)]
-        ray.get([a.info.remote() for a in self._actors])       # every worker is up and warm
+        start_timeout = max(60.0, 3 * connect_timeout_s)
+        try:
+            ray.get([a.info.remote() for a in self._actors], timeout=start_timeout)   # every worker up and warm
+        except Exception as exc:  # noqa: BLE001 - any failure to start is reported as one line
+            self.close()
+            if isinstance(exc, ray.exceptions.GetTimeoutError):
+                raise EngineError(f"{n} Ray workers did not start within {start_timeout:g} s (are the cluster's "
+                                  "CPUs busy with other jobs?)") from None
+            first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+            raise EngineError(f"Ray workers could not start (is metastable installed on every node?): {first}") from None
         self.chunks_per_worker = int(chunks_per_worker)
         self.min_chunk_rows = int(min_chunk_rows)
         self.batches = 0
