@@ -826,7 +826,7 @@ def value_iteration(T_d, slope_probs=None, *, means_deg=None, sigma_deg: float =
     patience : int
         Sweeps over which the greedy policy must not have changed.
     check_every : int
-        Sweeps between two recordings of the greedy policy (a recording sweep costs about two
+        Sweeps between two recordings of the greedy policy (a recording sweep costs about 2.5
         plain sweeps).
     reorder : bool or "auto"
         Relabel the states internally in reverse Cuthill-McKee order of the transition graph for
