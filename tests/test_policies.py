@@ -223,9 +223,10 @@ def test_value_iteration_bitwise_equals_previous_implementation(n, seed):
 
 
 def test_value_iteration_several_passes(monkeypatch):
-    """More means than MAX_COLUMNS: several passes, the same result as one."""
+    """More means than slots: stopped means hand their slot on; the same result as with many slots."""
     T = random_map(90, 8, fail1_above=1.0, fail2_below=-0.5)
     means = terrain.MEANS_DEG[10:30]
+    monkeypatch.setattr(policies, "VI_SLOTS", 64)
     one = policies.value_iteration(T, means_deg=means)
-    monkeypatch.setattr(policies, "MAX_COLUMNS", 3)
+    monkeypatch.setattr(policies, "VI_SLOTS", 3)
     _vi_fields_equal(policies.value_iteration(T, means_deg=means), one)

@@ -49,10 +49,10 @@ otherwise stop after ``max_sweeps`` (default 1000, the paper's count). The retur
 sweep. From ``v[0] = 1`` the bound needs roughly 500 sweeps at the default tolerance; after 1000
 sweeps (the paper) ``v`` equals the fixed point to double precision, and with the default
 tolerance a greedy choice can only differ from the fixed point's where the two controllers'
-values differ by less than ~1e-10 steps. All means (up to ``MAX_COLUMNS`` = 128) iterate side
-by side in one pass over a compacted ``T_d`` that leaves out the (state, slope) pairs where both
-controllers fail (numba ``prange`` over states, float64, vectorised over the means); a mean that
-stops leaves the pass. Each mean's arithmetic is independent of the others and is the same, in
+values differ by less than ~1e-10 steps. ``VI_SLOTS`` (16) means iterate side by side in one
+pass over a compacted ``T_d`` that leaves out the (state, slope) pairs where both controllers
+fail (numba ``prange`` over states, float64, vectorised over the means); a mean that stops hands
+its slot to the next pending mean. Each mean's arithmetic is independent of the others and is the same, in
 the same order, as in the previous implementation (8 means per pass over the full ``T_d``, kept
 as ``_value_iteration_slots``), so the results are bitwise the same as its and do not depend on
 this scheduling. States may be relabelled internally for memory locality (reverse Cuthill-McKee),
@@ -652,7 +652,7 @@ def _value_iteration_slots(T_d, slope_probs=None, *, means_deg=None, sigma_deg: 
 # :func:`_vi_sweep` (acc += P[j] * max(x, y) over the surviving j ascending, then 1 + alpha * acc):
 # the result is bitwise that of :func:`_value_iteration_slots`.
 
-MAX_COLUMNS = 128  # means iterated side by side in one pass; memory 16 B per state and mean
+VI_SLOTS = 16     # means iterated side by side in one pass (a stopped mean's slot takes the next)
 _VI_CHUNKS = 256   # row chunks of the parallel sweeps (each has its own scratch and partial maxima)
 
 
@@ -726,13 +726,13 @@ def _vi_sweep_all(ptr, slope, ea, eb, P, V, Vnew, alpha, dpart):
 
 
 @nb.njit(parallel=True, cache=True)
-def _vi_sweep_all_greedy(ptr, slope, ea, eb, force2, P, V, Vnew, alpha, dpart, cols, bits, cpart):
+def _vi_sweep_all_greedy(ptr, slope, ea, eb, force2, P, V, Vnew, alpha, dpart, cols, rec, bits, cpart):
     """:func:`_vi_sweep_all` that also records the greedy choices of V (ties -> controller 1).
 
-    cols : int64 (K,), the bit position of each column. bits : uint8 (N, 81, W); bit p of
-    ``bits[i, j, p >> 3]`` (p = cols[c]) is set if controller 2 is strictly better for column c;
-    only the bits of ``cols`` are rewritten. cpart : int64 (chunks, W) <- per chunk the OR of the
-    bits that changed.
+    cols : int64 (K,), the bit position of each column; rec : bool (K,), the columns to record.
+    bits : uint8 (N, 81, W); bit p of ``bits[i, j, p >> 3]`` (p = cols[c]) is set if controller 2
+    is strictly better for column c; only the bits of the recorded columns are rewritten.
+    cpart : int64 (chunks, W) <- per chunk the OR of the bits that changed.
     """
     n = ptr.size - 1
     K = V.shape[1]
@@ -742,7 +742,8 @@ def _vi_sweep_all_greedy(ptr, slope, ea, eb, force2, P, V, Vnew, alpha, dpart, c
     step = (n + nchunk - 1) // nchunk
     keep = np.full(W, 255, np.int64)
     for c in range(K):
-        keep[cols[c] >> 3] &= 255 - (1 << (cols[c] & 7))
+        if rec[c]:
+            keep[cols[c] >> 3] &= 255 - (1 << (cols[c] & 7))
     for t in nb.prange(nchunk):
         acc = np.empty(K)
         nbits = np.empty((ns, W), np.int64)
@@ -764,7 +765,7 @@ def _vi_sweep_all_greedy(ptr, slope, ea, eb, force2, P, V, Vnew, alpha, dpart, c
                 for c in range(K):
                     x = V[a, c]
                     y = V[b, c]
-                    if f2 or y > x:
+                    if rec[c] and (f2 or y > x):
                         nbits[j, cols[c] >> 3] |= 1 << (cols[c] & 7)
                     acc[c] += P[j, c] * max(x, y)
             for j in range(ns):
@@ -798,9 +799,9 @@ def value_iteration(T_d, slope_probs=None, *, means_deg=None, sigma_deg: float =
     otherwise after ``max_sweeps`` sweeps. With ``check_every = 1`` the policy is compared at every
     sweep. Returned: ``v[n]`` and ``pi_n``.
 
-    Implementation: up to :data:`MAX_COLUMNS` means iterate side by side in one pass over a
-    compacted T_d that leaves out the (state, slope) pairs where both controllers fail (exactly:
-    they add +0.0 to the sum); a mean that stops leaves the pass. Every mean's arithmetic is the
+    Implementation: :data:`VI_SLOTS` means iterate side by side in one pass over a compacted T_d
+    that leaves out the (state, slope) pairs where both controllers fail (exactly: they add +0.0
+    to the sum); a mean that stops hands its slot to the next pending one. Every mean's arithmetic is the
     same as in the previous implementation (:func:`_value_iteration_slots`, 8 means per pass over
     the full T_d) in the same order, so values and policies are bitwise the same as its, and do not
     depend on which means run together.
@@ -842,8 +843,8 @@ def value_iteration(T_d, slope_probs=None, *, means_deg=None, sigma_deg: float =
 
     Notes
     -----
-    Memory: 16 bytes per state and mean of a pass (two value arrays) plus 81 bits per state and
-    mean for the greedy choices, about 0.3 GB for 65 means on 139k states.
+    Memory per slot: 16 bytes per state (two value arrays) plus 81 bits per state for the greedy
+    choices, about 0.1 GB for 16 slots on 139k states.
     """
     T, n, P, means, order, Tw = _vi_setup(T_d, slope_probs, means_deg, sigma_deg, method, alpha, max_sweeps,
                                           value_tol, patience, check_every, reorder)
@@ -862,62 +863,82 @@ def value_iteration(T_d, slope_probs=None, *, means_deg=None, sigma_deg: float =
     factor = alpha / (1.0 - alpha)
     ptr, slope, ea, eb, force2 = _vi_entries(Tw)
     nchunk = max(1, min(_VI_CHUNKS, n))
-    for g0 in range(0, m, MAX_COLUMNS):
-        ks = np.arange(g0, min(m, g0 + MAX_COLUMNS))     # means of this pass
-        K = ks.size
-        cols = np.arange(K, dtype=np.int64)              # column -> bit position (index into ks)
-        V = np.ones((n + 1, K))
-        V[n] = 0.0
-        Vn = np.empty_like(V)
-        Pc = np.ascontiguousarray(P[ks].T)               # (81, K)
-        bits = np.zeros((n, N_SLOPES, (K + 7) // 8), dtype=np.uint8)   # pi_0 = controller 1
-        dpart = np.empty((nchunk, K))
-        cpart = np.zeros((nchunk, bits.shape[2]), dtype=np.int64)
-        last_change = np.zeros(K, dtype=np.int64)
-        local = 0
-        while cols.size:
-            local += 1
-            upd = local % check_every == 0 or local == max_sweeps
-            if upd:
-                _vi_sweep_all_greedy(ptr, slope, ea, eb, force2, Pc, V, Vn, alpha, dpart, cols, bits, cpart)
+    # VI_SLOTS columns, each iterating one mean; a column whose mean stops takes the next pending
+    # mean (values reset to 1, greedy bits to controller 1); once none is pending, stopped columns
+    # leave the pass. cols[c] = bit position of column c in ``bits``.
+    W = max(1, min(m, VI_SLOTS))
+    pending = list(range(m))[::-1]
+    slot_mean = np.full(W, -1, dtype=np.int64)
+    V = np.ones((n + 1, W))
+    V[n] = 0.0
+    Vn = np.empty_like(V)
+    Pc = np.empty((N_SLOPES, W))
+    bits = np.zeros((n, N_SLOPES, (W + 7) // 8), dtype=np.uint8)      # pi_0 = controller 1
+    cols = np.arange(W, dtype=np.int64)
+    local = np.zeros(W, dtype=np.int64)
+    last_change = np.zeros(W, dtype=np.int64)
+    dpart = np.empty((nchunk, W))
+    cpart = np.zeros((nchunk, bits.shape[2]), dtype=np.int64)
+
+    def fill(c):
+        k = pending.pop()
+        slot_mean[c] = k
+        V[:n, c] = 1.0
+        V[n, c] = 0.0
+        Pc[:, c] = P[k]
+        pos = int(cols[c])
+        bits[:, :, pos >> 3] &= np.uint8(255 - (1 << (pos & 7)))
+        local[c] = 0
+        last_change[c] = 0
+
+    for c in range(W):
+        fill(c)
+    while cols.size:
+        local += 1
+        rec = (local % check_every == 0) | (local == max_sweeps)
+        if rec.any():
+            _vi_sweep_all_greedy(ptr, slope, ea, eb, force2, Pc, V, Vn, alpha, dpart, cols, rec, bits, cpart)
+        else:
+            _vi_sweep_all(ptr, slope, ea, eb, Pc, V, Vn, alpha, dpart)
+        diff = dpart.max(axis=0)
+        V, Vn = Vn, V
+        bound[slot_mean] = factor * diff
+        if not rec.any():
+            continue
+        orbits = np.bitwise_or.reduce(cpart, axis=0)
+        changed = rec & ((orbits[cols >> 3] >> (cols & 7)) & 1).astype(bool)
+        last_change[changed] = local[changed]
+        stop = rec & (value_tol > 0) & (local - last_change >= patience) & (factor * diff <= value_tol)
+        done = stop | (rec & (local >= max_sweeps))
+        for c in np.flatnonzero(done):
+            pos = int(cols[c])
+            k = int(slot_mean[c])
+            v = V[:n, c]
+            bc = ((bits[:, :, pos >> 3] >> (pos & 7)) & 1).astype(np.uint8)
+            if order is not None:
+                v_out = np.empty(n)
+                v_out[order] = v
+                b_out = np.empty_like(bc)
+                b_out[order] = bc
             else:
-                _vi_sweep_all(ptr, slope, ea, eb, Pc, V, Vn, alpha, dpart)
-            diff = dpart.max(axis=0)
-            V, Vn = Vn, V
-            bound[ks[cols]] = factor * diff
-            if not upd:
-                continue
-            orbits = np.bitwise_or.reduce(cpart, axis=0)
-            changed = ((orbits[cols >> 3] >> (cols & 7)) & 1).astype(bool)
-            last_change[cols[changed]] = local
-            stop = (value_tol > 0) & (local - last_change[cols] >= patience) & (factor * diff <= value_tol)
-            done = stop | (local >= max_sweeps)
-            for c in np.flatnonzero(done):
-                pos = int(cols[c])
-                k = int(ks[pos])
-                v = V[:n, c]
-                bc = ((bits[:, :, pos >> 3] >> (pos & 7)) & 1).astype(np.uint8)
-                if order is not None:
-                    v_out = np.empty(n)
-                    v_out[order] = v
-                    b_out = np.empty_like(bc)
-                    b_out[order] = bc
-                else:
-                    v_out, b_out = v.copy(), bc
-                values[k] = v_out
-                sweeps[k] = local
-                early[k] = bool(stop[c]) and local < max_sweeps
-                stable[k] = local - last_change[pos]
-                packed[k] = np.packbits(b_out.reshape(-1))
-                if bar is not None:
-                    bar.update(1)
-            if done.any():
-                live = ~done
-                cols = cols[live]
-                V = np.ascontiguousarray(V[:, live])
-                Vn = np.empty_like(V)
-                Pc = np.ascontiguousarray(Pc[:, live])
-                dpart = np.empty((nchunk, cols.size))
+                v_out, b_out = v.copy(), bc
+            values[k] = v_out
+            sweeps[k] = local[c]
+            early[k] = bool(stop[c]) and local[c] < max_sweeps
+            stable[k] = local[c] - last_change[c]
+            packed[k] = np.packbits(b_out.reshape(-1))
+            if bar is not None:
+                bar.update(1)
+            if pending:
+                fill(c)
+                done[c] = False
+        if done.any():
+            live = ~done
+            cols, slot_mean, local, last_change = cols[live], slot_mean[live], local[live], last_change[live]
+            V = np.ascontiguousarray(V[:, live])
+            Vn = np.empty_like(V)
+            Pc = np.ascontiguousarray(Pc[:, live])
+            dpart = np.empty((nchunk, cols.size))
     if bar is not None:
         bar.close()
     return ValueIterationResult(means, values, sweeps, early, stable, bound, float(alpha),
