@@ -11,7 +11,7 @@ Prints (no assertions):
 * MFPT over all 65 means for one policy: the block iteration against the previous mean-by-mean
   iteration in the same run (ratio and largest difference), unless --quick;
 * value iteration of 65 means x 1000 sweeps: the previous implementation (8 means per pass over
-  T_d) and the current one (all means in one pass over the compacted T_d), per-sweep costs timed
+  T_d) and the current one (16 means per pass over the compacted T_d), per-sweep costs timed
   alternately in the same run and extrapolated, their ratio; with --vi-full also the current
   implementation's real run with the default stopping rule.
 
@@ -63,6 +63,7 @@ def main(argv=None):
     ap.add_argument("--vi-full", action="store_true", help="also run the default (early-stopped) value "
                     "iteration of all 65 means")
     ap.add_argument("--eigs", action="store_true", help="also time the paper's 1/(1-lambda2) (ARPACK)")
+    ap.add_argument("--no-vi", action="store_true", help="skip value iteration")
     args = ap.parse_args(argv)
     if args.threads:
         os.environ["NUMBA_NUM_THREADS"] = str(args.threads)
@@ -121,9 +122,12 @@ def main(argv=None):
               f"{dt_prev / dt:.1f}x faster; largest relative MFPT difference {rel:.1e}", flush=True)
 
     # value iteration: the previous implementation (8 means per pass over the full T_d) against
-    # the current one (all means in one pass over the compacted T_d), timed alternately so that
+    # the current one (16 slots per pass over the compacted T_d), timed alternately so that
     # both see the same load. A run of s sweeps with value_tol = 0 does exactly s sweeps (check
     # sweeps included); the per-sweep cost is the difference of runs of 10 and 10 + k sweeps.
+    if args.no_vi:
+        print(f"load average at the end {os.getloadavg()[0]:.2f}")
+        return 0
     k = args.vi_sweeps
     means8 = terrain.MEANS_DEG[:8]
     means = terrain.MEANS_DEG
@@ -153,7 +157,7 @@ def main(argv=None):
     print(f"value iteration, 65 means x 1000 sweeps (no early stop), best of {args.repeats} alternating runs:", flush=True)
     print(f"  previous (8 means per pass over T_d): {old_sweep * 1e3:7.1f} ms per sweep of 8 means "
           f"-> {blocks} x 1000 sweeps = {old_total:6.0f} s", flush=True)
-    print(f"  current (65 means, one compacted pass): {new_sweep * 1e3:7.1f} ms per sweep of 65 means "
+    print(f"  current (16 slots over the compacted T_d): {new_sweep * 1e3:7.1f} ms per sweep of 65 means "
           f"-> 1000 sweeps = {new_total:6.0f} s   ({old_total / new_total:.2f}x faster)", flush=True)
     if args.vi_full:
         dt, vi = timed(policies.value_iteration, T, means_deg=means)
