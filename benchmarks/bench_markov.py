@@ -12,8 +12,9 @@ Prints (no assertions):
   iteration in the same run (ratio and largest difference), unless --quick;
 * value iteration of 65 means x 1000 sweeps: the previous implementation (8 means per pass over
   T_d) and the current one (16 means per pass over the compacted T_d), per-sweep costs timed
-  alternately in the same run and extrapolated, their ratio; with --vi-full also the current
-  implementation's real run with the default stopping rule.
+  alternately in the same run and extrapolated, their ratio; with --vi-full also both
+  implementations' real runs with the default stopping rule, one after the other, and whether
+  their values and policies are bitwise equal.
 
 Usage: ``python benchmarks/bench_markov.py [--n-states 139241] [--threads 2] [--quick]``.
 The machine has 2 cores shared with other work: numbers vary with its load (printed).
@@ -160,10 +161,14 @@ def main(argv=None):
     print(f"  current (16 slots over the compacted T_d): {new_sweep * 1e3:7.1f} ms per sweep of 65 means "
           f"-> 1000 sweeps = {new_total:6.0f} s   ({old_total / new_total:.2f}x faster)", flush=True)
     if args.vi_full:
-        dt, vi = timed(policies.value_iteration, T, means_deg=means)
-        print(f"  current, default stopping rule (what the pipeline runs): {dt:.1f} s for 65 means, sweeps "
-              f"{vi.sweeps.min()}-{vi.sweeps.max()} (mean {vi.sweeps.mean():.0f}); the previous implementation "
-              f"at its measured rate would need {np.ceil(vi.sweeps.sum() / 8) * old_sweep:.0f} s or more", flush=True)
+        # the default stopping rule (what the pipeline runs), previous and current in turns
+        dt_new, vi = timed(policies.value_iteration, T, means_deg=means)
+        dt_old, vo = timed(policies._value_iteration_slots, T, means_deg=means)
+        same = np.array_equal(vi.values, vo.values) and all(np.array_equal(vi.choice(j), vo.choice(j))
+                                                              for j in range(len(vi)))
+        print(f"  default stopping rule (what the pipeline runs), 65 means, sweeps {vi.sweeps.min()}-"
+              f"{vi.sweeps.max()} (mean {vi.sweeps.mean():.0f}): current {dt_new:.1f} s, previous {dt_old:.1f} s "
+              f"({dt_old / dt_new:.2f}x); values and policies bitwise equal: {same}", flush=True)
     print(f"load average at the end {os.getloadavg()[0]:.2f}")
     return 0
 
