@@ -79,6 +79,7 @@ def cmd_mesh(a) -> int:
         raise cli.CliError(f"--d-max-first must be a positive number, got {a.d_max_first}")
     if a.initial_steps < 1 or a.max_states < 1 or not a.checkpoint_every > 0:
         raise cli.CliError("--initial-steps, --max-states and --checkpoint-every must be positive")
+    engine = cli._engine(a)   # before any work: a bad --ray-address fails in seconds, not after the initial set
     out = check_output_dir(a.out, "--out folder", note=_note("mesh"))
     t0 = time.time()
     init_file = out / "initial_states.npz"
@@ -90,12 +91,14 @@ def cmd_mesh(a) -> int:
         P0, meta = initial_mesh_states(cfg, steps=a.initial_steps)
         np.savez(init_file, states=P0)
     print(f"initial set: {len(P0)} states ({time.time() - t0:.0f} s)", file=sys.stderr, flush=True)
-    try:
-        first, final = two_pass_mesh(P0, a.d_max, cfg, d_max_first=a.d_max_first, checkpoint_dir=out,
-                                     progress=not a.no_progress, max_states=a.max_states,
-                                     checkpoint_every_s=a.checkpoint_every)
-    except MeshError as exc:
-        raise cli.CliError(str(exc)) from None
+    with engine:
+        try:
+            first, final = two_pass_mesh(P0, a.d_max, cfg, d_max_first=a.d_max_first, checkpoint_dir=out,
+                                         progress=not a.no_progress, max_states=a.max_states,
+                                         checkpoint_every_s=a.checkpoint_every, step_fn=engine)
+        except MeshError as exc:
+            raise cli.CliError(str(exc)) from None
+        final.metadata["engine"] = engine.describe()
     final.metadata["initial_set_size"] = int(len(P0))
     final.metadata["total_wall_s"] = round(time.time() - t0, 1)
     save_mesh(out / "mesh_pass1.npz", first)
@@ -104,7 +107,7 @@ def cmd_mesh(a) -> int:
                      "first_pass_states": first.n_states, "wall_s": final.metadata["total_wall_s"],
                      "step_simulations_per_s": final.metadata["step_simulations_per_s"],
                      "failure_fraction": final.metadata["failure_fraction"],
-                     "candidate_outcomes": final.metadata["candidate_outcomes"]})
+                     "candidate_outcomes": final.metadata["candidate_outcomes"], "engine": final.metadata["engine"]})
     print("candidate outcomes (share of state x slope x controller simulations): " +
           ", ".join(f"{k} {v:.2%}" for k, v in final.metadata["candidate_outcomes"].items()), file=sys.stderr)
     return 0
@@ -481,6 +484,9 @@ def register(sub) -> None:
     p.add_argument("--checkpoint-every", type=cli.number_arg, default=120.0, metavar="S", help="seconds between checkpoints")
     p.add_argument("--no-progress", action="store_true")
     add_config(p)
+    from .engine import add_engine_arguments
+
+    add_engine_arguments(p)
     p.set_defaults(func=cmd_mesh)
 
     def add_policy_args(p, required_kind=True):
