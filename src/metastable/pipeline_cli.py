@@ -419,15 +419,16 @@ def cmd_validate(a) -> int:
     start = None
     if a.start_state:
         start = cli._parse_state(a.start_state)
-    if a.suite:
-        return _run_suite(a, mesh, tmap, choice, desc, cfg, start)
-    try:
-        res = validate_policy(mesh, tmap, choice, cfg, mean_deg=mean, sigma_deg=sigma, walkers=a.walkers,
-                              max_steps=a.max_steps, seed=a.seed, start_state=start,
-                              lookahead_noise_deg=a.lookahead_noise_deg, discretisation=a.discretisation,
-                              progress=not a.no_progress, policy_name=desc)
-    except ValueError as exc:
-        raise cli.CliError(str(exc)) from None
+    with cli._engine(a) as engine:
+        if a.suite:
+            return _run_suite(a, mesh, tmap, choice, desc, cfg, start, engine)
+        try:
+            res = validate_policy(mesh, tmap, choice, cfg, mean_deg=mean, sigma_deg=sigma, walkers=a.walkers,
+                                  max_steps=a.max_steps, seed=a.seed, start_state=start,
+                                  lookahead_noise_deg=a.lookahead_noise_deg, discretisation=a.discretisation,
+                                  progress=not a.no_progress, policy_name=desc, step_fn=engine)
+        except ValueError as exc:
+            raise cli.CliError(str(exc)) from None
     if a.plot:
         plot_survival(res, a.plot)
     out = jsonable(res)
@@ -446,7 +447,7 @@ def cmd_validate(a) -> int:
     return 0
 
 
-def _run_suite(a, mesh, tmap, choice, desc, cfg, start) -> int:
+def _run_suite(a, mesh, tmap, choice, desc, cfg, start, engine=None) -> int:
     from .validation import suite_markdown, validation_suite
 
     cli = _cli()
@@ -455,7 +456,7 @@ def _run_suite(a, mesh, tmap, choice, desc, cfg, start) -> int:
     try:
         rows = validation_suite(mesh, tmap, choice, cfg, walkers=a.walkers, max_steps=a.max_steps,
                                 design_walkers=a.design_walkers, seed=a.seed, start_state=start, table_name=desc,
-                                progress=not a.no_progress, log=sys.stderr)
+                                progress=not a.no_progress, log=sys.stderr, step_fn=engine)
     except ValueError as exc:
         raise cli.CliError(str(exc)) from None
     meta = {"mesh": str(a.mesh or ""), "n_states": mesh.n_states, "d_max": mesh.d_max, "transitions": tmap.method,
@@ -548,6 +549,9 @@ def register(sub) -> None:
                    "(fixed controllers, random switching, and the policy on four terrains) and write it here")
     p.add_argument("--design-walkers", type=cli.integer_arg, default=None, metavar="K",
                    help="with --suite: walkers for the policy at N(0, 1^2) (default --walkers)")
+    from .engine import add_engine_arguments as _add_engine
+
+    _add_engine(p)
     p.add_argument("--no-progress", action="store_true")
     add_config(p)
     p.set_defaults(func=cmd_validate)

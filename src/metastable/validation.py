@@ -376,7 +376,7 @@ terrain, and the policy table (the default policy) around and at its design poin
 
 def validation_suite(mesh, tmap, table_choice, config, *, walkers: int = 200, max_steps: int = 2000,
                      design_walkers: int | None = None, seed: int = 0, start_state=None, cases=SUITE,
-                     table_name: str = "table", progress: bool = False, log=None) -> list:
+                     table_name: str = "table", progress: bool = False, log=None, step_fn=None) -> list:
     """Run :func:`validate_policy` on every case of ``cases`` (see :data:`SUITE`).
 
     ``table_choice`` is the (N, 81) choice of the policy table on ``mesh``; ``design_walkers``
@@ -395,7 +395,7 @@ def validation_suite(mesh, tmap, table_choice, config, *, walkers: int = 200, ma
         k = design_walkers if (pol == "table" and mean == 0.0 and sigma == 1.0 and design_walkers) else walkers
         r = validate_policy(mesh, tmap, choice, config, mean_deg=mean, sigma_deg=sigma, walkers=k,
                             max_steps=max_steps, seed=seed, start_state=start_state, progress=progress,
-                            policy_name=name)
+                            policy_name=name, step_fn=step_fn)
         row = jsonable(r)
         out.append(row)
         if log is not None:
