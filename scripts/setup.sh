@@ -1,18 +1,33 @@
 #!/usr/bin/env bash
-# Create .venv (Python 3.11) and install metastable, its pinned dependencies and the node packages.
+# Create .venv (Python 3.11) and install metastable, its pinned dependencies and the node packages;
+# then generate the interface packages of src/interfaces (scripts/build_interfaces.sh).
+# Idempotent and quick when nothing changed: the installs are skipped while requirements.txt, the
+# packaging metadata (pyproject.toml, setup.py/setup.cfg/package.xml) and the interpreter are the
+# same as at the last successful run (stamp in .venv/.setup-stamp).
 set -euo pipefail
-# pip on this machine warns about missing local find-links folders; keep the log readable.
-quiet() { "$@" 2>&1 | { grep -v "is ignored: it is neither a file nor a directory" || true; }; return "${PIPESTATUS[0]}"; }
 cd "$(dirname "$0")/.."
 PY=${PYTHON:-python3.11}
+PKGS="src/metastable_node_common src/terrain_node src/biped_sim_node src/switching_policy_node src/metastable_launch"
 if [ ! -x .venv/bin/python ]; then
   "$PY" -m venv .venv
 fi
-.venv/bin/pip install -q --upgrade pip >/dev/null 2>&1 || true
-quiet .venv/bin/pip install -q -r requirements.txt
-quiet .venv/bin/pip install -q --no-deps -e .
-for pkg in src/metastable_node_common src/terrain_node src/biped_sim_node src/switching_policy_node src/metastable_launch; do
-  if [ -f "$pkg/setup.py" ]; then
-    quiet .venv/bin/pip install -q --no-deps -e "$pkg"
-  fi
-done
+stamp=.venv/.setup-stamp
+want=$( { .venv/bin/python -c 'import sys; print(sys.version)'; cat requirements.txt pyproject.toml;
+          for p in $PKGS; do cat "$p"/setup.py "$p"/setup.cfg "$p"/package.xml 2>/dev/null || true; done; } | sha256sum | cut -d' ' -f1)
+if [ ! -f "$stamp" ] || [ "$(cat "$stamp")" != "$want" ]; then
+  log=.venv/setup.log
+  : >"$log"
+  # pip's output (find-links notices, setuptools' editable-install warnings) goes to the log;
+  # it is shown only when an install fails.
+  run() { "$@" >>"$log" 2>&1 || { grep -v "is ignored: it is neither a file nor a directory" "$log" | tail -60 >&2; echo "setup.sh: '$*' failed (log: $log)" >&2; exit 1; }; }
+  .venv/bin/pip install -q --upgrade pip >/dev/null 2>&1 || true
+  run .venv/bin/pip install -q -r requirements.txt
+  run .venv/bin/pip install -q --no-deps -e .
+  for pkg in $PKGS; do
+    if [ -f "$pkg/setup.py" ]; then
+      run .venv/bin/pip install -q --no-deps -e "$pkg"
+    fi
+  done
+  echo "$want" >"$stamp"
+fi
+bash scripts/build_interfaces.sh
