@@ -382,6 +382,7 @@ class StepOutcome:
     step_length_m: float
     next: PreImpact | None          # next state to decide on (None when the run is over)
     walk_ended: WalkStats | None    # stats of the walk that ended with this step (fall), if any
+    trajectory: dict | None = None  # the swing phase (metastable.step.step(..., trajectory=True)), if kept
 
 
 def sim_time_increment_ns(duration_s: float) -> int:
@@ -407,10 +408,14 @@ class SimulatorSession:
         After a fall start a new walk from ``initial_state`` (else the run is finished).
     step_fn : callable ``(state, slope_rad, controller, config) -> StepResult``
         The step map; defaults to :func:`metastable.step.step` (injectable for tests).
+    trajectory : bool
+        Ask the step map for the swing phase too (``trajectory=True``) and return it in
+        :attr:`StepOutcome.trajectory`. The step's result is the same bit for bit (the kernel only
+        copies its states out).
     """
 
     def __init__(self, initial_state, config=None, *, max_steps: int = 0, max_falls: int = 0,
-                 reset_on_fall: bool = True, step_fn: Callable | None = None):
+                 reset_on_fall: bool = True, step_fn: Callable | None = None, trajectory: bool = False):
         self.initial_state = validate_state(initial_state, "initial state").copy()
         self.initial_state.setflags(write=False)
         if config is None:
@@ -420,6 +425,7 @@ class SimulatorSession:
         if step_fn is None:
             from .step import step as step_fn
         self._step_fn = step_fn
+        self._step_kw = {"trajectory": True} if trajectory else {}
         for name, val in (("max_steps", max_steps), ("max_falls", max_falls)):
             if isinstance(val, bool) or int(val) != val or val < 0:
                 raise ValueError(f"{name} must be a non-negative integer, got {val!r}")
@@ -520,7 +526,8 @@ class SimulatorSession:
             return
         c = validate_controller(controller)
         s = validate_slope_rad(slope_rad)
-        self._prefetched = (self._current.global_step, c, s, self._step_fn(self._current.state, s, c, self.config))
+        self._prefetched = (self._current.global_step, c, s,
+                            self._step_fn(self._current.state, s, c, self.config, **self._step_kw))
 
     def apply(self, controller, slope_rad) -> StepOutcome:
         """Take the step from the current state with ``controller`` on the ground of ``slope_rad``."""
@@ -534,7 +541,7 @@ class SimulatorSession:
             res = pre[3]
             self.prefetch_hits += 1
         else:
-            res = self._step_fn(start.state, s, c, self.config)
+            res = self._step_fn(start.state, s, c, self.config, **self._step_kw)
             if pre is not None:
                 self.prefetch_misses += 1
         row = self._transitions.setdefault(self._last_controller, {})
@@ -566,7 +573,8 @@ class SimulatorSession:
                 self._current = self._make(res.next_state, walk=start.walk, walk_step=start.walk_step + 1)
         return StepOutcome(start=start, controller=c, slope_rad=s, failed=failed, reason=reason,
                            duration_s=float(res.duration_s), step_length_m=float(res.step_length_m),
-                           next=self._current, walk_ended=ended)
+                           next=self._current, walk_ended=ended,
+                           trajectory=getattr(res, "trajectory", None) if self._step_kw else None)
 
 
 def gait_initial_state(controller: int = 1, slope_deg: float = 0.0, config=None, *,

@@ -1,0 +1,135 @@
+"""metastable.robot: the URDF, the leg mapping, the planar floating base and the footholds."""
+
+from __future__ import annotations
+
+import math
+import xml.etree.ElementTree as ET
+
+import numpy as np
+import pytest
+
+from metastable import online, robot
+from metastable.config import DEFAULT_CONFIG, ModelConfig
+from metastable.step import step
+
+SLOPE = math.radians(-1.5)
+
+
+@pytest.fixture(scope="module")
+def walk():
+    """Three steps of the default gait with their trajectories."""
+    x = online.gait_initial_state(1, 0.0, DEFAULT_CONFIG)
+    out = []
+    for k in range(3):
+        r = step(x, SLOPE, 1, DEFAULT_CONFIG, trajectory=True)
+        assert not r.failed
+        out.append((x, r))
+        x = r.next_state
+    return out
+
+
+def test_urdf_is_generated_from_the_model_parameters():
+    for cfg in (DEFAULT_CONFIG, ModelConfig(parameter_set="hzd")):
+        p = cfg.params
+        root = ET.fromstring(robot.urdf_xml(cfg))
+        links = {ln.get("name") for ln in root.findall("link")}
+        assert links == {"base_link", "left_thigh", "left_shin", "left_sole", "right_thigh", "right_shin", "right_sole"}
+        joints = robot.parse_urdf_chain(robot.urdf_xml(cfg))
+        revolute = sorted(n for n, j in joints.items() if j["type"] == "revolute")
+        assert revolute == sorted(robot.JOINTS)
+        assert joints["left_knee"]["xyz"][2] == -p["L_femur"]
+        assert joints["right_sole_joint"]["xyz"][2] == -p["L_tibia"]
+        assert all(np.array_equal(joints[n]["axis"], [0, -1, 0]) for n in robot.JOINTS)
+        masses = {ln.get("name"): float(ln.find("inertial/mass").get("value"))
+                  for ln in root.findall("link") if ln.find("inertial") is not None}
+        assert masses["base_link"] == p["m_torso"] and masses["left_thigh"] == p["m_femur"]
+        assert masses["right_shin"] == p["m_tibia"]
+        assert robot.lengths_from_urdf(robot.urdf_xml(cfg)) == {"L_femur": p["L_femur"], "L_tibia": p["L_tibia"]}
+    assert robot.urdf_xml() == robot.urdf_xml()  # deterministic
+
+
+def test_legs_follow_the_step_parity():
+    q = np.array([3.5, 2.8, -0.1, -0.5, 0.05])
+    dq = np.arange(5.0)
+    u = np.array([1.0, 2.0, 3.0, 4.0])
+    pos, vel, eff = robot.joint_arrays(q, dq, u, walk_step=0)  # left leg on the ground
+    assert np.allclose(pos, [3.5 - math.pi, 2.8 - math.pi, -0.1, -0.5])
+    assert np.array_equal(vel, [0, 1, 2, 3]) and np.array_equal(eff, [1, 2, 3, 4])
+    pos, vel, eff = robot.joint_arrays(q, dq, u, walk_step=1)  # right leg on the ground
+    assert np.allclose(pos, [2.8 - math.pi, 3.5 - math.pi, -0.5, -0.1])
+    assert np.array_equal(vel, [1, 0, 3, 2]) and np.array_equal(eff, [2, 1, 4, 3])
+    assert robot.stance_leg(0) == "left" and robot.stance_leg(7) == "right"
+    assert robot.joint_arrays(np.array([0.0, 2 * math.pi, 0, 0, 0]))[0][1] == pytest.approx(math.pi)
+
+
+def test_stance_sole_stays_on_its_foothold_and_the_swing_foot_lands_on_the_next(walk):
+    odo = robot.Odometry(DEFAULT_CONFIG)
+    for k, (x, r) in enumerate(walk):
+        prev = odo.foot.copy()
+        foot = odo.impact(x)
+        m = robot.step_motion(r.trajectory, 10**9 * k, r.duration_s, k, foot, 100.0, DEFAULT_CONFIG)
+        assert 40 < len(m) <= int(r.duration_s * 100) + 1
+        assert np.all(np.diff(m.stamp_ns) > 0) and m.stamp_ns[0] == 10**9 * k
+        assert m.stamp_ns[-1] < 10**9 * k + r.duration_s * 1e9
+        st, sw = robot.stance_leg(k), robot.LEGS[(k + 1) % 2]
+        for i in range(len(m)):
+            f = robot.frame_positions(m.base[i], m.position[i], DEFAULT_CONFIG)
+            assert np.abs(f[f"{st}_sole"] - foot).max() < 1e-12
+        first = robot.frame_positions(m.base[0], m.position[0], DEFAULT_CONFIG)
+        assert np.abs(first[f"{sw}_sole"] - prev).max() < 1e-12  # lifts off where it stood
+        # the next pre-impact state has its swing foot on the ground line of slope gamma
+        nxt = robot.swing_foot_offset(r.next_state[:5], DEFAULT_CONFIG)
+        assert math.atan2(nxt[1], nxt[0]) == pytest.approx(SLOPE, abs=1e-9)
+
+
+def test_base_rate_is_the_derivative_of_the_base_pose(walk):
+    x, r = walk[0]
+    tr = r.trajectory
+    m = robot.step_motion(tr, 0, r.duration_s, 0, np.zeros(2), 1000.0, DEFAULT_CONFIG)
+    dt = np.diff(m.stamp_ns) * 1e-9
+    num = np.diff(m.base, axis=0) / dt[:, None]
+    mid = 0.5 * (m.base_rate[1:] + m.base_rate[:-1])
+    assert np.abs(num - mid)[5:-5].max() < 2e-3
+
+
+def test_transforms_compose_to_the_forward_kinematics(walk):
+    x, r = walk[1]
+    m = robot.step_motion(r.trajectory, 0, r.duration_s, 1, np.array([0.5, -0.01]), 100.0, DEFAULT_CONFIG)
+
+    def rot(qt):  # quaternion (x, y, z, w) -> 3x3
+        qx, qy, qz, w = qt
+        return np.array([[1 - 2 * (qy * qy + qz * qz), 2 * (qx * qy - qz * w), 2 * (qx * qz + qy * w)],
+                         [2 * (qx * qy + qz * w), 1 - 2 * (qx * qx + qz * qz), 2 * (qy * qz - qx * w)],
+                         [2 * (qx * qz - qy * w), 2 * (qy * qz + qx * w), 1 - 2 * (qx * qx + qy * qy)]])
+
+    static = {t.child: t for t in robot.static_transforms(DEFAULT_CONFIG)}
+    for i in range(len(m)):
+        tfs = {t.child: t for t in robot.moving_transforms(m.base[i], m.position[i], DEFAULT_CONFIG)}
+        tfs.update(static)
+        fk = robot.frame_positions(m.base[i], m.position[i], DEFAULT_CONFIG)
+        for leg in robot.LEGS:
+            R, p = np.eye(3), np.zeros(3)
+            for frame in ("base_link", f"{leg}_thigh", f"{leg}_shin", f"{leg}_sole"):
+                t = tfs[frame]
+                p = p + R @ np.array(t.translation)
+                R = R @ rot(t.rotation)
+                assert abs(p[1]) < 1e-15
+                assert np.abs(p[[0, 2]] - fk[frame]).max() < 1e-12, frame
+
+
+def test_terrain_lines():
+    walked, ahead = robot.terrain_lines([(0, 0), (0.5, 0.01), (1.0, 0.0)], math.radians(5), ahead_m=2.0, keep=2)
+    assert walked.shape == (2, 2) and np.array_equal(walked[-1], [1.0, 0.0])
+    assert ahead[1] == pytest.approx([1 + 2 * math.cos(math.radians(5)), 2 * math.sin(math.radians(5))])
+    assert robot.terrain_lines([(0, 0)])[1] is None
+
+
+def test_session_with_trajectories_gives_the_same_walk():
+    x0 = online.gait_initial_state(1, 0.0, DEFAULT_CONFIG)
+    a = online.SimulatorSession(x0, max_steps=4)
+    b = online.SimulatorSession(x0, max_steps=4, trajectory=True)
+    while not a.finished:
+        oa, ob = a.apply(1, SLOPE), b.apply(1, SLOPE)
+        assert oa.trajectory is None and ob.trajectory is not None and ob.trajectory["q"].shape[1] == 5
+        if oa.next is not None:
+            assert np.array_equal(oa.next.state, ob.next.state) and oa.next.sim_time_ns == ob.next.sim_time_ns
