@@ -13,7 +13,12 @@ publishes the next state. Messages (all with the header of the state they belong
 - ``biped/fall`` (diagnostic_msgs/DiagnosticArray): a step from that state failed; status
   message = the failure reason (``metastable.step.FAILURE_REASONS``);
 - ``biped/walk_stats`` (diagnostic_msgs/DiagnosticArray): statistics of a walk when it ends; the
-  last one of the run has value ``done`` = ``true``.
+  last one of the run has value ``done`` = ``true``;
+- ``biped/motion`` (metastable_msgs/StepMotion): the swing phase of every step taken, sampled at
+  ``motion_rate_hz`` of sim time (URDF joint names, efforts = applied torques, planar base pose in
+  odom, :mod:`metastable.robot`), header = the step's; one message per step;
+- ``robot_description`` (std_msgs/String, transient local): the URDF generated from the model's
+  parameters (:func:`metastable.robot.urdf_xml`).
 """
 
 from __future__ import annotations
@@ -22,6 +27,7 @@ import json
 import sys
 import time
 
+import numpy as np
 import rclpy
 from builtin_interfaces.msg import Time
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
@@ -31,12 +37,13 @@ from rclpy.exceptions import ParameterUninitializedException
 from rclpy.node import Node
 from metastable_node_common.loop import (
     STATE_TOPIC, SLOPE_TOPIC, CHOICE_TOPIC, FALL_TOPIC, STATS_TOPIC, CLOCK_TOPIC, DIAGNOSTICS_TOPIC,
-    step_qos)
+    MOTION_TOPIC, ROBOT_DESCRIPTION_TOPIC, latched_qos, step_qos)
 from metastable_node_common.runtime import run_node
 from rosgraph_msgs.msg import Clock
 from sensor_msgs.msg import JointState
+from std_msgs.msg import String
 
-from metastable import online
+from metastable import online, robot
 
 PROG = "biped_sim_node"
 
@@ -74,6 +81,7 @@ class BipedSimNode(Node):
         self.stall_warn = float(gp("stall_warn_s").value)
         self.speculate = bool(gp("speculate").value)
         self.min_confidence = float(gp("speculate_min_confidence").value)
+        self.motion_rate = float(gp("motion_rate_hz").value)
         params = {n: gp(n).value for n in ("gait_controller", "gait_slope_deg", "model_config_json",
                                             "max_steps", "max_falls", "reset_on_fall")}
         try:
@@ -86,7 +94,7 @@ class BipedSimNode(Node):
         else:
             config = model_config_from_text(params["model_config_json"])
             limits = dict(max_steps=params["max_steps"], max_falls=params["max_falls"],
-                          reset_on_fall=params["reset_on_fall"])
+                          reset_on_fall=params["reset_on_fall"], trajectory=self.motion_rate > 0)
             if params["initial_state"] is not None and len(params["initial_state"]) > 0:
                 self.session = online.SimulatorSession(list(params["initial_state"]), config, **limits)
                 src = "the given initial state"
@@ -103,6 +111,15 @@ class BipedSimNode(Node):
         self.pub_fall = self.create_publisher(DiagnosticArray, FALL_TOPIC, qos)
         self.pub_stats = self.create_publisher(DiagnosticArray, STATS_TOPIC, qos)
         self.pub_diag = self.create_publisher(DiagnosticArray, DIAGNOSTICS_TOPIC, 100)
+        self.config = getattr(self.session, "config", None)
+        self.pub_description = self.create_publisher(String, ROBOT_DESCRIPTION_TOPIC, latched_qos())
+        self.pub_description.publish(String(data=robot.urdf_xml(self.config)))
+        self.pub_motion = None
+        self.odometry = robot.Odometry(self.config)
+        if self.motion_rate > 0:
+            from metastable_msgs.msg import StepMotion  # generated at set-up (scripts/build_interfaces.sh)
+            self._motion_cls = StepMotion
+            self.pub_motion = self.create_publisher(StepMotion, MOTION_TOPIC, qos)
         self.sub_slope = self.create_subscription(Vector3Stamped, SLOPE_TOPIC, self.on_slope, qos)
         self.sub_choice = self.create_subscription(Vector3Stamped, CHOICE_TOPIC, self.on_choice, qos)
         self._pending_key = None
@@ -153,6 +170,8 @@ class BipedSimNode(Node):
           "(SimulatorSession.predict_controller).")
         d("speculate_min_confidence", 0.75, "Guess only when the predicted controller's estimated "
           "probability is at least this (a wrong guess costs a whole extra step).", fr=(0.5, 1.0))
+        d("motion_rate_hz", 100.0, "Sample every step's swing phase at this rate of sim time [Hz] and publish "
+          "it on biped/motion (joint states, torques, base pose); 0 = no motion.", fr=(0.0, 10000.0))
         d("qos_depth", 5000, "History depth of the step-loop topics (reliable, transient local, keep last).",
           ir=(10, 1_000_000))
 
@@ -211,6 +230,33 @@ class BipedSimNode(Node):
         m.velocity = p.state[5:].tolist()
         self.pub_state.publish(m)
         self.pub_clock.publish(Clock(clock=h.stamp))
+
+    def _publish_motion(self, out: online.StepOutcome, header) -> None:
+        """The swing phase of the step just taken, sampled (metastable.robot.step_motion)."""
+        import array
+        foot = self.odometry.impact(out.start.state)
+        mo = robot.step_motion(out.trajectory, out.start.sim_time_ns, out.duration_s, out.start.walk_step,
+                               foot, self.motion_rate, self.config)
+        if out.failed:
+            self.odometry.new_walk()
+        m = self._motion_cls()
+        m.header.stamp = header.stamp
+        m.header.frame_id = robot.ODOM_FRAME
+        m.global_step = out.start.global_step
+        m.walk = out.start.walk
+        m.walk_step = out.start.walk_step
+        m.stance_leg = robot.stance_leg(out.start.walk_step)
+        m.slope = out.slope_rad
+        m.controller = out.controller
+        m.fell = out.failed
+        m.stance_foot.x = float(foot[0])
+        m.stance_foot.z = float(foot[1])
+        m.joint_names = list(robot.JOINTS)
+        m.sample_offset_ns = array.array("q", (mo.stamp_ns - out.start.sim_time_ns).tobytes())
+        for name in ("position", "velocity", "effort", "base_pose"):
+            setattr(m, name, array.array("d", np.ascontiguousarray(getattr(mo, "base" if name == "base_pose" else name)).tobytes()))
+        m.base_rate = array.array("d", np.ascontiguousarray(mo.base_rate).tobytes())
+        self.pub_motion.publish(m)
 
     def _publish_walk_stats(self, stats: online.WalkStats, header, done: bool):
         s = self.session
@@ -302,6 +348,8 @@ class BipedSimNode(Node):
             self._publish_state(out.next)
         elif out.walk_ended is None:  # finished on max_steps: report the walk in progress
             self._publish_walk_stats(self.session.walks[-1], header, done=True)
+        if self.pub_motion is not None and out.trajectory is not None:
+            self._publish_motion(out, header)  # after the next state: off the loop's critical path
 
 
 def main(args=None) -> int:

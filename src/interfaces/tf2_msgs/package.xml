@@ -9,7 +9,7 @@
     wire format are those of the real package.
   </description>
   <maintainer email="metastable@example.com">metastable developers</maintainer>
-  <license>BSD-3-Clause</license>
+  <license>Apache-2.0</license>
   <buildtool_depend>ament_cmake</buildtool_depend>
   <buildtool_depend>rosidl_default_generators</buildtool_depend>
   <depend>geometry_msgs</depend>

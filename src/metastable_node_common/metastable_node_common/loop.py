@@ -15,6 +15,8 @@ CHOICE_TOPIC = "policy/choice"
 DISTANCE_TOPIC = "policy/mesh_distance"
 FALL_TOPIC = "biped/fall"
 STATS_TOPIC = "biped/walk_stats"
+MOTION_TOPIC = "biped/motion"
+ROBOT_DESCRIPTION_TOPIC = "robot_description"
 CLOCK_TOPIC = "/clock"
 DIAGNOSTICS_TOPIC = "/diagnostics"
 
@@ -23,3 +25,9 @@ def step_qos(depth: int) -> QoSProfile:
     """QoS of the step loop: reliable, transient-local (late matches still get every sample), deep keep-last."""
     return QoSProfile(reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.TRANSIENT_LOCAL,
                       history=HistoryPolicy.KEEP_LAST, depth=depth)
+
+
+def latched_qos() -> QoSProfile:
+    """QoS of /robot_description: reliable, transient local, keep last 1 (as robot_state_publisher)."""
+    return QoSProfile(reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.TRANSIENT_LOCAL,
+                      history=HistoryPolicy.KEEP_LAST, depth=1)
