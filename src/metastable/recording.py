@@ -88,7 +88,16 @@ def _mcap_file(path: Path) -> Path:
     return files[0]
 
 
-def _read_with_rosbags(path: Path) -> RawRecording:
+STEP_TABLE_TOPICS = (STATE_TOPIC, SLOPE_TOPIC, LOOKAHEAD_TOPIC, CHOICE_TOPIC, DISTANCE_TOPIC, FALL_TOPIC,
+                     STATS_TOPIC, DIAGNOSTICS_TOPIC)
+"""Topics the per-step table is built from (the viewer topics, ~100 messages a step, are not read)."""
+
+
+def _wanted(topic: str, topics) -> bool:
+    return topics is None or any(topic == t or topic.endswith(t) for t in topics)
+
+
+def _read_with_rosbags(path: Path, topics=None) -> RawRecording:
     from rosbags.highlevel import AnyReader
 
     src = path if path.is_dir() else path
@@ -97,7 +106,8 @@ def _read_with_rosbags(path: Path) -> RawRecording:
         for c in reader.connections:
             types[c.topic] = c.msgtype
             defs[c.msgtype] = ("ros2msg", c.msgdef.data)
-        for conn, t, raw in reader.messages():
+        conns = [c for c in reader.connections if _wanted(c.topic, topics)]
+        for conn, t, raw in reader.messages(connections=conns):
             msgs.setdefault(conn.topic, []).append((t, reader.deserialize(raw, conn.msgtype)))
     return RawRecording(path, msgs, True, types, defs, _custom_data(path))
 
@@ -115,7 +125,7 @@ def _custom_data(path: Path) -> dict:
         return {}
 
 
-def _read_stream(path: Path) -> RawRecording:
+def _read_stream(path: Path, topics=None) -> RawRecording:
     """Record-by-record read of an .mcap without (or with) summary, stopping at a truncated tail."""
     from mcap.records import Channel, Chunk, Message, Schema
     from mcap.stream_reader import StreamReader
@@ -155,7 +165,7 @@ def _read_stream(path: Path) -> RawRecording:
     out = {}
     for m in msgs:
         ch = channels.get(m.channel_id)
-        if ch is None or ch.topic not in types:
+        if ch is None or ch.topic not in types or not _wanted(ch.topic, topics):
             continue
         out.setdefault(ch.topic, []).append((m.log_time, typestore.deserialize_cdr(m.data, types[ch.topic])))
     for v in out.values():
@@ -173,17 +183,18 @@ def resolve_recording(path) -> Path:
     return p
 
 
-def read_recording(path) -> RawRecording:
-    """Read every message of a recording (complete bag, or one whose recorder was killed)."""
+def read_recording(path, topics=None) -> RawRecording:
+    """Read every message of a recording (complete bag, or one whose recorder was killed), or
+    only those of ``topics`` (names in the root namespace)."""
     p = resolve_recording(path)
     _mcap_file(p)  # validates the layout
     try:
-        return _read_with_rosbags(p)
+        return _read_with_rosbags(p, topics)
     except RecordingError:
         raise
     except Exception as first:  # noqa: BLE001 - e.g. no summary/footer: fall back to streaming
         try:
-            rec = _read_stream(p)
+            rec = _read_stream(p, topics)
         except Exception as exc:  # noqa: BLE001
             raise RecordingError(f"{p} is not a readable recording: {first}; {exc}") from None
         if not rec.messages:
@@ -262,10 +273,11 @@ class StepTable:
     latency_s: np.ndarray       # decision latency reported by the policy node
     fell: np.ndarray
     reason: list                # failure reason or ""
-    receive_time_ns: np.ndarray  # recorder's log time of the state message
+    receive_time_ns: np.ndarray  # recorder's log time of the state message (sim time in current bags)
     walks: list                 # per-walk statistics (dicts from biped/walk_stats)
     complete: bool
     errors: list                # error diagnostics recorded from the nodes
+    custom_data: dict = dataclasses.field(default_factory=dict)  # metadata.yaml custom_data
 
     def __len__(self) -> int:
         return int(self.step.size)
@@ -330,7 +342,7 @@ def step_table(rec: RawRecording) -> StepTable:
         distance=nan.copy(), far=np.zeros(n, dtype=bool), latency_s=nan.copy(),
         fell=np.zeros(n, dtype=bool), reason=[""] * n,
         receive_time_ns=np.array([r[5] for r in rows], dtype=np.int64),
-        walks=[], complete=rec.complete, errors=[])
+        walks=[], complete=rec.complete, errors=[], custom_data=dict(rec.custom_data))
     for i, r in enumerate(rows):
         key = r[0]
         if (m := by[SLOPE_TOPIC].get(key)) is not None:
@@ -358,7 +370,7 @@ def step_table(rec: RawRecording) -> StepTable:
 
 
 def load_step_table(path) -> StepTable:
-    return step_table(read_recording(path))
+    return step_table(read_recording(path, STEP_TABLE_TOPICS))
 
 
 def summary(tab: StepTable) -> dict:
@@ -369,6 +381,10 @@ def summary(tab: StepTable) -> dict:
     recv = tab.receive_time_ns[decided]  # states nobody decided on (rejected input) do not count
     nd = int(recv.size)
     wall = (int(recv.max()) - int(recv.min())) * 1e-9 if nd > 1 else 0.0
+    cd = tab.custom_data
+    if "wall_first_state_ns" in cd:  # sim-time log times: the recorder notes the wall receive times
+        nd = int(cd["wall_states"])
+        wall = (int(cd["wall_last_state_ns"]) - int(cd["wall_first_state_ns"])) * 1e-9 if nd > 1 else 0.0
     done = [w for w in tab.walks if w.get("done") == "true"]
     return {
         "decisions": int(np.count_nonzero(decided)),
@@ -410,6 +426,36 @@ def format_table(tab: StepTable, limit: int | None = None) -> str:
                      f"{tab.distance[i]:>9.3g} " + " ".join(f"{v:>7.2f}" for v in q)
                      + ("  " + tab.reason[i] if tab.fell[i] else ""))
     return "\n".join(lines)
+
+
+CSV_COLUMNS = (("step", "walk", "walk_step", "sim_time_ns")
+               + tuple(f"q{i}" for i in range(1, 6)) + tuple(f"dq{i}" for i in range(1, 6))
+               + ("slope_rad", "lookahead_rad", "controller", "mesh_index", "mesh_distance", "far",
+                  "latency_s", "fell", "reason"))
+"""Columns of :func:`write_csv`: indices, sim time [ns], state [rad, rad/s], slopes [rad], choice."""
+
+
+def csv_rows(tab: StepTable) -> list:
+    """The per-step table as rows of :data:`CSV_COLUMNS` (floats exact: written with repr)."""
+    rows = []
+    for i in range(len(tab)):
+        rows.append([int(tab.step[i]), int(tab.walk[i]), int(tab.walk_step[i]), int(tab.sim_time_ns[i]),
+                     *(float(v) for v in tab.state[i]), float(tab.slope_rad[i]), float(tab.lookahead_rad[i]),
+                     int(tab.controller[i]), int(tab.mesh_index[i]), float(tab.distance[i]), int(bool(tab.far[i])),
+                     float(tab.latency_s[i]), int(bool(tab.fell[i])), tab.reason[i]])
+    return rows
+
+
+def write_csv(tab: StepTable, path) -> Path:
+    """Write the per-step table as CSV (header row, one row per pre-impact state)."""
+    import csv
+    out = Path(path)
+    with open(out, "w", newline="") as fh:
+        w = csv.writer(fh)
+        w.writerow(CSV_COLUMNS)
+        for r in csv_rows(tab):
+            w.writerow([repr(v) if isinstance(v, float) else v for v in r])
+    return out
 
 
 def plot_table(tab: StepTable, out_png, title: str | None = None) -> Path:
@@ -463,6 +509,7 @@ def inspect_main(argv=None) -> int:
     ap.add_argument("--limit", type=int, default=40, help="rows shown (first and last half; default 40)")
     ap.add_argument("--all", action="store_true", help="show every row")
     ap.add_argument("--json", action="store_true", help="print the summary as JSON instead of the table")
+    ap.add_argument("--csv", metavar="FILE", help="write the per-step table as CSV (columns: recording.CSV_COLUMNS)")
     ap.add_argument("--recover", metavar="OUT", nargs="?", const="",
                     help="rewrite an incomplete recording as a complete bag (default <recording>-recovered)")
     a = ap.parse_args(argv)
@@ -486,6 +533,8 @@ def inspect_main(argv=None) -> int:
         print(" ".join(f"{k}={v}" for k, v in s.items() if k not in ("missing",)))
     if a.plot:
         print(f"plot written to {plot_table(tab, a.plot)}")
+    if a.csv:
+        print(f"{len(tab)} rows written to {write_csv(tab, a.csv)}")
     return 0
 
 

@@ -32,11 +32,46 @@ INFINITE = (9223372036, 854775807)  # rosbag2's "infinite" duration (sec, nsec)
 def _qos_for_metadata(kind: str, depth: int):
     from rosbags.interfaces import Qos, QosDurability, QosHistory, QosLiveliness, QosReliability, QosTime
     inf = QosTime(*INFINITE)
-    if kind == "step":
-        return Qos(QosHistory.KEEP_LAST, depth, QosReliability.RELIABLE, QosDurability.TRANSIENT_LOCAL,
-                   inf, inf, QosLiveliness.AUTOMATIC, inf, False)
+    if kind in ("step", "latched"):
+        return Qos(QosHistory.KEEP_LAST, depth if kind == "step" else 1, QosReliability.RELIABLE,
+                   QosDurability.TRANSIENT_LOCAL, inf, inf, QosLiveliness.AUTOMATIC, inf, False)
     return Qos(QosHistory.KEEP_LAST, 100, QosReliability.RELIABLE, QosDurability.VOLATILE,
                inf, inf, QosLiveliness.AUTOMATIC, inf, False)
+
+
+def stamp_ns(data: bytes) -> int:
+    """Header stamp (or the Clock's time) of a CDR message that starts with one [ns]."""
+    sec = int.from_bytes(data[4:8], "little", signed=True)
+    nsec = int.from_bytes(data[8:12], "little")
+    return max(0, sec * 1_000_000_000 + nsec)
+
+
+def _rosbag2_channel_metadata(storage):
+    """Make rosbags' MCAP storage write channel metadata as rosbag2 (Jazzy) does: the offered QoS
+    profiles *and* ``topic_type_hash`` (the RIHS01 hash of the type)."""
+    from io import BytesIO
+    from rosbags.rosbag2 import storage_mcap as sm
+
+    def add_connection(connection, offered_qos_profiles: str) -> None:
+        meta = BytesIO()
+        for k, v in (("offered_qos_profiles", offered_qos_profiles), ("topic_type_hash", connection.digest or "")):
+            sm.write_string(meta, k)
+            sm.write_string(meta, v)
+        storage.channels.append(sm.Channel(connection.id, connection.msgtype, connection.topic,
+                                           connection.ext.serialization_format, meta.getvalue()))
+        storage.channel_stats[connection.id] = 0
+        sm.write_channel(storage.chunk.bio, storage.channels[-1], storage.schemas)
+
+    orig_close = storage.close
+
+    def close(version, metadata: str) -> None:  # the summary's copy of metadata.yaml
+        orig_close(version, metadata.replace("ros_distro: rosbags", f"ros_distro: {ROS_DISTRO}"))
+
+    storage.add_connection = add_connection
+    storage.close = close
+
+
+ROS_DISTRO = "jazzy"
 
 
 class BagWriter:
@@ -53,6 +88,7 @@ class BagWriter:
         for k, v in (custom_data or {}).items():
             self.writer.set_custom_data(str(k), str(v))
         self.writer.open()
+        _rosbag2_channel_metadata(self.writer.storage)
         self.connections = {}
         for topic, msgtype, kind in topic_table:
             self.connections[topic] = self.writer.add_connection(
@@ -104,7 +140,7 @@ class BagWriter:
             "compression_format": "", "compression_mode": "",
             "files": [{"path": name, "starting_time": {"nanoseconds_since_epoch": start},
                        "duration": {"nanoseconds": duration}, "message_count": count}],
-            "custom_data": dict(w.custom_data) or None, "ros_distro": "rosbags"}}
+            "custom_data": dict(w.custom_data) or None, "ros_distro": ROS_DISTRO}}
         yaml = YAML(typ="safe")
         yaml.default_flow_style = False
         s = io.StringIO()
@@ -118,51 +154,115 @@ class BagWriter:
         tmp.write_text(self._metadata_text())
         tmp.replace(self.path / "metadata.yaml")
 
+    def set_custom(self, key: str, value) -> None:
+        self.writer.custom_data[str(key)] = str(value)
+
     def close(self) -> None:
         if not self.closed:
             self.writer.close()  # final chunk, summary, footer and the final metadata.yaml
             self.closed = True
+            meta = self.path / "metadata.yaml"  # rosbags writes ros_distro: rosbags
+            meta.write_text(meta.read_text().replace("ros_distro: rosbags", f"ros_distro: {ROS_DISTRO}"))
 
 
 def make_recorder_node(out_dir, *, namespace: str = "", topic_table=None, depth: int = T.STEP_QOS_DEPTH,
                        flush_period_s: float = 0.1, custom_data: dict | None = None,
                        node_name: str = "metastable_recorder", context=None):
     """A node that records the loop topics of ``namespace`` (or ``topic_table``) into ``out_dir``
-    (which must not exist yet)."""
+    (which must not exist yet).
+
+    Topics are recorded under their root-namespace names whatever namespace isolates the run
+    (:func:`metastable_launch.topics.recorded_name`), with sim-time log times (the message's header
+    stamp; the latest sim time for messages without one), as rosbag2 records under use_sim_time.
+    Each ``biped/motion`` message is also written as the viewer topics /joint_states, /tf and
+    /terrain/markers (:mod:`metastable_launch.viewer`), and /tf_static once the robot description
+    is known.
+    """
     from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
     from rclpy.node import Node
+
+    from . import viewer
 
     ns = T.validate_namespace(namespace)
     table = T.loop_topics(ns) if topic_table is None else tuple(topic_table)
     state_topic = T.resolve("biped/pre_impact_state", ns)
+    motion_topic = T.resolve("biped/motion", ns)
+    description_topic = T.resolve("robot_description", ns)
+    unstamped = {T.resolve("diagnostics", ns), description_topic}
     custom = {"namespace": ns or "/", **(custom_data or {})}
+    recorded = [(T.recorded_name(t, ns), ty, k) for t, ty, k in table]
+    if any(t == motion_topic for t, _, _ in table):
+        recorded += [(t, ty, "step" if t in (viewer.MARKERS_TOPIC,) else
+                      ("latched" if t == viewer.TF_STATIC_TOPIC else "volatile")) for t, ty in viewer.TOPICS]
 
     class RecorderNode(Node):
         def __init__(self):
             super().__init__(node_name, namespace=ns or None, context=context)
-            self.bag = BagWriter(out_dir, table, depth, custom)
+            self.bag = BagWriter(out_dir, recorded, depth, custom)
             self.last_message = time.monotonic()
             self._last_meta = time.monotonic()
+            self.sim_now = 0
+            self.wall_states = [None, None, 0]  # first, last receive time [ns, wall clock], count
+            self.encoder = None
+            self._pending_motion = []
             self.subs = []
             for topic, msgtype, kind in table:
-                cb = self._make_cb(topic, flush=(topic == state_topic))
+                cb = self._make_cb(topic, msgtype)
                 self.subs.append(self.create_subscription(
                     T.message_class(msgtype), topic, cb, T.qos_profile(kind, depth), raw=True))
             self.pub_status = self.create_publisher(DiagnosticArray, T.resolve(T.RECORDER_STATUS, ns), 10)
             self.timer = self.create_timer(flush_period_s, self._tick)
             self.get_logger().info(f"recording {len(table)} topics of namespace {ns or '/'} to {self.bag.path}")
 
-        def _make_cb(self, topic, flush):
+        def _make_cb(self, topic, msgtype):
             bag = self.bag
+            name = T.recorded_name(topic, ns)
+            stamped = topic not in unstamped
+            is_state = topic == state_topic
+            is_motion = topic == motion_topic
+            is_description = topic == description_topic
 
             def cb(data: bytes):
                 if bag.closed:
                     return
-                if flush and bag.unflushed:
-                    bag.flush()  # a new step begins: everything of the previous steps is on disk
-                bag.write(topic, time.time_ns(), data)
+                if is_state:
+                    if bag.unflushed:
+                        bag.flush()  # a new step begins: everything of the previous steps is on disk
+                    w = time.time_ns()
+                    ws = self.wall_states
+                    ws[0] = w if ws[0] is None else ws[0]
+                    ws[1] = w
+                    ws[2] += 1
+                t = stamp_ns(data) if stamped else self.sim_now
+                if stamped and t > self.sim_now:
+                    self.sim_now = t
+                bag.write(name, t, data)
+                if is_motion:
+                    self._motion(data, msgtype)
+                elif is_description:
+                    self._description(data)
                 self.last_message = time.monotonic()
             return cb
+
+        def _description(self, data: bytes):
+            from rclpy.serialization import deserialize_message
+            from std_msgs.msg import String
+            if self.encoder is not None:
+                return
+            self.encoder = viewer.ViewerEncoder(deserialize_message(data, String).data)
+            self.bag.write(viewer.TF_STATIC_TOPIC, self.sim_now, self.encoder.static_tf(self.sim_now))
+            pending, self._pending_motion = self._pending_motion, []
+            for d, ty in pending:
+                self._motion(d, ty)
+
+        def _motion(self, data: bytes, msgtype: str):
+            if self.encoder is None:
+                self._pending_motion.append((data, msgtype))
+                return
+            from rclpy.serialization import deserialize_message
+            m = deserialize_message(data, T.message_class(msgtype))
+            for topic, t, raw in self.encoder.motion(m):
+                self.bag.write(topic, t, raw)
 
         def _tick(self):
             if self.bag.closed:
@@ -172,13 +272,23 @@ def make_recorder_node(out_dir, *, namespace: str = "", topic_table=None, depth:
             now = time.monotonic()
             if now - self._last_meta > 1.0:
                 self._last_meta = now
+                self._wall_custom()
                 self.bag.write_metadata()
             self.publish_status()
+
+        def _wall_custom(self):
+            first, last, n = self.wall_states
+            if n:
+                self.bag.set_custom("wall_first_state_ns", first)
+                self.bag.set_custom("wall_last_state_ns", last)
+                self.bag.set_custom("wall_states", n)
 
         def publish_status(self):
             arr = DiagnosticArray()
             arr.header.stamp = self.get_clock().now().to_msg()
-            vals = [KeyValue(key=t, value=str(n)) for t, n in self.bag.counts.items()]
+            # counts under the names the run uses (the runner waits on them)
+            vals = [KeyValue(key=(ns + t) if ns and t.startswith("/") and not t.startswith(ns + "/") else t,
+                             value=str(n)) for t, n in self.bag.counts.items()]
             vals.append(KeyValue(key="closed", value=str(self.bag.closed).lower()))
             arr.status = [DiagnosticStatus(level=DiagnosticStatus.OK, name="metastable_recorder",
                                            message=str(self.bag.path), hardware_id="metastable_recorder",
@@ -190,6 +300,8 @@ def make_recorder_node(out_dir, *, namespace: str = "", topic_table=None, depth:
             return sum(1 for s in self.subs if s.get_publisher_count() > 0)
 
         def close(self):
+            if not self.bag.closed:
+                self._wall_custom()
             self.bag.close()
 
     return RecorderNode()

@@ -77,6 +77,9 @@ def build_parser():
                          "'default', or a JSON file of ModelConfig options")
     ap.add_argument("--no-speculate", action="store_true",
                     help="the simulator waits for the choice before computing the step (no guess)")
+    ap.add_argument("--motion-rate", type=float, default=100.0,
+                    help="sample each step's swing phase at this rate of sim time [Hz] for /biped/motion and the "
+                         "recording's /joint_states and /tf (0 = none)")
     ap.add_argument("--far-factor", type=float, default=1.0, help="far-from-mesh threshold in units of d_max")
     ap.add_argument("--out", default=None, help="run folder (default runs/walk-<time>-<pid>); the bag is <out>/bag")
     ap.add_argument("--domain-id", type=int, default=None,
@@ -153,9 +156,19 @@ def resolve_config(a) -> dict:
                            "model_config_json": model_json, "max_steps": int(a.steps),
                            "max_falls": int(a.max_falls), "reset_on_fall": not a.no_reset_on_fall,
                            "expected_state_subscribers": 3, "start_timeout_s": float(a.discovery_timeout),
-                           "speculate": not a.no_speculate,
+                           "speculate": not a.no_speculate, "motion_rate_hz": float(a.motion_rate),
                            "qos_depth": T.STEP_QOS_DEPTH},
     }
+
+
+def recording_custom_data(params: dict) -> dict:
+    """custom_data of the bag: the model the walk used (every ModelConfig field, so the recording
+    alone can be re-simulated) and the parameters of every node."""
+    from metastable.config import DEFAULT_CONFIG, ModelConfig
+    mj = params["biped_sim_node"].get("model_config_json", "")
+    config = ModelConfig.from_dict(json.loads(mj)) if mj else DEFAULT_CONFIG
+    return {"model_config": json.dumps(config.to_dict(), sort_keys=True),
+            "params": json.dumps(params, sort_keys=True)}
 
 
 def write_params_yaml(params: dict, path: Path, namespace: str = "") -> Path:
@@ -275,7 +288,7 @@ def run(a) -> int:
         if a.single_process:
             inproc = _start_in_process(params, bag, a, ex, ns)
         else:
-            procs = _start_processes(params_file, bag, env, logs, a, ns)
+            procs = _start_processes(params_file, bag, env, logs, a, ns, recording_custom_data(params))
         (out / "pids.json").write_text(json.dumps({"runner": os.getpid(), "domain_id": domain, "namespace": ns,
                                                    **{n: p.pid for n, p in procs.items()}}) + "\n")
         rc = _supervise(a, ex, monitor, procs, stop, t_start)
@@ -302,12 +315,14 @@ def run(a) -> int:
     return _report(a, out, bag, rc, stop, time.monotonic() - t_start, exit_codes)
 
 
-def _start_processes(params_file, bag, env, logs, a, ns) -> dict:
+def _start_processes(params_file, bag, env, logs, a, ns, custom=None) -> dict:
     procs = {}
     for name, module in NODE_MODULES.items():
         args = [sys.executable, "-m", module]
         if name == "recorder":
             args += [str(bag), "--qos-depth", str(T.STEP_QOS_DEPTH), "--namespace", ns]
+            for k, v in (custom or {}).items():
+                args += ["--custom", f"{k}={v}"]
             args += ["--ros-args"]
         else:
             args += ["--executor", a.executor]
@@ -336,7 +351,7 @@ def _start_in_process(params, bag, a, ex, ns) -> list:
         return k
 
     try:
-        rec = make_recorder_node(bag, namespace=ns)
+        rec = make_recorder_node(bag, namespace=ns, custom_data=recording_custom_data(params))
         nodes = [rec, SwitchingPolicyNode(**kw(params["switching_policy_node"])),
                  TerrainNode(**kw(params["terrain_node"])),
                  BipedSimNode(**kw(params["biped_sim_node"]))]

@@ -13,7 +13,8 @@ from metastable_node_common import loop
 STEP_QOS_DEPTH = 5000
 
 # (name relative to the run namespace, type, qos) -- qos "step": reliable, transient local, keep
-# last STEP_QOS_DEPTH; "diagnostics": reliable, volatile, keep last 100.
+# last STEP_QOS_DEPTH; "diagnostics": reliable, volatile, keep last 100; "latched": reliable,
+# transient local, keep last 1 (/robot_description).
 LOOP = (
     (loop.STATE_TOPIC, "sensor_msgs/msg/JointState", "step"),
     (loop.LOOKAHEAD_TOPIC, "geometry_msgs/msg/Vector3Stamped", "step"),
@@ -22,6 +23,8 @@ LOOP = (
     (loop.DISTANCE_TOPIC, "geometry_msgs/msg/Vector3Stamped", "step"),
     (loop.FALL_TOPIC, "diagnostic_msgs/msg/DiagnosticArray", "step"),
     (loop.STATS_TOPIC, "diagnostic_msgs/msg/DiagnosticArray", "step"),
+    (loop.MOTION_TOPIC, "metastable_msgs/msg/StepMotion", "step"),
+    (loop.ROBOT_DESCRIPTION_TOPIC, "std_msgs/msg/String", "latched"),
     (loop.CLOCK_TOPIC.lstrip("/"), "rosgraph_msgs/msg/Clock", "step"),
     (loop.DIAGNOSTICS_TOPIC.lstrip("/"), "diagnostic_msgs/msg/DiagnosticArray", "diagnostics"),
 )
@@ -42,6 +45,15 @@ def validate_namespace(ns: str) -> str:
 
 def resolve(name: str, namespace: str = "") -> str:
     return f"{validate_namespace(namespace)}/{name}"
+
+
+def recorded_name(topic: str, namespace: str = "") -> str:
+    """The stable name a topic of the run in ``namespace`` is recorded under (the root-namespace
+    name: ``/walk_4711/biped/fall`` -> ``/biped/fall``), so that saved viewer layouts keep working."""
+    ns = validate_namespace(namespace)
+    if ns and topic.startswith(ns + "/"):
+        return topic[len(ns):]
+    return topic
 
 
 def loop_topics(namespace: str = "") -> tuple:
@@ -68,6 +80,9 @@ def qos_profile(kind: str, depth: int = STEP_QOS_DEPTH):
     if kind == "diagnostics":
         return QoSProfile(reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.VOLATILE,
                           history=HistoryPolicy.KEEP_LAST, depth=100)
+    if kind == "latched":
+        return QoSProfile(reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.TRANSIENT_LOCAL,
+                          history=HistoryPolicy.KEEP_LAST, depth=1)
     raise ValueError(f"unknown QoS kind {kind!r}")
 
 
