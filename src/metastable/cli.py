@@ -315,6 +315,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("args", nargs=argparse.REMAINDER, help="RECORDING [--plot out.png] [--json] [--all] [--limit N]")
     p.set_defaults(func=cmd_inspect)
 
+    p = sub.add_parser("replay", help="publish a walk recording back onto live ROS topics (with /clock)",
+                       description="metastable replay RECORDING [--rate R]: every recorded message, paced by "
+                       "sim time. All options: metastable replay RECORDING --help.", add_help=False)
+    p.add_argument("args", nargs=argparse.REMAINDER, help="RECORDING [--rate R] [--namespace NS] ...")
+
     for register in _extra_commands():
         register(sub)
     return ap
@@ -337,6 +342,14 @@ def main(argv=None) -> int:
         from .recording import inspect_main
 
         return int(inspect_main(argv[1:]) or 0)
+    if argv[:1] == ["replay"]:  # publishes to ROS: lives in the node stack (metastable_launch.replay)
+        try:
+            from metastable_launch.replay import main as replay_main
+        except ImportError as exc:
+            print(f"metastable replay: error: the ROS node stack is not installed ({exc}); "
+                  "run scripts/setup.sh", file=sys.stderr)
+            return 2
+        return int(replay_main(argv[1:]) or 0)
     ap = build_parser()
     a = ap.parse_args(argv)
     try:
