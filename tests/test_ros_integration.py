@@ -241,6 +241,7 @@ def test_bad_input_into_a_running_loop_changes_nothing(table, tmp_path, ros_grap
     publishes anything for it, and the walk is still exactly the in-process one."""
     from builtin_interfaces.msg import Time
     from geometry_msgs.msg import Vector3Stamped
+    from metastable_msgs.msg import SlopesAhead
     from sensor_msgs.msg import JointState
     from metastable_launch import topics as T
 
@@ -253,8 +254,14 @@ def test_bad_input_into_a_running_loop_changes_nothing(table, tmp_path, ros_grap
     qos = T.qos_profile("step")
     pubs = {t: g.node.create_publisher(ty, ns + t, qos) for t, ty in (
         ("/biped/pre_impact_state", JointState), ("/terrain/lookahead", Vector3Stamped),
-        ("/terrain/slope", Vector3Stamped), ("/policy/choice", Vector3Stamped))}
-    g.spin_until(lambda: all(p.get_subscription_count() >= 2 for p in pubs.values()), 30, "the loop's nodes")
+        ("/terrain/slope", Vector3Stamped), ("/policy/choice", Vector3Stamped),
+        ("/terrain/slopes_ahead", SlopesAhead))}
+    # subscribers besides the recorder: terrain + policy (state), simulator (choice), simulator +
+    # policy (slopes ahead); the stamped slope and lookahead are only recorded in this protocol
+    need = {"/biped/pre_impact_state": 3, "/terrain/lookahead": 1, "/terrain/slope": 1, "/policy/choice": 2,
+            "/terrain/slopes_ahead": 3}
+    g.spin_until(lambda: all(p.get_subscription_count() >= need[t] for t, p in pubs.items()), 30,
+                 "the loop's nodes")
     BOGUS = 10**6  # stamps far beyond the walk's sim time
 
     def header(i):
@@ -271,6 +278,10 @@ def test_bad_input_into_a_running_loop_changes_nothing(table, tmp_path, ros_grap
         m = Vector3Stamped(header=header(2 + i))
         m.vector.x = x
         bad.append((topic, m))
+    ahead = SlopesAhead(first_step=10**7)
+    ahead.slope = [float("nan")]
+    ahead.lookahead = [math.radians(15.0)]
+    bad.append(("/terrain/slopes_ahead", ahead))
     for topic, m in bad:
         pubs[topic].publish(m)
     assert proc.wait(300) == 0, (tmp_path / "runner.log").read_text()
@@ -279,6 +290,7 @@ def test_bad_input_into_a_running_loop_changes_nothing(table, tmp_path, ros_grap
     assert "non-finite values" in logs["switching_policy_node"]
     assert "outside the slope set" in logs["switching_policy_node"]
     assert "does not belong to the step" in logs["biped_sim_node"]
+    assert "rejected slope ahead for step 10000000" in logs["biped_sim_node"]
     raw = recording.read_recording(out / "bag")
     # nothing was published in reply to the garbage (the one bogus choice is our own injection)
     replies = [m.header.stamp.sec for _, m in raw.get(recording.CHOICE_TOPIC) if m.header.stamp.sec >= BOGUS]

@@ -37,7 +37,7 @@ from rclpy.exceptions import ParameterUninitializedException
 from rclpy.node import Node
 from metastable_node_common.loop import (
     STATE_TOPIC, SLOPE_TOPIC, CHOICE_TOPIC, FALL_TOPIC, STATS_TOPIC, CLOCK_TOPIC, DIAGNOSTICS_TOPIC,
-    MOTION_TOPIC, ROBOT_DESCRIPTION_TOPIC, latched_qos, step_qos)
+    MOTION_TOPIC, ROBOT_DESCRIPTION_TOPIC, SLOPES_AHEAD_TOPIC, latched_qos, step_qos)
 from metastable_node_common.runtime import run_node
 from rosgraph_msgs.msg import Clock
 from sensor_msgs.msg import JointState
@@ -120,7 +120,13 @@ class BipedSimNode(Node):
             from metastable_msgs.msg import StepMotion  # generated at set-up (scripts/build_interfaces.sh)
             self._motion_cls = StepMotion
             self.pub_motion = self.create_publisher(StepMotion, MOTION_TOPIC, qos)
-        self.sub_slope = self.create_subscription(Vector3Stamped, SLOPE_TOPIC, self.on_slope, qos)
+        self.slopes_ahead = bool(gp("slopes_ahead").value)
+        self._ahead: dict[int, float] = {}
+        if self.slopes_ahead:  # the slope of every step is known before its state exists
+            from metastable_msgs.msg import SlopesAhead
+            self.sub_slope = self.create_subscription(SlopesAhead, SLOPES_AHEAD_TOPIC, self.on_slopes_ahead, qos)
+        else:
+            self.sub_slope = self.create_subscription(Vector3Stamped, SLOPE_TOPIC, self.on_slope, qos)
         self.sub_choice = self.create_subscription(Vector3Stamped, CHOICE_TOPIC, self.on_choice, qos)
         self._pending_key = None
         self._pending_header = None
@@ -170,6 +176,10 @@ class BipedSimNode(Node):
           "(SimulatorSession.predict_controller).")
         d("speculate_min_confidence", 0.75, "Guess only when the predicted controller's estimated "
           "probability is at least this (a wrong guess costs a whole extra step).", fr=(0.5, 1.0))
+        d("slopes_ahead", False, "Take the slope of each step from terrain/slopes_ahead (published ahead by "
+          "terrain_node, keyed by step index) instead of waiting for terrain/slope of its state: no terrain "
+          "round trip in the loop, and the step is computed for the predicted controller while the policy "
+          "decides.")
         d("motion_rate_hz", 100.0, "Sample every step's swing phase at this rate of sim time [Hz] and publish "
           "it on biped/motion (joint states, torques, base pose); 0 = no motion.", fr=(0.0, 10000.0))
         d("qos_depth", 5000, "History depth of the step-loop topics (reliable, transient local, keep last).",
@@ -230,6 +240,24 @@ class BipedSimNode(Node):
         m.velocity = p.state[5:].tolist()
         self.pub_state.publish(m)
         self.pub_clock.publish(Clock(clock=h.stamp))
+        if self.slopes_ahead:
+            s = self._ahead.pop(p.global_step, None)
+            if s is not None:
+                self._got_slope(s)
+
+    def on_slopes_ahead(self, msg) -> None:
+        first = int(msg.first_step)
+        pending = None if self._pending_key is None or self._slope is not None else self.session.current
+        for i, v in enumerate(msg.slope):
+            g = first + i
+            if self.session.current is not None and g < self.session.current.global_step:
+                continue
+            try:
+                self._ahead[g] = online.validate_slope_rad(v, "true slope")
+            except ValueError as exc:
+                self._error(f"rejected slope ahead for step {g}: {exc}")
+        if pending is not None and pending.global_step in self._ahead:
+            self._got_slope(self._ahead.pop(pending.global_step))
 
     def _publish_motion(self, out: online.StepOutcome, header) -> None:
         """The swing phase of the step just taken, sampled (metastable.robot.step_motion)."""
@@ -306,10 +334,14 @@ class BipedSimNode(Node):
         if not self._for_pending(msg, "slope"):
             return
         try:
-            self._slope = online.validate_slope_rad(msg.vector.x, "true slope")
+            s = online.validate_slope_rad(msg.vector.x, "true slope")
         except ValueError as exc:
             self._error(f"rejected slope for {msg.header.frame_id!r}: {exc}", msg.header)
             return
+        self._got_slope(s)
+
+    def _got_slope(self, s: float) -> None:
+        self._slope = s
         if self._choice is None and self.speculate:
             guess, p = self.session.predict_controller()
             if p >= self.min_confidence:

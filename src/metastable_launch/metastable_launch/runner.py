@@ -77,6 +77,9 @@ def build_parser():
                          "'default', or a JSON file of ModelConfig options")
     ap.add_argument("--no-speculate", action="store_true",
                     help="the simulator waits for the choice before computing the step (no guess)")
+    ap.add_argument("--no-slopes-ahead", action="store_true",
+                    help="the simulator and the policy wait for the terrain's reply to every state "
+                         "(terrain/slope, terrain/lookahead) instead of reading terrain/slopes_ahead")
     ap.add_argument("--motion-rate", type=float, default=100.0,
                     help="sample each step's swing phase at this rate of sim time [Hz] for /biped/motion and the "
                          "recording's /joint_states and /tf (0 = none)")
@@ -149,14 +152,16 @@ def resolve_config(a) -> dict:
         "terrain_node": {"mean_deg": float(mean), "sigma_deg": float(sigma), "seed": int(a.seed),
                          "discretisation": a.discretisation,
                          "slope_file": str(Path(a.slope_file).resolve()) if a.slope_file else "",
-                         "lookahead_noise_deg": float(a.lookahead_noise_deg), "qos_depth": T.STEP_QOS_DEPTH},
+                         "lookahead_noise_deg": float(a.lookahead_noise_deg), "qos_depth": T.STEP_QOS_DEPTH,
+                         "ahead_steps": 0 if a.no_slopes_ahead else 512},
         "switching_policy_node": {"policy_path": str(policy.resolve()), "far_factor": float(a.far_factor),
-                                  "qos_depth": T.STEP_QOS_DEPTH},
+                                  "qos_depth": T.STEP_QOS_DEPTH, "slopes_ahead": not a.no_slopes_ahead},
         "biped_sim_node": {"gait_controller": int(a.gait_controller), "gait_slope_deg": float(a.gait_slope_deg),
                            "model_config_json": model_json, "max_steps": int(a.steps),
                            "max_falls": int(a.max_falls), "reset_on_fall": not a.no_reset_on_fall,
                            "expected_state_subscribers": 3, "start_timeout_s": float(a.discovery_timeout),
                            "speculate": not a.no_speculate, "motion_rate_hz": float(a.motion_rate),
+                           "slopes_ahead": not a.no_slopes_ahead,
                            "qos_depth": T.STEP_QOS_DEPTH},
     }
 

@@ -23,6 +23,7 @@ LOOP = (
     (loop.DISTANCE_TOPIC, "geometry_msgs/msg/Vector3Stamped", "step"),
     (loop.FALL_TOPIC, "diagnostic_msgs/msg/DiagnosticArray", "step"),
     (loop.STATS_TOPIC, "diagnostic_msgs/msg/DiagnosticArray", "step"),
+    (loop.SLOPES_AHEAD_TOPIC, "metastable_msgs/msg/SlopesAhead", "step"),
     (loop.MOTION_TOPIC, "metastable_msgs/msg/StepMotion", "step"),
     (loop.ROBOT_DESCRIPTION_TOPIC, "std_msgs/msg/String", "latched"),
     (loop.CLOCK_TOPIC.lstrip("/"), "rosgraph_msgs/msg/Clock", "step"),

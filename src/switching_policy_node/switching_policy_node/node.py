@@ -30,7 +30,7 @@ from geometry_msgs.msg import Vector3Stamped
 from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor, SetParametersResult
 from rclpy.node import Node
 from metastable_node_common.loop import (
-    STATE_TOPIC, LOOKAHEAD_TOPIC, CHOICE_TOPIC, DISTANCE_TOPIC, DIAGNOSTICS_TOPIC, step_qos)
+    STATE_TOPIC, LOOKAHEAD_TOPIC, CHOICE_TOPIC, DISTANCE_TOPIC, DIAGNOSTICS_TOPIC, SLOPES_AHEAD_TOPIC, step_qos)
 from metastable_node_common.runtime import run_node
 from sensor_msgs.msg import JointState
 
@@ -61,6 +61,14 @@ class SwitchingPolicyNode(Node):
         self.declare_parameter("qos_depth", 5000, ParameterDescriptor(
             description="History depth of the step-loop topics (reliable, transient local, keep last).",
             integer_range=[IntegerRange(from_value=10, to_value=1_000_000, step=1)], read_only=True))
+        self.declare_parameter("slopes_ahead", False, ParameterDescriptor(
+            description="Take the lookahead of each step from terrain/slopes_ahead (published ahead by "
+                        "terrain_node, keyed by the step index of the state's frame_id) instead of "
+                        "terrain/lookahead: the choice follows the state without waiting for the terrain.",
+            read_only=True))
+        self.slopes_ahead = bool(self.get_parameter("slopes_ahead").value)
+        self._ahead: dict[int, float] = {}
+        self._waiting: dict[int, int] = {}  # step index -> stamp of a state whose lookahead is not announced yet
         self.far_factor = float(self.get_parameter("far_factor").value)
         self.far_warn_period = float(self.get_parameter("far_warn_period_s").value)
         qos = step_qos(int(self.get_parameter("qos_depth").value))
@@ -77,7 +85,11 @@ class SwitchingPolicyNode(Node):
         self._load(self.get_parameter("policy_path").value, at_start=True)
         self.add_on_set_parameters_callback(self._on_set_parameters)
         self.sub_state = self.create_subscription(JointState, STATE_TOPIC, self.on_state, qos)
-        self.sub_lookahead = self.create_subscription(Vector3Stamped, LOOKAHEAD_TOPIC, self.on_lookahead, qos)
+        if self.slopes_ahead:
+            from metastable_msgs.msg import SlopesAhead  # generated at set-up (scripts/build_interfaces.sh)
+            self.sub_lookahead = self.create_subscription(SlopesAhead, SLOPES_AHEAD_TOPIC, self.on_slopes_ahead, qos)
+        else:
+            self.sub_lookahead = self.create_subscription(Vector3Stamped, LOOKAHEAD_TOPIC, self.on_lookahead, qos)
 
     # -- table -------------------------------------------------------------------------------
     def _load(self, path: str, at_start: bool = False) -> str | None:
@@ -134,7 +146,33 @@ class SwitchingPolicyNode(Node):
             return
         key = _key(msg.header)
         self._remember(self._states, key, (x, msg.header))
+        if self.slopes_ahead:
+            try:
+                g = online.parse_step_id(msg.header.frame_id)[0]
+            except ValueError as exc:
+                self._error(f"rejected pre-impact state: {exc}", msg.header)
+                del self._states[key]
+                return
+            s = self._ahead.pop(g, None)
+            if s is None:  # its slope has not been announced yet: wait for terrain/slopes_ahead
+                self._waiting[g] = key
+                return
+            self._remember(self._lookaheads, key, s)
         self._try_decide(key, t_in)
+
+    def on_slopes_ahead(self, msg) -> None:
+        t_in = time.perf_counter()
+        first = int(msg.first_step)
+        for i, v in enumerate(msg.lookahead):
+            try:
+                self._ahead[first + i] = online.validate_slope_rad(v, "lookahead slope")
+            except ValueError as exc:
+                self._error(f"rejected lookahead ahead for step {first + i}: {exc}")
+        for g, key in list(self._waiting.items()):
+            if g in self._ahead:
+                del self._waiting[g]
+                self._remember(self._lookaheads, key, self._ahead.pop(g))
+                self._try_decide(key, t_in)
 
     def on_lookahead(self, msg: Vector3Stamped) -> None:
         t_in = time.perf_counter()

@@ -5,6 +5,12 @@ A thin adapter over :class:`metastable.online.TerrainStream`. For every pre-impa
 frame_id = its step id), the lookahead on ``terrain/lookahead`` and the true slope on
 ``terrain/slope`` (geometry_msgs/Vector3Stamped, ``vector.x`` = slope [rad], positive uphill).
 The slope depends only on the seed and the global step index in the frame_id.
+
+With ``ahead_steps > 0`` it also publishes the slopes of coming steps on ``terrain/slopes_ahead``
+(metastable_msgs/SlopesAhead, keyed by global step index): steps [0, ahead_steps) at start, then
+``ahead_block`` more whenever a state comes within ``ahead_steps`` of the end of what has been
+published. A simulator and a policy that read them (their ``slopes_ahead`` parameter) never wait
+for the terrain.
 """
 
 from __future__ import annotations
@@ -16,7 +22,7 @@ from geometry_msgs.msg import Vector3Stamped
 from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor
 from rclpy.node import Node
 from metastable_node_common.loop import (
-    STATE_TOPIC, SLOPE_TOPIC, LOOKAHEAD_TOPIC, DIAGNOSTICS_TOPIC, step_qos)
+    STATE_TOPIC, SLOPE_TOPIC, LOOKAHEAD_TOPIC, DIAGNOSTICS_TOPIC, SLOPES_AHEAD_TOPIC, step_qos)
 from metastable_node_common.runtime import run_node
 from sensor_msgs.msg import JointState
 
@@ -31,7 +37,7 @@ class TerrainNode(Node):
         self._declare()
         p = {n: self.get_parameter(n).value for n in
              ("mean_deg", "sigma_deg", "seed", "discretisation", "slope_file", "replay_loop",
-              "lookahead_noise_deg", "qos_depth", "max_jump")}
+              "lookahead_noise_deg", "qos_depth", "max_jump", "ahead_steps", "ahead_block")}
         if p["slope_file"]:
             self.stream = online.TerrainStream.from_file(
                 p["slope_file"], seed=p["seed"], lookahead_noise_deg=p["lookahead_noise_deg"],
@@ -51,6 +57,15 @@ class TerrainNode(Node):
         self.errors = 0
         self.max_jump = int(p["max_jump"])
         self._highest = -1
+        self.ahead_steps = int(p["ahead_steps"])
+        self.ahead_block = int(p["ahead_block"])
+        self.ahead_end = 0  # slopes of steps [0, ahead_end) have been published ahead
+        self.pub_ahead = None
+        if self.ahead_steps > 0:
+            from metastable_msgs.msg import SlopesAhead  # generated at set-up (scripts/build_interfaces.sh)
+            self._ahead_cls = SlopesAhead
+            self.pub_ahead = self.create_publisher(SlopesAhead, SLOPES_AHEAD_TOPIC, qos)
+            self._publish_ahead(0)
         self.get_logger().info(f"terrain: {src}; lookahead noise {p['lookahead_noise_deg']:g} deg")
 
     def _declare(self):
@@ -79,6 +94,9 @@ class TerrainNode(Node):
         d("max_jump", 100000, "Reject a state whose step index is more than this beyond the largest one "
           "served so far (a corrupt step id must not make the node draw millions of slopes).",
           ir=(1, 10**8))
+        d("ahead_steps", 512, "Publish the slopes of this many steps beyond the latest state on "
+          "terrain/slopes_ahead (0 = none).", ir=(0, 10**6))
+        d("ahead_block", 256, "Steps per terrain/slopes_ahead message.", ir=(1, 10**5))
         d("qos_depth", 5000, "History depth of the step-loop topics (reliable, transient local, keep last).",
           ir=(10, 1_000_000))
 
@@ -94,6 +112,30 @@ class TerrainNode(Node):
                          KeyValue(key="stamp_ns", value=str(online.join_ns(header.stamp.sec, header.stamp.nanosec)))]
         arr.status = [st]
         self.pub_diag.publish(arr)
+
+    def _publish_ahead(self, g: int) -> None:
+        """Top up terrain/slopes_ahead until it covers steps up to g + ahead_steps."""
+        import array
+        while self.ahead_end < g + self.ahead_steps:
+            first = self.ahead_end
+            sl, la = [], []
+            for i in range(first, first + self.ahead_block):
+                try:
+                    smp = self.stream.sample(i)
+                except online.TerrainExhausted:
+                    break
+                sl.append(smp.slope_rad)
+                la.append(smp.lookahead_rad)
+            if not sl:
+                self.ahead_steps = 0  # a replayed sequence is exhausted: nothing more to announce
+                return
+            m = self._ahead_cls()
+            m.header.frame_id = "world"
+            m.first_step = first
+            m.slope = array.array("d", sl)
+            m.lookahead = array.array("d", la)
+            self.pub_ahead.publish(m)
+            self.ahead_end = first + len(sl)
 
     def on_state(self, msg: JointState) -> None:
         try:
@@ -115,6 +157,8 @@ class TerrainNode(Node):
         self.pub_lookahead.publish(la)
         self.published += 1
         self._highest = max(self._highest, g)
+        if self.pub_ahead is not None and self.ahead_steps > 0:
+            self._publish_ahead(g)
 
 
 def main(args=None) -> int:

@@ -98,3 +98,30 @@ def test_terrain_node_replays_a_file_and_rejects_bad_files(ros_graph, tmp_path):
     proc = g.start(["terrain_node", "--ros-args", "-p", f"slope_file:={bad}"], name="terrain-bad")
     assert proc.wait(30) == 2
     assert "not in the slope set" in g.output(proc)
+
+
+def test_terrain_node_publishes_the_slopes_ahead_of_the_walk(ros_graph):
+    """terrain/slopes_ahead: steps [0, ahead_steps) at start, topped up as states come; the values
+    are the per-state ones bit for bit."""
+    from metastable_msgs.msg import SlopesAhead
+    from terrain_node.node import SLOPES_AHEAD_TOPIC
+
+    g = ros_graph
+    pub, got = _probe(g)
+    ahead = []
+    g.node.create_subscription(SlopesAhead, SLOPES_AHEAD_TOPIC, ahead.append, step_qos(1000))
+    proc = g.start(["terrain_node", "--ros-args", "-p", "seed:=9", "-p", "lookahead_noise_deg:=0.5",
+                    "-p", "ahead_steps:=100", "-p", "ahead_block:=40"], name="terrain")
+    g.spin_until(lambda: pub.get_subscription_count() >= 1 and len(ahead) >= 3, 30, "the first slopes ahead")
+    assert [m.first_step for m in ahead] == [0, 40, 80]  # covers [0, 100)
+    pub.publish(_state(30, 1000))  # within 100 of the end (120): top up to cover 130
+    g.spin_until(lambda: len(ahead) >= 4 and len(got["slope"]) >= 1, 20, "the top-up")
+    g.spin_for(0.3)
+    assert [m.first_step for m in ahead] == [0, 40, 80, 120]
+    ref = online.TerrainStream(0.0, 1.0, 9, lookahead_noise_deg=0.5)
+    for m in ahead:
+        for i, (s, la) in enumerate(zip(m.slope, m.lookahead)):
+            assert s == ref.sample(m.first_step + i).slope_rad
+            assert la == ref.sample(m.first_step + i).lookahead_rad
+    assert got["slope"][0].vector.x == ahead[0].slope[30]
+    assert g.stop(proc, signal.SIGINT) == 0
