@@ -48,7 +48,7 @@ def in_process(a, policy: Path) -> dict:
             "log": log}
 
 
-def through_ros(a, policy: Path, single: bool) -> dict:
+def through_ros(a, policy: Path, single: bool, extra=()) -> dict:
     out = Path(tempfile.mkdtemp(prefix="bench-closed-loop-")) / "run"
     cmd = [sys.executable, "-m", "metastable_launch.runner", "--steps", str(a.steps), "--max-falls",
            str(a.max_falls), "--seed", str(a.seed), "--policy", str(policy), "--gait-controller",
@@ -60,6 +60,7 @@ def through_ros(a, policy: Path, single: bool) -> dict:
         cmd += ["--sigma-deg", str(a.sigma_deg)]
     if single:
         cmd.append("--single-process")
+    cmd += ["--motion-rate", str(a.motion_rate), *extra]
     t0 = time.monotonic()
     res = subprocess.run(cmd, capture_output=True, text=True, timeout=1800)
     if res.returncode != 0:
@@ -82,11 +83,15 @@ def main(argv=None) -> int:
     ap.add_argument("--gait-controller", type=int, default=1)
     ap.add_argument("--gait-slope-deg", type=float, default=0.0)
     ap.add_argument("--single-process", action="store_true", help="also time the one-process ROS graph")
+    ap.add_argument("--motion-rate", type=float, default=100.0,
+                    help="metastable-walk --motion-rate (sampled swing phases for /joint_states and /tf; 0 = off)")
+    ap.add_argument("--compare-round-trip", action="store_true",
+                    help="also time the previous protocol (metastable-walk --no-slopes-ahead)")
     a = ap.parse_args(argv)
 
     from metastable import online
     policy = Path(a.policy) if a.policy else online.default_policy_path()
-    print(f"policy {policy}, {a.steps} steps / {a.max_falls} falls, seed {a.seed}, "
+    print(f"policy {policy}, {a.steps} steps / {a.max_falls} falls, seed {a.seed}, motion {a.motion_rate:g} Hz, "
           f"{os.cpu_count()} CPUs, load {os.getloadavg()[0]:.2f}")
     ip = in_process(a, policy)
     ros = through_ros(a, policy, single=False)
@@ -100,6 +105,11 @@ def main(argv=None) -> int:
           f"p99 {ros['decision_latency_p99_ms']:.3f} ms, mean {ros['decision_latency_mean_ms']:.3f} ms")
     same = ros["decisions"] == ip["decisions"] and ros["falls"] == ip["falls"]
     print(f"same walk    : {'yes' if same else 'NO'} (decisions and falls of both runs)")
+    if a.compare_round_trip:
+        rt = through_ros(a, policy, single=False, extra=("--no-slopes-ahead",))
+        print(f"round trip   : {rt['steps_per_s']:.1f} /s = {rt['steps_per_s'] / ip['rate']:.3f} of in-process "
+              f"(terrain reply awaited every step); latency p50 {rt['decision_latency_p50_ms']:.3f} ms, "
+              f"p99 {rt['decision_latency_p99_ms']:.3f} ms")
     if a.single_process:
         sp = through_ros(a, policy, single=True)
         print(f"1 process    : {sp['steps_per_s']:.1f} /s = {sp['steps_per_s'] / ip['rate']:.3f} of in-process; "
