@@ -139,7 +139,8 @@ class BipedSimNode(Node):
         self._created = time.monotonic()
         self._timer = self.create_timer(0.01, self._wait_for_peers)
         self.get_logger().info(f"waiting for {self.expected_subscribers} subscribers of {STATE_TOPIC} "
-                               f"and publishers of {SLOPE_TOPIC}, {CHOICE_TOPIC}")
+                               f"and publishers of {SLOPES_AHEAD_TOPIC if self.slopes_ahead else SLOPE_TOPIC}, "
+                               f"{CHOICE_TOPIC}")
 
     def _declare(self):
         def d(name, default, desc, *, fr=None, ir=None):
