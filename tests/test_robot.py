@@ -30,7 +30,7 @@ def walk():
 
 def test_urdf_is_generated_from_the_model_parameters():
     for cfg in (DEFAULT_CONFIG, ModelConfig(parameter_set="hzd")):
-        p = cfg.params
+        p = robot.link_parameters(cfg)
         root = ET.fromstring(robot.urdf_xml(cfg))
         links = {ln.get("name") for ln in root.findall("link")}
         assert links == {"base_link", "left_thigh", "left_shin", "left_sole", "right_thigh", "right_shin", "right_sole"}

@@ -41,13 +41,18 @@ ROBOT_NAME = "metastable_biped"
 
 
 def _params(config):
-    """Link lengths etc.: ``config.params`` of a ModelConfig, or a dict (e.g. :func:`lengths_from_urdf`)."""
+    """Link masses, lengths, inertias and COM offsets of a ModelConfig (its parameter set with the
+    per-parameter overrides), or a dict of them (e.g. :func:`lengths_from_urdf`)."""
     if isinstance(config, dict):
         return config
     if config is None:
         from .config import DEFAULT_CONFIG
         config = DEFAULT_CONFIG
-    return config.params
+    lp = getattr(config, "link_parameters", None)  # ModelConfig with per-parameter overrides (issue F)
+    return dict(lp) if lp is not None else config.params
+
+
+link_parameters = _params
 
 
 def stance_leg(walk_step: int) -> str:
@@ -351,7 +356,7 @@ def _visual(length, sign, radius, material, rgba) -> str:
 
 
 def urdf_xml(config=None, name: str = ROBOT_NAME) -> str:
-    """URDF of the five-link biped generated from the model's parameters (``config.params``).
+    """URDF of the five-link biped generated from the model's parameters (:func:`link_parameters`).
 
     Lengths, masses, COM offsets and inertias are those the step map uses, so a changed or
     identified parameter set is what a viewer shows. The out-of-plane inertias are nominal
