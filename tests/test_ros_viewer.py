@@ -76,10 +76,15 @@ def test_recording_has_the_viewer_topics_under_stable_names(run, _session_shm_ja
     assert {tuple(m.name) for _, m in js} == {robot.JOINTS}
     assert all(len(m.effort) == 4 and len(m.velocity) == 4 for _, m in js)
     assert any(np.abs(m.effort).max() > 1.0 for _, m in js)  # the applied torques
-    # ~100 Hz of sim time: one sample per 10 ms between the first and the last state
+    # 100 Hz of sim time: every step's samples ~10 ms apart, all of them on /joint_states
     states = msgs["/biped/pre_impact_state"]
     span = (_ns(states[-1][1].header) - _ns(states[0][1].header)) * 1e-9
-    assert 0.9 * 100 * span < len(js) <= 100 * span + len(states)
+    motions = [m for _, m in msgs["/biped/motion"]]
+    assert len(js) == sum(len(m.sample_offset_ns) for m in motions) > 0.9 * 100 * span
+    for m in motions:  # (a step failing at its impact has no swing phase, hence no samples)
+        d = np.diff(np.asarray(m.sample_offset_ns)) * 1e-9
+        assert len(m.sample_offset_ns) == 0 or m.sample_offset_ns[0] == 0
+        assert np.all((d > 0.005) & (d < 0.015))
     # markers in frame world: the ground walked and the ground of the step being taken
     mk = msgs["/terrain/markers"][-1][1].markers
     assert {m.ns for m in mk} == {"ground_walked", "ground_ahead"} and all(m.header.frame_id == "world" for m in mk)
