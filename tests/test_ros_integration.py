@@ -256,9 +256,9 @@ def test_bad_input_into_a_running_loop_changes_nothing(table, tmp_path, ros_grap
         ("/biped/pre_impact_state", JointState), ("/terrain/lookahead", Vector3Stamped),
         ("/terrain/slope", Vector3Stamped), ("/policy/choice", Vector3Stamped),
         ("/terrain/slopes_ahead", SlopesAhead))}
-    # subscribers besides the recorder: terrain + policy (state), simulator (choice), simulator +
+    # subscribers besides the recorder: policy (state), simulator (choice), simulator +
     # policy (slopes ahead); the stamped slope and lookahead are only recorded in this protocol
-    need = {"/biped/pre_impact_state": 3, "/terrain/lookahead": 1, "/terrain/slope": 1, "/policy/choice": 2,
+    need = {"/biped/pre_impact_state": 2, "/terrain/lookahead": 1, "/terrain/slope": 1, "/policy/choice": 2,
             "/terrain/slopes_ahead": 3}
     g.spin_until(lambda: all(p.get_subscription_count() >= need[t] for t, p in pubs.items()), 30,
                  "the loop's nodes")

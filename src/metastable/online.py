@@ -93,11 +93,11 @@ def validate_controller(controller) -> int:
 
 
 def format_step_id(global_step: int, walk: int, walk_step: int) -> str:
-    """Step identifier carried in ``header.frame_id`` of every step-loop message.
+    """Human-readable step identifier: ``"step/<global_step>/walk/<walk>/walk_step/<walk_step>"``.
 
-    ``"step/<global_step>/walk/<walk>/walk_step/<walk_step>"``. The header *stamp* (sim time) is
-    the join key; this string repeats the indices for people, the terrain (which serves slopes by
-    global step) and recordings.
+    Used in logs and diagnostics. The header *stamp* (sim time) is the join key of the step-loop
+    messages and ``biped/step_info`` names the step of each stamp; recordings made before that
+    topic existed carry this string in ``header.frame_id``.
     """
     return f"step/{int(global_step)}/walk/{int(walk)}/walk_step/{int(walk_step)}"
 

@@ -8,8 +8,9 @@ the last complete chunk (:func:`read_recording` does this automatically) and
 :func:`recover_recording` rewrites it as a complete bag.
 
 The per-step table joins the messages of each step by header stamp (the sim time of the
-pre-impact state), never by arrival order; the step indices come from the state's frame_id
-(``step/<g>/walk/<w>/walk_step/<k>``, see :func:`metastable.online.format_step_id`).
+pre-impact state), never by arrival order; the step indices come from ``/biped/step_info`` of
+the same stamp (recordings made before it existed: from the state's frame_id
+``step/<g>/walk/<w>/walk_step/<k>``, see :func:`metastable.online.format_step_id`).
 
 Command line: :func:`inspect_main` (``metastable inspect RECORDING [--plot out.png]``).
 """
@@ -28,6 +29,8 @@ import numpy as np
 from .online import STATE_DIM, join_ns, parse_step_id
 
 STATE_TOPIC = "/biped/pre_impact_state"
+STEP_INFO_TOPIC = "/biped/step_info"
+SLOPES_AHEAD_TOPIC = "/terrain/slopes_ahead"
 SLOPE_TOPIC = "/terrain/slope"
 LOOKAHEAD_TOPIC = "/terrain/lookahead"
 CHOICE_TOPIC = "/policy/choice"
@@ -88,7 +91,7 @@ def _mcap_file(path: Path) -> Path:
     return files[0]
 
 
-STEP_TABLE_TOPICS = (STATE_TOPIC, SLOPE_TOPIC, LOOKAHEAD_TOPIC, CHOICE_TOPIC, DISTANCE_TOPIC, FALL_TOPIC,
+STEP_TABLE_TOPICS = (STEP_INFO_TOPIC, SLOPES_AHEAD_TOPIC, STATE_TOPIC, SLOPE_TOPIC, LOOKAHEAD_TOPIC, CHOICE_TOPIC, DISTANCE_TOPIC, FALL_TOPIC,
                      STATS_TOPIC, DIAGNOSTICS_TOPIC)
 """Topics the per-step table is built from (the viewer topics, ~100 messages a step, are not read)."""
 
@@ -313,6 +316,7 @@ def step_table(rec: RawRecording) -> StepTable:
     by = {}
     for topic in (SLOPE_TOPIC, LOOKAHEAD_TOPIC, CHOICE_TOPIC, DISTANCE_TOPIC, FALL_TOPIC):
         by[topic] = {_stamp_ns(m): m for _, m in rec.get(topic)}
+    info = {_stamp_ns(m): (int(m.global_step), int(m.walk), int(m.walk_step)) for _, m in rec.get(STEP_INFO_TOPIC)}
     rows = []
     seen = set()
     for t_log, m in states:
@@ -320,10 +324,13 @@ def step_table(rec: RawRecording) -> StepTable:
         if key in seen:
             continue
         seen.add(key)
-        try:
-            g, w, k = parse_step_id(m.header.frame_id)
-        except ValueError:
-            g, w, k = -1, -1, -1
+        if key in info:  # biped/step_info names the step of this stamp
+            g, w, k = info[key]
+        else:  # recordings before step_info carried the step id in the state's frame_id
+            try:
+                g, w, k = parse_step_id(m.header.frame_id)
+            except ValueError:
+                g, w, k = -1, -1, -1
         x = np.concatenate([np.asarray(m.position, dtype=float), np.asarray(m.velocity, dtype=float)])
         if x.size != STATE_DIM:
             x = np.full(STATE_DIM, np.nan)
@@ -359,6 +366,20 @@ def step_table(rec: RawRecording) -> StepTable:
         if (m := by[FALL_TOPIC].get(key)) is not None:
             tab.fell[i] = True
             tab.reason[i] = m.status[0].message if m.status else "fall"
+    # with slopes ahead the loop used the announced values: a step whose stamped echo was not
+    # recorded (the terrain stopped first) takes its slope from /terrain/slopes_ahead, by index
+    ahead_s, ahead_l = {}, {}
+    for _, m in rec.get(SLOPES_AHEAD_TOPIC):
+        for i, (sl, la) in enumerate(zip(m.slope, m.lookahead)):
+            ahead_s.setdefault(int(m.first_step) + i, float(sl))
+            ahead_l.setdefault(int(m.first_step) + i, float(la))
+    if ahead_s:
+        for i in range(n):
+            g = int(tab.step[i])
+            if np.isnan(tab.slope_rad[i]) and g in ahead_s:
+                tab.slope_rad[i] = ahead_s[g]
+            if np.isnan(tab.lookahead_rad[i]) and g in ahead_l:
+                tab.lookahead_rad[i] = ahead_l[g]
     for _, m in rec.get(STATS_TOPIC):
         for st in m.status:
             tab.walks.append(_kv(st) | {"message": st.message})

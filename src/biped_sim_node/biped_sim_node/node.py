@@ -6,9 +6,11 @@ first pre-impact state; for each state it waits for the true slope (``terrain/sl
 controller (``policy/choice``) carrying *that state's* header stamp, applies the step and
 publishes the next state. Messages (all with the header of the state they belong to):
 
+- ``biped/step_info`` (metastable_msgs/StepInfo): global step, walk and walk step of the state
+  that follows, same stamp, frame_id ``odom``;
 - ``biped/pre_impact_state`` (sensor_msgs/JointState): position = q1..q5 [rad], velocity =
   dq1..dq5 [rad/s], names :data:`metastable.online.JOINT_NAMES`; header.stamp = sim time of the
-  state, header.frame_id = ``step/<g>/walk/<w>/walk_step/<k>``;
+  state (the step's join key), header.frame_id = ``base_link``;
 - ``/clock`` (rosgraph_msgs/Clock): the sim time of each new state;
 - ``biped/fall`` (diagnostic_msgs/DiagnosticArray): a step from that state failed; status
   message = the failure reason (``metastable.step.FAILURE_REASONS``);
@@ -37,7 +39,8 @@ from rclpy.exceptions import ParameterUninitializedException
 from rclpy.node import Node
 from metastable_node_common.loop import (
     STATE_TOPIC, SLOPE_TOPIC, CHOICE_TOPIC, FALL_TOPIC, STATS_TOPIC, CLOCK_TOPIC, DIAGNOSTICS_TOPIC,
-    MOTION_TOPIC, ROBOT_DESCRIPTION_TOPIC, SLOPES_AHEAD_TOPIC, latched_qos, step_qos)
+    MOTION_TOPIC, ROBOT_DESCRIPTION_TOPIC, SLOPES_AHEAD_TOPIC, STEP_INFO_TOPIC, ROBOT_FRAME, latched_qos,
+    step_qos)
 from metastable_node_common.runtime import run_node
 from rosgraph_msgs.msg import Clock
 from sensor_msgs.msg import JointState
@@ -77,6 +80,7 @@ class BipedSimNode(Node):
         self._declare()
         gp = self.get_parameter
         self.expected_subscribers = int(gp("expected_state_subscribers").value)
+        self.expected_info_subscribers = int(gp("expected_step_info_subscribers").value)
         self.start_timeout = float(gp("start_timeout_s").value)
         self.stall_warn = float(gp("stall_warn_s").value)
         self.speculate = bool(gp("speculate").value)
@@ -106,6 +110,9 @@ class BipedSimNode(Node):
             self.get_logger().info(f"walks start from {src} (model {config.model_hash()}, "
                                    f"ready in {time.monotonic() - t0:.1f} s)")
         qos = step_qos(int(gp("qos_depth").value))
+        from metastable_msgs.msg import StepInfo  # generated at set-up (scripts/build_interfaces.sh)
+        self._step_info_cls = StepInfo
+        self.pub_step_info = self.create_publisher(StepInfo, STEP_INFO_TOPIC, qos)
         self.pub_state = self.create_publisher(JointState, STATE_TOPIC, qos)
         self.pub_clock = self.create_publisher(Clock, CLOCK_TOPIC, qos)
         self.pub_fall = self.create_publisher(DiagnosticArray, FALL_TOPIC, qos)
@@ -130,6 +137,7 @@ class BipedSimNode(Node):
         self.sub_choice = self.create_subscription(Vector3Stamped, CHOICE_TOPIC, self.on_choice, qos)
         self._pending_key = None
         self._pending_header = None
+        self._pending_id = ""
         self._slope = None
         self._choice = None
         self._since = time.monotonic()
@@ -138,7 +146,8 @@ class BipedSimNode(Node):
         self.errors = 0
         self._created = time.monotonic()
         self._timer = self.create_timer(0.01, self._wait_for_peers)
-        self.get_logger().info(f"waiting for {self.expected_subscribers} subscribers of {STATE_TOPIC} "
+        self.get_logger().info(f"waiting for {self.expected_subscribers} subscribers of {STATE_TOPIC}, "
+                               f"{self.expected_info_subscribers} of {STEP_INFO_TOPIC} "
                                f"and publishers of {SLOPES_AHEAD_TOPIC if self.slopes_ahead else SLOPE_TOPIC}, "
                                f"{CHOICE_TOPIC}")
 
@@ -165,8 +174,10 @@ class BipedSimNode(Node):
         d("max_steps", 0, "Stop after this many successful steps in total (0 = no limit).", ir=(0, 2**62))
         d("max_falls", 0, "Stop after this many falls (0 = no limit).", ir=(0, 2**62))
         d("reset_on_fall", True, "After a fall start a new walk from the initial state (else stop).")
-        d("expected_state_subscribers", 3, "Do not take step 1 before this many subscribers (terrain, policy, "
-          "recorder) are matched on biped/pre_impact_state.", ir=(0, 1000))
+        d("expected_state_subscribers", 2, "Do not take step 1 before this many subscribers (policy, recorder) "
+          "are matched on biped/pre_impact_state.", ir=(0, 1000))
+        d("expected_step_info_subscribers", 3, "... and this many (terrain, policy, recorder) on biped/step_info.",
+          ir=(0, 1000))
         d("start_timeout_s", 0.0, "Give up (log an error, exit 1) if the peers are not matched within this "
           "time [s]; 0 = wait forever.", fr=(0.0, 1e6))
         d("stall_warn_s", 5.0, "Warn when the inputs of a step have not arrived within this time [s].",
@@ -192,13 +203,16 @@ class BipedSimNode(Node):
             self._watchdog()
             return
         subs = self.pub_state.get_subscription_count()
-        ok = (subs >= self.expected_subscribers and self.sub_slope.get_publisher_count() >= 1
+        info_subs = self.pub_step_info.get_subscription_count()
+        ok = (subs >= self.expected_subscribers and info_subs >= self.expected_info_subscribers
+              and self.sub_slope.get_publisher_count() >= 1
               and self.sub_choice.get_publisher_count() >= 1)
         if not ok:
             if self.start_timeout and time.monotonic() - self._created > self.start_timeout:
                 self.get_logger().error(
                     f"peers not matched within {self.start_timeout:g} s: {subs}/{self.expected_subscribers} "
-                    f"state subscribers, {self.sub_slope.get_publisher_count()} slope and "
+                    f"state and {info_subs}/{self.expected_info_subscribers} step-info subscribers, "
+                    f"{self.sub_slope.get_publisher_count()} slope and "
                     f"{self.sub_choice.get_publisher_count()} choice publishers")
                 raise SystemExit(1)
             return
@@ -215,7 +229,7 @@ class BipedSimNode(Node):
         if waited > self.stall_warn:
             self._warned = True
             missing = [n for n, v in (("slope", self._slope), ("choice", self._choice)) if v is None]
-            self.get_logger().warning(f"step {self._pending_header.frame_id!r} has waited {waited:.1f} s "
+            self.get_logger().warning(f"step {self._pending_id!r} has waited {waited:.1f} s "
                                       f"for its {' and '.join(missing)}")
 
     # -- publishing --------------------------------------------------------------------------
@@ -223,7 +237,7 @@ class BipedSimNode(Node):
         sec, ns = online.split_ns(p.sim_time_ns)
         h = JointState().header
         h.stamp = Time(sec=sec, nanosec=ns)
-        h.frame_id = online.format_step_id(p.global_step, p.walk, p.walk_step)
+        h.frame_id = ROBOT_FRAME
         return h
 
     def _publish_state(self, p: online.PreImpact):
@@ -234,6 +248,11 @@ class BipedSimNode(Node):
         self._choice = None
         self._since = time.monotonic()
         self._warned = False
+        info = self._step_info_cls(global_step=p.global_step, walk=p.walk, walk_step=p.walk_step)
+        info.header.stamp = h.stamp
+        info.header.frame_id = robot.ODOM_FRAME
+        self.pub_step_info.publish(info)
+        self._pending_id = online.format_step_id(p.global_step, p.walk, p.walk_step)
         m = JointState()
         m.header = h
         m.name = list(online.JOINT_NAMES)
@@ -323,11 +342,12 @@ class BipedSimNode(Node):
     # -- inputs ------------------------------------------------------------------------------
     def _for_pending(self, msg, what: str) -> bool:
         key = _key(msg.header)
-        if key == self._pending_key and msg.header.frame_id == self._pending_header.frame_id:
+        if key == self._pending_key:
             return True
         if self._pending_key is None or key > self._pending_key:
-            self._error(f"{what} for {msg.header.frame_id!r} (stamp {key} ns) does not belong to the step "
-                        f"awaiting inputs ({self._pending_header.frame_id if self._pending_header else 'none'}); "
+            pending = (f"{self._pending_id}, stamp {self._pending_key} ns" if self._pending_key is not None
+                       else "none")
+            self._error(f"{what} with stamp {key} ns does not belong to the step awaiting inputs ({pending}); "
                         f"ignored", msg.header)
         return False  # older stamps: a late duplicate, silently ignored
 
@@ -337,7 +357,7 @@ class BipedSimNode(Node):
         try:
             s = online.validate_slope_rad(msg.vector.x, "true slope")
         except ValueError as exc:
-            self._error(f"rejected slope for {msg.header.frame_id!r}: {exc}", msg.header)
+            self._error(f"rejected slope for {self._pending_id}: {exc}", msg.header)
             return
         self._got_slope(s)
 
@@ -355,7 +375,7 @@ class BipedSimNode(Node):
         try:
             self._choice = online.validate_controller(msg.vector.x)
         except ValueError as exc:
-            self._error(f"rejected choice for {msg.header.frame_id!r}: {exc}", msg.header)
+            self._error(f"rejected choice for {self._pending_id}: {exc}", msg.header)
             return
         self._try_step()
 

@@ -14,7 +14,7 @@ from rosgraph_msgs.msg import Clock
 from sensor_msgs.msg import JointState
 
 from biped_sim_node.node import (CHOICE_TOPIC, CLOCK_TOPIC, FALL_TOPIC, SLOPE_TOPIC, STATE_TOPIC,
-                                 STATS_TOPIC, step_qos)
+                                 STATS_TOPIC, STEP_INFO_TOPIC, step_qos)
 from metastable import online
 
 pytestmark = pytest.mark.ros
@@ -36,8 +36,12 @@ class Peer:
         self.controllers = controllers
         self.auto = auto
         self.states, self.falls, self.stats, self.clock, self.diag = [], [], [], [], []
+        self.infos = {}  # stamp -> (global step, walk, walk step) from biped/step_info
+        self._unanswered = {}
         self.pub_slope = g.node.create_publisher(Vector3Stamped, SLOPE_TOPIC, qos)
         self.pub_choice = g.node.create_publisher(Vector3Stamped, CHOICE_TOPIC, qos)
+        from metastable_msgs.msg import StepInfo
+        g.node.create_subscription(StepInfo, STEP_INFO_TOPIC, self.on_info, qos)
         g.node.create_subscription(JointState, STATE_TOPIC, self.on_state, qos)
         g.node.create_subscription(DiagnosticArray, FALL_TOPIC, self.falls.append, qos)
         g.node.create_subscription(DiagnosticArray, STATS_TOPIC, self.stats.append, qos)
@@ -56,12 +60,24 @@ class Peer:
             m.vector.x = float(controller)
             self.pub_choice.publish(m)
 
+    def on_info(self, m):
+        key = _stamp(m.header)
+        self.infos[key] = (int(m.global_step), int(m.walk), int(m.walk_step))
+        if key in self._unanswered:
+            self._answer(self._unanswered.pop(key))
+
     def on_state(self, m):
         self.states.append(m)
         if self.auto:
-            g, _, _ = online.parse_step_id(m.header.frame_id)
-            self.send(m.header, math.radians(self.slopes[g % len(self.slopes)]),
-                      self.controllers[g % len(self.controllers)])
+            if _stamp(m.header) in self.infos:
+                self._answer(m)
+            else:  # the step's info comes on another topic: answer once it is here
+                self._unanswered[_stamp(m.header)] = m
+
+    def _answer(self, m):
+        g = self.infos[_stamp(m.header)][0]
+        self.send(m.header, math.radians(self.slopes[g % len(self.slopes)]),
+                  self.controllers[g % len(self.controllers)])
 
 
 def test_sim_node_walks_like_the_session_and_rejects_bad_inputs(ros_graph):
@@ -71,7 +87,8 @@ def test_sim_node_walks_like_the_session_and_rejects_bad_inputs(ros_graph):
     controllers = [1] * 400
     peer = Peer(g, slopes, controllers, auto=False)
     sim = g.start(["biped_sim_node", "--ros-args", "-p", f"gait_slope_deg:={GAIT_SLOPE_DEG}",
-                   "-p", "max_steps:=150", "-p", "max_falls:=3", "-p", "expected_state_subscribers:=2"],
+                   "-p", "max_steps:=150", "-p", "max_falls:=3", "-p", "expected_state_subscribers:=2",
+                   "-p", "expected_step_info_subscribers:=1"],
                   name="sim")
     # only one subscriber (this probe) but two expected: no step may be taken
     g.spin_for(4.0)
@@ -79,7 +96,8 @@ def test_sim_node_walks_like_the_session_and_rejects_bad_inputs(ros_graph):
     extra = g.node.create_subscription(JointState, STATE_TOPIC, lambda m: None, step_qos(1000))
     g.spin_until(lambda: len(peer.states) == 1, 60, "the first state once the peers are matched")
     first = peer.states[0]
-    assert first.header.frame_id == online.format_step_id(0, 0, 0)
+    g.spin_until(lambda: _stamp(first.header) in peer.infos, 20, "the first step's info")
+    assert first.header.frame_id == "base_link" and peer.infos[_stamp(first.header)] == (0, 0, 0)
     assert _stamp(first.header) == 0 and list(first.name) == list(online.JOINT_NAMES)
 
     # bad inputs for step 0: each is rejected with an error, no step is taken
@@ -122,7 +140,8 @@ def test_sim_node_walks_like_the_session_and_rejects_bad_inputs(ros_graph):
     assert len(peer.states) == len(ref_states)
     assert np.array_equal(got, np.array(ref_states)), "states differ from the in-process session"
     assert [_stamp(m.header) for m in peer.states] == ref_stamps
-    assert [m.header.frame_id for m in peer.states] == ref_ids
+    assert [online.format_step_id(*peer.infos[_stamp(m.header)]) for m in peer.states] == ref_ids
+    assert {m.header.frame_id for m in peer.states} == {"base_link"}
     assert [(_stamp(m.header), m.status[0].message) for m in peer.falls] == ref_falls
     assert [_stamp(m.header) for m in peer.states] == [online.join_ns(c.clock.sec, c.clock.nanosec)
                                                        for c in peer.clock]

@@ -12,6 +12,6 @@ foreach(dep geometry_msgs std_msgs builtin_interfaces)
       INTERFACE_INCLUDE_DIRECTORIES "${Python3_INCLUDE_DIRS}")
   endif()
 endforeach()
-rosidl_generate_interfaces(${PROJECT_NAME} "msg/StepMotion.msg" "msg/SlopesAhead.msg"
+rosidl_generate_interfaces(${PROJECT_NAME} "msg/StepMotion.msg" "msg/SlopesAhead.msg" "msg/StepInfo.msg"
   DEPENDENCIES std_msgs geometry_msgs)
 ament_package()

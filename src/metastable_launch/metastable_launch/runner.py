@@ -159,7 +159,7 @@ def resolve_config(a) -> dict:
         "biped_sim_node": {"gait_controller": int(a.gait_controller), "gait_slope_deg": float(a.gait_slope_deg),
                            "model_config_json": model_json, "max_steps": int(a.steps),
                            "max_falls": int(a.max_falls), "reset_on_fall": not a.no_reset_on_fall,
-                           "expected_state_subscribers": 3, "start_timeout_s": float(a.discovery_timeout),
+                           "expected_state_subscribers": 2, "expected_step_info_subscribers": 3, "start_timeout_s": float(a.discovery_timeout),
                            "speculate": not a.no_speculate, "motion_rate_hz": float(a.motion_rate),
                            "slopes_ahead": not a.no_slopes_ahead,
                            "qos_depth": T.STEP_QOS_DEPTH},

@@ -16,6 +16,7 @@ STEP_QOS_DEPTH = 5000
 # last STEP_QOS_DEPTH; "diagnostics": reliable, volatile, keep last 100; "latched": reliable,
 # transient local, keep last 1 (/robot_description).
 LOOP = (
+    (loop.STEP_INFO_TOPIC, "metastable_msgs/msg/StepInfo", "step"),
     (loop.STATE_TOPIC, "sensor_msgs/msg/JointState", "step"),
     (loop.LOOKAHEAD_TOPIC, "geometry_msgs/msg/Vector3Stamped", "step"),
     (loop.SLOPE_TOPIC, "geometry_msgs/msg/Vector3Stamped", "step"),

@@ -9,6 +9,7 @@ from __future__ import annotations
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 
 STATE_TOPIC = "biped/pre_impact_state"
+STEP_INFO_TOPIC = "biped/step_info"
 SLOPE_TOPIC = "terrain/slope"
 LOOKAHEAD_TOPIC = "terrain/lookahead"
 CHOICE_TOPIC = "policy/choice"
@@ -20,6 +21,11 @@ MOTION_TOPIC = "biped/motion"
 ROBOT_DESCRIPTION_TOPIC = "robot_description"
 CLOCK_TOPIC = "/clock"
 DIAGNOSTICS_TOPIC = "/diagnostics"
+
+# header.frame_id of the step-loop messages (real frames of metastable.robot; the step itself is
+# identified by the header stamp and named on STEP_INFO_TOPIC)
+ROBOT_FRAME = "base_link"
+GROUND_FRAME = "world"
 
 
 def step_qos(depth: int) -> QoSProfile:

@@ -30,7 +30,8 @@ from geometry_msgs.msg import Vector3Stamped
 from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor, SetParametersResult
 from rclpy.node import Node
 from metastable_node_common.loop import (
-    STATE_TOPIC, LOOKAHEAD_TOPIC, CHOICE_TOPIC, DISTANCE_TOPIC, DIAGNOSTICS_TOPIC, SLOPES_AHEAD_TOPIC, step_qos)
+    STATE_TOPIC, LOOKAHEAD_TOPIC, CHOICE_TOPIC, DISTANCE_TOPIC, DIAGNOSTICS_TOPIC, SLOPES_AHEAD_TOPIC,
+    STEP_INFO_TOPIC, step_qos)
 from metastable_node_common.runtime import run_node
 from sensor_msgs.msg import JointState
 
@@ -63,7 +64,7 @@ class SwitchingPolicyNode(Node):
             integer_range=[IntegerRange(from_value=10, to_value=1_000_000, step=1)], read_only=True))
         self.declare_parameter("slopes_ahead", False, ParameterDescriptor(
             description="Take the lookahead of each step from terrain/slopes_ahead (published ahead by "
-                        "terrain_node, keyed by the step index of the state's frame_id) instead of "
+                        "terrain_node, keyed by the step index that biped/step_info gives the state's stamp) instead of "
                         "terrain/lookahead: the choice follows the state without waiting for the terrain.",
             read_only=True))
         self.slopes_ahead = bool(self.get_parameter("slopes_ahead").value)
@@ -86,8 +87,10 @@ class SwitchingPolicyNode(Node):
         self.add_on_set_parameters_callback(self._on_set_parameters)
         self.sub_state = self.create_subscription(JointState, STATE_TOPIC, self.on_state, qos)
         if self.slopes_ahead:
-            from metastable_msgs.msg import SlopesAhead  # generated at set-up (scripts/build_interfaces.sh)
+            from metastable_msgs.msg import SlopesAhead, StepInfo  # generated at set-up (scripts/build_interfaces.sh)
             self.sub_lookahead = self.create_subscription(SlopesAhead, SLOPES_AHEAD_TOPIC, self.on_slopes_ahead, qos)
+            self._step_of: OrderedDict[int, int] = OrderedDict()  # stamp -> global step (biped/step_info)
+            self.sub_step_info = self.create_subscription(StepInfo, STEP_INFO_TOPIC, self.on_step_info, qos)
         else:
             self.sub_lookahead = self.create_subscription(Vector3Stamped, LOOKAHEAD_TOPIC, self.on_lookahead, qos)
 
@@ -142,22 +145,31 @@ class SwitchingPolicyNode(Node):
         try:
             x = online.state_from_joint_arrays(msg.name, msg.position, msg.velocity)
         except ValueError as exc:
-            self._error(f"rejected pre-impact state {msg.header.frame_id!r}: {exc}", msg.header)
+            self._error(f"rejected pre-impact state at stamp {_key(msg.header)} ns: {exc}", msg.header)
             return
         key = _key(msg.header)
         self._remember(self._states, key, (x, msg.header))
         if self.slopes_ahead:
-            try:
-                g = online.parse_step_id(msg.header.frame_id)[0]
-            except ValueError as exc:
-                self._error(f"rejected pre-impact state: {exc}", msg.header)
-                del self._states[key]
-                return
-            s = self._ahead.pop(g, None)
-            if s is None:  # its slope has not been announced yet: wait for terrain/slopes_ahead
-                self._waiting[g] = key
-                return
-            self._remember(self._lookaheads, key, s)
+            self._resolve(key, t_in)
+            return
+        self._try_decide(key, t_in)
+
+    def on_step_info(self, msg) -> None:
+        t_in = time.perf_counter()
+        key = _key(msg.header)
+        self._remember(self._step_of, key, int(msg.global_step))
+        self._resolve(key, t_in)
+
+    def _resolve(self, key: int, t_in: float) -> None:
+        """State and step info of ``key`` both here: its lookahead from the slopes ahead, then decide."""
+        if key not in self._states or key not in self._step_of:
+            return
+        g = self._step_of.pop(key)
+        s = self._ahead.pop(g, None)
+        if s is None:  # its slope has not been announced yet: wait for terrain/slopes_ahead
+            self._waiting[g] = key
+            return
+        self._remember(self._lookaheads, key, s)
         self._try_decide(key, t_in)
 
     def on_slopes_ahead(self, msg) -> None:
@@ -179,7 +191,7 @@ class SwitchingPolicyNode(Node):
         try:
             s = online.validate_slope_rad(msg.vector.x, "lookahead slope")
         except ValueError as exc:
-            self._error(f"rejected lookahead {msg.header.frame_id!r}: {exc}", msg.header)
+            self._error(f"rejected lookahead at stamp {_key(msg.header)} ns: {exc}", msg.header)
             return
         key = _key(msg.header)
         self._remember(self._lookaheads, key, s)
@@ -193,12 +205,12 @@ class SwitchingPolicyNode(Node):
         del self._states[key]
         x, header = st
         if self.agent is None:
-            self._error(f"no policy table loaded: no choice for {header.frame_id!r}", header)
+            self._error(f"no policy table loaded: no choice at stamp {_key(header)} ns", header)
             return
         try:
             dec = self.agent.decide(x, slope)
         except ValueError as exc:
-            self._error(f"no choice for {header.frame_id!r}: {exc}", header)
+            self._error(f"no choice at stamp {_key(header)} ns: {exc}", header)
             return
         ch = Vector3Stamped()
         ch.header = header
@@ -220,7 +232,7 @@ class SwitchingPolicyNode(Node):
             if now - self._last_far_warn >= self.far_warn_period:
                 self._last_far_warn = now
                 self.get_logger().warning(
-                    f"state {header.frame_id!r} is far from the mesh: squared weighted distance "
+                    f"state at stamp {_key(header)} ns is far from the mesh: squared weighted distance "
                     f"{dec.distance:.4g} > {self.agent.far_distance:.4g} ({self.far_count} far states so far)")
 
 

@@ -1,10 +1,11 @@
 """terrain_node: the slope of every step, for the simulator (true) and the policy (lookahead).
 
-A thin adapter over :class:`metastable.online.TerrainStream`. For every pre-impact state on
-``biped/pre_impact_state`` it publishes, with the state's header (stamp = sim time of that state,
-frame_id = its step id), the lookahead on ``terrain/lookahead`` and the true slope on
-``terrain/slope`` (geometry_msgs/Vector3Stamped, ``vector.x`` = slope [rad], positive uphill).
-The slope depends only on the seed and the global step index in the frame_id.
+A thin adapter over :class:`metastable.online.TerrainStream`. For every step announced on
+``biped/step_info`` (metastable_msgs/StepInfo: the global step index of the coming pre-impact
+state and its stamp) it publishes, with the step's stamp and frame_id ``world``, the lookahead on
+``terrain/lookahead`` and the true slope on ``terrain/slope`` (geometry_msgs/Vector3Stamped,
+``vector.x`` = slope [rad], positive uphill). The slope depends only on the seed and the global
+step index.
 
 With ``ahead_steps > 0`` it also publishes the slopes of coming steps on ``terrain/slopes_ahead``
 (metastable_msgs/SlopesAhead, keyed by global step index): steps [0, ahead_steps) at start, then
@@ -22,10 +23,9 @@ from geometry_msgs.msg import Vector3Stamped
 from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor
 from rclpy.node import Node
 from metastable_node_common.loop import (
-    STATE_TOPIC, SLOPE_TOPIC, LOOKAHEAD_TOPIC, DIAGNOSTICS_TOPIC, SLOPES_AHEAD_TOPIC, step_qos)
+    STATE_TOPIC, STEP_INFO_TOPIC, SLOPE_TOPIC, LOOKAHEAD_TOPIC, DIAGNOSTICS_TOPIC, SLOPES_AHEAD_TOPIC,
+    GROUND_FRAME, step_qos)
 from metastable_node_common.runtime import run_node
-from sensor_msgs.msg import JointState
-
 from metastable import online, terrain
 
 PROG = "terrain_node"
@@ -52,7 +52,8 @@ class TerrainNode(Node):
         self.pub_lookahead = self.create_publisher(Vector3Stamped, LOOKAHEAD_TOPIC, qos)
         self.pub_slope = self.create_publisher(Vector3Stamped, SLOPE_TOPIC, qos)
         self.pub_diag = self.create_publisher(DiagnosticArray, DIAGNOSTICS_TOPIC, 100)
-        self.sub_state = self.create_subscription(JointState, STATE_TOPIC, self.on_state, qos)
+        from metastable_msgs.msg import StepInfo  # generated at set-up (scripts/build_interfaces.sh)
+        self.sub_state = self.create_subscription(StepInfo, STEP_INFO_TOPIC, self.on_step, qos)
         self.published = 0
         self.errors = 0
         self.max_jump = int(p["max_jump"])
@@ -137,16 +138,18 @@ class TerrainNode(Node):
             self.pub_ahead.publish(m)
             self.ahead_end = first + len(sl)
 
-    def on_state(self, msg: JointState) -> None:
+    def on_step(self, msg) -> None:
+        g = int(msg.global_step)
+        step_id = online.format_step_id(g, msg.walk, msg.walk_step)
         try:
-            g, _, _ = online.parse_step_id(msg.header.frame_id)
             if g > self._highest + self.max_jump:
                 raise ValueError(f"step {g} is more than max_jump={self.max_jump} beyond the last step "
                                  f"served ({self._highest})")
             smp = self.stream.sample(g)
         except (ValueError, online.TerrainExhausted) as exc:
-            self._error(f"no slope for pre-impact state (frame_id {msg.header.frame_id!r}): {exc}", msg.header)
+            self._error(f"no slope for {step_id}: {exc}", msg.header)
             return
+        msg.header.frame_id = GROUND_FRAME
         sl = Vector3Stamped()
         sl.header = msg.header
         sl.vector.x = smp.slope_rad

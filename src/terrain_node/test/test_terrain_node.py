@@ -9,29 +9,28 @@ import pytest
 from builtin_interfaces.msg import Time
 from diagnostic_msgs.msg import DiagnosticArray
 from geometry_msgs.msg import Vector3Stamped
-from sensor_msgs.msg import JointState
 
 from metastable import online
-from terrain_node.node import LOOKAHEAD_TOPIC, SLOPE_TOPIC, STATE_TOPIC, step_qos
+from terrain_node.node import LOOKAHEAD_TOPIC, SLOPE_TOPIC, STEP_INFO_TOPIC, step_qos
 
 pytestmark = pytest.mark.ros
 
 
-def _state(g: int, t_ns: int, frame_id: str | None = None) -> JointState:
-    m = JointState()
+def _state(g: int, t_ns: int):
+    """The step info biped_sim_node publishes before the pre-impact state of step g."""
+    from metastable_msgs.msg import StepInfo
+    m = StepInfo(global_step=g, walk=0, walk_step=g)
     sec, ns = online.split_ns(t_ns)
     m.header.stamp = Time(sec=sec, nanosec=ns)
-    m.header.frame_id = online.format_step_id(g, 0, g) if frame_id is None else frame_id
-    m.name = list(online.JOINT_NAMES)
-    m.position = [0.1] * 5
-    m.velocity = [0.0] * 5
+    m.header.frame_id = "odom"
     return m
 
 
 def _probe(g):
+    from metastable_msgs.msg import StepInfo
     qos = step_qos(1000)
     got = {"slope": [], "lookahead": [], "diag": []}
-    pub = g.node.create_publisher(JointState, STATE_TOPIC, qos)
+    pub = g.node.create_publisher(StepInfo, STEP_INFO_TOPIC, qos)
     g.node.create_subscription(Vector3Stamped, SLOPE_TOPIC, got["slope"].append, qos)
     g.node.create_subscription(Vector3Stamped, LOOKAHEAD_TOPIC, got["lookahead"].append, qos)
     g.node.create_subscription(DiagnosticArray, "/diagnostics", got["diag"].append, 100)
@@ -54,18 +53,17 @@ def test_terrain_node_serves_the_seeded_stream(ros_graph):
     la_by_stamp = {online.join_ns(m.header.stamp.sec, m.header.stamp.nanosec): m for m in got["lookahead"]}
     for gi in range(n):
         s = by_stamp[1000 + 7 * gi]
-        assert s.header.frame_id == online.format_step_id(gi, 0, gi)
+        assert s.header.frame_id == "world"
         assert s.vector.x == ref.sample(gi).slope_rad
         assert la_by_stamp[1000 + 7 * gi].vector.x == ref.sample(gi).lookahead_rad
         assert s.vector.y == 0.0 and s.vector.z == 0.0
     assert any(la_by_stamp[k].vector.x != by_stamp[k].vector.x for k in by_stamp)
 
-    # bad input: a state without a step id gets a logged error and no slope; the node stays up
+    # bad input: a step far beyond anything served gets a logged error and no slope (not millions
+    # of draws); the node stays up
     before = len(got["slope"])
-    pub.publish(_state(0, 5, frame_id="base_link"))
-    pub.publish(_state(0, 6, frame_id="step/-3/walk/0/walk_step/0"))
-    pub.publish(_state(10**7, 7))  # far beyond anything served: refused, not millions of draws
-    g.spin_until(lambda: len(got["diag"]) >= 3, 20, "error diagnostics")
+    pub.publish(_state(10**7, 7))
+    g.spin_until(lambda: len(got["diag"]) >= 1, 20, "error diagnostics")
     assert all("terrain_node" in d.status[0].name for d in got["diag"])
     pub.publish(_state(n, 10**9))
     g.spin_until(lambda: len(got["slope"]) >= before + 1, 20, "slope after bad input")
@@ -73,7 +71,7 @@ def test_terrain_node_serves_the_seeded_stream(ros_graph):
     assert proc.poll() is None
     assert g.stop(proc, signal.SIGINT) == 0
     out = g.output(proc)
-    assert "no slope for pre-impact state" in out and "base_link" in out and "max_jump" in out
+    assert "no slope for step/10000000" in out and "max_jump" in out
 
 
 def test_terrain_node_replays_a_file_and_rejects_bad_files(ros_graph, tmp_path):
