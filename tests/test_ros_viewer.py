@@ -175,3 +175,52 @@ def test_replay_republishes_every_message(run, ros_graph):
     clock = got.pop("/clock")
     assert clock >= want.pop("/clock") + 100  # the recorded ones + ticks at 100 Hz of sim time
     assert {t: n for t, n in got.items() if t in want} == want
+
+
+def test_live_viewer_paced_walk_publishes_joint_states_and_tf_at_sim_time(tmp_path, ros_graph):
+    """--live-viewer --real-time-factor 3: the simulator itself publishes joint_states and /tf at
+    the samples' sim times (3x real time), /tf_static once, and the walk is still recorded. (The
+    live topics are volatile, like robot_state_publisher's: what was published before this probe
+    was matched is not delivered.)"""
+    import time
+    from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+    from rosgraph_msgs.msg import Clock
+    from sensor_msgs.msg import JointState
+    from tf2_msgs.msg import TFMessage
+
+    from metastable_launch import topics as T
+    from metastable_launch.tables import make_threshold_table
+    g = ros_graph
+    table = make_threshold_table(tmp_path / "tiny.npz", n_states=40, mean_deg=WALK["mean_deg"],
+                                 sigma_deg=WALK["sigma_deg"])
+    got = {"js": [], "tf": [], "static": [], "clock": []}
+    q = QoSProfile(reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.VOLATILE,
+                   history=HistoryPolicy.KEEP_ALL, depth=1)
+    g.node.create_subscription(JointState, "/lv/joint_states", lambda m: got["js"].append((time.monotonic(), m)), q)
+    g.node.create_subscription(TFMessage, "/lv/tf", got["tf"].append, q)
+    g.node.create_subscription(TFMessage, "/lv/tf_static", got["static"].append, T.qos_profile("latched"))
+    g.node.create_subscription(Clock, "/lv/clock", got["clock"].append, T.qos_profile("step"))
+    out = tmp_path / "run"
+    cmd = [sys.executable, "-m", "metastable_launch.runner", "--policy", str(table), "--out", str(out),
+           "--steps", "10", "--max-falls", "2", "--mean-deg", str(WALK["mean_deg"]), "--sigma-deg",
+           str(WALK["sigma_deg"]), "--seed", str(WALK["seed"]), "--gait-controller", str(WALK["gait_controller"]),
+           "--gait-slope-deg", str(WALK["gait_slope_deg"]), "--quiet", "--namespace", "/lv",
+           "--live-viewer", "--real-time-factor", "3", "--domain-id", str(g.domain_id)]
+    p = g.start(cmd, name="runner")
+    g.spin_until(lambda: p.poll() is not None, 300, "the paced walk")
+    g.spin_for(0.5)
+    assert p.returncode == 0, g.output(p)
+    conns, msgs = _raw(out / "bag")
+    recorded = [_ns(m.header) for _, m in msgs["/joint_states"]]
+    live = [_ns(m.header) for _, m in got["js"]]
+    assert len(live) > 0.5 * len(recorded) and len(recorded) > 200
+    assert live == recorded[recorded.index(live[0]):]  # every sample from the match on, in order
+    assert len(got["tf"]) >= len(live) and all(len(m.transforms) == 5 for m in got["tf"])
+    assert all(list(m.name) == list(robot.JOINTS) for _, m in got["js"])
+    assert {t.child_frame_id for t in got["static"][0].transforms} == {"odom", "left_sole", "right_sole"}
+    # paced: wall time between samples follows sim time / 5
+    sim = np.array([_ns(m.header) for _, m in got["js"]]) * 1e-9
+    wall = np.array([t for t, _ in got["js"]])
+    assert abs((wall[-1] - wall[0]) - (sim[-1] - sim[0]) / 3) < 0.25 * (sim[-1] - sim[0]) / 3 + 0.3
+    clock = [online.join_ns(c.clock.sec, c.clock.nanosec) for c in got["clock"]]
+    assert clock == sorted(clock) and len(clock) > len(live)  # the samples' ticks and the states'

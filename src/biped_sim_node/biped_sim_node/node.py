@@ -25,6 +25,7 @@ publishes the next state. Messages (all with the header of the state they belong
 
 from __future__ import annotations
 
+import collections
 import json
 import sys
 import time
@@ -86,6 +87,8 @@ class BipedSimNode(Node):
         self.speculate = bool(gp("speculate").value)
         self.min_confidence = float(gp("speculate_min_confidence").value)
         self.motion_rate = float(gp("motion_rate_hz").value)
+        self.live_viewer = bool(gp("live_viewer").value)
+        self.rtf = float(gp("real_time_factor").value)
         params = {n: gp(n).value for n in ("gait_controller", "gait_slope_deg", "model_config_json",
                                             "max_steps", "max_falls", "reset_on_fall")}
         try:
@@ -127,6 +130,17 @@ class BipedSimNode(Node):
             from metastable_msgs.msg import StepMotion  # generated at set-up (scripts/build_interfaces.sh)
             self._motion_cls = StepMotion
             self.pub_motion = self.create_publisher(StepMotion, MOTION_TOPIC, qos)
+        self._paced = collections.deque()  # (due wall time [s], callable), in due order
+        self._wall0 = None
+        if self.live_viewer:
+            from tf2_msgs.msg import TFMessage  # generated at set-up (scripts/build_interfaces.sh)
+            self._tf_cls = TFMessage
+            self.pub_joint_states = self.create_publisher(JointState, "joint_states", 1000)
+            self.pub_tf = self.create_publisher(TFMessage, "/tf", 1000)
+            self.pub_tf_static = self.create_publisher(TFMessage, "/tf_static", latched_qos())
+            self.pub_tf_static.publish(self._tf_message(robot.static_transforms(self.config), 0))
+        if self.rtf > 0:
+            self._pace_timer = self.create_timer(0.002, self._pace)
         self.slopes_ahead = bool(gp("slopes_ahead").value)
         self._ahead: dict[int, float] = {}
         if self.slopes_ahead:  # the slope of every step is known before its state exists
@@ -192,6 +206,12 @@ class BipedSimNode(Node):
           "terrain_node, keyed by step index) instead of waiting for terrain/slope of its state: no terrain "
           "round trip in the loop, and the step is computed for the predicted controller while the policy "
           "decides.")
+        d("live_viewer", False, "Also publish every motion sample live: joint_states (URDF joint names), /tf "
+          "and /tf_static (tf2_msgs, built at set-up), like robot_state_publisher. ~2 publishes per sample: "
+          "meant for walks paced with real_time_factor.")
+        d("real_time_factor", 0.0, "Pace the walk: sim time advances at this multiple of wall time (1 = real "
+          "time; the next state waits for its sim time, the motion samples are published at theirs). "
+          "0 = as fast as possible.", fr=(0.0, 1e6))
         d("motion_rate_hz", 100.0, "Sample every step's swing phase at this rate of sim time [Hz] and publish "
           "it on biped/motion (joint states, torques, base pose); 0 = no motion.", fr=(0.0, 10000.0))
         d("qos_depth", 5000, "History depth of the step-loop topics (reliable, transient local, keep last).",
@@ -260,6 +280,8 @@ class BipedSimNode(Node):
         m.velocity = p.state[5:].tolist()
         self.pub_state.publish(m)
         self.pub_clock.publish(Clock(clock=h.stamp))
+        if self._wall0 is None:
+            self._wall0 = time.monotonic() - p.sim_time_ns * 1e-9 / self.rtf if self.rtf > 0 else time.monotonic()
         if self.slopes_ahead:
             s = self._ahead.pop(p.global_step, None)
             if s is not None:
@@ -305,6 +327,7 @@ class BipedSimNode(Node):
             setattr(m, name, array.array("d", np.ascontiguousarray(getattr(mo, "base" if name == "base_pose" else name)).tobytes()))
         m.base_rate = array.array("d", np.ascontiguousarray(mo.base_rate).tobytes())
         self.pub_motion.publish(m)
+        return mo
 
     def _publish_walk_stats(self, stats: online.WalkStats, header, done: bool):
         s = self.session
@@ -385,6 +408,62 @@ class BipedSimNode(Node):
         header = self._pending_header
         self._pending_key = None
         out = self.session.apply(self._choice, self._slope)
+        if self.rtf > 0:  # paced: the samples at their sim times, then the next state at its own
+            mo = self._publish_motion(out, header) if self.pub_motion is not None and out.trajectory is not None \
+                else None
+            if mo is not None and self.live_viewer:
+                for i in range(len(mo)):
+                    self._paced.append((self._wall_of(int(mo.stamp_ns[i])), lambda i=i: self._publish_sample(mo, i, True)))
+            due = out.next.sim_time_ns if out.next is not None else self.session.sim_time_ns
+            self._paced.append((self._wall_of(due), lambda: self._emit(out, header)))
+            return
+        self._emit(out, header)
+        if self.pub_motion is not None and out.trajectory is not None:
+            mo = self._publish_motion(out, header)  # after the next state: off the loop's critical path
+            if self.live_viewer:
+                for i in range(len(mo)):  # unpaced: a burst; /clock stays with the states
+                    self._publish_sample(mo, i, False)
+
+    # -- pacing and live viewer topics ---------------------------------------------------------
+    def _wall_of(self, t_ns: int) -> float:
+        return self._wall0 + t_ns * 1e-9 / self.rtf
+
+    def _pace(self) -> None:
+        now = time.monotonic()
+        while self._paced and self._paced[0][0] <= now:
+            self._paced.popleft()[1]()
+
+    def _tf_message(self, transforms, t_ns: int):
+        from geometry_msgs.msg import TransformStamped
+        sec, ns = online.split_ns(t_ns)
+        out = []
+        for tr in transforms:
+            t = TransformStamped()
+            t.header.stamp = Time(sec=sec, nanosec=ns)
+            t.header.frame_id = tr.parent
+            t.child_frame_id = tr.child
+            t.transform.translation.x, t.transform.translation.y, t.transform.translation.z = tr.translation
+            (t.transform.rotation.x, t.transform.rotation.y, t.transform.rotation.z,
+             t.transform.rotation.w) = tr.rotation
+            out.append(t)
+        return self._tf_cls(transforms=out)
+
+    def _publish_sample(self, mo, i: int, clock: bool) -> None:
+        t = int(mo.stamp_ns[i])
+        sec, ns = online.split_ns(t)
+        js = JointState()
+        js.header.stamp = Time(sec=sec, nanosec=ns)
+        js.name = list(robot.JOINTS)
+        js.position = mo.position[i].tolist()
+        js.velocity = mo.velocity[i].tolist()
+        js.effort = mo.effort[i].tolist()
+        self.pub_joint_states.publish(js)
+        self.pub_tf.publish(self._tf_message(robot.moving_transforms(mo.base[i], mo.position[i], self.config), t))
+        if clock:
+            self.pub_clock.publish(Clock(clock=js.header.stamp))
+
+    def _emit(self, out: online.StepOutcome, header) -> None:
+        """What follows a step: its fall, the walk's statistics, the next state."""
         if out.failed:
             arr = DiagnosticArray()
             arr.header = header
@@ -401,8 +480,6 @@ class BipedSimNode(Node):
             self._publish_state(out.next)
         elif out.walk_ended is None:  # finished on max_steps: report the walk in progress
             self._publish_walk_stats(self.session.walks[-1], header, done=True)
-        if self.pub_motion is not None and out.trajectory is not None:
-            self._publish_motion(out, header)  # after the next state: off the loop's critical path
 
 
 def main(args=None) -> int:

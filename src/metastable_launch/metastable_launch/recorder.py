@@ -308,10 +308,17 @@ def make_recorder_node(out_dir, *, namespace: str = "", topic_table=None, depth:
 
 
 def drain(executor, node, quiet_s: float = 0.3, max_s: float = 5.0) -> None:
-    """Keep spinning until no message arrived for ``quiet_s`` (at most ``max_s``)."""
+    """Keep spinning until no message arrived for ``quiet_s`` (at most ``max_s``). A recorder that
+    has received nothing yet while a publisher is matched waits up to ``max_s`` for the first
+    message (transient-local history still on its way after a late match)."""
     start = time.monotonic()
     end = start + max_s
-    while time.monotonic() < end and time.monotonic() - max(node.last_message, start) < quiet_s:
+
+    def waiting_for_first() -> bool:
+        return not any(node.bag.counts.values()) and node.matched() > 0
+
+    while time.monotonic() < end and (time.monotonic() - max(node.last_message, start) < quiet_s
+                                      or waiting_for_first()):
         executor.spin_once(timeout_sec=0.02)
 
 

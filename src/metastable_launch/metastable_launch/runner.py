@@ -80,6 +80,12 @@ def build_parser():
     ap.add_argument("--no-slopes-ahead", action="store_true",
                     help="the simulator and the policy wait for the terrain's reply to every state "
                          "(terrain/slope, terrain/lookahead) instead of reading terrain/slopes_ahead")
+    ap.add_argument("--real-time-factor", type=float, default=0.0,
+                    help="pace the walk: sim time runs at this multiple of wall time (1 = real time; 0 = as fast "
+                         "as possible)")
+    ap.add_argument("--live-viewer", action="store_true",
+                    help="the simulator also publishes joint_states, /tf and /tf_static live (with "
+                         "--real-time-factor: at the samples' sim times), for RViz/Foxglove watching the run")
     ap.add_argument("--motion-rate", type=float, default=100.0,
                     help="sample each step's swing phase at this rate of sim time [Hz] for /biped/motion and the "
                          "recording's /joint_states and /tf (0 = none)")
@@ -105,6 +111,8 @@ def resolve_config(a) -> dict:
 
     if a.steps < 0 or a.max_falls < 0:
         raise RunError("--steps and --max-falls must be >= 0")
+    if not (a.real_time_factor >= 0 and math.isfinite(a.real_time_factor)):
+        raise RunError("--real-time-factor must be finite and >= 0")
     if a.steps == 0 and a.max_falls == 0 and not a.no_reset_on_fall:
         raise RunError("the run needs an end: --steps, --max-falls or --no-reset-on-fall")
     try:
@@ -161,7 +169,8 @@ def resolve_config(a) -> dict:
                            "max_falls": int(a.max_falls), "reset_on_fall": not a.no_reset_on_fall,
                            "expected_state_subscribers": 2, "expected_step_info_subscribers": 3, "start_timeout_s": float(a.discovery_timeout),
                            "speculate": not a.no_speculate, "motion_rate_hz": float(a.motion_rate),
-                           "slopes_ahead": not a.no_slopes_ahead,
+                           "slopes_ahead": not a.no_slopes_ahead, "live_viewer": bool(a.live_viewer),
+                           "real_time_factor": float(a.real_time_factor),
                            "qos_depth": T.STEP_QOS_DEPTH},
     }
 

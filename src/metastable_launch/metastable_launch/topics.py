@@ -30,7 +30,7 @@ LOOP = (
     (loop.CLOCK_TOPIC.lstrip("/"), "rosgraph_msgs/msg/Clock", "step"),
     (loop.DIAGNOSTICS_TOPIC.lstrip("/"), "diagnostic_msgs/msg/DiagnosticArray", "diagnostics"),
 )
-GLOBAL_NAMES = (loop.CLOCK_TOPIC.lstrip("/"), loop.DIAGNOSTICS_TOPIC.lstrip("/"))  # absolute (/clock, /diagnostics) in the nodes' code
+GLOBAL_NAMES = (loop.CLOCK_TOPIC.lstrip("/"), loop.DIAGNOSTICS_TOPIC.lstrip("/"), "tf", "tf_static")  # absolute (/clock, /diagnostics) in the nodes' code
 RECORDER_STATUS = "recorder/status"
 
 
