@@ -8,8 +8,9 @@ the last complete chunk (:func:`read_recording` does this automatically) and
 :func:`recover_recording` rewrites it as a complete bag.
 
 The per-step table joins the messages of each step by header stamp (the sim time of the
-pre-impact state), never by arrival order; the step indices come from the state's frame_id
-(``step/<g>/walk/<w>/walk_step/<k>``, see :func:`metastable.online.format_step_id`).
+pre-impact state), never by arrival order; the step indices come from ``/biped/step_info`` of
+the same stamp (recordings made before it existed: from the state's frame_id
+``step/<g>/walk/<w>/walk_step/<k>``, see :func:`metastable.online.format_step_id`).
 
 Command line: :func:`inspect_main` (``metastable inspect RECORDING [--plot out.png]``).
 """
@@ -27,6 +28,8 @@ import numpy as np
 from .online import STATE_DIM, join_ns, parse_step_id
 
 STATE_TOPIC = "/biped/pre_impact_state"
+STEP_INFO_TOPIC = "/biped/step_info"
+SLOPES_AHEAD_TOPIC = "/terrain/slopes_ahead"
 SLOPE_TOPIC = "/terrain/slope"
 LOOKAHEAD_TOPIC = "/terrain/lookahead"
 CHOICE_TOPIC = "/policy/choice"
@@ -100,7 +103,17 @@ def _mcap_file(path: Path) -> Path:
     return files[0]
 
 
-def _read_with_rosbags(path: Path) -> RawRecording:
+STEP_TABLE_TOPICS = (STEP_INFO_TOPIC, SLOPES_AHEAD_TOPIC, STATE_TOPIC, SLOPE_TOPIC, LOOKAHEAD_TOPIC, CHOICE_TOPIC, DISTANCE_TOPIC, FALL_TOPIC,
+                     STATS_TOPIC, DIAGNOSTICS_TOPIC)
+"""Topics the per-step table is built from (the viewer topics, ~100 messages a step, are not read)."""
+
+
+def _wanted(topic: str, topics) -> bool:
+    # messages of foreign publishers (/_foreign<topic>) are always read: the summary counts them
+    return topics is None or topic.startswith(FOREIGN_PREFIX) or any(topic == t or topic.endswith(t) for t in topics)
+
+
+def _read_with_rosbags(path: Path, topics=None) -> RawRecording:
     from rosbags.highlevel import AnyReader
 
     src = path if path.is_dir() else path
@@ -109,7 +122,8 @@ def _read_with_rosbags(path: Path) -> RawRecording:
         for c in reader.connections:
             types[c.topic] = c.msgtype
             defs[c.msgtype] = ("ros2msg", c.msgdef.data)
-        for conn, t, raw in reader.messages():
+        conns = [c for c in reader.connections if _wanted(c.topic, topics)]
+        for conn, t, raw in reader.messages(connections=conns):
             msgs.setdefault(conn.topic, []).append((t, reader.deserialize(raw, conn.msgtype)))
     return RawRecording(path, msgs, True, types, defs, _custom_data(path))
 
@@ -377,9 +391,9 @@ def _resync(buf, start):
         o = i + 1
 
 
-def _read_stream(path: Path) -> RawRecording:
+def _read_stream(path: Path, topics=None) -> RawRecording:
     """Record-by-record read of an .mcap (see :func:`read_mcap_records`): a bag without summary
-    (recorder killed) or with damaged bytes somewhere inside."""
+    (recorder killed) or with damaged bytes somewhere inside; only ``topics`` if given."""
     from rosbags.typesys import Stores, get_types_from_msg, get_typestore
 
     f = _mcap_file(path)
@@ -409,6 +423,8 @@ def _read_stream(path: Path) -> RawRecording:
     undecodable = 0
     for cid, log_time, _, data in sc.messages:
         ch = sc.channels.get(cid)
+        if ch is not None and ch["topic"] in types and not _wanted(ch["topic"], topics):
+            continue
         if ch is None or ch["topic"] not in types:
             undecodable += 1
             continue
@@ -436,17 +452,18 @@ def resolve_recording(path) -> Path:
     return p
 
 
-def read_recording(path) -> RawRecording:
-    """Read every message of a recording (complete bag, or one whose recorder was killed)."""
+def read_recording(path, topics=None) -> RawRecording:
+    """Read every message of a recording (complete bag, or one whose recorder was killed), or
+    only those of ``topics`` (names in the root namespace)."""
     p = resolve_recording(path)
     _mcap_file(p)  # validates the layout
     try:
-        return _read_with_rosbags(p)
+        return _read_with_rosbags(p, topics)
     except RecordingError:
         raise
     except Exception as first:  # noqa: BLE001 - e.g. no summary/footer: fall back to streaming
         try:
-            rec = _read_stream(p)
+            rec = _read_stream(p, topics)
         except Exception as exc:  # noqa: BLE001
             raise RecordingError(f"{p} is not a readable recording: {first}; {exc}") from None
         if not rec.messages:
@@ -524,7 +541,7 @@ class StepTable:
     latency_s: np.ndarray       # decision latency reported by the policy node
     fell: np.ndarray
     reason: list                # failure reason or ""
-    receive_time_ns: np.ndarray  # recorder's log time of the state message
+    receive_time_ns: np.ndarray  # recorder's log time of the state message (sim time in current bags)
     walks: list                 # per-walk statistics (dicts from biped/walk_stats)
     complete: bool
     errors: list                # error diagnostics recorded from the nodes
@@ -532,6 +549,7 @@ class StepTable:
     damage: list = dataclasses.field(default_factory=list)   # damaged regions of the file (RawRecording)
     foreign: dict = dataclasses.field(default_factory=dict)  # topic -> messages of other publishers
     provenance: str = ""
+    custom_data: dict = dataclasses.field(default_factory=dict)  # metadata.yaml custom_data
 
     def __len__(self) -> int:
         return int(self.step.size)
@@ -600,6 +618,7 @@ def step_table(rec: RawRecording) -> StepTable:
     by = {}
     for topic in (SLOPE_TOPIC, LOOKAHEAD_TOPIC, CHOICE_TOPIC, DISTANCE_TOPIC, FALL_TOPIC):
         by[topic] = {_stamp_ns(m): m for _, m in rec.get(topic)}
+    info = {_stamp_ns(m): (int(m.global_step), int(m.walk), int(m.walk_step)) for _, m in rec.get(STEP_INFO_TOPIC)}
     rows = []
     seen = set()
     invalid: dict = {}
@@ -608,10 +627,13 @@ def step_table(rec: RawRecording) -> StepTable:
         if key in seen:
             continue
         seen.add(key)
-        try:
-            g, w, k = parse_step_id(m.header.frame_id)
-        except ValueError:
-            g, w, k = -1, -1, -1
+        if key in info:  # biped/step_info names the step of this stamp
+            g, w, k = info[key]
+        else:  # recordings before step_info carried the step id in the state's frame_id
+            try:
+                g, w, k = parse_step_id(m.header.frame_id)
+            except ValueError:
+                g, w, k = -1, -1, -1
         x = np.concatenate([np.asarray(m.position, dtype=float), np.asarray(m.velocity, dtype=float)])
         if x.size != STATE_DIM or not np.all(np.isfinite(x)):
             invalid[STATE_TOPIC] = invalid.get(STATE_TOPIC, 0) + 1
@@ -632,7 +654,7 @@ def step_table(rec: RawRecording) -> StepTable:
         fell=np.zeros(n, dtype=bool), reason=[""] * n,
         receive_time_ns=np.array([r[5] for r in rows], dtype=np.int64),
         walks=[], complete=rec.complete, errors=[], invalid=invalid, damage=list(rec.damage),
-        foreign=rec.foreign(), provenance=rec.provenance)
+        foreign=rec.foreign(), provenance=rec.provenance, custom_data=dict(rec.custom_data))
 
     def bad(topic):
         invalid[topic] = invalid.get(topic, 0) + 1
@@ -658,6 +680,20 @@ def step_table(rec: RawRecording) -> StepTable:
         if (m := by[FALL_TOPIC].get(key)) is not None:
             tab.fell[i] = True
             tab.reason[i] = m.status[0].message if m.status else "fall"
+    # with slopes ahead the loop used the announced values: a step whose stamped echo was not
+    # recorded (the terrain stopped first) takes its slope from /terrain/slopes_ahead, by index
+    ahead_s, ahead_l = {}, {}
+    for _, m in rec.get(SLOPES_AHEAD_TOPIC):
+        for i, (sl, la) in enumerate(zip(m.slope, m.lookahead)):
+            ahead_s.setdefault(int(m.first_step) + i, float(sl))
+            ahead_l.setdefault(int(m.first_step) + i, float(la))
+    if ahead_s:
+        for i in range(n):
+            g = int(tab.step[i])
+            if np.isnan(tab.slope_rad[i]) and g in ahead_s:
+                tab.slope_rad[i] = ahead_s[g]
+            if np.isnan(tab.lookahead_rad[i]) and g in ahead_l:
+                tab.lookahead_rad[i] = ahead_l[g]
     for _, m in rec.get(STATS_TOPIC):
         for st in m.status:
             tab.walks.append(_kv(st) | {"message": st.message})
@@ -669,7 +705,7 @@ def step_table(rec: RawRecording) -> StepTable:
 
 
 def load_step_table(path) -> StepTable:
-    return step_table(read_recording(path))
+    return step_table(read_recording(path, STEP_TABLE_TOPICS))
 
 
 def summary(tab: StepTable) -> dict:
@@ -680,6 +716,11 @@ def summary(tab: StepTable) -> dict:
     recv = tab.receive_time_ns[decided]  # states nobody decided on (rejected input) do not count
     nd = int(recv.size)
     wall = (int(recv.max()) - int(recv.min())) * 1e-9 if nd > 1 else 0.0
+    cd = {k: str(v) for k, v in tab.custom_data.items()}
+    w_n, w_first, w_last = (_stat_int(cd, k) for k in ("wall_states", "wall_first_state_ns", "wall_last_state_ns"))
+    if None not in (w_n, w_first, w_last):  # sim-time log times: the recorder notes the wall receive times
+        nd = w_n
+        wall = (w_last - w_first) * 1e-9 if nd > 1 else 0.0
     done = [w for w in tab.walks if w.get("done") == "true" and _stat_int(w, "walks") is not None]
     return {
         "decisions": int(np.count_nonzero(decided)),
@@ -725,6 +766,39 @@ def format_table(tab: StepTable, limit: int | None = None) -> str:
                      f"{tab.distance[i]:>9.3g} " + " ".join(f"{v:>7.2f}" for v in q)
                      + ("  " + tab.reason[i] if tab.fell[i] else ""))
     return "\n".join(lines)
+
+
+CSV_COLUMNS = (("step", "walk", "walk_step", "sim_time_ns")
+               + tuple(f"q{i}" for i in range(1, 6)) + tuple(f"dq{i}" for i in range(1, 6))
+               + ("slope_rad", "lookahead_rad", "controller", "mesh_index", "mesh_distance", "far",
+                  "latency_s", "fell", "reason"))
+"""Columns of :func:`write_csv`: indices, sim time [ns], state [rad, rad/s], slopes [rad], choice."""
+
+
+def csv_rows(tab: StepTable) -> list:
+    """The per-step table as rows of :data:`CSV_COLUMNS` (floats exact: written with repr)."""
+    rows = []
+    for i in range(len(tab)):
+        rows.append([int(tab.step[i]), int(tab.walk[i]), int(tab.walk_step[i]), int(tab.sim_time_ns[i]),
+                     *(float(v) for v in tab.state[i]), float(tab.slope_rad[i]), float(tab.lookahead_rad[i]),
+                     int(tab.controller[i]), int(tab.mesh_index[i]), float(tab.distance[i]), int(bool(tab.far[i])),
+                     float(tab.latency_s[i]), int(bool(tab.fell[i])), tab.reason[i]])
+    return rows
+
+
+def write_csv(tab: StepTable, path) -> Path:
+    """Write the per-step table as CSV (header row, one row per pre-impact state)."""
+    import csv
+    import io
+
+    from .safeio import atomic_write_text
+
+    buf = io.StringIO(newline="")
+    w = csv.writer(buf)
+    w.writerow(CSV_COLUMNS)
+    for r in csv_rows(tab):
+        w.writerow([repr(v) if isinstance(v, float) else v for v in r])
+    return atomic_write_text(path, buf.getvalue())  # a full disk leaves no half CSV
 
 
 def plot_table(tab: StepTable, out_png, title: str | None = None) -> Path:
@@ -780,6 +854,7 @@ def inspect_main(argv=None) -> int:
     ap.add_argument("--limit", type=int, default=40, help="rows shown (first and last half; default 40)")
     ap.add_argument("--all", action="store_true", help="show every row")
     ap.add_argument("--json", action="store_true", help="print the summary as JSON instead of the table")
+    ap.add_argument("--csv", metavar="FILE", help="write the per-step table as CSV (columns: recording.CSV_COLUMNS)")
     ap.add_argument("--recover", metavar="OUT", nargs="?", const="",
                     help="rewrite an incomplete recording as a complete bag (default <recording>-recovered)")
     a = ap.parse_args(argv)
@@ -788,10 +863,12 @@ def inspect_main(argv=None) -> int:
     try:
         if a.plot:
             check_output_file(a.plot, "--plot")
+        if a.csv:
+            check_output_file(a.csv, "--csv")
         if a.recover is not None:
             dst = recover_recording(a.recording, a.recover or None)
             print(f"recovered bag written to {dst}")
-        raw = read_recording(a.recording)
+        raw = read_recording(a.recording, STEP_TABLE_TOPICS)
         tab = step_table(raw)
     except (RecordingError, PathError) as exc:
         print(f"metastable inspect: {exc}", file=sys.stderr)
@@ -808,6 +885,13 @@ def inspect_main(argv=None) -> int:
         print(" ".join(f"{k}={v}" for k, v in s.items() if k not in ("missing",)))
     if a.plot:
         print(f"plot written to {plot_table(tab, a.plot)}")
+    if a.csv:
+        from .safeio import os_error_line
+        try:
+            print(f"{len(tab)} rows written to {write_csv(tab, a.csv)}")
+        except OSError as exc:
+            print(f"metastable inspect: cannot write --csv: {os_error_line(exc, a.csv)}", file=sys.stderr)
+            return 2
     if raw.damage:  # data was lost: say where, and fail
         print(f"metastable inspect: damaged recording: {'; '.join(raw.damage)}", file=sys.stderr)
         return 1

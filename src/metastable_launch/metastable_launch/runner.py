@@ -37,6 +37,7 @@ from .procs import pdeathsig_preexec, stop_process
 
 LOOP_NODES = ("terrain_node", "switching_policy_node", "biped_sim_node")
 RECORDER_NODE = "metastable_recorder"
+MAX_MOTION_RATE_HZ = 10000.0  # biped_sim_node's motion_rate_hz range
 
 NODE_MODULES = {
     "recorder": "metastable_launch.recorder",
@@ -90,6 +91,18 @@ def build_parser():
                          "'default', or a JSON file of ModelConfig options")
     ap.add_argument("--no-speculate", action="store_true",
                     help="the simulator waits for the choice before computing the step (no guess)")
+    ap.add_argument("--no-slopes-ahead", action="store_true",
+                    help="the simulator and the policy wait for the terrain's reply to every state "
+                         "(terrain/slope, terrain/lookahead) instead of reading terrain/slopes_ahead")
+    ap.add_argument("--real-time-factor", type=float, default=0.0,
+                    help="pace the walk: sim time runs at this multiple of wall time (1 = real time; 0 = as fast "
+                         "as possible)")
+    ap.add_argument("--live-viewer", action="store_true",
+                    help="the simulator also publishes joint_states, /tf and /tf_static live (with "
+                         "--real-time-factor: at the samples' sim times), for RViz/Foxglove watching the run")
+    ap.add_argument("--motion-rate", type=float, default=100.0,
+                    help="sample each step's swing phase at this rate of sim time [Hz] for /biped/motion and the "
+                         "recording's /joint_states and /tf (0 = none)")
     ap.add_argument("--far-factor", type=float, default=1.0, help="far-from-mesh threshold in units of d_max")
     ap.add_argument("--out", default=None, help="run folder (default runs/walk-<time>-<pid>); the bag is <out>/bag")
     ap.add_argument("--domain-id", type=int, default=None,
@@ -112,6 +125,10 @@ def resolve_config(a) -> dict:
 
     if a.steps < 0 or a.max_falls < 0:
         raise RunError("--steps and --max-falls must be >= 0")
+    if not (math.isfinite(a.real_time_factor) and 0 <= a.real_time_factor <= 1e6):
+        raise RunError(f"--real-time-factor must be within [0, 1e6], got {a.real_time_factor:g}")
+    if not (math.isfinite(a.motion_rate) and 0 <= a.motion_rate <= MAX_MOTION_RATE_HZ):
+        raise RunError(f"--motion-rate must be within [0, {MAX_MOTION_RATE_HZ:g}] Hz, got {a.motion_rate:g}")
     if a.steps == 0 and a.max_falls == 0 and not a.no_reset_on_fall:
         raise RunError("the run needs an end: --steps, --max-falls or --no-reset-on-fall")
     if not -10.0 <= a.gait_slope_deg <= 10.0 or not math.isfinite(a.gait_slope_deg):
@@ -185,16 +202,29 @@ def resolve_config(a) -> dict:
         "terrain_node": {"mean_deg": float(mean), "sigma_deg": float(sigma), "seed": int(a.seed),
                          "discretisation": a.discretisation,
                          "slope_file": str(Path(a.slope_file).resolve()) if a.slope_file else "",
-                         "lookahead_noise_deg": float(a.lookahead_noise_deg), "qos_depth": T.STEP_QOS_DEPTH},
+                         "lookahead_noise_deg": float(a.lookahead_noise_deg), "qos_depth": T.STEP_QOS_DEPTH,
+                         "ahead_steps": 0 if a.no_slopes_ahead else 512},
         "switching_policy_node": {"policy_path": str(policy.resolve()), "far_factor": float(a.far_factor),
-                                  "qos_depth": T.STEP_QOS_DEPTH},
+                                  "qos_depth": T.STEP_QOS_DEPTH, "slopes_ahead": not a.no_slopes_ahead},
         "biped_sim_node": {"gait_controller": int(a.gait_controller), "gait_slope_deg": float(a.gait_slope_deg),
                            "model_config_json": model_json, "max_steps": int(a.steps),
                            "max_falls": int(a.max_falls), "reset_on_fall": not a.no_reset_on_fall,
-                           "expected_state_subscribers": 3, "start_timeout_s": float(a.discovery_timeout),
-                           "speculate": not a.no_speculate,
+                           "expected_state_subscribers": 2, "expected_step_info_subscribers": 3, "start_timeout_s": float(a.discovery_timeout),
+                           "speculate": not a.no_speculate, "motion_rate_hz": float(a.motion_rate),
+                           "slopes_ahead": not a.no_slopes_ahead, "live_viewer": bool(a.live_viewer),
+                           "real_time_factor": float(a.real_time_factor),
                            "qos_depth": T.STEP_QOS_DEPTH},
     }
+
+
+def recording_custom_data(params: dict) -> dict:
+    """custom_data of the bag: the model the walk used (every ModelConfig field, so the recording
+    alone can be re-simulated) and the parameters of every node."""
+    from metastable.config import DEFAULT_CONFIG, ModelConfig
+    mj = params["biped_sim_node"].get("model_config_json", "")
+    config = ModelConfig.from_dict(json.loads(mj)) if mj else DEFAULT_CONFIG
+    return {"model_config": json.dumps(config.to_dict(), sort_keys=True),
+            "params": json.dumps(params, sort_keys=True)}
 
 
 def write_params_yaml(params: dict, path: Path, namespace: str = "") -> Path:
@@ -367,7 +397,7 @@ def run(a) -> int:
         if a.single_process:
             inproc = _start_in_process(params, bag, a, ex, ns, trust, monitor)
         else:
-            procs = _start_processes(params_file, bag, env, logs, a, ns, trust_dir)
+            procs = _start_processes(params_file, bag, env, logs, a, ns, trust_dir, recording_custom_data(params))
         (out / "pids.json").write_text(json.dumps({"runner": os.getpid(), "domain_id": domain, "namespace": ns,
                                                    **{n: p.pid for n, p in procs.items()}}) + "\n")
         rc = _supervise(a, ex, monitor, procs, stop, t_start)
@@ -401,13 +431,15 @@ def run(a) -> int:
                    foreign_status=monitor.foreign if monitor is not None else 0)
 
 
-def _start_processes(params_file, bag, env, logs, a, ns, trust_dir) -> dict:
+def _start_processes(params_file, bag, env, logs, a, ns, trust_dir, custom=None) -> dict:
     procs = {}
     for name, module in NODE_MODULES.items():
         args = [sys.executable, "-m", module]
         if name == "recorder":
             args += [str(bag), "--qos-depth", str(T.STEP_QOS_DEPTH), "--namespace", ns,
                      "--trust-dir", str(trust_dir), "--expect", ",".join(LOOP_NODES)]
+            for k, v in (custom or {}).items():
+                args += ["--custom", f"{k}={v}"]
             args += ["--ros-args"]
         else:
             args += ["--executor", a.executor]
@@ -439,9 +471,12 @@ def _start_in_process(params, bag, a, ex, ns, trust, monitor) -> list:
         loop_nodes = [SwitchingPolicyNode(**kw(params["switching_policy_node"])),
                       TerrainNode(**kw(params["terrain_node"])),
                       BipedSimNode(**kw(params["biped_sim_node"]))]
-        for n in loop_nodes:  # the run's own publishers, known before anything is published
+        # the run's own publishers, known before the recorder subscribes (what the nodes published
+        # while starting -- /robot_description, the first slopes ahead -- reaches it later, as
+        # transient-local history)
+        for n in loop_nodes:
             trust.gids.update(provenance.node_publisher_gids(n))
-        rec = make_recorder_node(bag, namespace=ns, trust=trust)
+        rec = make_recorder_node(bag, namespace=ns, trust=trust, custom_data=recording_custom_data(params))
         trust.gids.update(provenance.node_publisher_gids(rec))
         nodes = [rec, *loop_nodes]
     except (ValueError, RuntimeError) as exc:

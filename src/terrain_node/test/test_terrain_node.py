@@ -9,29 +9,28 @@ import pytest
 from builtin_interfaces.msg import Time
 from diagnostic_msgs.msg import DiagnosticArray
 from geometry_msgs.msg import Vector3Stamped
-from sensor_msgs.msg import JointState
 
 from metastable import online
-from terrain_node.node import LOOKAHEAD_TOPIC, SLOPE_TOPIC, STATE_TOPIC, step_qos
+from terrain_node.node import LOOKAHEAD_TOPIC, SLOPE_TOPIC, STEP_INFO_TOPIC, step_qos
 
 pytestmark = pytest.mark.ros
 
 
-def _state(g: int, t_ns: int, frame_id: str | None = None) -> JointState:
-    m = JointState()
+def _state(g: int, t_ns: int):
+    """The step info biped_sim_node publishes before the pre-impact state of step g."""
+    from metastable_msgs.msg import StepInfo
+    m = StepInfo(global_step=g, walk=0, walk_step=g)
     sec, ns = online.split_ns(t_ns)
     m.header.stamp = Time(sec=sec, nanosec=ns)
-    m.header.frame_id = online.format_step_id(g, 0, g) if frame_id is None else frame_id
-    m.name = list(online.JOINT_NAMES)
-    m.position = [0.1] * 5
-    m.velocity = [0.0] * 5
+    m.header.frame_id = "odom"
     return m
 
 
 def _probe(g):
+    from metastable_msgs.msg import StepInfo
     qos = step_qos(1000)
     got = {"slope": [], "lookahead": [], "diag": []}
-    pub = g.node.create_publisher(JointState, STATE_TOPIC, qos)
+    pub = g.node.create_publisher(StepInfo, STEP_INFO_TOPIC, qos)
     g.node.create_subscription(Vector3Stamped, SLOPE_TOPIC, got["slope"].append, qos)
     g.node.create_subscription(Vector3Stamped, LOOKAHEAD_TOPIC, got["lookahead"].append, qos)
     g.node.create_subscription(DiagnosticArray, "/diagnostics", got["diag"].append, 100)
@@ -54,18 +53,17 @@ def test_terrain_node_serves_the_seeded_stream(ros_graph):
     la_by_stamp = {online.join_ns(m.header.stamp.sec, m.header.stamp.nanosec): m for m in got["lookahead"]}
     for gi in range(n):
         s = by_stamp[1000 + 7 * gi]
-        assert s.header.frame_id == online.format_step_id(gi, 0, gi)
+        assert s.header.frame_id == "world"
         assert s.vector.x == ref.sample(gi).slope_rad
         assert la_by_stamp[1000 + 7 * gi].vector.x == ref.sample(gi).lookahead_rad
         assert s.vector.y == 0.0 and s.vector.z == 0.0
     assert any(la_by_stamp[k].vector.x != by_stamp[k].vector.x for k in by_stamp)
 
-    # bad input: a state without a step id gets a logged error and no slope; the node stays up
+    # bad input: a step far beyond anything served gets a logged error and no slope (not millions
+    # of draws); the node stays up
     before = len(got["slope"])
-    pub.publish(_state(0, 5, frame_id="base_link"))
-    pub.publish(_state(0, 6, frame_id="step/-3/walk/0/walk_step/0"))
-    pub.publish(_state(10**7, 7))  # far beyond anything served: refused, not millions of draws
-    g.spin_until(lambda: len(got["diag"]) >= 3, 20, "error diagnostics")
+    pub.publish(_state(10**7, 7))
+    g.spin_until(lambda: len(got["diag"]) >= 1, 20, "error diagnostics")
     assert all("terrain_node" in d.status[0].name for d in got["diag"])
     pub.publish(_state(n, 10**9))
     g.spin_until(lambda: len(got["slope"]) >= before + 1, 20, "slope after bad input")
@@ -73,7 +71,7 @@ def test_terrain_node_serves_the_seeded_stream(ros_graph):
     assert proc.poll() is None
     assert g.stop(proc, signal.SIGINT) == 0
     out = g.output(proc)
-    assert "no slope for pre-impact state" in out and "base_link" in out and "max_jump" in out
+    assert "no slope for step/10000000" in out and "max_jump" in out
 
 
 def test_terrain_node_replays_a_file_and_rejects_bad_files(ros_graph, tmp_path):
@@ -109,15 +107,15 @@ def test_max_jump_bounds_the_total_not_each_jump(ros_graph):
     node = TerrainNode(context=ros_graph.context, parameter_overrides=[Parameter("max_jump", value=5000)])
     try:
         for g in range(3):
-            node.on_state(_state(g, g * 10**9))
+            node.on_step(_state(g, g * 10**9))
         assert node.published == 3 and node.errors == 0
         for k in range(1, 31):  # each 4,000 beyond the last: within max_jump one by one
             g = 2 + 4000 * k
-            node.on_state(_state(g, g * 10**9))
+            node.on_step(_state(g, g * 10**9))
         assert node.published == 4 and node.errors == 29  # only the first jump fits the budget
         assert len(node.stream._slope_blocks) <= (3 + 5000) // 1024 + 1
-        node.on_state(_state(4003, 4003 * 10**9))  # the walk goes on from there
-        node.on_state(_state(5, 5 * 10**9))       # a repeat or a restarted simulator: no new slopes
+        node.on_step(_state(4003, 4003 * 10**9))  # the walk goes on from there
+        node.on_step(_state(5, 5 * 10**9))       # a repeat or a restarted simulator: no new slopes
         assert node.published == 6
     finally:
         node.destroy_node()
@@ -136,3 +134,30 @@ def test_step_index_guard_unit():
     guard.check(2)
     with pytest.raises(ValueError):
         online.StepIndexGuard(0)
+
+
+def test_terrain_node_publishes_the_slopes_ahead_of_the_walk(ros_graph):
+    """terrain/slopes_ahead: steps [0, ahead_steps) at start, topped up as states come; the values
+    are the per-state ones bit for bit."""
+    from metastable_msgs.msg import SlopesAhead
+    from terrain_node.node import SLOPES_AHEAD_TOPIC
+
+    g = ros_graph
+    pub, got = _probe(g)
+    ahead = []
+    g.node.create_subscription(SlopesAhead, SLOPES_AHEAD_TOPIC, ahead.append, step_qos(1000))
+    proc = g.start(["terrain_node", "--ros-args", "-p", "seed:=9", "-p", "lookahead_noise_deg:=0.5",
+                    "-p", "ahead_steps:=100", "-p", "ahead_block:=40"], name="terrain")
+    g.spin_until(lambda: pub.get_subscription_count() >= 1 and len(ahead) >= 3, 30, "the first slopes ahead")
+    assert [m.first_step for m in ahead] == [0, 40, 80]  # covers [0, 100)
+    pub.publish(_state(30, 1000))  # within 100 of the end (120): top up to cover 130
+    g.spin_until(lambda: len(ahead) >= 4 and len(got["slope"]) >= 1, 20, "the top-up")
+    g.spin_for(0.3)
+    assert [m.first_step for m in ahead] == [0, 40, 80, 120]
+    ref = online.TerrainStream(0.0, 1.0, 9, lookahead_noise_deg=0.5)
+    for m in ahead:
+        for i, (s, la) in enumerate(zip(m.slope, m.lookahead)):
+            assert s == ref.sample(m.first_step + i).slope_rad
+            assert la == ref.sample(m.first_step + i).lookahead_rad
+    assert got["slope"][0].vector.x == ahead[0].slope[30]
+    assert g.stop(proc, signal.SIGINT) == 0
