@@ -12,13 +12,17 @@ QoS: /robot_description and /tf_static reliable + transient local (depth 1), eve
 reliable, volatile, keep all; ``--wait-subscribers N`` holds the start until every topic has N
 subscribers. DDS stays on this host (metastable_launch.dds), domain from $ROS_DOMAIN_ID.
 
-Exit codes: 0 done or stopped by SIGINT/SIGTERM, 2 bad arguments or unreadable recording,
-3 subscribers not matched within --wait-timeout.
+Messages of foreign publishers (``/_foreign/...``, recorded apart by metastable-walk) are evidence,
+not part of the walk: they are never replayed.
+
+Exit codes (README "Exit codes"): 0 done or stopped by SIGINT/SIGTERM, 1 subscribers not matched
+within --wait-timeout, 2 bad arguments or unreadable recording (one line on stderr).
 """
 
 from __future__ import annotations
 
 import argparse
+import math
 import os
 import signal
 import sys
@@ -30,21 +34,25 @@ LATCHED = ("/robot_description", "/tf_static")
 
 
 def read_raw(path):
-    """(connections {topic: msgtype}, [(log_time_ns, topic, bytes)] sorted by log time)."""
+    """(connections {topic: msgtype}, [(log_time_ns, topic, bytes)] sorted by log time), without
+    the messages of foreign publishers (/_foreign/...)."""
     from rosbags.highlevel import AnyReader
 
-    from metastable.recording import resolve_recording
+    from metastable.recording import FOREIGN_PREFIX, resolve_recording
 
     p = resolve_recording(path)
     with AnyReader([p]) as reader:
-        types = {c.topic: c.msgtype for c in reader.connections}
-        msgs = [(t, c.topic, bytes(raw)) for c, t, raw in reader.messages()]
+        conns = [c for c in reader.connections if not c.topic.startswith(FOREIGN_PREFIX)]
+        types = {c.topic: c.msgtype for c in conns}
+        msgs = [(t, c.topic, bytes(raw)) for c, t, raw in reader.messages(connections=conns)]
     msgs.sort(key=lambda m: m[0])
     return types, msgs
 
 
 def build_parser():
-    ap = argparse.ArgumentParser(prog="metastable replay", description=__doc__.splitlines()[0])
+    from metastable.cli import OneLineParser  # a bad argument is one line and exit status 2
+
+    ap = OneLineParser(prog="metastable replay", description=__doc__.splitlines()[0])
     ap.add_argument("recording", help="bag directory, .mcap file or metastable-walk run folder")
     ap.add_argument("--rate", type=float, default=1.0, help="sim seconds per wall second (0 = no pacing)")
     ap.add_argument("--namespace", default="", help="publish inside this namespace (default: the recorded names)")
@@ -58,8 +66,10 @@ def build_parser():
 
 def main(argv=None) -> int:
     a = build_parser().parse_args(sys.argv[1:] if argv is None else argv)
-    if a.rate < 0 or a.clock_hz < 0:
-        print("metastable replay: error: --rate and --clock-hz must be >= 0", file=sys.stderr)
+    if not (math.isfinite(a.rate) and a.rate >= 0 and math.isfinite(a.clock_hz) and a.clock_hz >= 0
+            and math.isfinite(a.wait_timeout) and a.wait_timeout >= 0 and a.wait_subscribers >= 0):
+        print("metastable replay: error: --rate, --clock-hz, --wait-timeout and --wait-subscribers must be "
+              "finite and >= 0", file=sys.stderr)
         return 2
     try:
         ns = T.validate_namespace(a.namespace)
@@ -110,7 +120,7 @@ def main(argv=None) -> int:
                     if stop["sig"] is None:
                         print(f"metastable replay: subscribers not matched within {a.wait_timeout:g} s",
                               file=sys.stderr)
-                        rc = 3
+                        rc = 1
                     return rc
                 rclpy.spin_once(node, timeout_sec=0.02)
         if not a.quiet:
