@@ -351,6 +351,10 @@ def test_injected_messages_are_counted_apart_and_change_nothing(table, tmp_path,
     # the foreign messages are kept as evidence, apart
     assert len(raw.messages[recording.FOREIGN_PREFIX + "/biped/pre_impact_state"]) == 34
     assert all(m.header.stamp.sec < 10**6 for _, m in raw.get(recording.STATE_TOPIC))
+    # sim-time log times: the forged stamps the terrain and the policy echoed do not stretch the
+    # bag's time line (the last step's motion may outlast the last state by a step's duration)
+    last = max(t for v in raw.messages.values() for t, _ in v)
+    assert last < int(ref.sim_time_ns.max()) + 10 * 10**9, last
 
 
 def test_a_sigkilled_runners_shared_memory_is_cleaned_by_the_next_run(table, tmp_path, _session_shm_janitor):

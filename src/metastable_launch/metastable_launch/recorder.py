@@ -228,6 +228,11 @@ def make_recorder_node(out_dir, *, namespace: str = "", topic_table=None, depth:
     motion_topic = T.resolve("biped/motion", ns)
     description_topic = T.resolve("robot_description", ns)
     unstamped = {T.resolve("diagnostics", ns), description_topic}
+    # the simulator's own time: the stamps of these topics define the run's sim time; every other
+    # stamped message of the run echoes a stamp it was given (terrain, policy), so its log time is
+    # never later than that (a forged far-future stamp echoed by a node must not stretch the bag)
+    clock_names = {"/biped/step_info", "/biped/pre_impact_state", "/clock"}
+    clock_topics = {t for t, _, _ in table if T.recorded_name(t, ns) in clock_names}
     custom = {"namespace": ns or "/", **(custom_data or {})}
     recorded = [(T.recorded_name(t, ns), ty, k) for t, ty, k in table]
     if any(t == motion_topic for t, _, _ in table):
@@ -250,13 +255,14 @@ def make_recorder_node(out_dir, *, namespace: str = "", topic_table=None, depth:
             # the subscriptions live on a node no executor spins: only the tap takes their messages
             self._tap_node = rclpy.create_node(f"{node_name}_tap", namespace=ns or None, context=context)
             self.subs = []
-            self._info = {}  # topic -> (recorded name, type, stamped, state, motion, description)
+            self._info = {}  # topic -> (recorded name, type, stamped, state, motion, description, clock)
             for topic, msgtype, kind in table:
                 sub = self._tap_node.create_subscription(
                     T.message_class(msgtype), topic, lambda _m: None, T.qos_profile(kind, depth), raw=True)
                 self.subs.append((topic, sub))
                 self._info[topic] = (T.recorded_name(topic, ns), msgtype, topic not in unstamped,
-                                     topic == state_topic, topic == motion_topic, topic == description_topic)
+                                     topic == state_topic, topic == motion_topic, topic == description_topic,
+                                     topic in clock_topics or not clock_topics)
             self.pub_status = self.create_publisher(DiagnosticArray, T.resolve(T.RECORDER_STATUS, ns), 10)
             self.timer = self.create_timer(flush_period_s, self._tick)
             self.poll_timer = self.create_timer(poll_period_s, self.poll)
@@ -296,7 +302,7 @@ def make_recorder_node(out_dir, *, namespace: str = "", topic_table=None, depth:
         def _record(self, topic: str, t_recv_ns: int, data: bytes) -> None:
             """A message of the run's own publishers: its stable name, its sim time, viewer topics."""
             bag = self.bag
-            name, msgtype, stamped, is_state, is_motion, is_description = self._info[topic]
+            name, msgtype, stamped, is_state, is_motion, is_description, is_clock = self._info[topic]
             if is_state:
                 if bag.unflushed:
                     bag.flush()  # a new step begins: everything of the previous steps is on disk
@@ -306,8 +312,11 @@ def make_recorder_node(out_dir, *, namespace: str = "", topic_table=None, depth:
                 ws[1] = w
                 ws[2] += 1
             t = stamp_ns(data) if stamped else self.sim_now
-            if stamped and t > self.sim_now:
-                self.sim_now = t
+            if t > self.sim_now:
+                if is_clock:
+                    self.sim_now = t
+                else:
+                    t = self.sim_now
             bag.write(name, t, data)
             if is_motion:
                 self._motion(data, msgtype)
