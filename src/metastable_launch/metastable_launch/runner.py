@@ -315,6 +315,15 @@ class Monitor:
                                                 "policy/choice", "policy/mesh_distance")]
         return bool(c) and all(c.get(t, 0) >= n for t in loop) and c.get(self.stats_topic, 0) >= 1
 
+    def recorder_lags(self) -> bool:
+        """The recorder holds states whose inputs (slopes, choice, mesh distance) it lacks, beyond
+        the step in flight: it has not (yet) matched the terrain's or the policy's publishers."""
+        c = self.recorder_counts
+        n = c.get(self.state_topic, 0)
+        inputs = [T.resolve(t, self.ns) for t in ("terrain/slope", "terrain/lookahead", "policy/choice",
+                                                  "policy/mesh_distance")]
+        return n > 1 and any(c.get(t, 0) < n - 1 for t in inputs)
+
 
 def _say(a, text):
     if not a.quiet:
@@ -524,16 +533,26 @@ def _supervise(a, ex, monitor, procs, stop, t_start) -> int:
             _say(a, f"{n_state} decisions recorded")
 
 
-def _settle(ex, monitor, quiet_s: float = 0.3, max_s: float = 3.0) -> None:
-    """Spin until the recorder's counts have not changed for ``quiet_s`` (at most ``max_s``)."""
-    end = time.monotonic() + max_s
-    last, since = dict(monitor.recorder_counts), time.monotonic()
-    while time.monotonic() < end:
+def _settle(ex, monitor, quiet_s: float = 0.3, max_s: float = 3.0, catch_up_s: float = 15.0) -> None:
+    """Spin until the recorder's counts have not changed for ``quiet_s`` (at most ``max_s``).
+
+    While the recorder lacks the terrain's or the policy's messages for the states it holds
+    (``Monitor.recorder_lags``: discovery between the recorder and that node is still under way,
+    0.3-2.5 s and more under load; a walk stopped early by a signal can end before it), it waits
+    up to ``catch_up_s``: once matched, the node's transient-local history arrives, but only while
+    the node still runs, and the terrain and the policy are stopped after this."""
+    start = time.monotonic()
+    last, since = dict(monitor.recorder_counts), start
+    while True:
+        now = time.monotonic()
+        lagging = monitor.recorder_lags()
+        if now - start >= (catch_up_s if lagging else max_s):
+            return
         ex.spin_once(timeout_sec=0.05)
         monitor.poll()
         if monitor.recorder_counts != last:
             last, since = dict(monitor.recorder_counts), time.monotonic()
-        elif time.monotonic() - since >= quiet_s:
+        elif time.monotonic() - since >= quiet_s and not lagging:
             return
 
 
