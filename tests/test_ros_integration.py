@@ -245,6 +245,7 @@ def test_injected_messages_are_counted_apart_and_change_nothing(table, tmp_path,
     from builtin_interfaces.msg import Time
     from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
     from geometry_msgs.msg import Vector3Stamped
+    from metastable_msgs.msg import SlopesAhead, StepInfo
     from sensor_msgs.msg import JointState
     from metastable_launch import topics as T
 
@@ -259,11 +260,16 @@ def test_injected_messages_are_counted_apart_and_change_nothing(table, tmp_path,
         ("/biped/pre_impact_state", JointState), ("/terrain/lookahead", Vector3Stamped),
         ("/terrain/slope", Vector3Stamped), ("/policy/choice", Vector3Stamped),
         ("/policy/mesh_distance", Vector3Stamped), ("/biped/fall", DiagnosticArray),
-        ("/biped/walk_stats", DiagnosticArray))}
+        ("/biped/walk_stats", DiagnosticArray), ("/terrain/slopes_ahead", SlopesAhead),
+        ("/biped/step_info", StepInfo))}
     real = []
     g.node.create_subscription(JointState, ns + "/biped/pre_impact_state", real.append, qos)
-    g.spin_until(lambda: all(p.get_subscription_count() >= 1 for p in pubs.values()) and len(real) > 20, 30,
-                 "the loop's nodes and some real states")
+    # subscribers: the recorder everywhere, besides it the policy (state), the simulator (choice),
+    # the runner (walk_stats), simulator + policy (slopes ahead), terrain + policy (step info)
+    need = {"/biped/pre_impact_state": 2, "/policy/choice": 2, "/biped/walk_stats": 2,
+            "/terrain/slopes_ahead": 3, "/biped/step_info": 3}
+    g.spin_until(lambda: all(p.get_subscription_count() >= need.get(t, 1) for t, p in pubs.items())
+                 and len(real) > 20, 30, "the loop's nodes and some real states")
     BOGUS = 1_999_999_999  # the sim time the forged states claim (s)
 
     def header(i, step=None):
@@ -286,11 +292,16 @@ def test_injected_messages_are_counted_apart_and_change_nothing(table, tmp_path,
         m = Vector3Stamped(header=header(2 + i))
         m.vector.x = x
         send(topic, m)
+    ahead = SlopesAhead(first_step=10**7)  # a slope ahead that is not finite, for a far step
+    ahead.slope = [float("nan")]
+    ahead.lookahead = [math.radians(15.0)]
+    send("/terrain/slopes_ahead", ahead)
     # forged plausible messages: 32 states copied from the real walk under far-away stamps and
     # step ids the terrain will serve, and decisions for them
     src = real[10]
     for i in range(32):
         h = header(10 + i, step=2100 + i)
+        send("/biped/step_info", StepInfo(header=h, global_step=2100 + i, walk=0, walk_step=0))
         send("/biped/pre_impact_state", JointState(header=h, name=list(src.name), position=list(src.position),
                                                    velocity=list(src.velocity)))
         m = Vector3Stamped(header=h)
@@ -313,6 +324,7 @@ def test_injected_messages_are_counted_apart_and_change_nothing(table, tmp_path,
         values=[KeyValue(key=k, value=v) for k, v in done.items()])]))
     g.spin_for(0.5)
     assert proc.wait(300) == 0, (tmp_path / "runner.log").read_text()
+    assert "rejected slope ahead for step 10000000" in (out / "logs" / "biped_sim_node.log").read_text()
 
     ref = _reference(table, 1500, 100)
     raw = recording.read_recording(out / "bag")
@@ -327,7 +339,7 @@ def test_injected_messages_are_counted_apart_and_change_nothing(table, tmp_path,
              "fall_reasons": {r: ref.reason.count(r) for r in sorted({x for x in ref.reason if x})},
              "missing": {"slope": 0, "lookahead": 0, "choice": 0, "mesh_distance": 0}, "invalid_values": {}}
     assert {k: summary[k] for k in clean} == clean
-    foreign = {ns + t: n for t, n in sent.items()}
+    foreign = dict(sent)  # recorded under the stable (root-namespace) names, like the run's own
     assert summary["foreign_messages"] == foreign
     assert summary["foreign_status_messages"] == 1  # the forged "done" did not end the run
     # inspect reads the same from the bag
@@ -337,8 +349,12 @@ def test_injected_messages_are_counted_apart_and_change_nothing(table, tmp_path,
     ins = json.loads(res.stdout)
     assert {k: ins[k] for k in clean} == clean and ins["foreign_messages"] == foreign
     # the foreign messages are kept as evidence, apart
-    assert len(raw.messages[recording.FOREIGN_PREFIX + ns + "/biped/pre_impact_state"]) == 34
+    assert len(raw.messages[recording.FOREIGN_PREFIX + "/biped/pre_impact_state"]) == 34
     assert all(m.header.stamp.sec < 10**6 for _, m in raw.get(recording.STATE_TOPIC))
+    # sim-time log times: the forged stamps the terrain and the policy echoed do not stretch the
+    # bag's time line (the last step's motion may outlast the last state by a step's duration)
+    last = max(t for v in raw.messages.values() for t, _ in v)
+    assert last < int(ref.sim_time_ns.max()) + 10 * 10**9, last
 
 
 def test_a_sigkilled_runners_shared_memory_is_cleaned_by_the_next_run(table, tmp_path, _session_shm_janitor):

@@ -6,22 +6,31 @@ first pre-impact state; for each state it waits for the true slope (``terrain/sl
 controller (``policy/choice``) carrying *that state's* header stamp, applies the step and
 publishes the next state. Messages (all with the header of the state they belong to):
 
+- ``biped/step_info`` (metastable_msgs/StepInfo): global step, walk and walk step of the state
+  that follows, same stamp, frame_id ``odom``;
 - ``biped/pre_impact_state`` (sensor_msgs/JointState): position = q1..q5 [rad], velocity =
   dq1..dq5 [rad/s], names :data:`metastable.online.JOINT_NAMES`; header.stamp = sim time of the
-  state, header.frame_id = ``step/<g>/walk/<w>/walk_step/<k>``;
+  state (the step's join key), header.frame_id = ``base_link``;
 - ``/clock`` (rosgraph_msgs/Clock): the sim time of each new state;
 - ``biped/fall`` (diagnostic_msgs/DiagnosticArray): a step from that state failed; status
   message = the failure reason (``metastable.step.FAILURE_REASONS``);
 - ``biped/walk_stats`` (diagnostic_msgs/DiagnosticArray): statistics of a walk when it ends; the
-  last one of the run has value ``done`` = ``true``.
+  last one of the run has value ``done`` = ``true``;
+- ``biped/motion`` (metastable_msgs/StepMotion): the swing phase of every step taken, sampled at
+  ``motion_rate_hz`` of sim time (URDF joint names, efforts = applied torques, planar base pose in
+  odom, :mod:`metastable.robot`), header = the step's; one message per step;
+- ``robot_description`` (std_msgs/String, transient local): the URDF generated from the model's
+  parameters (:func:`metastable.robot.urdf_xml`).
 """
 
 from __future__ import annotations
 
+import collections
 import json
 import sys
 import time
 
+import numpy as np
 import rclpy
 from builtin_interfaces.msg import Time
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
@@ -31,12 +40,14 @@ from rclpy.exceptions import ParameterUninitializedException
 from rclpy.node import Node
 from metastable_node_common.loop import (
     STATE_TOPIC, SLOPE_TOPIC, CHOICE_TOPIC, FALL_TOPIC, STATS_TOPIC, CLOCK_TOPIC, DIAGNOSTICS_TOPIC,
+    MOTION_TOPIC, ROBOT_DESCRIPTION_TOPIC, SLOPES_AHEAD_TOPIC, STEP_INFO_TOPIC, ROBOT_FRAME, latched_qos,
     step_qos)
 from metastable_node_common.runtime import run_node
 from rosgraph_msgs.msg import Clock
 from sensor_msgs.msg import JointState
+from std_msgs.msg import String
 
-from metastable import online
+from metastable import online, robot
 
 PROG = "biped_sim_node"
 
@@ -70,10 +81,14 @@ class BipedSimNode(Node):
         self._declare()
         gp = self.get_parameter
         self.expected_subscribers = int(gp("expected_state_subscribers").value)
+        self.expected_info_subscribers = int(gp("expected_step_info_subscribers").value)
         self.start_timeout = float(gp("start_timeout_s").value)
         self.stall_warn = float(gp("stall_warn_s").value)
         self.speculate = bool(gp("speculate").value)
         self.min_confidence = float(gp("speculate_min_confidence").value)
+        self.motion_rate = float(gp("motion_rate_hz").value)
+        self.live_viewer = bool(gp("live_viewer").value)
+        self.rtf = float(gp("real_time_factor").value)
         params = {n: gp(n).value for n in ("gait_controller", "gait_slope_deg", "model_config_json",
                                             "max_steps", "max_falls", "reset_on_fall")}
         try:
@@ -86,7 +101,7 @@ class BipedSimNode(Node):
         else:
             config = model_config_from_text(params["model_config_json"])
             limits = dict(max_steps=params["max_steps"], max_falls=params["max_falls"],
-                          reset_on_fall=params["reset_on_fall"])
+                          reset_on_fall=params["reset_on_fall"], trajectory=self.motion_rate > 0)
             if params["initial_state"] is not None and len(params["initial_state"]) > 0:
                 self.session = online.SimulatorSession(list(params["initial_state"]), config, **limits)
                 src = "the given initial state"
@@ -98,15 +113,45 @@ class BipedSimNode(Node):
             self.get_logger().info(f"walks start from {src} (model {config.model_hash()}, "
                                    f"ready in {time.monotonic() - t0:.1f} s)")
         qos = step_qos(int(gp("qos_depth").value))
+        from metastable_msgs.msg import StepInfo  # generated at set-up (scripts/build_interfaces.sh)
+        self._step_info_cls = StepInfo
+        self.pub_step_info = self.create_publisher(StepInfo, STEP_INFO_TOPIC, qos)
         self.pub_state = self.create_publisher(JointState, STATE_TOPIC, qos)
         self.pub_clock = self.create_publisher(Clock, CLOCK_TOPIC, qos)
         self.pub_fall = self.create_publisher(DiagnosticArray, FALL_TOPIC, qos)
         self.pub_stats = self.create_publisher(DiagnosticArray, STATS_TOPIC, qos)
         self.pub_diag = self.create_publisher(DiagnosticArray, DIAGNOSTICS_TOPIC, 100)
-        self.sub_slope = self.create_subscription(Vector3Stamped, SLOPE_TOPIC, self.on_slope, qos)
+        self.config = getattr(self.session, "config", None)
+        self.pub_description = self.create_publisher(String, ROBOT_DESCRIPTION_TOPIC, latched_qos())
+        self.pub_description.publish(String(data=robot.urdf_xml(self.config)))
+        self.pub_motion = None
+        self.odometry = robot.Odometry(self.config)
+        if self.motion_rate > 0:
+            from metastable_msgs.msg import StepMotion  # generated at set-up (scripts/build_interfaces.sh)
+            self._motion_cls = StepMotion
+            self.pub_motion = self.create_publisher(StepMotion, MOTION_TOPIC, qos)
+        self._paced = collections.deque()  # (due wall time [s], callable), in due order
+        self._wall0 = None
+        if self.live_viewer:
+            from tf2_msgs.msg import TFMessage  # generated at set-up (scripts/build_interfaces.sh)
+            self._tf_cls = TFMessage
+            self.pub_joint_states = self.create_publisher(JointState, "joint_states", 1000)
+            self.pub_tf = self.create_publisher(TFMessage, "/tf", 1000)
+            self.pub_tf_static = self.create_publisher(TFMessage, "/tf_static", latched_qos())
+            self.pub_tf_static.publish(self._tf_message(robot.static_transforms(self.config), 0))
+        if self.rtf > 0:
+            self._pace_timer = self.create_timer(0.002, self._pace)
+        self.slopes_ahead = bool(gp("slopes_ahead").value)
+        self._ahead: dict[int, float] = {}
+        if self.slopes_ahead:  # the slope of every step is known before its state exists
+            from metastable_msgs.msg import SlopesAhead
+            self.sub_slope = self.create_subscription(SlopesAhead, SLOPES_AHEAD_TOPIC, self.on_slopes_ahead, qos)
+        else:
+            self.sub_slope = self.create_subscription(Vector3Stamped, SLOPE_TOPIC, self.on_slope, qos)
         self.sub_choice = self.create_subscription(Vector3Stamped, CHOICE_TOPIC, self.on_choice, qos)
         self._pending_key = None
         self._pending_header = None
+        self._pending_id = ""
         self._slope = None
         self._choice = None
         self._since = time.monotonic()
@@ -115,8 +160,10 @@ class BipedSimNode(Node):
         self.errors = 0
         self._created = time.monotonic()
         self._timer = self.create_timer(0.01, self._wait_for_peers)
-        self.get_logger().info(f"waiting for {self.expected_subscribers} subscribers of {STATE_TOPIC} "
-                               f"and publishers of {SLOPE_TOPIC}, {CHOICE_TOPIC}")
+        self.get_logger().info(f"waiting for {self.expected_subscribers} subscribers of {STATE_TOPIC}, "
+                               f"{self.expected_info_subscribers} of {STEP_INFO_TOPIC} "
+                               f"and publishers of {SLOPES_AHEAD_TOPIC if self.slopes_ahead else SLOPE_TOPIC}, "
+                               f"{CHOICE_TOPIC}")
 
     def _declare(self):
         def d(name, default, desc, *, fr=None, ir=None):
@@ -141,8 +188,10 @@ class BipedSimNode(Node):
         d("max_steps", 0, "Stop after this many successful steps in total (0 = no limit).", ir=(0, 2**62))
         d("max_falls", 0, "Stop after this many falls (0 = no limit).", ir=(0, 2**62))
         d("reset_on_fall", True, "After a fall start a new walk from the initial state (else stop).")
-        d("expected_state_subscribers", 3, "Do not take step 1 before this many subscribers (terrain, policy, "
-          "recorder) are matched on biped/pre_impact_state.", ir=(0, 1000))
+        d("expected_state_subscribers", 2, "Do not take step 1 before this many subscribers (policy, recorder) "
+          "are matched on biped/pre_impact_state.", ir=(0, 1000))
+        d("expected_step_info_subscribers", 3, "... and this many (terrain, policy, recorder) on biped/step_info.",
+          ir=(0, 1000))
         d("start_timeout_s", 0.0, "Give up (log an error, exit 1) if the peers are not matched within this "
           "time [s]; 0 = wait forever.", fr=(0.0, 1e6))
         d("stall_warn_s", 5.0, "Warn when the inputs of a step have not arrived within this time [s].",
@@ -153,6 +202,18 @@ class BipedSimNode(Node):
           "(SimulatorSession.predict_controller).")
         d("speculate_min_confidence", 0.75, "Guess only when the predicted controller's estimated "
           "probability is at least this (a wrong guess costs a whole extra step).", fr=(0.5, 1.0))
+        d("slopes_ahead", False, "Take the slope of each step from terrain/slopes_ahead (published ahead by "
+          "terrain_node, keyed by step index) instead of waiting for terrain/slope of its state: no terrain "
+          "round trip in the loop, and the step is computed for the predicted controller while the policy "
+          "decides.")
+        d("live_viewer", False, "Also publish every motion sample live: joint_states (URDF joint names), /tf "
+          "and /tf_static (tf2_msgs, built at set-up), like robot_state_publisher. ~2 publishes per sample: "
+          "meant for walks paced with real_time_factor.")
+        d("real_time_factor", 0.0, "Pace the walk: sim time advances at this multiple of wall time (1 = real "
+          "time; the next state waits for its sim time, the motion samples are published at theirs). "
+          "0 = as fast as possible.", fr=(0.0, 1e6))
+        d("motion_rate_hz", 100.0, "Sample every step's swing phase at this rate of sim time [Hz] and publish "
+          "it on biped/motion (joint states, torques, base pose); 0 = no motion.", fr=(0.0, 10000.0))
         d("qos_depth", 5000, "History depth of the step-loop topics (reliable, transient local, keep last).",
           ir=(10, 1_000_000))
 
@@ -162,13 +223,16 @@ class BipedSimNode(Node):
             self._watchdog()
             return
         subs = self.pub_state.get_subscription_count()
-        ok = (subs >= self.expected_subscribers and self.sub_slope.get_publisher_count() >= 1
+        info_subs = self.pub_step_info.get_subscription_count()
+        ok = (subs >= self.expected_subscribers and info_subs >= self.expected_info_subscribers
+              and self.sub_slope.get_publisher_count() >= 1
               and self.sub_choice.get_publisher_count() >= 1)
         if not ok:
             if self.start_timeout and time.monotonic() - self._created > self.start_timeout:
                 self.get_logger().error(
                     f"peers not matched within {self.start_timeout:g} s: {subs}/{self.expected_subscribers} "
-                    f"state subscribers, {self.sub_slope.get_publisher_count()} slope and "
+                    f"state and {info_subs}/{self.expected_info_subscribers} step-info subscribers, "
+                    f"{self.sub_slope.get_publisher_count()} slope and "
                     f"{self.sub_choice.get_publisher_count()} choice publishers")
                 raise SystemExit(1)
             return
@@ -185,7 +249,7 @@ class BipedSimNode(Node):
         if waited > self.stall_warn:
             self._warned = True
             missing = [n for n, v in (("slope", self._slope), ("choice", self._choice)) if v is None]
-            self.get_logger().warning(f"step {self._pending_header.frame_id!r} has waited {waited:.1f} s "
+            self.get_logger().warning(f"step {self._pending_id!r} has waited {waited:.1f} s "
                                       f"for its {' and '.join(missing)}")
 
     # -- publishing --------------------------------------------------------------------------
@@ -193,7 +257,7 @@ class BipedSimNode(Node):
         sec, ns = online.split_ns(p.sim_time_ns)
         h = JointState().header
         h.stamp = Time(sec=sec, nanosec=ns)
-        h.frame_id = online.format_step_id(p.global_step, p.walk, p.walk_step)
+        h.frame_id = ROBOT_FRAME
         return h
 
     def _publish_state(self, p: online.PreImpact):
@@ -204,6 +268,11 @@ class BipedSimNode(Node):
         self._choice = None
         self._since = time.monotonic()
         self._warned = False
+        info = self._step_info_cls(global_step=p.global_step, walk=p.walk, walk_step=p.walk_step)
+        info.header.stamp = h.stamp
+        info.header.frame_id = robot.ODOM_FRAME
+        self.pub_step_info.publish(info)
+        self._pending_id = online.format_step_id(p.global_step, p.walk, p.walk_step)
         m = JointState()
         m.header = h
         m.name = list(online.JOINT_NAMES)
@@ -211,6 +280,54 @@ class BipedSimNode(Node):
         m.velocity = p.state[5:].tolist()
         self.pub_state.publish(m)
         self.pub_clock.publish(Clock(clock=h.stamp))
+        if self._wall0 is None:
+            self._wall0 = time.monotonic() - p.sim_time_ns * 1e-9 / self.rtf if self.rtf > 0 else time.monotonic()
+        if self.slopes_ahead:
+            s = self._ahead.pop(p.global_step, None)
+            if s is not None:
+                self._got_slope(s)
+
+    def on_slopes_ahead(self, msg) -> None:
+        first = int(msg.first_step)
+        pending = None if self._pending_key is None or self._slope is not None else self.session.current
+        for i, v in enumerate(msg.slope):
+            g = first + i
+            if self.session.current is not None and g < self.session.current.global_step:
+                continue
+            try:
+                self._ahead[g] = online.validate_slope_rad(v, "true slope")
+            except ValueError as exc:
+                self._error(f"rejected slope ahead for step {g}: {exc}")
+        if pending is not None and pending.global_step in self._ahead:
+            self._got_slope(self._ahead.pop(pending.global_step))
+
+    def _publish_motion(self, out: online.StepOutcome, header) -> None:
+        """The swing phase of the step just taken, sampled (metastable.robot.step_motion)."""
+        import array
+        foot = self.odometry.impact(out.start.state)
+        mo = robot.step_motion(out.trajectory, out.start.sim_time_ns, out.duration_s, out.start.walk_step,
+                               foot, self.motion_rate, self.config)
+        if out.failed:
+            self.odometry.new_walk()
+        m = self._motion_cls()
+        m.header.stamp = header.stamp
+        m.header.frame_id = robot.ODOM_FRAME
+        m.global_step = out.start.global_step
+        m.walk = out.start.walk
+        m.walk_step = out.start.walk_step
+        m.stance_leg = robot.stance_leg(out.start.walk_step)
+        m.slope = out.slope_rad
+        m.controller = out.controller
+        m.fell = out.failed
+        m.stance_foot.x = float(foot[0])
+        m.stance_foot.z = float(foot[1])
+        m.joint_names = list(robot.JOINTS)
+        m.sample_offset_ns = array.array("q", (mo.stamp_ns - out.start.sim_time_ns).tobytes())
+        for name in ("position", "velocity", "effort", "base_pose"):
+            setattr(m, name, array.array("d", np.ascontiguousarray(getattr(mo, "base" if name == "base_pose" else name)).tobytes()))
+        m.base_rate = array.array("d", np.ascontiguousarray(mo.base_rate).tobytes())
+        self.pub_motion.publish(m)
+        return mo
 
     def _publish_walk_stats(self, stats: online.WalkStats, header, done: bool):
         s = self.session
@@ -248,11 +365,12 @@ class BipedSimNode(Node):
     # -- inputs ------------------------------------------------------------------------------
     def _for_pending(self, msg, what: str) -> bool:
         key = _key(msg.header)
-        if key == self._pending_key and msg.header.frame_id == self._pending_header.frame_id:
+        if key == self._pending_key:
             return True
         if self._pending_key is None or key > self._pending_key:
-            self._error(f"{what} for {msg.header.frame_id!r} (stamp {key} ns) does not belong to the step "
-                        f"awaiting inputs ({self._pending_header.frame_id if self._pending_header else 'none'}); "
+            pending = (f"{self._pending_id}, stamp {self._pending_key} ns" if self._pending_key is not None
+                       else "none")
+            self._error(f"{what} with stamp {key} ns does not belong to the step awaiting inputs ({pending}); "
                         f"ignored", msg.header)
         return False  # older stamps: a late duplicate, silently ignored
 
@@ -260,10 +378,14 @@ class BipedSimNode(Node):
         if not self._for_pending(msg, "slope"):
             return
         try:
-            self._slope = online.validate_slope_rad(msg.vector.x, "true slope")
+            s = online.validate_slope_rad(msg.vector.x, "true slope")
         except ValueError as exc:
-            self._error(f"rejected slope for {msg.header.frame_id!r}: {exc}", msg.header)
+            self._error(f"rejected slope for {self._pending_id}: {exc}", msg.header)
             return
+        self._got_slope(s)
+
+    def _got_slope(self, s: float) -> None:
+        self._slope = s
         if self._choice is None and self.speculate:
             guess, p = self.session.predict_controller()
             if p >= self.min_confidence:
@@ -276,7 +398,7 @@ class BipedSimNode(Node):
         try:
             self._choice = online.validate_controller(msg.vector.x)
         except ValueError as exc:
-            self._error(f"rejected choice for {msg.header.frame_id!r}: {exc}", msg.header)
+            self._error(f"rejected choice for {self._pending_id}: {exc}", msg.header)
             return
         self._try_step()
 
@@ -286,6 +408,62 @@ class BipedSimNode(Node):
         header = self._pending_header
         self._pending_key = None
         out = self.session.apply(self._choice, self._slope)
+        if self.rtf > 0:  # paced: the samples at their sim times, then the next state at its own
+            mo = self._publish_motion(out, header) if self.pub_motion is not None and out.trajectory is not None \
+                else None
+            if mo is not None and self.live_viewer:
+                for i in range(len(mo)):
+                    self._paced.append((self._wall_of(int(mo.stamp_ns[i])), lambda i=i: self._publish_sample(mo, i, True)))
+            due = out.next.sim_time_ns if out.next is not None else self.session.sim_time_ns
+            self._paced.append((self._wall_of(due), lambda: self._emit(out, header)))
+            return
+        self._emit(out, header)
+        if self.pub_motion is not None and out.trajectory is not None:
+            mo = self._publish_motion(out, header)  # after the next state: off the loop's critical path
+            if self.live_viewer:
+                for i in range(len(mo)):  # unpaced: a burst; /clock stays with the states
+                    self._publish_sample(mo, i, False)
+
+    # -- pacing and live viewer topics ---------------------------------------------------------
+    def _wall_of(self, t_ns: int) -> float:
+        return self._wall0 + t_ns * 1e-9 / self.rtf
+
+    def _pace(self) -> None:
+        now = time.monotonic()
+        while self._paced and self._paced[0][0] <= now:
+            self._paced.popleft()[1]()
+
+    def _tf_message(self, transforms, t_ns: int):
+        from geometry_msgs.msg import TransformStamped
+        sec, ns = online.split_ns(t_ns)
+        out = []
+        for tr in transforms:
+            t = TransformStamped()
+            t.header.stamp = Time(sec=sec, nanosec=ns)
+            t.header.frame_id = tr.parent
+            t.child_frame_id = tr.child
+            t.transform.translation.x, t.transform.translation.y, t.transform.translation.z = tr.translation
+            (t.transform.rotation.x, t.transform.rotation.y, t.transform.rotation.z,
+             t.transform.rotation.w) = tr.rotation
+            out.append(t)
+        return self._tf_cls(transforms=out)
+
+    def _publish_sample(self, mo, i: int, clock: bool) -> None:
+        t = int(mo.stamp_ns[i])
+        sec, ns = online.split_ns(t)
+        js = JointState()
+        js.header.stamp = Time(sec=sec, nanosec=ns)
+        js.name = list(robot.JOINTS)
+        js.position = mo.position[i].tolist()
+        js.velocity = mo.velocity[i].tolist()
+        js.effort = mo.effort[i].tolist()
+        self.pub_joint_states.publish(js)
+        self.pub_tf.publish(self._tf_message(robot.moving_transforms(mo.base[i], mo.position[i], self.config), t))
+        if clock:
+            self.pub_clock.publish(Clock(clock=js.header.stamp))
+
+    def _emit(self, out: online.StepOutcome, header) -> None:
+        """What follows a step: its fall, the walk's statistics, the next state."""
         if out.failed:
             arr = DiagnosticArray()
             arr.header = header

@@ -1,10 +1,17 @@
 """terrain_node: the slope of every step, for the simulator (true) and the policy (lookahead).
 
-A thin adapter over :class:`metastable.online.TerrainStream`. For every pre-impact state on
-``biped/pre_impact_state`` it publishes, with the state's header (stamp = sim time of that state,
-frame_id = its step id), the lookahead on ``terrain/lookahead`` and the true slope on
-``terrain/slope`` (geometry_msgs/Vector3Stamped, ``vector.x`` = slope [rad], positive uphill).
-The slope depends only on the seed and the global step index in the frame_id.
+A thin adapter over :class:`metastable.online.TerrainStream`. For every step announced on
+``biped/step_info`` (metastable_msgs/StepInfo: the global step index of the coming pre-impact
+state and its stamp) it publishes, with the step's stamp and frame_id ``world``, the lookahead on
+``terrain/lookahead`` and the true slope on ``terrain/slope`` (geometry_msgs/Vector3Stamped,
+``vector.x`` = slope [rad], positive uphill). The slope depends only on the seed and the global
+step index.
+
+With ``ahead_steps > 0`` it also publishes the slopes of coming steps on ``terrain/slopes_ahead``
+(metastable_msgs/SlopesAhead, keyed by global step index): steps [0, ahead_steps) at start, then
+``ahead_block`` more whenever a state comes within ``ahead_steps`` of the end of what has been
+published. A simulator and a policy that read them (their ``slopes_ahead`` parameter) never wait
+for the terrain.
 """
 
 from __future__ import annotations
@@ -16,10 +23,9 @@ from geometry_msgs.msg import Vector3Stamped
 from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor
 from rclpy.node import Node
 from metastable_node_common.loop import (
-    STATE_TOPIC, SLOPE_TOPIC, LOOKAHEAD_TOPIC, DIAGNOSTICS_TOPIC, step_qos)
+    STATE_TOPIC, STEP_INFO_TOPIC, SLOPE_TOPIC, LOOKAHEAD_TOPIC, DIAGNOSTICS_TOPIC, SLOPES_AHEAD_TOPIC,
+    GROUND_FRAME, step_qos)
 from metastable_node_common.runtime import run_node
-from sensor_msgs.msg import JointState
-
 from metastable import online, terrain
 
 PROG = "terrain_node"
@@ -31,7 +37,7 @@ class TerrainNode(Node):
         self._declare()
         p = {n: self.get_parameter(n).value for n in
              ("mean_deg", "sigma_deg", "seed", "discretisation", "slope_file", "replay_loop",
-              "lookahead_noise_deg", "qos_depth", "max_jump")}
+              "lookahead_noise_deg", "qos_depth", "max_jump", "ahead_steps", "ahead_block")}
         if p["slope_file"]:
             self.stream = online.TerrainStream.from_file(
                 p["slope_file"], seed=p["seed"], lookahead_noise_deg=p["lookahead_noise_deg"],
@@ -46,11 +52,21 @@ class TerrainNode(Node):
         self.pub_lookahead = self.create_publisher(Vector3Stamped, LOOKAHEAD_TOPIC, qos)
         self.pub_slope = self.create_publisher(Vector3Stamped, SLOPE_TOPIC, qos)
         self.pub_diag = self.create_publisher(DiagnosticArray, DIAGNOSTICS_TOPIC, 100)
-        self.sub_state = self.create_subscription(JointState, STATE_TOPIC, self.on_state, qos)
+        from metastable_msgs.msg import StepInfo  # generated at set-up (scripts/build_interfaces.sh)
+        self.sub_state = self.create_subscription(StepInfo, STEP_INFO_TOPIC, self.on_step, qos)
         self.published = 0
         self.errors = 0
         self.max_jump = int(p["max_jump"])
         self.guard = online.StepIndexGuard(self.max_jump)
+        self.ahead_steps = int(p["ahead_steps"])
+        self.ahead_block = int(p["ahead_block"])
+        self.ahead_end = 0  # slopes of steps [0, ahead_end) have been published ahead
+        self.pub_ahead = None
+        if self.ahead_steps > 0:
+            from metastable_msgs.msg import SlopesAhead  # generated at set-up (scripts/build_interfaces.sh)
+            self._ahead_cls = SlopesAhead
+            self.pub_ahead = self.create_publisher(SlopesAhead, SLOPES_AHEAD_TOPIC, qos)
+            self._publish_ahead(0)
         self.get_logger().info(f"terrain: {src}; lookahead noise {p['lookahead_noise_deg']:g} deg")
 
     def _declare(self):
@@ -76,10 +92,14 @@ class TerrainNode(Node):
           "published for later steps and the walk stalls with a logged error).")
         d("lookahead_noise_deg", 0.0, "Standard deviation of Gaussian noise added to the lookahead only [deg].",
           fr=(0.0, 10.0))
-        d("max_jump", 100000, "Budget of step indices that may be skipped over in the whole run: a state "
-          "whose step index jumps beyond the largest one served counts its gap against it, and is "
+        d("max_jump", 100000, "Budget of step indices that may be skipped over in the whole run: a step "
+          "whose index jumps beyond the largest one served counts its gap against it, and is "
           "rejected once the total would exceed this (corrupt or forged step ids must not make the node "
-          "draw millions of slopes; metastable.online.StepIndexGuard).", ir=(1, 10**8))
+          "draw millions of slopes; metastable.online.StepIndexGuard). Slopes ahead are announced "
+          "only beyond steps that were served.", ir=(1, 10**8))
+        d("ahead_steps", 512, "Publish the slopes of this many steps beyond the latest state on "
+          "terrain/slopes_ahead (0 = none).", ir=(0, 10**6))
+        d("ahead_block", 256, "Steps per terrain/slopes_ahead message.", ir=(1, 10**5))
         d("qos_depth", 5000, "History depth of the step-loop topics (reliable, transient local, keep last).",
           ir=(10, 1_000_000))
 
@@ -96,14 +116,40 @@ class TerrainNode(Node):
         arr.status = [st]
         self.pub_diag.publish(arr)
 
-    def on_state(self, msg: JointState) -> None:
+    def _publish_ahead(self, g: int) -> None:
+        """Top up terrain/slopes_ahead until it covers steps up to g + ahead_steps."""
+        import array
+        while self.ahead_end < g + self.ahead_steps:
+            first = self.ahead_end
+            sl, la = [], []
+            for i in range(first, first + self.ahead_block):
+                try:
+                    smp = self.stream.sample(i)
+                except online.TerrainExhausted:
+                    break
+                sl.append(smp.slope_rad)
+                la.append(smp.lookahead_rad)
+            if not sl:
+                self.ahead_steps = 0  # a replayed sequence is exhausted: nothing more to announce
+                return
+            m = self._ahead_cls()
+            m.header.frame_id = "world"
+            m.first_step = first
+            m.slope = array.array("d", sl)
+            m.lookahead = array.array("d", la)
+            self.pub_ahead.publish(m)
+            self.ahead_end = first + len(sl)
+
+    def on_step(self, msg) -> None:
+        g = int(msg.global_step)
+        step_id = online.format_step_id(g, msg.walk, msg.walk_step)
         try:
-            g, _, _ = online.parse_step_id(msg.header.frame_id)
             self.guard.check(g)
             smp = self.stream.sample(g)
         except (ValueError, online.TerrainExhausted) as exc:
-            self._error(f"no slope for pre-impact state (frame_id {msg.header.frame_id!r}): {exc}", msg.header)
+            self._error(f"no slope for {step_id}: {exc}", msg.header)
             return
+        msg.header.frame_id = GROUND_FRAME
         sl = Vector3Stamped()
         sl.header = msg.header
         sl.vector.x = smp.slope_rad
@@ -114,6 +160,8 @@ class TerrainNode(Node):
         self.pub_lookahead.publish(la)
         self.published += 1
         self.guard.served(g)
+        if self.pub_ahead is not None and self.ahead_steps > 0:
+            self._publish_ahead(g)
 
 
 def main(args=None) -> int:
