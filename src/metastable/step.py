@@ -29,7 +29,7 @@ import numpy as np
 
 from .config import DEFAULT_CONFIG, ModelConfig
 from .control import GAINS, REFERENCES_RAD, control_law, in_phase_one, validate_controller
-from .model import (P_FOOT2, P_HIP, abs_to_q, accel_abs, accel_trig_row, impact_abs, model_arrays, q_to_abs, relabel_abs,
+from .model import (P_FOOT2, P_HIP, abs_to_q, point_position, accel_abs, accel_trig_row, impact_abs, model_arrays, q_to_abs, relabel_abs,
                     stance_force, stance_force_trig, torque_to_abs, trig5, _OFF_PTS)
 
 FAILURE_REASONS = (
@@ -88,12 +88,7 @@ def _posture_code(th, opts, pv, sf, cf, sb, cb):
     if abs(th[2]) > opts[13]:
         return TORSO_FALL
     if opts[14] > 0.0:
-        px = 0.0
-        py = 0.0
-        for i in range(5):
-            a = pv[_OFF_PTS + 5 * P_HIP + i]
-            px -= a * math.sin(th[i])
-            py += a * math.cos(th[i])
+        px, py = point_position(th, pv, P_HIP)
         if _ground_height(px, py, sf, cf, sb, cb) < opts[14]:
             return HIP_LOW
     return 0
@@ -422,12 +417,7 @@ def _posture_codes_kernel(states, opts, pv, out):
     th = np.empty(5)
     for j in range(states.shape[0]):
         q_to_abs(states[j, :5], th)
-        fx = 0.0
-        fy = 0.0
-        for i in range(5):
-            a = pv[_OFF_PTS + 5 * P_FOOT2 + i]
-            fx -= a * math.sin(th[i])
-            fy += a * math.cos(th[i])
+        fx, fy = point_position(th, pv, P_FOOT2)
         g = math.atan2(fy, fx) if fx != 0.0 or fy != 0.0 else 0.0
         out[j] = _posture_code(th, opts, pv, math.sin(g), math.cos(g), math.sin(g), math.cos(g))
 

@@ -209,31 +209,45 @@ def _bar(total, desc, progress):
     return tqdm(total=total, desc=desc, unit="sim", file=sys.stderr, dynamic_ncols=True, leave=False)
 
 
-def knn_map(mesh, raw_next, k: int) -> TransitionMap:
-    """``knn:k``: each raw successor spread over its k nearest mesh states, weights ~ 1/d^2."""
+def _nearest(mesh, raw_next, k: int):
+    """For every raw successor: (walked mask, squared weighted distances (M, k), mesh indices (M, k))
+    of its k nearest mesh states (eq. 15), for the successors that did not fall."""
     from scipy.spatial import cKDTree
 
-    n = mesh.n_states
     inv = 1.0 / mesh.weights_r
-    tree = cKDTree(mesh.states * inv)
     flat = raw_next.reshape(-1, 10)
     ok = np.all(np.isfinite(flat), axis=1)
-    succ = np.full((flat.shape[0], k), n, np.int32)
-    weight = np.zeros((flat.shape[0], k))
+    if not ok.any():
+        return ok, np.empty((0, k)), np.empty((0, k), np.int64)
+    d, idx = cKDTree(mesh.states * inv).query(flat[ok] * inv, k=k)
+    return ok, np.asarray(d).reshape(-1, k) ** 2, np.asarray(idx).reshape(-1, k)
+
+
+def _spread_map(mesh, raw_next, k: int, weights_fn, method: str) -> TransitionMap:
+    """Each raw successor spread over its k nearest mesh states with ``weights_fn(d2)`` (rows
+    normalised); falls go to the failure index with weight 1."""
+    n = mesh.n_states
+    ok, d2, idx = _nearest(mesh, raw_next, k)
+    succ = np.full((ok.size, k), n, np.int32)
+    weight = np.zeros((ok.size, k))
     weight[:, 0] = 1.0
     if ok.any():
-        d, idx = tree.query(flat[ok] * inv, k=k)
-        d = np.asarray(d).reshape(-1, k)
-        idx = np.asarray(idx).reshape(-1, k)
-        d2 = d * d
+        w = weights_fn(d2)
+        succ[ok] = idx
+        weight[ok] = w / w.sum(axis=1, keepdims=True)
+    return TransitionMap(succ.reshape(n, N_SLOPES, 2, k), weight.reshape(n, N_SLOPES, 2, k), method)
+
+
+def knn_map(mesh, raw_next, k: int) -> TransitionMap:
+    """``knn:k``: each raw successor spread over its k nearest mesh states, weights ~ 1/d^2."""
+    def inverse_square(d2):
         exact = d2[:, 0] <= 1e-300
         w = 1.0 / np.maximum(d2, 1e-300)
         w[exact] = 0.0
         w[exact, 0] = 1.0
-        w /= w.sum(axis=1, keepdims=True)
-        succ[ok] = idx
-        weight[ok] = w
-    return TransitionMap(succ.reshape(n, N_SLOPES, 2, k), weight.reshape(n, N_SLOPES, 2, k), f"knn:{k}")
+        return w
+
+    return _spread_map(mesh, raw_next, k, inverse_square, f"knn:{k}")
 
 
 KERNEL_NEIGHBOURS = 16
@@ -243,26 +257,9 @@ def kernel_map(mesh, raw_next, h: float) -> TransitionMap:
     """``kernel:H``: each raw successor spread over its 16 nearest mesh states with Gaussian
     weights exp(-d^2 / (H d_max)) in the squared weighted distance of eq. 15, i.e. a bandwidth tied
     to the cell size (H -> 0 is the paper's snap; neighbours beyond a few H d_max get no weight)."""
-    from scipy.spatial import cKDTree
-
-    n = mesh.n_states
-    k = min(KERNEL_NEIGHBOURS, n)
-    inv = 1.0 / mesh.weights_r
-    tree = cKDTree(mesh.states * inv)
-    flat = raw_next.reshape(-1, 10)
-    ok = np.all(np.isfinite(flat), axis=1)
-    succ = np.full((flat.shape[0], k), n, np.int32)
-    weight = np.zeros((flat.shape[0], k))
-    weight[:, 0] = 1.0
-    if ok.any():
-        d, idx = tree.query(flat[ok] * inv, k=k)
-        d2 = np.asarray(d).reshape(-1, k) ** 2
-        idx = np.asarray(idx).reshape(-1, k)
-        w = np.exp(-(d2 - d2[:, :1]) / (h * mesh.d_max))   # relative to the nearest: no underflow
-        w /= w.sum(axis=1, keepdims=True)
-        succ[ok] = idx
-        weight[ok] = w
-    return TransitionMap(succ.reshape(n, N_SLOPES, 2, k), weight.reshape(n, N_SLOPES, 2, k), f"kernel:{h:g}")
+    k = min(KERNEL_NEIGHBOURS, mesh.n_states)
+    # relative to the nearest neighbour's distance, so the weights never all underflow
+    return _spread_map(mesh, raw_next, k, lambda d2: np.exp(-(d2 - d2[:, :1]) / (h * mesh.d_max)), f"kernel:{h:g}")
 
 
 def cell_populations(mesh, raw_next) -> list:
