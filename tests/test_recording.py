@@ -145,3 +145,14 @@ def test_inspect_recover_option(tmp_path, capsys):
     assert recording.inspect_main([str(bag), "--recover", str(tmp_path / "rec"), "--json"]) == 0
     assert (tmp_path / "rec" / "metadata.yaml").is_file()
     shutil.rmtree(tmp_path / "rec")
+
+
+def test_wall_clock_nanoseconds_of_19_digits_are_read():
+    """The recorder notes wall receive times (19-digit ns) in custom_data; the summary's wall time
+    and steps per second come from them, not from the sim-time log times."""
+    from metastable.recording import _stat_int
+
+    cd = {"wall_first_state_ns": "1765843852123456789", "wall_states": "300"}
+    assert _stat_int(cd, "wall_first_state_ns", max_digits=20) == 1765843852123456789
+    assert _stat_int(cd, "wall_first_state_ns") is None          # walk_stats fields stay bounded
+    assert _stat_int({"x": "1" * 25}, "x", max_digits=20) is None

@@ -599,10 +599,11 @@ def _as_int(v, allowed=None, minimum=None):
     return i
 
 
-def _stat_int(d: dict, key: str, default=None):
-    """An integer field of a walk_stats key/value list (strings on the wire), or ``default``."""
+def _stat_int(d: dict, key: str, default=None, max_digits: int = 18):
+    """An integer field of a walk_stats key/value list (strings on the wire) of at most
+    ``max_digits`` digits, or ``default``."""
     v = d.get(key)
-    if isinstance(v, str) and v.strip().lstrip("-").isdigit() and len(v) < 19:
+    if isinstance(v, str) and v.strip().lstrip("-").isdigit() and len(v.strip().lstrip("-")) <= max_digits:
         return int(v)
     return default
 
@@ -717,7 +718,9 @@ def summary(tab: StepTable) -> dict:
     nd = int(recv.size)
     wall = (int(recv.max()) - int(recv.min())) * 1e-9 if nd > 1 else 0.0
     cd = {k: str(v) for k, v in tab.custom_data.items()}
-    w_n, w_first, w_last = (_stat_int(cd, k) for k in ("wall_states", "wall_first_state_ns", "wall_last_state_ns"))
+    # wall-clock nanoseconds have 19 digits: read them with room for that, still bounded
+    w_n, w_first, w_last = (_stat_int(cd, k, max_digits=20)
+                            for k in ("wall_states", "wall_first_state_ns", "wall_last_state_ns"))
     if None not in (w_n, w_first, w_last):  # sim-time log times: the recorder notes the wall receive times
         nd = w_n
         wall = (w_last - w_first) * 1e-9 if nd > 1 else 0.0
