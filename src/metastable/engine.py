@@ -51,21 +51,6 @@ class EngineError(RuntimeError):
     """An engine could not be started or reached (bad address, no cluster, missing package)."""
 
 
-def _check_batch(states, slopes_rad, controllers):
-    """The argument checks of :func:`metastable.step.step_batch`, made on the driver."""
-    X = np.ascontiguousarray(states, dtype=float)
-    if X.ndim != 2 or X.shape[1] != 10:
-        raise ValueError(f"states must have shape (K, 10), got {X.shape}")
-    K = X.shape[0]
-    S = np.ascontiguousarray(np.broadcast_to(np.asarray(slopes_rad, dtype=float), (K,)))
-    C = np.ascontiguousarray(np.broadcast_to(np.asarray(controllers), (K,)))
-    if not np.all(np.isfinite(S)) or np.any(np.abs(S) > math.radians(10.0) + 1e-12):
-        raise ValueError("slopes_rad must be finite and within [-10, 10] deg")
-    if not np.all(np.isin(C, (1, 2))):
-        raise ValueError(f"controllers must be 1 or 2, got {sorted(set(np.unique(C).tolist()) - {1, 2})}")
-    return X, S, C
-
-
 class LocalEngine:
     """:func:`metastable.step.step_batch` on this machine (all numba threads)."""
 
@@ -260,7 +245,9 @@ class RayEngine:
 
     def __call__(self, states, slopes_rad, controllers, config: ModelConfig = DEFAULT_CONFIG):
         ray = self._ray
-        X, S, C = _check_batch(states, slopes_rad, controllers)
+        from .step import validate_batch
+
+        X, S, C = validate_batch(states, slopes_rad, controllers)
         K = X.shape[0]
         nxt = np.empty((K, 10))
         codes = np.empty(K, dtype=np.int8)

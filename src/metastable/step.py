@@ -543,6 +543,22 @@ def step(pre_impact_state, slope_rad, controller, config: ModelConfig = DEFAULT_
     return res
 
 
+def validate_batch(states, slopes_rad, controllers):
+    """The arguments of :func:`step_batch` as contiguous arrays (X (K, 10), slopes (K,) [rad],
+    controllers (K,)), or ValueError naming the problem; scalars broadcast to K."""
+    X = np.ascontiguousarray(states, dtype=float)
+    if X.ndim != 2 or X.shape[1] != 10:
+        raise ValueError(f"states must have shape (K, 10), got {X.shape}")
+    K = X.shape[0]
+    S = np.ascontiguousarray(np.broadcast_to(np.asarray(slopes_rad, dtype=float), (K,)))
+    C = np.ascontiguousarray(np.broadcast_to(np.asarray(controllers), (K,)))
+    if not np.all(np.isfinite(S)) or np.any(np.abs(S) > math.radians(10.0) + 1e-12):
+        raise ValueError("slopes_rad must be finite and within [-10, 10] deg")
+    if not np.all(np.isin(C, (1, 2))):
+        raise ValueError(f"controllers must be 1 or 2, got {sorted(set(np.unique(C).tolist()) - {1, 2})}")
+    return X, S, C
+
+
 def step_batch(states, slopes_rad, controllers, config: ModelConfig = DEFAULT_CONFIG):
     """Many steps in parallel over all cores.
 
@@ -557,16 +573,8 @@ def step_batch(states, slopes_rad, controllers, config: ModelConfig = DEFAULT_CO
     durations_s : (K,) float64
     step_lengths_m : (K,) float64 (0 on failure)
     """
-    X = np.ascontiguousarray(states, dtype=float)
-    if X.ndim != 2 or X.shape[1] != 10:
-        raise ValueError(f"states must have shape (K, 10), got {X.shape}")
+    X, S, C = validate_batch(states, slopes_rad, controllers)
     K = X.shape[0]
-    S = np.ascontiguousarray(np.broadcast_to(np.asarray(slopes_rad, dtype=float), (K,)))
-    C = np.ascontiguousarray(np.broadcast_to(np.asarray(controllers), (K,)))
-    if not np.all(np.isfinite(S)) or np.any(np.abs(S) > math.radians(10.0) + 1e-12):
-        raise ValueError("slopes_rad must be finite and within [-10, 10] deg")
-    if not np.all(np.isin(C, (1, 2))):
-        raise ValueError(f"controllers must be 1 or 2, got {sorted(set(np.unique(C).tolist()) - {1, 2})}")
     zs = (C.astype(np.int64) - 1)
     nxt = np.empty((K, 10))
     codes = np.empty(K, dtype=np.int8)
