@@ -29,7 +29,7 @@ CASES = (("1", 0.0, 2.0), ("2", 0.0, 1.5), ("random", -1.0, 2.0), ("optimal", 0.
 def main(argv=None) -> int:
     from metastable.config import DEFAULT_CONFIG
     from metastable.mesh import load_mesh
-    from metastable.pipeline_cli import _transition_map
+    from metastable.cli.pipeline import _transition_map
     from metastable.transitions import optimal_on_map
     from metastable.validation import jsonable, validate_policy
 
@@ -91,7 +91,7 @@ def main(argv=None) -> int:
 
 
 def _plain(obj):
-    from metastable.cli import jsonable
+    from metastable.io.jsonio import jsonable
 
     return jsonable(obj)
 

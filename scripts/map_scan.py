@@ -22,11 +22,11 @@ CASES = (("1", 0.0, 2.0), ("2", 0.0, 1.5), ("random", -1.0, 2.0))
 
 
 def main(argv=None) -> int:
-    from metastable.cli import jsonable
+    from metastable.io.jsonio import jsonable
     from metastable.config import DEFAULT_CONFIG
     from metastable.mesh import load_mesh
     from metastable.online import gait_initial_state
-    from metastable.pipeline_cli import _transition_map
+    from metastable.cli.pipeline import _transition_map
     from metastable.policy_table import PolicyTable
     from metastable import terrain
     from metastable.validation import censored_mean, chain_prediction, closed_loop_walks, nearest_mesh_state, verdict

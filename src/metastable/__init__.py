@@ -20,8 +20,8 @@ def _configure_numba_cache() -> None:
 
     here = pathlib.Path(__file__).resolve().parent
     digest = hashlib.sha256()
-    for path in sorted(here.glob("*.py")):
-        digest.update(path.name.encode())
+    for path in sorted(here.rglob("*.py")):  # every module of every subpackage
+        digest.update(path.relative_to(here).as_posix().encode())
         digest.update(path.read_bytes())
     root = os.environ.get("NUMBA_CACHE_DIR") or os.path.join(
         os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache"), "metastable-numba")
@@ -31,3 +31,7 @@ def _configure_numba_cache() -> None:
 
 
 _configure_numba_cache()
+
+from metastable import _compat  # noqa: E402 - after the cache is configured
+
+_compat.install()

@@ -24,9 +24,9 @@ import math
 import numba as nb
 import numpy as np
 
+from ._validate import CONTROLLERS
+from ._validate import controller as validate_controller
 from .model import B_INPUT, dynamics_trig
-
-CONTROLLERS = (1, 2)
 
 # Table I: tau [s], k, alpha for i = 1..4
 GAINS = np.array([
@@ -43,17 +43,6 @@ REFERENCES_DEG = np.array([
 REFERENCES_RAD = np.deg2rad(REFERENCES_DEG)
 S_OUTPUT = np.array([[0, 1, 0, 0, 1], [0, 0, 1, 0, 0], [0, 0, 0, 1, 0], [0, 0, 0, 0, 1]], dtype=float)
 """Output matrix S of eq. (7): q_c = S q."""
-
-
-def validate_controller(controller) -> int:
-    """Return the controller as int 1 or 2, or raise ValueError naming the bad value."""
-    try:
-        c = int(controller)
-    except (TypeError, ValueError):
-        raise ValueError(f"unknown controller {controller!r}; expected 1 or 2") from None
-    if c not in CONTROLLERS or (isinstance(controller, float) and controller != c):
-        raise ValueError(f"unknown controller {controller!r}; expected 1 or 2")
-    return c
 
 
 @nb.njit(cache=True, inline="always")

@@ -38,7 +38,7 @@ import time
 
 import numpy as np
 
-from .config import DEFAULT_CONFIG, ModelConfig
+from metastable.config import DEFAULT_CONFIG, ModelConfig
 
 ENGINES = ("local", "ray")
 DEFAULT_CONNECT_TIMEOUT_S = 20.0
@@ -57,7 +57,7 @@ class LocalEngine:
     name = "local"
 
     def __call__(self, states, slopes_rad, controllers, config: ModelConfig = DEFAULT_CONFIG):
-        from .step import step_batch
+        from metastable.step import step_batch
 
         return step_batch(states, slopes_rad, controllers, config)
 
@@ -89,7 +89,7 @@ class _StepWorker:
         import numba
 
         numba.set_num_threads(1)
-        from .step import step_batch
+        from metastable.step import step_batch
 
         # compile (or load from numba's cache) and run the kernel once: the first real chunk
         # then costs only its own simulations
@@ -245,7 +245,7 @@ class RayEngine:
 
     def __call__(self, states, slopes_rad, controllers, config: ModelConfig = DEFAULT_CONFIG):
         ray = self._ray
-        from .step import validate_batch
+        from metastable.step import validate_batch
 
         X, S, C = validate_batch(states, slopes_rad, controllers)
         K = X.shape[0]

@@ -34,6 +34,7 @@ from typing import Callable, Sequence
 
 import numpy as np
 
+from . import _validate
 from . import terrain as _terrain
 
 STATE_DIM = 10
@@ -244,7 +245,7 @@ def load_slope_file(path) -> np.ndarray:
         raise ValueError(f"slope file {p} holds no slopes")
     for v, w in zip(vals, where):
         try:
-            _terrain.validate_slope_deg(v)
+            _validate.slope_deg(v)
         except ValueError as exc:
             raise ValueError(f"slope file {p} {w}: {exc}") from None
         if abs(_terrain.snap_slope_deg(v) - v) > _SLOPE_TOL_DEG:
@@ -289,7 +290,7 @@ class TerrainStream:
                 raise ValueError("slopes_deg must be a non-empty 1-D sequence")
             for i, v in enumerate(arr):
                 try:
-                    _terrain.validate_slope_deg(v)
+                    _validate.slope_deg(v)
                 except ValueError as exc:
                     raise ValueError(f"replayed slope {i}: {exc}") from None
             self._replay = np.asarray(_terrain.snap_slope_deg(arr), dtype=float)

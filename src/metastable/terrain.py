@@ -19,22 +19,14 @@ SLOPES_DEG = np.round(-10.0 + np.arange(81) / 4.0, 10)
 """Slope set S in degrees (eq. 16)."""
 MEANS_DEG = np.round(-8.0 + np.arange(65) / 4.0, 10)
 """Mean set M in degrees (eq. 25)."""
+N_SLOPES = len(SLOPES_DEG)
+"""|S| = 81."""
+N_MEANS = len(MEANS_DEG)
+"""|M| = 65."""
 SLOPE_STEP_DEG = 0.25
 SLOPE_MIN_DEG = float(SLOPES_DEG[0])
 SLOPE_MAX_DEG = float(SLOPES_DEG[-1])
 DISCRETISATIONS = ("pdf", "cdf")
-
-
-def validate_slope_deg(slope_deg: float) -> float:
-    """Return ``slope_deg`` as float or raise ValueError if it is not finite or outside S's range."""
-    s = float(slope_deg)
-    if not math.isfinite(s):
-        raise ValueError(f"slope must be finite, got {slope_deg!r} deg")
-    if s < SLOPE_MIN_DEG - 1e-9 or s > SLOPE_MAX_DEG + 1e-9:
-        raise ValueError(
-            f"slope {s:g} deg is outside the slope set's range [{SLOPE_MIN_DEG:g}, {SLOPE_MAX_DEG:g}] deg"
-        )
-    return s
 
 
 def slope_index(slope_deg) -> np.ndarray | int:

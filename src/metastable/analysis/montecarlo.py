@@ -20,9 +20,9 @@ import sys
 
 import numpy as np
 
-from .config import DEFAULT_CONFIG, ModelConfig
-from .step import FAILURE_REASONS, step_batch, validate_state
-from .terrain import snap_slope_deg
+from metastable.config import DEFAULT_CONFIG, ModelConfig
+from metastable.step import FAILURE_REASONS, step_batch, validate_state
+from metastable.terrain import snap_slope_deg
 
 CONTROLLER_CHOICES = ("1", "2", "random")
 
@@ -79,7 +79,7 @@ def walk_monte_carlo(controller, mean_deg: float, sigma_deg: float, runs: int, s
     if runs < 1 or max_steps < 1:
         raise ValueError("runs and max_steps must be >= 1")
     if start_state is None:
-        from .gait import default_start_state
+        from metastable.dynamics.gait import default_start_state
 
         start_state = default_start_state(2 if c == "2" else 1, config, float(snap_slope_deg(mean_deg)))
     x0 = validate_state(start_state, "start_state")

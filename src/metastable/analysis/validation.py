@@ -29,7 +29,7 @@ import sys
 
 import numpy as np
 
-from . import terrain
+from metastable import terrain
 
 VERDICTS = ("consistent", "optimistic", "pessimistic")
 TOLERANCE = 0.2
@@ -184,7 +184,7 @@ def closed_loop_walks(table, mean_deg: float, sigma_deg: float, walkers: int, ma
     lookup). ``random_choice``: ignore the table's choices and pick each controller with
     probability 1/2 (Table III's "Random" row).
     """
-    from .step import FAILURE_REASONS, step_batch, validate_state
+    from metastable.step import FAILURE_REASONS, step_batch, validate_state
 
     step_fn = step_fn or step_batch
     if isinstance(walkers, bool) or int(walkers) != walkers or walkers < 1:
@@ -265,7 +265,7 @@ def nearest_mesh_state(mesh_states, weights_r, state) -> tuple[int, float]:
 
 def chain_prediction(tmap, choice, slope_probs, start_index: int, max_steps: int) -> dict:
     """psi of the start's mesh state (eq. 22) and the chain's survival curve up to ``max_steps``."""
-    from .transitions import passage_time_from, survival_curve
+    from metastable.transitions import passage_time_from, survival_curve
 
     psi = passage_time_from(tmap, choice, slope_probs, start_index)
     surv = survival_curve(tmap, choice, slope_probs, start_index, max_steps)
@@ -287,12 +287,12 @@ def validate_policy(mesh, tmap, choice, config, *, mean_deg: float, sigma_deg: f
     ground). A start state farther than ``far_factor * d_max`` from the mesh is an error.
     Returns a JSON-able dict (see ``metastable validate --json``) plus the two survival curves.
     """
-    from .markov import validate_choice
-    from .policy_table import PolicyTable
+    from metastable.markov import validate_choice
+    from metastable.io.policy_table import PolicyTable
 
     c, stochastic = validate_choice(choice, mesh.n_states)
     if start_state is None:
-        from .online import gait_initial_state
+        from metastable.online import gait_initial_state
 
         start_state = gait_initial_state(1, 0.0, config)
     x0 = np.asarray(start_state, dtype=float)

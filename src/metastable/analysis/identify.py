@@ -20,8 +20,9 @@ import time
 
 import numpy as np
 
-from .config import DEFAULT_CONFIG, REFLECTED_ROTOR_INERTIA, ModelConfig
-from .gait import slope_scan
+from metastable import paper
+from metastable.config import DEFAULT_CONFIG, REFLECTED_ROTOR_INERTIA
+from metastable.dynamics.gait import slope_scan
 
 VARIANTS = {
     "default": {},
@@ -43,23 +44,13 @@ VARIANTS = {
 SCAN_SLOPES_DEG = tuple(float(v) for v in np.arange(-6.0, 6.01, 0.5))
 
 
-# Table III "Simulation" column: (controller, mean_deg, sigma_deg, paper mean, paper std)
-TABLE3_ROWS = (
-    ("1", 0.0, 3.0, 20.9, 20.5),
-    ("1", 0.0, 2.0, 140.0, 141.8),
-    ("2", 0.0, 1.5, 515.1, 509.0),
-    ("2", 1.0, 3.0, 15.1, 14.5),
-    ("random", -1.0, 2.0, 5.1, 3.9),
-)
-
-
 def table3_variant(name: str, changes: dict, runs: int = 200, seed: int = 2013, max_steps: int = 20_000) -> dict:
     """Full-model Monte Carlo of Table III's five cases under one model variant."""
-    from .montecarlo import walk_monte_carlo
+    from metastable.analysis.montecarlo import walk_monte_carlo
 
     cfg = DEFAULT_CONFIG.replace(**changes)
     rows = []
-    for ctrl, mean, sigma, p_mean, p_std in TABLE3_ROWS:
+    for ctrl, mean, sigma, (p_mean, p_std), _, _ in paper.TABLE_III:
         t0 = time.time()
         st = walk_monte_carlo(ctrl, mean, sigma, runs, seed, max_steps, cfg)
         rows.append({"controller": ctrl, "mean_deg": mean, "sigma_deg": sigma, "mean_steps": round(st.mean_steps, 2),
@@ -111,7 +102,7 @@ def run_study(variants=None, out_path=None, log=sys.stderr) -> list:
     return results
 
 
-def _ranges(values, step=0.5) -> str:
+def format_ranges(values, step=0.5) -> str:
     """Compact '-5 … -2, 1 … 5' form of a sorted list of grid slopes."""
     runs = []
     for v in sorted(values):
@@ -130,7 +121,7 @@ def summary_markdown(results: list) -> str:
         for c in ("1", "2"):
             info = res["controllers"][c]
             st = info["stable_slopes_deg"]
-            cells.append(_ranges(st) if st else "none")
+            cells.append(format_ranges(st) if st else "none")
             flat = next(r for r in info["rows"] if r["slope_deg"] == 0.0)
             if not flat["found"]:
                 cells.append("no gait")
@@ -142,8 +133,8 @@ def summary_markdown(results: list) -> str:
 
 def table3_markdown(results: list) -> str:
     lines = ["| variant | " + " | ".join(f"ζ{c} N({m:g},{s:g}²) (paper {pm:g})" if c != "random" else
-                                        f"random N({m:g},{s:g}²) (paper {pm:g})" for c, m, s, pm, _ in TABLE3_ROWS) + " |",
-             "|---|" + "---|" * len(TABLE3_ROWS)]
+                                        f"random N({m:g},{s:g}²) (paper {pm:g})" for c, m, s, (pm, _), _, _ in paper.TABLE_III) + " |",
+             "|---|" + "---|" * len(paper.TABLE_III)]
     for res in results:
         lines.append(f"| {res['variant']} | " + " | ".join(f"{r['mean_steps']:g} ± {r['std_steps']:g}" for r in res["rows"]) + " |")
     return "\n".join(lines)
@@ -185,7 +176,6 @@ if __name__ == "__main__":  # pragma: no cover
 # is a set of ModelConfig changes (named readings of the published numbers, or free values); its
 # residuals against the facts below are combined into one weighted objective.
 
-PAPER_INITIAL_SET_SIZE = 65
 """|P_i| of Section IV: walks of 100 steps per (controller, slope of S) that did not fall."""
 
 OBJECTIVE_WEIGHTS = {
@@ -218,7 +208,7 @@ def published_readings() -> dict:
     - ``inertia_about_joint``: the published inertias taken about the proximal joint, so the
       inertia about the COM is I - m c^2 (with the reading's c).
     """
-    from .config import PARAMETER_SETS
+    from metastable.config import PARAMETER_SETS
 
     p = PARAMETER_SETS["rabbit"]
     return {
@@ -230,7 +220,7 @@ def published_readings() -> dict:
 
 def inertia_about_joint(params: dict) -> dict:
     """Overrides I_k -> I_k - m_k c_k^2 (published inertia read about the proximal joint)."""
-    from .config import PARAMETER_SETS
+    from metastable.config import PARAMETER_SETS
 
     p = dict(PARAMETER_SETS["rabbit"])
     p.update(params)
@@ -257,8 +247,8 @@ def evaluate_candidate(changes: dict, *, runs: int = 100, seed: int = 2013, max_
     paper), and ``residuals`` / ``objective`` (see :data:`OBJECTIVE_WEIGHTS`). A candidate whose
     parameters are invalid gets ``objective = inf`` and the error.
     """
-    from .gait import GaitNotFound, find_gait_continued, initial_mesh_states
-    from .montecarlo import walk_monte_carlo
+    from metastable.dynamics.gait import GaitNotFound, find_gait_continued, initial_mesh_states
+    from metastable.analysis.montecarlo import walk_monte_carlo
 
     t0 = time.time()
     out = {"changes": changes}
@@ -291,10 +281,10 @@ def evaluate_candidate(changes: dict, *, runs: int = 100, seed: int = 2013, max_
         except GaitNotFound:
             n0 = 0
         out["initial_set_size"] = n0
-        res["initial_set"] = abs(math.log(max(n0, 1) / PAPER_INITIAL_SET_SIZE))
+        res["initial_set"] = abs(math.log(max(n0, 1) / paper.INITIAL_SET_SIZE))
     if "table3" in facts:
         rows = []
-        for ctrl, mean, sigma, p_mean, p_std in TABLE3_ROWS:
+        for ctrl, mean, sigma, (p_mean, p_std), _, _ in paper.TABLE_III:
             try:
                 st = walk_monte_carlo(ctrl, mean, sigma, runs, seed, max_steps, cfg)
                 m = st.mean_steps
@@ -439,9 +429,9 @@ def switch_hazard(config=None, *, mean_deg: float = -1.0, sigma_deg: float = 2.0
     Returns {"switch": {...}, "same": {...}, "1->1": ..., "1->2": ..., "2->1": ..., "2->2": ...}
     (previous -> current controller), each with steps, falls, hazard and the failure reasons.
     """
-    from .gait import default_start_state
-    from .step import FAILURE_REASONS, step_batch
-    from .terrain import snap_slope_deg
+    from metastable.dynamics.gait import default_start_state
+    from metastable.step import FAILURE_REASONS, step_batch
+    from metastable.terrain import snap_slope_deg
 
     cfg = config or DEFAULT_CONFIG
     rngs = [np.random.default_rng(s) for s in np.random.SeedSequence(seed).spawn(runs)]
@@ -484,7 +474,7 @@ def plot_objective_grid(results: list, path, *, x="c_tibia", y="rotor_inertia") 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from .config import PARAMETER_SETS
+    from metastable.config import PARAMETER_SETS
 
     base = PARAMETER_SETS["rabbit"]
     pts = []
@@ -526,8 +516,8 @@ def plot_objective_grid(results: list, path, *, x="c_tibia", y="rotor_inertia") 
 def fit_markdown(results: list, top: int = 10) -> str:
     """Table of the best candidates with every fact's residual."""
     lines = ["| # | candidate (changes from the published set) | objective | ζ1 / ζ2 flat gait (friction ratio) | |P_i| (65) | "
-             + " | ".join(f"{'ζ' + c if c != 'random' else 'random'} N({m:g},{s:g}²) ({pm:g})" for c, m, s, pm, _ in TABLE3_ROWS)
-             + " |", "|---|---|---|---|---|" + "---|" * len(TABLE3_ROWS)]
+             + " | ".join(f"{'ζ' + c if c != 'random' else 'random'} N({m:g},{s:g}²) ({pm:g})" for c, m, s, (pm, _), _, _ in paper.TABLE_III)
+             + " |", "|---|---|---|---|---|" + "---|" * len(paper.TABLE_III)]
     for k, r in enumerate(results[:top], 1):
         fg = r.get("flat_gaits", {})
         cells = []
@@ -539,7 +529,7 @@ def fit_markdown(results: list, top: int = 10) -> str:
                 ok = "stable" if g.get("valid") and g.get("stable") else (g.get("failure_reason") or "unstable")
                 cells.append(f"{ok} ({g.get('max_friction_ratio', float('nan')):.2f})")
         t3 = r.get("table3", [])
-        t3c = [f"{t['mean_steps']:g}" if t.get("mean_steps") is not None else "–" for t in t3] or ["–"] * len(TABLE3_ROWS)
+        t3c = [f"{t['mean_steps']:g}" if t.get("mean_steps") is not None else "–" for t in t3] or ["–"] * len(paper.TABLE_III)
         lines.append(f"| {k} | `{json.dumps(r['changes'], sort_keys=True)}` | {r['objective']:.3g} | {' / '.join(cells)} | "
                      f"{r.get('initial_set_size', '–')} | " + " | ".join(t3c) + " |")
     return "\n".join(lines)

@@ -17,24 +17,20 @@ from pathlib import Path
 
 import numpy as np
 
-from .safeio import check_output_dir, check_output_file
-
-
-def _cli():
-    from . import cli
-
-    return cli
+from metastable import paper, terrain
+from metastable.cli import _common as cli
+from metastable.io.safeio import check_output_dir, check_output_file
 
 
 def _load_mesh(path, cfg):
-    from .mesh import MeshError, load_mesh
+    from metastable.analysis.mesh import MeshError, load_mesh
 
     try:
         return load_mesh(path, expected_model_hash=cfg.model_hash())
     except MeshError as exc:
-        raise _cli().CliError(str(exc)) from None
+        raise cli.CliError(str(exc)) from None
     except (ValueError, TypeError, KeyError, IndexError, AttributeError) as exc:  # arrays of odd shapes/types
-        raise _cli().CliError(f"mesh {path} is not a usable mesh file ({type(exc).__name__}: {exc})") from None
+        raise cli.CliError(f"mesh {path} is not a usable mesh file ({type(exc).__name__}: {exc})") from None
 
 
 def _note(command: str):
@@ -43,7 +39,6 @@ def _note(command: str):
 
 def _check_terrain_args(a) -> None:
     """--mean-deg, --sigma-deg (and --walkers) as the chain's slope law needs them: one line if not."""
-    cli = _cli()
     if not -10.0 <= a.mean_deg <= 10.0:
         raise cli.CliError(f"--mean-deg must be within [-10, 10], got {a.mean_deg:g}")
     if not a.sigma_deg > 0:
@@ -54,7 +49,6 @@ def _check_terrain_args(a) -> None:
 
 def _threshold(spec: str) -> float:
     """G of simple:G / avoid:G, a slope in degrees within [-10, 10.25]."""
-    cli = _cli()
     text = spec.split(":", 1)[1]
     try:
         g = cli.parse_number(text, f"the threshold of {spec.split(':', 1)[0]}:G")
@@ -68,18 +62,16 @@ def _threshold(spec: str) -> float:
 # ----------------------------------------------------------------------------- mesh
 
 def cmd_mesh(a) -> int:
-    from .gait import initial_mesh_states
-    from .mesh import MeshError, save_mesh, two_pass_mesh
-
-    cli = _cli()
-    cfg = cli._load_config(a.config)
+    from metastable.dynamics.gait import initial_mesh_states
+    from metastable.analysis.mesh import MeshError, save_mesh, two_pass_mesh
+    cfg = cli.load_config(a.config)
     if not (a.d_max > 0 and math.isfinite(a.d_max)):
         raise cli.CliError(f"--d-max must be a positive number, got {a.d_max}")
     if a.d_max_first is not None and not a.d_max_first > 0:
         raise cli.CliError(f"--d-max-first must be a positive number, got {a.d_max_first}")
     if a.initial_steps < 1 or a.max_states < 1 or not a.checkpoint_every > 0:
         raise cli.CliError("--initial-steps, --max-states and --checkpoint-every must be positive")
-    engine = cli._engine(a)   # before any work: a bad --ray-address fails in seconds, not after the initial set
+    engine = cli.engine_from_cli(a)   # before any work: a bad --ray-address fails in seconds, not after the initial set
     out = check_output_dir(a.out, "--out folder", note=_note("mesh"))
     t0 = time.time()
     init_file = out / "initial_states.npz"
@@ -103,7 +95,7 @@ def cmd_mesh(a) -> int:
     final.metadata["total_wall_s"] = round(time.time() - t0, 1)
     save_mesh(out / "mesh_pass1.npz", first)
     p = save_mesh(out / "mesh.npz", final)
-    cli._print_json({"mesh": str(p), "n_states": final.n_states, "d_max": final.d_max,
+    cli.print_json({"mesh": str(p), "n_states": final.n_states, "d_max": final.d_max,
                      "first_pass_states": first.n_states, "wall_s": final.metadata["total_wall_s"],
                      "step_simulations_per_s": final.metadata["step_simulations_per_s"],
                      "failure_fraction": final.metadata["failure_fraction"],
@@ -117,13 +109,13 @@ def cmd_mesh(a) -> int:
 
 def _policy_from_spec(spec: str, mesh, mean_deg: float, sigma_deg: float):
     """Build a choice table from a short spec; returns (choice, description)."""
-    from . import policies
+    from metastable import policies
 
     n = mesh.n_states
     if spec in ("1", "2"):
         return policies.fixed_policy(n, int(spec)), f"fixed zeta_{spec}"
     if spec == "random":
-        return np.full((n, 81), 0.5), "random (each controller with probability 1/2)"
+        return np.full((n, terrain.N_SLOPES), 0.5), "random (each controller with probability 1/2)"
     if spec.startswith("simple:"):
         g = _threshold(spec)
         return policies.simple_policy(n, g), f"simple threshold zeta_s({g:g})"
@@ -141,27 +133,25 @@ def _policy_from_spec(spec: str, mesh, mean_deg: float, sigma_deg: float):
         return choice, f"suggested (eq. 37): optimal at gamma_peak = {peak:g}"
     p = Path(spec)
     if p.suffix == ".npz":
-        from .policy_table import PolicyTableError, load_policy_table
+        from metastable.io.policy_table import PolicyTableError, load_policy_table
 
         try:
             t = load_policy_table(p)
         except PolicyTableError as exc:
-            raise _cli().CliError(str(exc)) from None
+            raise cli.CliError(str(exc)) from None
         except (ValueError, TypeError, KeyError, IndexError, AttributeError) as exc:
-            raise _cli().CliError(f"policy table {p} is not usable ({type(exc).__name__}: {exc})") from None
+            raise cli.CliError(f"policy table {p} is not usable ({type(exc).__name__}: {exc})") from None
         if t.mesh_states.shape != mesh.states.shape or not np.array_equal(t.mesh_states, mesh.states):
-            raise _cli().CliError(f"policy table {p} was made for another mesh")
+            raise cli.CliError(f"policy table {p} was made for another mesh")
         return t.choice, t.metadata.get("policy_kind", str(p))
-    raise _cli().CliError(f"unknown policy {spec!r}; use 1, 2, random, simple:G, avoid:G, simple_mu, avoid_mu, "
+    raise cli.CliError(f"unknown policy {spec!r}; use 1, 2, random, simple:G, avoid:G, simple_mu, avoid_mu, "
                           "optimal, suggested or a policy-table .npz")
 
 
 def cmd_mfpt(a) -> int:
-    from . import markov, terrain
-
-    cli = _cli()
+    from metastable import markov
     _check_terrain_args(a)
-    cfg = cli._load_config(a.config)
+    cfg = cli.load_config(a.config)
     mesh = _load_mesh(a.mesh, cfg)
     method = getattr(a, "transitions", None) or "paper"
     if method != "paper":
@@ -181,36 +171,31 @@ def cmd_mfpt(a) -> int:
     if a.walkers:
         mc = markov.mfpt_monte_carlo(mesh.T_d, choice, probs, n_walkers=a.walkers, rng=a.seed)
         out.update({"mfpt_estimation1": mc.mean, "estimation1_std": mc.std, "estimation1_censored": mc.n_censored})
-    cli._print_json(out)
+    cli.print_json(out)
     return 0
 
 
 def _mfpt_on_map(a, mesh, method, cfg) -> int:
     """``mfpt --transitions knn:K|kernel:H|cell:K``: the exact MFPT on a stochastic map."""
-    from . import terrain
-    from .transitions import mfpt_on_map
-
-    cli = _cli()
+    from metastable.transitions import mfpt_on_map
     tmap = _transition_map(mesh, a.mesh, method, cfg, True)
     choice, desc = _policy_on_map(a.policy, mesh, tmap, a.mean_deg, a.sigma_deg, True)
     probs = terrain.slope_probabilities(a.mean_deg, a.sigma_deg, a.discretisation)
     t0 = time.perf_counter()
     res = mfpt_on_map(tmap, choice, probs)
-    cli._print_json({"policy": desc, "transitions": tmap.method, "mean_deg": a.mean_deg, "sigma_deg": a.sigma_deg,
+    cli.print_json({"policy": desc, "transitions": tmap.method, "mean_deg": a.mean_deg, "sigma_deg": a.sigma_deg,
                      "n_states": mesh.n_states, "mfpt_exact": res.mfpt, "one_minus_lambda": res.one_minus_lambda,
                      "sweeps": res.sweeps, "exact_time_s": time.perf_counter() - t0})
     return 0
 
 
 def cmd_policy(a) -> int:
-    from .policy_table import save_policy_table
-
-    cli = _cli()
+    from metastable.io.policy_table import save_policy_table
     _check_terrain_args(a)
     out = check_output_file(a.out, "--out")
     if out.suffix != ".npz":
         check_output_file(out.with_suffix(out.suffix + ".npz") if out.suffix else out.with_suffix(".npz"), "--out")
-    cfg = cli._load_config(a.config)
+    cfg = cli.load_config(a.config)
     mesh = _load_mesh(a.mesh, cfg)
     method = getattr(a, "transitions", None) or "paper"
     if method == "paper":
@@ -223,7 +208,7 @@ def cmd_policy(a) -> int:
     p = save_policy_table(a.out, mesh.states, mesh.weights_r, choice,
                           {"policy_kind": desc, "mean_deg": a.mean_deg, "sigma_deg": a.sigma_deg, "d_max": mesh.d_max,
                            "mesh_file": str(a.mesh), "transitions": method}, cfg)
-    cli._print_json({"policy_table": str(p), "policy_kind": desc, "n_states": mesh.n_states,
+    cli.print_json({"policy_table": str(p), "policy_kind": desc, "n_states": mesh.n_states,
                      "controller_2_fraction": float(np.mean(choice == 2))})
     return 0
 
@@ -234,23 +219,20 @@ def cmd_export(a) -> int:
 
 
 def cmd_report(a) -> int:
-    from .report import compute_curves, table3, write_report
-
-    cli = _cli()
+    from metastable.analysis.report import compute_curves, table3, write_report
     if a.walkers < 1 or a.simulate < 0:
         raise cli.CliError("--walkers must be >= 1 and --simulate >= 0")
     if a.thresholds_step is not None and not a.thresholds_step > 0:
         raise cli.CliError(f"--thresholds-step must be > 0, got {a.thresholds_step:g}")
-    cfg = cli._load_config(a.config)
+    cfg = cli.load_config(a.config)
     sim = _read_simulation(a.simulation) if a.simulation else None
     out_dir = check_output_dir(a.out, "--out folder", note=_note("report"))
     mesh = _load_mesh(a.mesh, cfg)
     if sim is None and a.simulate:
-        from .identify import TABLE3_ROWS
-        from .montecarlo import walk_monte_carlo
+        from metastable.analysis.montecarlo import walk_monte_carlo
 
         sim = []
-        for ctrl, mean, sigma, _, _ in TABLE3_ROWS:
+        for ctrl, mean, sigma, *_ in paper.TABLE_III:
             st = walk_monte_carlo(ctrl, mean, sigma, a.simulate, 2013, 20_000, cfg, progress=not a.no_progress)
             sim.append({"mean_steps": st.mean_steps, "std_steps": st.std_steps})
     rows = table3(mesh.T_d, sim, walkers=a.walkers)
@@ -266,10 +248,8 @@ def _read_simulation(path) -> list:
     """The Table III "Simulation" rows of ``--simulation FILE``: a list of objects with mean_steps
     and std_steps (numbers), as ``metastable identify`` writes them ({"rows": [...]} or a
     list whose first element is that)."""
-    from . import identify
-    from .safeio import PathError, check_input_file
+    from metastable.io.safeio import PathError, check_input_file
 
-    cli = _cli()
     where = f"--simulation {path}"
     try:
         data = json.loads(check_input_file(path, "--simulation file").read_bytes().decode("utf-8"))
@@ -284,7 +264,7 @@ def _read_simulation(path) -> list:
     if isinstance(data, list):
         data = data[0] if data else None
     rows = data.get("rows") if isinstance(data, dict) else None
-    n = len(identify.TABLE3_ROWS)
+    n = len(paper.TABLE_III)
     if not isinstance(rows, list) or len(rows) != n:
         raise cli.CliError(f"{where} must hold \"rows\": a list of {n} objects (the rows of Table III)")
     for i, r in enumerate(rows):
@@ -301,12 +281,12 @@ def _read_simulation(path) -> list:
 
 def _transition_map(mesh, mesh_path, method: str, cfg, progress: bool):
     """The mesh's transition map by ``method``; non-paper maps are cached beside the mesh file."""
-    from .transitions import build_transition_map, load_transition_map, parse_method, save_transition_map
+    from metastable.transitions import build_transition_map, load_transition_map, parse_method, save_transition_map
 
     try:
         name, k = parse_method(method)
     except ValueError as exc:
-        raise _cli().CliError(str(exc)) from None
+        raise cli.CliError(str(exc)) from None
     if name == "paper":
         return build_transition_map(mesh, cfg, "paper")
     cache = Path(mesh_path).with_name(Path(mesh_path).stem + f".transitions-{name}{k:g}.npz")
@@ -326,15 +306,15 @@ def _transition_map(mesh, mesh_path, method: str, cfg, progress: bool):
 def _raw_successors(mesh, mesh_path, cfg, progress: bool):
     """The mesh's raw (unsnapped) successors, cached beside the mesh file (one pass of N x 162
     step simulations, reused by every knn/kernel/cell map)."""
-    from .mesh import MeshError, _atomic_savez, _load_npz
-    from .transitions import raw_successors
+    from metastable.analysis.mesh import MeshError, _atomic_savez, _load_npz
+    from metastable.transitions import raw_successors
 
     cache = Path(mesh_path).with_name(Path(mesh_path).stem + ".raw-successors.npz")
     if cache.exists():
         try:
             a = _load_npz(cache, "raw successors")
             meta = json.loads(str(a["metadata_json"]))
-            if meta.get("model_hash") == cfg.model_hash() and a["next_states"].shape == (mesh.n_states, 81, 2, 10):
+            if meta.get("model_hash") == cfg.model_hash() and a["next_states"].shape == (mesh.n_states, terrain.N_SLOPES, 2, 10):
                 return a["next_states"]
         except (MeshError, KeyError, ValueError):
             pass
@@ -349,11 +329,11 @@ def _raw_successors(mesh, mesh_path, cfg, progress: bool):
 
 def _policy_on_map(spec: str, mesh, tmap, mean_deg: float, sigma_deg: float, progress: bool):
     """Like :func:`_policy_from_spec`, with optimal/suggested computed on a stochastic map."""
-    from .transitions import optimal_on_map, suggested_on_map
+    from metastable.transitions import optimal_on_map, suggested_on_map
 
     if tmap.method == "paper" or spec not in ("optimal", "suggested"):
         if tmap.method != "paper" and spec.split(":")[0] in ("avoid", "simple_mu", "avoid_mu"):
-            raise _cli().CliError(f"policy {spec!r} is defined on the paper's deterministic map only; "
+            raise cli.CliError(f"policy {spec!r} is defined on the paper's deterministic map only; "
                                   "use --transitions paper")
         return _policy_from_spec(spec, mesh, mean_deg, sigma_deg)
     if spec == "optimal":
@@ -363,10 +343,8 @@ def _policy_on_map(spec: str, mesh, tmap, mean_deg: float, sigma_deg: float, pro
 
 
 def cmd_validate(a) -> int:
-    from .policy_table import PolicyTableError, load_policy_table
-    from .validation import jsonable, plot_survival, validate_policy
-
-    cli = _cli()
+    from metastable.io.policy_table import PolicyTableError, load_policy_table
+    from metastable.analysis.validation import jsonable, plot_survival, validate_policy
     if a.walkers < 1:
         raise cli.CliError(f"--walkers must be a positive integer, got {a.walkers}")
     if a.max_steps < 1:
@@ -389,14 +367,14 @@ def cmd_validate(a) -> int:
         except (PolicyTableError, OSError, ValueError) as exc:
             raise cli.CliError(str(exc)) from None
     if table is not None and a.config is None:
-        from .config import ModelConfig
+        from metastable.config import ModelConfig
 
         try:
             cfg = ModelConfig.from_dict(table.metadata.get("model_config", {}))
         except (TypeError, ValueError) as exc:
             raise cli.CliError(f"policy table {a.table}: its model_config is unusable ({exc})") from None
     else:
-        cfg = cli._load_config(a.config)
+        cfg = cli.load_config(a.config)
     if table is not None and table.metadata.get("model_hash") != cfg.model_hash():
         raise cli.CliError(f"policy table {a.table} was built for model {table.metadata.get('model_hash')!r}, "
                            f"not {cfg.model_hash()!r} (hash mismatch)")
@@ -418,8 +396,8 @@ def cmd_validate(a) -> int:
         choice, desc = _policy_on_map(a.policy, mesh, tmap, mean, sigma, not a.no_progress)
     start = None
     if a.start_state:
-        start = cli._parse_state(a.start_state)
-    with cli._engine(a) as engine:
+        start = cli.parse_state(a.start_state)
+    with cli.engine_from_cli(a) as engine:
         if a.suite:
             return _run_suite(a, mesh, tmap, choice, desc, cfg, start, engine)
         try:
@@ -433,7 +411,7 @@ def cmd_validate(a) -> int:
         plot_survival(res, a.plot)
     out = jsonable(res)
     if a.json:
-        cli._print_json(out)
+        cli.print_json(out)
     else:
         sim = out["simulated"]
         lb = "≥ " if sim["lower_bound"] else ""
@@ -448,9 +426,7 @@ def cmd_validate(a) -> int:
 
 
 def _run_suite(a, mesh, tmap, choice, desc, cfg, start, engine=None) -> int:
-    from .validation import suite_markdown, validation_suite
-
-    cli = _cli()
+    from metastable.analysis.validation import suite_markdown, validation_suite
     if choice.dtype.kind == "f":
         raise cli.CliError("--suite needs a deterministic policy (a table or 1, 2, simple:G, optimal, suggested)")
     try:
@@ -469,7 +445,6 @@ def _run_suite(a, mesh, tmap, choice, desc, cfg, start, engine=None) -> int:
 # ----------------------------------------------------------------------------- registration
 
 def register(sub) -> None:
-    cli = _cli()
 
     def add_config(p):
         p.add_argument("--config", metavar="FILE", help="JSON file of model options (must match the mesh's model)")
@@ -485,7 +460,7 @@ def register(sub) -> None:
     p.add_argument("--checkpoint-every", type=cli.number_arg, default=120.0, metavar="S", help="seconds between checkpoints")
     p.add_argument("--no-progress", action="store_true")
     add_config(p)
-    from .engine import add_engine_arguments
+    from metastable.engine import add_engine_arguments
 
     add_engine_arguments(p)
     p.set_defaults(func=cmd_mesh)
@@ -549,7 +524,7 @@ def register(sub) -> None:
                    "(fixed controllers, random switching, and the policy on four terrains) and write it here")
     p.add_argument("--design-walkers", type=cli.integer_arg, default=None, metavar="K",
                    help="with --suite: walkers for the policy at N(0, 1^2) (default --walkers)")
-    from .engine import add_engine_arguments as _add_engine
+    from metastable.engine import add_engine_arguments as _add_engine
 
     _add_engine(p)
     p.add_argument("--no-progress", action="store_true")

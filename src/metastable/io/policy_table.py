@@ -30,8 +30,8 @@ from pathlib import Path
 
 import numpy as np
 
-from . import __version__, terrain
-from .safeio import PathError, atomic_write_bytes, check_input_file, check_output_file
+from metastable import __version__, _validate, terrain
+from metastable.io.safeio import PathError, atomic_write_bytes, check_input_file, check_output_file
 
 FORMAT = "metastable-policy-table"
 FORMAT_VERSION = 1
@@ -52,7 +52,7 @@ def save_policy_table(path, mesh_states, weights_r, choice, metadata: dict | Non
     metadata : dict of JSON-serialisable extras (policy_kind, mean_deg, sigma_deg, d_max, ...)
     config : ModelConfig whose hash and options are recorded (default: DEFAULT_CONFIG)
     """
-    from .config import DEFAULT_CONFIG
+    from metastable.config import DEFAULT_CONFIG
 
     cfg = config or DEFAULT_CONFIG
     X = np.ascontiguousarray(mesh_states, dtype=np.float64)
@@ -118,12 +118,8 @@ class PolicyTable:
 
     def choose(self, pre_impact_state, slope_deg) -> tuple[int, float, int]:
         """(controller, squared weighted distance to the nearest mesh state, its index)."""
-        x = np.asarray(pre_impact_state, dtype=np.float64)
-        if x.shape != (10,):
-            raise ValueError(f"pre_impact_state must have 10 values, got {x.size}")
-        if not np.all(np.isfinite(x)):
-            raise ValueError("pre_impact_state has non-finite values")
-        s = terrain.validate_slope_deg(slope_deg)
+        x = _validate.state(pre_impact_state, "pre_impact_state")
+        s = _validate.slope_deg(slope_deg)
         np.multiply(x, self._inv_r, out=self._buf)
         dist, idx = self._tree.query(self._buf)
         j = terrain.slope_index(s)

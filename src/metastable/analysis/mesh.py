@@ -38,12 +38,12 @@ from pathlib import Path
 import numba as nb
 import numpy as np
 
-from . import __version__, terrain
-from .config import DEFAULT_CONFIG, ModelConfig
+from metastable import __version__, terrain
+from metastable.config import DEFAULT_CONFIG, ModelConfig
 
 FORMAT = "metastable-mesh"
 FORMAT_VERSION = 1
-N_SLOPES = len(terrain.SLOPES_DEG)
+N_SLOPES = terrain.N_SLOPES
 N_CONTROLLERS = 2
 CANDIDATES_PER_STATE = N_SLOPES * N_CONTROLLERS
 
@@ -204,7 +204,7 @@ def _atomic_savez(path: Path, **arrays):
 
 
 def _load_npz(path: Path, what: str) -> dict:
-    from .safeio import PathError, check_input_file
+    from metastable.io.safeio import PathError, check_input_file
 
     try:
         check_input_file(path, what)
@@ -284,7 +284,7 @@ def build_mesh(initial_states, weights_r, d_max: float, config: ModelConfig = DE
     a :class:`metastable.engine.RayEngine`; the mesh does not depend on it, and a checkpoint made
     with one engine resumes with another.
     """
-    from .step import step_batch
+    from metastable.step import step_batch
 
     step_fn = step_fn or step_batch
     R = np.asarray(weights_r, dtype=np.float64)
@@ -385,7 +385,7 @@ def outcome_shares(reasons) -> dict:
     {reason name: fraction} for every reason that occurs ("ok" for the candidates that walked),
     in code order; the fractions sum to 1.
     """
-    from .step import FAILURE_REASONS
+    from metastable.step import FAILURE_REASONS
 
     r = np.asarray(reasons).ravel()
     counts = np.bincount(r.astype(np.int64), minlength=len(FAILURE_REASONS))

@@ -20,24 +20,10 @@ from pathlib import Path
 
 import numpy as np
 
-from . import markov, policies, terrain
+from metastable import markov, paper, policies, terrain
 
 SMR_LEVEL = 1e6
 
-PAPER_TABLE_III = [
-    # label, policy, mean, sigma, simulation (mean, std), estimation1 (mean, std), estimation2
-    ("1", 0.0, 3.0, (20.9, 20.5), (21.4, 20.9), 21.5),
-    ("1", 0.0, 2.0, (140.0, 141.8), (141.7, 139.6), 139.2),
-    ("2", 0.0, 1.5, (515.1, 509.0), (471.0, 461.1), 468.4),
-    ("2", 1.0, 3.0, (15.1, 14.5), (15.5, 15.0), 15.4),
-    ("random", -1.0, 2.0, (5.1, 3.9), (5.0, 4.0), 4.6),
-]
-PAPER_TABLE_IV = {
-    "zeta_1": (9.857e5, (-2.107, -0.002), 2.105),
-    "zeta_2": (9.548e4, (0.657, 1.939), 1.282),
-    "zeta_o_mu": (5.118e13, (-2.107, 1.960), 4.067),
-    "zeta_o(0)": (5.118e13, (-2.106, 1.945), 4.051),
-}
 FIG4_THRESHOLDS_DEG = (0.0, 0.25, 3.0)
 
 
@@ -82,7 +68,7 @@ def table3(T_d, simulation=None, *, walkers: int = 20000, seed: int = 0, method:
     mean_steps/std_steps in the same order) is given."""
     n = np.asarray(T_d).shape[0]
     rows = []
-    for k, (ctrl, mean, sigma, p_sim, p_est1, p_est2) in enumerate(PAPER_TABLE_III):
+    for k, (ctrl, mean, sigma, p_sim, p_est1, p_est2) in enumerate(paper.TABLE_III):
         choice = _policy_for(ctrl, n, T_d)
         probs = terrain.slope_probabilities(mean, sigma, method)
         exact = markov.mfpt_exact(T_d, choice, probs)
@@ -145,7 +131,7 @@ def table4(res: dict) -> dict:
         y = res["curves"][name]
         smr = safe_mean_range(means, y)
         out[name] = {"mfpt_at_0": float(y[k0]), "smr": smr, "smr_length": None if smr is None else smr[1] - smr[0],
-                     "paper": PAPER_TABLE_IV[name]}
+                     "paper": paper.TABLE_IV[name]}
     return out
 
 
@@ -200,7 +186,7 @@ def write_report(res: dict, out_dir, table3_rows=None, mesh_info: dict | None = 
                "suggested_gamma_peak_deg": res["optimal"].peak_mean_deg,
                "simple_best_threshold_deg": res["simple"].best_threshold_deg.tolist(),
                "avoid_best_threshold_deg": res["avoid"].best_threshold_deg.tolist()}
-    from .cli import jsonable
+    from metastable.io.jsonio import jsonable
 
     (out / "report.json").write_text(json.dumps(jsonable(summary), indent=1))
     (out / "report.md").write_text(report_markdown(summary))

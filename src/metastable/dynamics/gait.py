@@ -20,10 +20,10 @@ import math
 
 import numpy as np
 
-from .config import DEFAULT_CONFIG, ModelConfig
-from .control import validate_controller
-from .model import points
-from .step import FAILURE_REASONS, step, step_batch, validate_slope_rad
+from metastable.config import DEFAULT_CONFIG, ModelConfig
+from metastable.control import validate_controller
+from metastable.model import points
+from metastable.step import FAILURE_REASONS, step, step_batch, validate_slope_rad
 
 
 class GaitNotFound(RuntimeError):
@@ -75,7 +75,7 @@ def seed_state(controller: int) -> np.ndarray:
     second reference set with both feet on flat ground, moving forward."""
     from scipy.optimize import brentq
 
-    from .control import REFERENCES_RAD
+    from metastable.control import REFERENCES_RAD
 
     ref = REFERENCES_RAD[controller - 1]
     th2, q4, q5 = ref[1], ref[4], ref[5]
@@ -303,7 +303,7 @@ def initial_mesh_states(config: ModelConfig = DEFAULT_CONFIG, steps: int = 100, 
 
     Returns (states (M, 10), meta) with meta listing (controller, slope_deg) of each kept walk.
     """
-    from .terrain import SLOPES_DEG
+    from metastable.terrain import SLOPES_DEG
 
     slopes = np.asarray(SLOPES_DEG if slopes_deg is None else slopes_deg, dtype=float)
     starts = {c: find_gait_continued(c, math.radians(HOME_SLOPE_DEG[c]), config, perturbation_trials=0).state
