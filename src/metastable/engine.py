@@ -28,6 +28,7 @@ Loopback. A local Ray instance started here binds to 127.0.0.1 only
 
 from __future__ import annotations
 
+import importlib.util
 import math
 import os
 import re
@@ -183,10 +184,10 @@ class RayEngine:
     def __init__(self, address: str | None = None, workers: int | None = None, *, chunks_per_worker: int = 3,
                  min_chunk_rows: int = 8, connect_timeout_s: float = DEFAULT_CONNECT_TIMEOUT_S,
                  max_task_retries: int = 3):
-        try:
-            import ray
-        except ImportError:
-            raise EngineError("the ray engine needs the 'ray' package (pip install -r requirements.txt)") from None
+        if importlib.util.find_spec("ray") is None:  # an optional dependency: say what to install
+            raise EngineError("the ray engine needs the 'ray' package (pip install -r requirements.txt)")
+        import ray
+
         if workers is not None and (int(workers) != workers or workers < 1):
             raise ValueError(f"workers must be a positive integer, got {workers!r}")
         if chunks_per_worker < 1 or min_chunk_rows < 1:

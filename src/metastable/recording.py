@@ -848,7 +848,7 @@ def plot_table(tab: StepTable, out_png, title: str | None = None) -> Path:
 
 def inspect_main(argv=None) -> int:
     """``metastable inspect RECORDING [--plot out.png] [--limit N] [--all] [--json] [--recover]``."""
-    from .cli import OneLineParser  # a bad argument is one line, exit status 2
+    from metastable.cli._common import OneLineParser  # a bad argument is one line, exit status 2
 
     ap = OneLineParser(prog="metastable inspect",
                                  description="Print the per-step table of a walk recording (and plot it).")
