@@ -34,19 +34,24 @@ class _Alias(importlib.abc.MetaPathFinder, importlib.abc.Loader):
     def __init__(self):
         self._own_specs = {}
 
-    def find_spec(self, fullname, path=None, target=None):  # noqa: D102 - importlib protocol
+    def find_spec(self, fullname, path=None, target=None):
+        """A spec for an old module path, None for every other name."""
         if fullname not in MOVED_MODULES:
             return None
         return importlib.util.spec_from_loader(fullname, self)
 
-    def create_module(self, spec):  # noqa: D102 - importlib protocol
+    def create_module(self, spec):
+        """The module at the new path (imported if needed): the same object serves both names."""
         module = importlib.import_module(MOVED_MODULES[spec.name])
         self._own_specs[module.__name__] = module.__spec__
         return module
 
-    def exec_module(self, module):  # noqa: D102 - importlib protocol
-        # The module already ran under its new name; the import system has just set its
-        # ``__spec__`` to the alias's spec: give it back its own, so it still names its file.
+    def exec_module(self, module):
+        """Nothing to run: the module already ran under its new name.
+
+        The import system has just set its ``__spec__`` to the alias's spec: give it back its
+        own, so that it still names its file.
+        """
         module.__spec__ = self._own_specs.pop(module.__name__)
 
 

@@ -222,6 +222,7 @@ class ModelConfig:
         return p
 
     def to_dict(self) -> dict:
+        """Every option as plain JSON types (the inverse of :meth:`from_dict`)."""
         d = dataclasses.asdict(self)
         d["params"] = dict(self.params)
         d["hip_range_deg"] = list(self.hip_range_deg)
@@ -229,6 +230,7 @@ class ModelConfig:
 
     @classmethod
     def from_dict(cls, d: dict) -> "ModelConfig":
+        """A validated config from a dict of options; ValueError names an unknown or bad option."""
         if not isinstance(d, dict):
             raise ValueError(f"a model config must be a JSON object, got {type(d).__name__}")
         known = {f.name for f in dataclasses.fields(cls)}
@@ -242,6 +244,7 @@ class ModelConfig:
 
     @classmethod
     def from_file(cls, path) -> "ModelConfig":
+        """A validated config from a JSON file of options (see :meth:`from_dict`)."""
         p = Path(path)
         try:
             d = json.loads(p.read_text())
@@ -254,6 +257,7 @@ class ModelConfig:
         return cls.from_dict(d)
 
     def replace(self, **changes) -> "ModelConfig":
+        """A copy with ``changes`` applied and validated (the config itself is frozen)."""
         return dataclasses.replace(self, **changes)
 
     def model_hash(self) -> str:

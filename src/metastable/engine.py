@@ -64,14 +64,17 @@ class LocalEngine:
 
     @property
     def workers(self) -> int:
+        """Number of numba threads the local engine steps with."""
         import numba
 
         return int(numba.get_num_threads())
 
     def describe(self) -> dict:
+        """``{"engine": "local", "workers": N}`` for logs and result metadata."""
         return {"engine": "local", "workers": self.workers}
 
     def close(self) -> None:
+        """Nothing to release: the local engine owns no processes."""
         pass
 
     def __enter__(self):
@@ -99,9 +102,11 @@ class _StepWorker:
         self._step = step_batch
 
     def run(self, X, S, C, config):
+        """One chunk of steps: :func:`metastable.step.step_batch` on this worker's warm kernels."""
         return self._step(X, S, C, config)
 
     def info(self):
+        """``{"pid", "node_id"}`` of this worker process."""
         import ray
 
         return {"pid": os.getpid(), "node_id": ray.get_runtime_context().get_node_id()}
@@ -235,9 +240,11 @@ class RayEngine:
 
     @property
     def workers(self) -> int:
+        """Number of Ray actors (each one a warm step kernel)."""
         return len(self._actors)
 
     def describe(self) -> dict:
+        """``{"engine": "ray", "workers": N, "address": ...}`` for logs and result metadata."""
         return {"engine": "ray", "workers": self.workers, "address": self.address or "local instance"}
 
     def worker_info(self) -> list:

@@ -61,6 +61,7 @@ def table3_variant(name: str, changes: dict, runs: int = 200, seed: int = 2013, 
 
 
 def study_variant(name: str, changes: dict, slopes_deg=SCAN_SLOPES_DEG) -> dict:
+    """Both controllers' gaits over constant slopes [deg] under one model variant (``changes``)."""
     cfg = DEFAULT_CONFIG.replace(**changes)
     out = {"variant": name, "changes": changes, "controllers": {}}
     for c in (1, 2):
@@ -85,6 +86,9 @@ def study_variant(name: str, changes: dict, slopes_deg=SCAN_SLOPES_DEG) -> dict:
 
 
 def run_study(variants=None, out_path=None, log=sys.stderr) -> list:
+    """The option-switch study: :func:`study_variant` for every named variant, written to
+    ``out_path`` (JSON) after each one.
+    """
     names = list(VARIANTS) if variants is None else list(variants)
     results = []
     for name in names:
@@ -114,6 +118,7 @@ def format_ranges(values, step=0.5) -> str:
 
 
 def summary_markdown(results: list) -> str:
+    """The gait study as a markdown table: stable slopes and flat-ground friction ratio per variant."""
     lines = ["| variant | ζ1 stable slopes (deg) | ζ1 friction ratio at 0° | ζ2 stable slopes (deg) | ζ2 friction ratio at 0° |",
              "|---|---|---|---|---|"]
     for res in results:
@@ -132,42 +137,13 @@ def summary_markdown(results: list) -> str:
 
 
 def table3_markdown(results: list) -> str:
+    """Table III's Monte Carlo cases per variant as a markdown table, the paper's means beside."""
     lines = ["| variant | " + " | ".join(f"ζ{c} N({m:g},{s:g}²) (paper {pm:g})" if c != "random" else
                                         f"random N({m:g},{s:g}²) (paper {pm:g})" for c, m, s, (pm, _), _, _ in paper.TABLE_III) + " |",
              "|---|" + "---|" * len(paper.TABLE_III)]
     for res in results:
         lines.append(f"| {res['variant']} | " + " | ".join(f"{r['mean_steps']:g} ± {r['std_steps']:g}" for r in res["rows"]) + " |")
     return "\n".join(lines)
-
-
-def main(argv=None) -> int:
-    import argparse
-
-    ap = argparse.ArgumentParser(prog="metastable identify", description=__doc__.split("\n\n")[0])
-    ap.add_argument("--out", default="identification.json", help="JSON file for the results")
-    ap.add_argument("--variants", nargs="*", choices=sorted(VARIANTS), help="subset of variants (default all)")
-    ap.add_argument("--markdown", action="store_true", help="print a markdown summary at the end")
-    ap.add_argument("--table3", action="store_true", help="run Table III's Monte Carlo cases instead of the gait scan")
-    ap.add_argument("--runs", type=int, default=200, help="runs per Table III case")
-    a = ap.parse_args(argv)
-    if a.table3:
-        results = []
-        for name in (a.variants or list(VARIANTS)):
-            results.append(table3_variant(name, VARIANTS[name], runs=a.runs))
-            print(table3_markdown(results[-1:]).splitlines()[-1], file=sys.stderr, flush=True)
-            with open(a.out, "w") as fh:
-                json.dump(results, fh, indent=1)
-        if a.markdown:
-            print(table3_markdown(results))
-        return 0
-    res = run_study(a.variants, a.out)
-    if a.markdown:
-        print(summary_markdown(res))
-    return 0
-
-
-if __name__ == "__main__":  # pragma: no cover
-    raise SystemExit(main())
 
 
 # ============================================================================= identification as estimation

@@ -54,6 +54,12 @@ class MeshError(ValueError):
 
 @dataclasses.dataclass
 class Mesh:
+    """A mesh of pre-impact states and its transition map (Algorithm 1).
+
+    ``states`` (N, 10) [rad, rad/s]; ``weights_r`` (10,) the weight vector R of eq. 15; ``T_d``
+    int32 (N, 81, 2): the next state's index for every (state, slope of S, controller), N being
+    the absorbing failure state; ``reasons`` int8 (N, 81, 2) the failure reason of each entry.
+    """
     states: np.ndarray      # (N, 10)
     weights_r: np.ndarray   # (10,)
     d_max: float
@@ -64,10 +70,12 @@ class Mesh:
 
     @property
     def n_states(self) -> int:
+        """N, the number of mesh states (the failure state excluded)."""
         return self.states.shape[0]
 
     @property
     def failure_index(self) -> int:
+        """Index of the absorbing failure state in ``T_d`` (= N)."""
         return self.n_states
 
 
@@ -138,6 +146,7 @@ class _Builder:
             self.durations[i] = dur[r]
 
     def to_arrays(self) -> dict:
+        """The builder's whole state as arrays, for a checkpoint."""
         return {"states": np.array(self.states), "R": self.R, "T": np.array(self.T), "reasons": np.array(self.reasons),
                 "durations": np.array(self.durations), "wave": np.array(self.wave, np.int64),
                 "next_wave": np.array(self.next_wave, np.int64),
@@ -145,6 +154,7 @@ class _Builder:
 
     @classmethod
     def from_arrays(cls, a) -> "_Builder":
+        """A builder resumed from a checkpoint written by :meth:`to_arrays`."""
         b = cls.__new__(cls)
         b.R = a["R"]
         b.states = list(a["states"])
@@ -218,6 +228,7 @@ def _load_npz(path: Path, what: str) -> dict:
 
 
 def save_mesh(path, mesh: Mesh) -> Path:
+    """Write ``mesh`` (with its metadata and format version) to an .npz file atomically."""
     p = Path(path)
     p.parent.mkdir(parents=True, exist_ok=True)
     meta = dict(mesh.metadata)

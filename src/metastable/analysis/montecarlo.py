@@ -29,6 +29,11 @@ CONTROLLER_CHOICES = ("1", "2", "random")
 
 @dataclasses.dataclass
 class WalkStats:
+    """Steps to failure of Monte Carlo walks (Table III's Simulation column).
+
+    ``steps`` (runs,) counts the failing step; a censored run (no fall by ``max_steps``) counts
+    ``max_steps``, so the mean is then a lower bound.
+    """
     steps: np.ndarray          # (runs,) steps to failure (censored runs: max_steps)
     censored: np.ndarray       # (runs,) bool
     reasons: dict              # failure reason -> count
@@ -36,19 +41,23 @@ class WalkStats:
 
     @property
     def mean_steps(self) -> float:
+        """Mean steps to failure [steps]."""
         return float(self.steps.mean())
 
     @property
     def std_steps(self) -> float:
+        """Sample standard deviation of the steps to failure [steps] (0 for one run)."""
         return float(self.steps.std(ddof=1)) if len(self.steps) > 1 else 0.0
 
     def to_dict(self) -> dict:
+        """The statistics as plain JSON types."""
         return {"mean_steps": self.mean_steps, "std_steps": self.std_steps, "runs": int(len(self.steps)),
                 "censored": int(self.censored.sum()), "failure_reasons": self.reasons,
                 "controller_usage": self.controller_usage}
 
 
 def parse_controller_choice(controller) -> str:
+    """``"1"``, ``"2"`` or ``"random"`` from a user's controller choice; ValueError otherwise."""
     c = str(controller)
     if c not in CONTROLLER_CHOICES:
         raise ValueError(f"unknown controller {controller!r}; expected 1, 2 or random")

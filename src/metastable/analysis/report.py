@@ -124,6 +124,9 @@ def compute_curves(T_d, *, sigma_deg: float = 1.0, means_deg=None, method: str =
 
 
 def table4(res: dict) -> dict:
+    """Table IV from the curves of :func:`compute_curves`: per policy, its peak MFPT [steps], the
+    safe mean range (means with MFPT > 1e6, [deg]) and its width, beside the paper's values.
+    """
     means = res["means_deg"]
     k0 = int(np.argmin(np.abs(means - 0.0)))
     out = {}
@@ -202,6 +205,7 @@ def _fmt(x):
 
 
 def report_markdown(summary: dict) -> str:
+    """The reproduction report (Tables III, IV, Figures 4-7) as markdown, ours beside the paper's."""
     lines = ["# Reproduction of Tables III, IV and Figures 4-7", ""]
     mesh = summary.get("mesh") or {}
     lines.append(f"Mesh: {summary['n_states']} states" + (f", d_max = {mesh.get('d_max')}" if mesh.get("d_max") is not None else "")

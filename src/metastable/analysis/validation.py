@@ -148,6 +148,7 @@ class ClosedLoopWalks:
     alive_at: np.ndarray
 
     def survival(self) -> np.ndarray:
+        """Share of walkers still walking after each step count (the survival curve)."""
         return self.alive_at / self.steps.size
 
 
@@ -165,6 +166,7 @@ class _Streams:
         self.unif = np.zeros((walkers, self.BLOCK))
 
     def refill(self, walkers):
+        """Draw the next block of slopes (indices into S), lookahead noise and uniforms for ``walkers``."""
         cdf = np.cumsum(self.probs)
         cdf[-1] = 1.0
         for w in walkers:

@@ -35,6 +35,7 @@ class OneLineParser(argparse.ArgumentParser):
     block) and exit status 2; sub-command parsers inherit it."""
 
     def error(self, message):
+        """Report a bad argument in one line (no usage block) and exit with status 2."""
         self.exit(EXIT_BAD_INPUT, f"{self.prog}: error: {message} (see {self.prog} --help)\n")
 
 

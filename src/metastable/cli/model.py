@@ -254,8 +254,26 @@ def cmd_identify(a) -> int:
     if a.fit:
         return cmd_identify_fit(a)
     check_output_file(a.out, "--out")
+    if a.table3:
+        return _identify_table3(a)
     res = run_study(a.variants, a.out)
     print(summary_markdown(res))
+    return 0
+
+
+def _identify_table3(a) -> int:
+    """``identify --table3``: Table III's five full-model Monte Carlo cases under each variant."""
+    from metastable.analysis.identify import VARIANTS, table3_markdown, table3_variant
+    from metastable.io.safeio import atomic_write_text
+
+    if a.runs < 1 or a.max_steps < 1:
+        raise CliError("--runs and --max-steps must be >= 1")
+    results = []
+    for name in (a.variants or list(VARIANTS)):
+        results.append(table3_variant(name, VARIANTS[name], runs=a.runs, seed=a.seed, max_steps=a.max_steps))
+        print(table3_markdown(results[-1:]).splitlines()[-1], file=sys.stderr, flush=True)
+        atomic_write_text(a.out, json.dumps(results, indent=1))
+    print(table3_markdown(results))
     return 0
 
 
@@ -330,11 +348,14 @@ def register(sub) -> None:
                    help="identification as estimation: score candidate readings of the published parameters "
                    "against the paper's facts (flat gaits, |P_i| = 65, Table III); resumable, results as JSON lines "
                    "in --out (default identification_fit.jsonl)")
+    p.add_argument("--table3", action="store_true",
+                   help="run Table III's five full-model Monte Carlo cases under each variant instead of the gait "
+                   "scan (results as JSON in --out, a markdown table on stdout)")
     p.add_argument("--candidates", metavar="FILE", help="with --fit: JSON list of ModelConfig changes to score "
                    "(default: the built-in search of docs/model_identification.md)")
-    p.add_argument("--runs", type=integer_arg, default=100, metavar="N", help="with --fit: walks per Table III case")
+    p.add_argument("--runs", type=integer_arg, default=100, metavar="N", help="with --fit or --table3: walks per Table III case")
     p.add_argument("--seed", type=integer_arg, default=2013, metavar="K")
-    p.add_argument("--max-steps", type=integer_arg, default=3000, metavar="L", help="with --fit: censoring limit per walk")
+    p.add_argument("--max-steps", type=integer_arg, default=3000, metavar="L", help="with --fit or --table3: censoring limit per walk")
     p.add_argument("--top", type=integer_arg, default=5, metavar="N", help="with --fit: candidates to print")
     p.add_argument("--no-progress", action="store_true")
     p.set_defaults(func=cmd_identify)

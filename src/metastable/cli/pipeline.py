@@ -62,6 +62,7 @@ def _threshold(spec: str) -> float:
 # ----------------------------------------------------------------------------- mesh
 
 def cmd_mesh(a) -> int:
+    """``metastable mesh``: Algorithm 1 (two passes), checkpointed and resumable, into ``--out``."""
     from metastable.dynamics.gait import initial_mesh_states
     from metastable.analysis.mesh import MeshError, save_mesh, two_pass_mesh
     cfg = cli.load_config(a.config)
@@ -149,6 +150,7 @@ def _policy_from_spec(spec: str, mesh, mean_deg: float, sigma_deg: float):
 
 
 def cmd_mfpt(a) -> int:
+    """``metastable mfpt``: a policy's MFPT from the chain (eq. 22 exact, eq. 24 by eigenvalue)."""
     from metastable import markov
     _check_terrain_args(a)
     cfg = cli.load_config(a.config)
@@ -190,6 +192,7 @@ def _mfpt_on_map(a, mesh, method, cfg) -> int:
 
 
 def cmd_policy(a) -> int:
+    """``metastable policy``: a switching policy on the mesh, saved as a policy table (.npz)."""
     from metastable.io.policy_table import save_policy_table
     _check_terrain_args(a)
     out = check_output_file(a.out, "--out")
@@ -214,11 +217,13 @@ def cmd_policy(a) -> int:
 
 
 def cmd_export(a) -> int:
+    """``metastable export``: ``policy`` with the suggested policy (eq. 37) as the default kind."""
     a.kind = a.kind or "suggested"
     return cmd_policy(a)
 
 
 def cmd_report(a) -> int:
+    """``metastable report``: Tables III-IV and Figures 4-7 (PNG, CSV, markdown) into ``--out``."""
     from metastable.analysis.report import compute_curves, table3, write_report
     if a.walkers < 1 or a.simulate < 0:
         raise cli.CliError("--walkers must be >= 1 and --simulate >= 0")
@@ -343,6 +348,7 @@ def _policy_on_map(spec: str, mesh, tmap, mean_deg: float, sigma_deg: float, pro
 
 
 def cmd_validate(a) -> int:
+    """``metastable validate``: the chain's MFPT prediction against closed-loop full-model walks."""
     from metastable.io.policy_table import PolicyTableError, load_policy_table
     from metastable.analysis.validation import jsonable, plot_survival, validate_policy
     if a.walkers < 1:
@@ -445,6 +451,7 @@ def _run_suite(a, mesh, tmap, choice, desc, cfg, start, engine=None) -> int:
 # ----------------------------------------------------------------------------- registration
 
 def register(sub) -> None:
+    """Add mesh, mfpt, policy, export, report and validate to the sub-command parsers ``sub``."""
 
     def add_config(p):
         p.add_argument("--config", metavar="FILE", help="JSON file of model options (must match the mesh's model)")
@@ -535,7 +542,7 @@ def register(sub) -> None:
                        description="Regenerate the paper's tables and figures from a mesh.")
     p.add_argument("--mesh", required=True, metavar="FILE")
     p.add_argument("--out", required=True, metavar="DIR")
-    p.add_argument("--simulation", metavar="FILE", help="Table III full-model results (metastable identify --table3 JSON)")
+    p.add_argument("--simulation", metavar="FILE", help="Table III full-model results (the JSON of metastable identify --table3)")
     p.add_argument("--simulate", type=cli.integer_arg, default=0, metavar="RUNS", help="run the full-model Table III walks here")
     p.add_argument("--walkers", type=cli.integer_arg, default=20000, help="Monte Carlo walkers on the chain for Estimation 1")
     p.add_argument("--thresholds-step", type=cli.number_arg, default=None, metavar="DEG",

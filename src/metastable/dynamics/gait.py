@@ -32,6 +32,10 @@ class GaitNotFound(RuntimeError):
 
 @dataclasses.dataclass
 class Gait:
+    """A period-one gait: the fixed point x* = h(x*, gamma, zeta) of the step map and its stability.
+
+    Angles in radians, the state a pre-impact state [rad, rad/s]; lengths [m], times [s].
+    """
     controller: int
     slope_rad: float
     state: np.ndarray
@@ -49,9 +53,11 @@ class Gait:
 
     @property
     def slope_deg(self) -> float:
+        """The gait's slope gamma [deg]."""
         return math.degrees(self.slope_rad)
 
     def to_dict(self) -> dict:
+        """The gait as plain JSON types (slope in degrees, as the command line prints it)."""
         return {
             "controller": self.controller,
             "slope_deg": self.slope_deg,

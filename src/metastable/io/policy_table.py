@@ -114,6 +114,7 @@ class PolicyTable:
 
     @property
     def d_max(self):
+        """The mesh's threshold d_max of eq. 15 (None for tables made without one)."""
         return self.metadata.get("d_max")
 
     def choose(self, pre_impact_state, slope_deg) -> tuple[int, float, int]:
