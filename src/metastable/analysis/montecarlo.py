@@ -28,7 +28,7 @@ CONTROLLER_CHOICES = ("1", "2", "random")
 
 
 @dataclasses.dataclass
-class WalkStats:
+class MonteCarloStats:
     """Steps to failure of Monte Carlo walks (Table III's Simulation column).
 
     ``steps`` (runs,) counts the failing step; a censored run (no fall by ``max_steps``) counts
@@ -66,7 +66,7 @@ def parse_controller_choice(controller) -> str:
 
 def walk_monte_carlo(controller, mean_deg: float, sigma_deg: float, runs: int, seed: int,
                      max_steps: int = 100_000, config: ModelConfig = DEFAULT_CONFIG,
-                     start_state=None, progress: bool = False, step_fn=None) -> WalkStats:
+                     start_state=None, progress: bool = False, step_fn=None) -> MonteCarloStats:
     """Steps to failure of ``runs`` independent walks of the full model.
 
     Parameters
@@ -132,4 +132,4 @@ def walk_monte_carlo(controller, mean_deg: float, sigma_deg: float, runs: int, s
             bar.update(len(done) + len(cap))
     if bar is not None:
         bar.close()
-    return WalkStats(steps=steps, censored=censored, reasons=reasons, controller_usage={str(k): v for k, v in usage.items()})
+    return MonteCarloStats(steps=steps, censored=censored, reasons=reasons, controller_usage={str(k): v for k, v in usage.items()})
