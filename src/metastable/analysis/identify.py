@@ -361,7 +361,7 @@ def fit(candidates, results_path, *, runs: int = 100, seed: int = 2013, max_step
     gaits both fail is not walked further (its objective is then at least 8). ``evaluate`` replaces
     :func:`evaluate_candidate` (tests).
     """
-    import os
+    from metastable.io.safeio import append_jsonl
 
     evaluate = evaluate or evaluate_candidate
     done = {candidate_key(r["changes"]): r for r in load_fit_results(results_path)}
@@ -382,10 +382,7 @@ def fit(candidates, results_path, *, runs: int = 100, seed: int = 2013, max_step
         else:
             r = evaluate(c, runs=runs, seed=seed, max_steps=max_steps)
         done[candidate_key(c)] = r
-        with open(results_path, "a") as fh:
-            fh.write(json.dumps(r, sort_keys=True) + "\n")
-            fh.flush()
-            os.fsync(fh.fileno())
+        append_jsonl(results_path, r)
         if bar is not None:
             bar.update(1)
             best = min(done.values(), key=lambda v: v["objective"])

@@ -289,8 +289,9 @@ def validate_policy(mesh, tmap, choice, config, *, mean_deg: float, sigma_deg: f
     ground). A start state farther than ``far_factor * d_max`` from the mesh is an error.
     Returns a JSON-able dict (see ``metastable validate --json``) plus the two survival curves.
     """
-    from metastable.markov import validate_choice
+    from metastable.analysis.lookahead import noisy_choice
     from metastable.io.policy_table import PolicyTable
+    from metastable.markov import validate_choice
 
     c, stochastic = validate_choice(choice, mesh.n_states)
     if start_state is None:
@@ -303,7 +304,9 @@ def validate_policy(mesh, tmap, choice, config, *, mean_deg: float, sigma_deg: f
         raise ValueError(f"start state is far from the mesh: squared weighted distance {d0:.3g} to its nearest "
                          f"mesh state, more than {far_factor:g} x d_max = {far_factor * mesh.d_max:.3g}")
     probs = terrain.slope_probabilities(mean_deg, sigma_deg, discretisation)
-    pred = chain_prediction(tmap, c, probs, i0, max_steps)
+    # the chain under the same lookahead noise as the walks: the table read through the noise
+    chain_choice = c if lookahead_noise_deg == 0 else noisy_choice(c, lookahead_noise_deg)
+    pred = chain_prediction(tmap, chain_choice, probs, i0, max_steps)
     table_choice = np.ones((mesh.n_states, len(terrain.SLOPES_DEG)), np.int8) if stochastic else c
     table = PolicyTable(mesh.states, mesh.weights_r, table_choice, {"d_max": mesh.d_max})
     walks = closed_loop_walks(table, mean_deg, sigma_deg, walkers, max_steps, seed, x0, config,

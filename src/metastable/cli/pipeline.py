@@ -201,7 +201,15 @@ def cmd_policy(a) -> int:
     cfg = cli.load_config(a.config)
     mesh = _load_mesh(a.mesh, cfg)
     method = getattr(a, "transitions", None) or "paper"
-    if method == "paper":
+    noise = getattr(a, "lookahead_noise_deg", 0.0)
+    if not (math.isfinite(noise) and noise >= 0):
+        raise cli.CliError(f"--lookahead-noise-deg must be finite and >= 0, got {noise:g}")
+    if a.kind in ROBUST_KINDS:
+        tmap = _transition_map(mesh, a.mesh, method, cfg, True)
+        choice, desc = _robust_on_map(a.kind, tmap, a.mean_deg, a.sigma_deg, noise, True)
+    elif noise > 0:
+        raise cli.CliError(f"--lookahead-noise-deg is for the kinds {', '.join(ROBUST_KINDS)}, not {a.kind!r}")
+    elif method == "paper":
         choice, desc = _policy_from_spec(a.kind, mesh, a.mean_deg, a.sigma_deg)
     else:
         tmap = _transition_map(mesh, a.mesh, method, cfg, True)
@@ -210,7 +218,7 @@ def cmd_policy(a) -> int:
         raise cli.CliError("a random policy cannot be written as a table")
     p = save_policy_table(a.out, mesh.states, mesh.weights_r, choice,
                           {"policy_kind": desc, "mean_deg": a.mean_deg, "sigma_deg": a.sigma_deg, "d_max": mesh.d_max,
-                           "mesh_file": str(a.mesh), "transitions": method}, cfg)
+                           "mesh_file": str(a.mesh), "transitions": method, "lookahead_noise_deg": noise}, cfg)
     cli.print_json({"policy_table": str(p), "policy_kind": desc, "n_states": mesh.n_states,
                      "controller_2_fraction": float(np.mean(choice == 2))})
     return 0
@@ -347,6 +355,22 @@ def _policy_on_map(spec: str, mesh, tmap, mean_deg: float, sigma_deg: float, pro
     return choice, f"suggested (eq. 37) on {tmap.method}: optimal at gamma_peak = {peak:g}"
 
 
+ROBUST_KINDS = ("robust", "robust_suggested")
+"""Policy kinds chosen from a noisy lookahead (metastable.analysis.lookahead)."""
+
+
+def _robust_on_map(kind: str, tmap, mean_deg: float, sigma_deg: float, noise_deg: float, progress: bool):
+    """The robust policy (at --mean-deg) or its eq. 37 form for lookahead noise ``noise_deg``."""
+    from metastable.analysis.lookahead import robust_policy, suggested_robust_policy
+
+    if kind == "robust":
+        return (robust_policy(tmap, mean_deg, sigma_deg, noise_deg),
+                f"robust zeta_r(mean {mean_deg:g}, lookahead noise {noise_deg:g} deg) on {tmap.method}")
+    choice, peak, _ = suggested_robust_policy(tmap, sigma_deg, noise_deg, progress=progress)
+    return choice, (f"suggested robust (eq. 37, lookahead noise {noise_deg:g} deg) on {tmap.method}: "
+                    f"zeta_r at gamma_peak = {peak:g}")
+
+
 def cmd_validate(a) -> int:
     """``metastable validate``: the chain's MFPT prediction against closed-loop full-model walks."""
     from metastable.io.policy_table import PolicyTableError, load_policy_table
@@ -361,7 +385,7 @@ def cmd_validate(a) -> int:
             raise cli.CliError(f"--{name.replace('_', '-')} must be finite, got {v}")
     if a.sigma_deg is not None and a.sigma_deg <= 0:
         raise cli.CliError(f"--sigma-deg must be > 0, got {a.sigma_deg}")
-    if a.lookahead_noise_deg < 0:
+    if a.lookahead_noise_deg is not None and a.lookahead_noise_deg < 0:
         raise cli.CliError(f"--lookahead-noise-deg must be >= 0, got {a.lookahead_noise_deg}")
     for opt, path in (("--plot", a.plot), ("--suite", a.suite)):  # outputs checked before the walks
         if path:
@@ -391,6 +415,9 @@ def cmd_validate(a) -> int:
     mean = a.mean_deg if a.mean_deg is not None else float((table.metadata if table else {}).get("mean_deg", 0.0))
     sigma = a.sigma_deg if a.sigma_deg is not None else float((table.metadata if table else {}).get("sigma_deg", 1.0))
     method = a.transitions or ((table.metadata.get("transitions") if table is not None else None) or "paper")
+    noise = a.lookahead_noise_deg
+    if noise is None:  # the table's design noise, else none
+        noise = float((table.metadata if table else {}).get("lookahead_noise_deg", 0.0))
     tmap = _transition_map(mesh, mesh_path, method, cfg, not a.no_progress)
     if table is not None:
         if table.mesh_states.shape != mesh.states.shape or not np.array_equal(table.mesh_states, mesh.states):
@@ -409,7 +436,7 @@ def cmd_validate(a) -> int:
         try:
             res = validate_policy(mesh, tmap, choice, cfg, mean_deg=mean, sigma_deg=sigma, walkers=a.walkers,
                                   max_steps=a.max_steps, seed=a.seed, start_state=start,
-                                  lookahead_noise_deg=a.lookahead_noise_deg, discretisation=a.discretisation,
+                                  lookahead_noise_deg=noise, discretisation=a.discretisation,
                                   progress=not a.no_progress, policy_name=desc, step_fn=engine)
         except ValueError as exc:
             raise cli.CliError(str(exc)) from None
@@ -421,7 +448,8 @@ def cmd_validate(a) -> int:
     else:
         sim = out["simulated"]
         lb = "≥ " if sim["lower_bound"] else ""
-        print(f"policy {desc} on N({mean:g}, {sigma:g}^2) deg, transitions {tmap.method}, {mesh.n_states} states")
+        told = f", lookahead noise {noise:g} deg" if noise > 0 else ""
+        print(f"policy {desc} on N({mean:g}, {sigma:g}^2) deg{told}, transitions {tmap.method}, {mesh.n_states} states")
         print(f"  chain:      MFPT {out['predicted_mfpt']:.6g} steps from mesh state {out['start_mesh_index']} "
               f"(distance {out['start_distance']:.3g})")
         print(f"  full model: mean {lb}{sim['mean_steps']:.6g} steps [{sim['ci_low']:.4g}, {sim['ci_high']:.4g}], "
@@ -494,7 +522,10 @@ def register(sub) -> None:
     p = sub.add_parser("policy", help="compute a switching policy on a mesh and write it as a policy table",
                        description="Write a policy table (format of metastable.policy_table).")
     add_policy_args(p)
-    p.add_argument("--kind", required=True, help="1, 2, simple:G, avoid:G, simple_mu, avoid_mu, optimal, suggested")
+    p.add_argument("--kind", required=True, help="1, 2, simple:G, avoid:G, simple_mu, avoid_mu, optimal, suggested, "
+                   "robust (optimal when the lookahead is noisy, at --mean-deg) or robust_suggested (eq. 37 of robust)")
+    p.add_argument("--lookahead-noise-deg", type=cli.number_arg, default=0.0, metavar="SN",
+                   help="with --kind robust/robust_suggested: std [deg] of the noise on the slope the policy is told")
     p.add_argument("--out", required=True, metavar="FILE")
     p.add_argument("--transitions", default="paper",
                    help="chain the policy is optimised on: paper (T_d of Algorithm 1), knn:K or cell:K "
@@ -520,7 +551,9 @@ def register(sub) -> None:
     p.add_argument("--mean-deg", type=cli.number_arg, default=None, help="terrain mean (default: the table's, else 0)")
     p.add_argument("--sigma-deg", type=cli.number_arg, default=None, help="terrain std (default: the table's, else 1)")
     p.add_argument("--discretisation", choices=("pdf", "cdf"), default="pdf")
-    p.add_argument("--lookahead-noise-deg", type=cli.number_arg, default=0.0)
+    p.add_argument("--lookahead-noise-deg", type=cli.number_arg, default=None, metavar="SN",
+                   help="noise [deg] on the slope the policy is told, in the walks and in the chain's prediction "
+                   "(default: the table's design noise, else 0)")
     p.add_argument("--start-state", metavar="Q1,...,DQ5", help="default: the runner's start state")
     p.add_argument("--walkers", type=cli.integer_arg, default=200)
     p.add_argument("--max-steps", type=cli.integer_arg, default=2000, metavar="CAP")

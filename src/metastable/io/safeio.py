@@ -142,3 +142,16 @@ def atomic_write_bytes(path, data: bytes) -> Path:
 def atomic_write_text(path, text: str) -> Path:
     """Write ``text`` as UTF-8 to ``path`` atomically (see :func:`atomic_write_bytes`)."""
     return atomic_write_bytes(path, text.encode("utf-8"))
+
+
+def append_jsonl(path, record: dict) -> None:
+    """Append ``record`` as one JSON line to ``path`` and fsync it (results of a resumable job).
+
+    A crash loses at most the line being written; readers skip a torn last line.
+    """
+    import json
+
+    with open(path, "a") as fh:
+        fh.write(json.dumps(record, sort_keys=True) + "\n")
+        fh.flush()
+        os.fsync(fh.fileno())
