@@ -68,10 +68,15 @@ def test_bad_files_give_errors_naming_file_and_problem(table_path, tmp_path):
         load_policy_table(table_path, expected_model_hash=ModelConfig(mu=0.8).model_hash())
     z = dict(np.load(table_path))
     meta = json.loads(str(z["metadata_json"]))
-    meta["format_version"] = 2
-    np.savez(tmp_path / "v2.npz", **{**z, "metadata_json": np.array(json.dumps(meta))})
-    with pytest.raises(PolicyTableError, match="format version 2"):
-        load_policy_table(tmp_path / "v2.npz")
+    meta["format_version"] = 3
+    np.savez(tmp_path / "v3.npz", **{**z, "metadata_json": np.array(json.dumps(meta))})
+    with pytest.raises(PolicyTableError, match="format version 3, this library reads versions 1, 2"):
+        load_policy_table(tmp_path / "v3.npz")
+    meta["format_version"] = 1   # a version-1 file cannot hold a two-step table
+    np.savez(tmp_path / "v1x2.npz", **{**z, "metadata_json": np.array(json.dumps(meta)),
+                                        "choice": np.ones((50, 81, 81), np.int8)})
+    with pytest.raises(PolicyTableError, match=r"choice must have shape \(50, 81\), got \(50, 81, 81\)"):
+        load_policy_table(tmp_path / "v1x2.npz")
     np.savez(tmp_path / "c3.npz", **{**z, "choice": np.full((50, 81), 3, np.int8)})
     with pytest.raises(PolicyTableError, match="choice values must be 1 or 2"):
         load_policy_table(tmp_path / "c3.npz")
@@ -102,3 +107,22 @@ def test_committed_default_policy_holds_only_walking_postures():
     codes = posture_failures(t.mesh_states, cfg)
     bad = {FAILURE_REASONS[c]: int((codes == c).sum()) for c in set(codes.tolist()) if c}
     assert not bad, f"{len(t)} mesh states, fallen ones: {bad}"
+
+
+def test_two_step_tables_are_version_2_and_look_the_next_slope_up(tmp_path):
+    choice = np.ones((50, 81, 81), np.int8)
+    choice[:, 40, 60:] = 2                      # flat now, steep uphill next: controller 2
+    p = save_policy_table(tmp_path / "two.npz", STATES, np.ones(10), choice, {"policy_kind": "two-step"})
+    t = load_policy_table(p)
+    assert t.metadata["format_version"] == 2 and t.metadata["lookahead_steps"] == 2 and t.lookahead_steps == 2
+    x = STATES[3]
+    assert t.choose(x, 0.0, 6.0)[0] == 2 and t.choose(x, 0.0, -6.0)[0] == 1 and t.choose(x, 1.0, 6.0)[0] == 1
+    ctrl, _, _ = t.choose_batch(STATES[:3], [0.0, 0.0, 0.0], [6.0, 4.8, -1.0])
+    assert ctrl.tolist() == [2, 1, 1]
+    with pytest.raises(ValueError, match="next step's slope is needed"):
+        t.choose(x, 0.0)
+    with pytest.raises(ValueError, match="next slope 12 deg is outside the slope set"):
+        t.choose(x, 0.0, 12.0)
+    one = load_policy_table(save_policy_table(tmp_path / "one.npz", STATES, np.ones(10), choice[:, :, 0]))
+    assert one.metadata["format_version"] == 1 and one.lookahead_steps == 1
+    assert one.choose(x, 0.0, 6.0) == one.choose(x, 0.0)     # a one-step table ignores the next slope

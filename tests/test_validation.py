@@ -174,3 +174,52 @@ def test_cli_rejects_a_table_of_another_model(tiny_mesh, tmp_path, capsys):
     cfg.write_text(json.dumps({}))
     rc, _, err = _run(["validate", str(t), "--mesh", str(tiny_mesh), "--config", str(cfg)], capsys)
     assert rc == 2 and "hash mismatch" in err
+
+
+def _fail_by_controller(states, slopes_rad, controllers, config):
+    """Synthetic map: controller 2 falls on slopes >= +1.5 deg, controller 1 on slopes <= -1.5 deg."""
+    j = terrain.slope_index(np.degrees(slopes_rad))
+    c = np.asarray(controllers)
+    fell = ((c == 2) & (j >= FAIL_FROM)) | ((c == 1) & (j <= 80 - FAIL_FROM))
+    nxt = np.array(states, dtype=float, copy=True)
+    nxt[fell] = np.nan
+    return nxt, fell.astype(np.int8), np.full(len(states), 0.5), np.zeros(len(states))
+
+
+def test_a_two_step_table_is_walked_with_the_next_slope_and_predicted_on_the_augmented_chain():
+    T = np.zeros((1, 81, 2), np.int32)
+    T[0, FAIL_FROM:, 1] = 1
+    T[0, :81 - FAIL_FROM, 0] = 1
+    mesh = Mesh(X0[None].copy(), np.ones(10), 1.0, T, (T == 1).astype(np.int8), np.zeros((1, 81, 2), np.float32), {})
+    tmap = TransitionMap.from_deterministic(mesh.T_d)
+    choice = np.ones((1, 81, 81), np.int8)
+    choice[0, :, 41:] = 2                         # controller 2 when the *next* slope is uphill
+    probs = terrain.slope_probabilities(0.0, 1.5)
+    # the exact answer on (known slope) states: psi(s) = 1 + sum_s' p(s') [c(s, s') survives s] psi(s')
+    surv = np.array([[T[0, s, choice[0, s, s2] - 1] == 0 for s2 in range(81)] for s in range(81)], float)
+    A = np.eye(81) - surv * probs[None, :]
+    psi = np.linalg.solve(A, np.ones(81))
+    exact = float(probs @ psi)
+    res = validate_policy(mesh, tmap, choice, None, mean_deg=0.0, sigma_deg=1.5, walkers=400, max_steps=5000,
+                          seed=8, start_state=X0, step_fn=_fail_by_controller)
+    assert res["predicted_mfpt"] == pytest.approx(exact, rel=1e-9)
+    assert res["simulated"]["censored"] == 0 and res["verdict"] == "consistent"
+    with pytest.raises(ValueError, match="exact lookahead"):
+        validate_policy(mesh, tmap, choice, None, mean_deg=0.0, sigma_deg=1.5, walkers=4, max_steps=10,
+                        start_state=X0, lookahead_noise_deg=0.5, step_fn=_fail_by_controller)
+
+
+def test_slopes_drawn_a_block_ahead_are_the_slopes_of_each_block():
+    from metastable.validation import _Streams
+
+    probs = terrain.slope_probabilities(0.0, 2.0)
+    st = _Streams(7, 2, probs)
+    st.refill([0, 1])
+    first = st.slope_idx[:, :_Streams.BLOCK].copy()
+    ahead = st.slope_idx[:, _Streams.BLOCK:].copy()
+    st.refill([0, 1])
+    assert np.array_equal(st.slope_idx[:, :_Streams.BLOCK], ahead)
+    g = np.random.default_rng(np.random.SeedSequence(7).spawn(2)[0].spawn(3)[0])
+    cdf = np.cumsum(probs)
+    cdf[-1] = 1.0
+    assert np.array_equal(first[0], np.minimum(np.searchsorted(cdf, g.random(_Streams.BLOCK), side="right"), 80))

@@ -26,7 +26,7 @@ SLOPE_TOL_DEG = 1e-9
 """How far [deg] a slope may lie outside [-10, 10] deg and still count as inside (round-off)."""
 
 __all__ = ["STATE_DIM", "CONTROLLERS", "SLOPE_TOL_DEG", "state", "states", "slope_deg", "slope_rad",
-           "slopes_rad", "controller", "controllers", "step_batch_arguments"]
+           "slopes_rad", "slopes_deg", "controller", "controllers", "step_batch_arguments"]
 
 
 def state(value, name: str = "pre-impact state") -> np.ndarray:
@@ -104,21 +104,30 @@ def slope_rad(value, name: str = "slope") -> float:
     return v
 
 
-def slopes_rad(value, n: int, name: str = "slopes_rad") -> np.ndarray:
-    """Slopes [rad] as a C-contiguous float64 array of shape (n,) (a scalar broadcasts)."""
+def _slopes(value, n: int, name: str, unit: str) -> np.ndarray:
     try:
         a = np.ascontiguousarray(np.broadcast_to(np.asarray(value, dtype=float), (n,)))
     except (TypeError, ValueError):
-        raise ValueError(f"{name} must be a number or {n} numbers [rad]") from None
+        raise ValueError(f"{name} must be a number or {n} numbers [{unit}]") from None
     if not np.all(np.isfinite(a)):
         raise ValueError(f"{name} must be finite and within the slope set's range "
                          f"[{SLOPE_MIN_DEG:g}, {SLOPE_MAX_DEG:g}] deg")
-    deg = np.degrees(a)
+    deg = np.degrees(a) if unit == "rad" else a
     if np.any(deg < SLOPE_MIN_DEG - SLOPE_TOL_DEG) or np.any(deg > SLOPE_MAX_DEG + SLOPE_TOL_DEG):
         worst = float(deg[np.argmax(np.abs(deg))])
         raise ValueError(f"{name} must be within the slope set's range [{SLOPE_MIN_DEG:g}, "
                          f"{SLOPE_MAX_DEG:g}] deg; {worst:g} deg is outside the slope set")
     return a
+
+
+def slopes_rad(value, n: int, name: str = "slopes_rad") -> np.ndarray:
+    """Slopes [rad] as a C-contiguous float64 array of shape (n,) (a scalar broadcasts)."""
+    return _slopes(value, n, name, "rad")
+
+
+def slopes_deg(value, n: int, name: str = "slopes_deg") -> np.ndarray:
+    """Slopes [deg] as a C-contiguous float64 array of shape (n,) (a scalar broadcasts)."""
+    return _slopes(value, n, name, "deg")
 
 
 def controller(value) -> int:

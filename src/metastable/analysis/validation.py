@@ -161,18 +161,30 @@ class _Streams:
         self.probs = probs
         self.gens = [[np.random.default_rng(s) for s in ss.spawn(3)]
                      for ss in np.random.SeedSequence(seed).spawn(walkers)]
-        self.slope_idx = np.zeros((walkers, self.BLOCK), np.int64)
+        # slopes are drawn one block ahead, so that step t's next slope (two-step lookahead) is known
+        self.slope_idx = np.zeros((walkers, 2 * self.BLOCK), np.int64)
         self.noise = np.zeros((walkers, self.BLOCK))
         self.unif = np.zeros((walkers, self.BLOCK))
+        self._draw_slopes(range(walkers))
 
-    def refill(self, walkers):
-        """Draw the next block of slopes (indices into S), lookahead noise and uniforms for ``walkers``."""
+    def _draw_slopes(self, walkers):
         cdf = np.cumsum(self.probs)
         cdf[-1] = 1.0
         for w in walkers:
-            gs, gn, gu = self.gens[w]
-            self.slope_idx[w] = np.minimum(np.searchsorted(cdf, gs.random(self.BLOCK), side="right"),
-                                           len(self.probs) - 1)
+            self.slope_idx[w, self.BLOCK:] = np.minimum(
+                np.searchsorted(cdf, self.gens[w][0].random(self.BLOCK), side="right"), len(self.probs) - 1)
+
+    def refill(self, walkers):
+        """Draw the next block of slopes (indices into S), lookahead noise and uniforms for ``walkers``.
+
+        Afterwards ``slope_idx[w, b]`` is the slope of the block's step b and ``slope_idx[w, b + 1]``
+        that of the step after it (b < BLOCK); the slopes are those of drawing block by block.
+        """
+        for w in walkers:
+            self.slope_idx[w, :self.BLOCK] = self.slope_idx[w, self.BLOCK:]
+        self._draw_slopes(walkers)
+        for w in walkers:
+            _, gn, gu = self.gens[w]
             self.noise[w] = gn.standard_normal(self.BLOCK)
             self.unif[w] = gu.random(self.BLOCK)
 
@@ -195,6 +207,9 @@ def closed_loop_walks(table, mean_deg: float, sigma_deg: float, walkers: int, ma
         raise ValueError(f"max_steps must be a positive integer, got {max_steps!r}")
     if not (math.isfinite(lookahead_noise_deg) and lookahead_noise_deg >= 0):
         raise ValueError(f"lookahead_noise_deg must be finite and >= 0, got {lookahead_noise_deg!r}")
+    two_step = getattr(table, "lookahead_steps", 1) == 2
+    if two_step and lookahead_noise_deg > 0:
+        raise ValueError("a two-step table is validated with an exact lookahead (lookahead_noise_deg = 0)")
     K = int(walkers)
     cap = int(max_steps)
     probs = terrain.slope_probabilities(mean_deg, sigma_deg, discretisation)
@@ -228,7 +243,11 @@ def closed_loop_walks(table, mean_deg: float, sigma_deg: float, walkers: int, ma
         if lookahead_noise_deg > 0:
             seen_deg = np.clip(true_deg + lookahead_noise_deg * streams.noise[idx, b],
                                terrain.SLOPE_MIN_DEG, terrain.SLOPE_MAX_DEG)
-        ctrl, dist, _ = table.choose_batch(states[idx], seen_deg)
+        if two_step:
+            next_deg = terrain.SLOPES_DEG[streams.slope_idx[idx, b + 1]]
+            ctrl, dist, _ = table.choose_batch(states[idx], seen_deg, next_deg)
+        else:
+            ctrl, dist, _ = table.choose_batch(states[idx], seen_deg)
         ctrl = np.asarray(ctrl, dtype=np.int64)
         if random_choice:
             ctrl = np.where(streams.unif[idx, b] < 0.5, 1, 2)
@@ -293,7 +312,15 @@ def validate_policy(mesh, tmap, choice, config, *, mean_deg: float, sigma_deg: f
     from metastable.io.policy_table import PolicyTable
     from metastable.markov import validate_choice
 
-    c, stochastic = validate_choice(choice, mesh.n_states)
+    two_step = np.ndim(choice) == 3
+    if two_step:
+        from metastable.analysis.two_step import validate_two_step_choice
+
+        c, stochastic = validate_two_step_choice(choice, mesh.n_states), False
+        if lookahead_noise_deg > 0:
+            raise ValueError("a two-step table is validated with an exact lookahead (lookahead_noise_deg = 0)")
+    else:
+        c, stochastic = validate_choice(choice, mesh.n_states)
     if start_state is None:
         from metastable.online import gait_initial_state
 
@@ -305,8 +332,15 @@ def validate_policy(mesh, tmap, choice, config, *, mean_deg: float, sigma_deg: f
                          f"mesh state, more than {far_factor:g} x d_max = {far_factor * mesh.d_max:.3g}")
     probs = terrain.slope_probabilities(mean_deg, sigma_deg, discretisation)
     # the chain under the same lookahead noise as the walks: the table read through the noise
-    chain_choice = c if lookahead_noise_deg == 0 else noisy_choice(c, lookahead_noise_deg)
-    pred = chain_prediction(tmap, chain_choice, probs, i0, max_steps)
+    if two_step:
+        from metastable.analysis.two_step import two_step_prediction
+
+        psi, surv = two_step_prediction(tmap, c, probs, i0, max_steps)
+        pred = {"predicted_mfpt": psi, "survival": surv, "restricted_mean": float(surv[:-1].sum()),
+                "fall_probability_by_cap": float(1.0 - surv[-1])}
+    else:
+        chain_choice = c if lookahead_noise_deg == 0 else noisy_choice(c, lookahead_noise_deg)
+        pred = chain_prediction(tmap, chain_choice, probs, i0, max_steps)
     table_choice = np.ones((mesh.n_states, len(terrain.SLOPES_DEG)), np.int8) if stochastic else c
     table = PolicyTable(mesh.states, mesh.weights_r, table_choice, {"d_max": mesh.d_max})
     walks = closed_loop_walks(table, mean_deg, sigma_deg, walkers, max_steps, seed, x0, config,

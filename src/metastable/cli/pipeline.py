@@ -207,6 +207,13 @@ def cmd_policy(a) -> int:
     if a.kind in ROBUST_KINDS:
         tmap = _transition_map(mesh, a.mesh, method, cfg, True)
         choice, desc = _robust_on_map(a.kind, tmap, a.mean_deg, a.sigma_deg, noise, True)
+    elif a.kind == "two_step" and noise == 0:
+        from metastable.analysis.two_step import two_step_value_iteration
+
+        tmap = _transition_map(mesh, a.mesh, method, cfg, True)
+        probs = terrain.slope_probabilities(a.mean_deg, a.sigma_deg)
+        choice, _ = two_step_value_iteration(tmap, probs, tol=1e-9)
+        desc = f"two-step optimal zeta_o2(mean {a.mean_deg:g}) on {tmap.method}"
     elif noise > 0:
         raise cli.CliError(f"--lookahead-noise-deg is for the kinds {', '.join(ROBUST_KINDS)}, not {a.kind!r}")
     elif method == "paper":
@@ -523,7 +530,8 @@ def register(sub) -> None:
                        description="Write a policy table (format of metastable.policy_table).")
     add_policy_args(p)
     p.add_argument("--kind", required=True, help="1, 2, simple:G, avoid:G, simple_mu, avoid_mu, optimal, suggested, "
-                   "robust (optimal when the lookahead is noisy, at --mean-deg) or robust_suggested (eq. 37 of robust)")
+                   "robust (optimal when the lookahead is noisy, at --mean-deg), robust_suggested (eq. 37 of robust) or "
+                   "two_step (optimal when the policy also sees the next step's slope; a version-2 table)")
     p.add_argument("--lookahead-noise-deg", type=cli.number_arg, default=0.0, metavar="SN",
                    help="with --kind robust/robust_suggested: std [deg] of the noise on the slope the policy is told")
     p.add_argument("--out", required=True, metavar="FILE")
