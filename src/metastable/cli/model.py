@@ -166,6 +166,7 @@ def _step_jsonl(a, cfg) -> int:
 
 
 def cmd_step(a) -> int:
+    """``metastable step``: one step of the map h (--state/--slope-deg/--controller) or many (--jsonl)."""
     from metastable.step import step
 
     cfg = load_config(a.config)
@@ -182,6 +183,7 @@ def cmd_step(a) -> int:
 # ----------------------------------------------------------------------------- gait
 
 def cmd_gait(a) -> int:
+    """``metastable gait``: a controller's period-one gait on one slope, or on every slope (--scan)."""
     from metastable.dynamics.gait import GaitNotFound, find_gait_continued
 
     cfg = load_config(a.config)
@@ -222,6 +224,7 @@ def _gait_scan(a, cfg) -> int:
 
 # ----------------------------------------------------------------------------- walk
 def cmd_walk(a) -> int:
+    """``metastable walk``: full-model Monte Carlo walks on N(mean, sigma^2) terrain (Table III)."""
     from metastable.analysis.montecarlo import parse_controller_choice, walk_monte_carlo
 
     cfg = load_config(a.config)
@@ -248,6 +251,7 @@ def cmd_walk(a) -> int:
 # ----------------------------------------------------------------------------- identify
 
 def cmd_identify(a) -> int:
+    """``metastable identify``: the option-switch gait study, --table3, or --fit (issue F)."""
     from metastable.analysis.identify import run_study, summary_markdown
     from metastable.io.safeio import check_output_file
 
