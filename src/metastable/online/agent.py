@@ -1,0 +1,111 @@
+"""Policy agent: the controller of each step from a policy table (the core of ``switching_policy_node``)."""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import os
+from pathlib import Path
+
+from .. import terrain as _terrain
+from .common import validate_controller, validate_slope_rad, validate_state
+
+
+@dataclasses.dataclass(frozen=True)
+class Decision:
+    controller: int
+    distance: float      # squared weighted distance to the nearest mesh state (eq. 15)
+    mesh_index: int
+    far: bool            # distance > far threshold (state outside the mesh's resolution)
+    slope_index: int     # index into S of the lookahead used for the lookup
+
+
+def default_policy_candidates() -> list[Path]:
+    """Where the default policy table is looked for, in order."""
+    cands = []
+    env = os.environ.get("METASTABLE_POLICY")
+    if env:
+        cands.append(Path(env))
+    cands.append(Path.cwd() / "policies" / "default.npz")
+    repo = Path(__file__).resolve().parents[2]  # src/metastable/online.py -> repository root
+    cands.append(repo / "policies" / "default.npz")
+    out = []
+    for c in cands:
+        if c not in out:
+            out.append(c)
+    return out
+
+
+def default_policy_path() -> Path:
+    """The default policy table (``$METASTABLE_POLICY``, ./policies/default.npz, <repo>/policies/default.npz).
+
+    Raises FileNotFoundError listing every place looked at when none exists.
+    """
+    cands = default_policy_candidates()
+    for c in cands:
+        if c.is_file():
+            return c
+    raise FileNotFoundError("no default policy table: looked for " + ", ".join(str(c) for c in cands)
+                            + "; build one (metastable policy ...) or pass a table explicitly")
+
+
+class PolicyAgent:
+    """Wraps a policy table: validates inputs, chooses the controller, flags far-from-mesh states.
+
+    Parameters
+    ----------
+    table : a ``metastable.policy_table.PolicyTable`` (anything with ``choose(state, slope_deg)
+        -> (controller, distance, mesh_index)`` and a ``metadata`` dict).
+    far_factor : float
+        A state is *far* from the mesh when its squared weighted distance exceeds
+        ``far_factor * d_max`` (``d_max`` from the table's metadata: below it Algorithm 1 snaps a
+        state to the mesh). ``far_distance`` overrides the threshold directly.
+    """
+
+    def __init__(self, table, *, far_factor: float = 1.0, far_distance: float | None = None):
+        self.table = table
+        meta = getattr(table, "metadata", None) or {}
+        self.metadata = dict(meta) if isinstance(meta, dict) else {}
+        if far_distance is None:
+            ff = float(far_factor)
+            if not math.isfinite(ff) or ff <= 0:
+                raise ValueError(f"far_factor must be finite and > 0, got {far_factor!r}")
+            d_max = self.metadata.get("d_max")
+            try:
+                d_max = float(d_max)
+            except (TypeError, ValueError):
+                d_max = None
+            far_distance = ff * d_max if d_max is not None and math.isfinite(d_max) and d_max > 0 else math.inf
+        self.far_distance = float(far_distance)
+
+    @classmethod
+    def from_file(cls, path=None, **kwargs) -> "PolicyAgent":
+        """Load a table with ``metastable.policy_table.load_policy_table`` (default table if None).
+
+        Raises ValueError with a clear message for a missing or unreadable file.
+        """
+        p = default_policy_path() if path in (None, "") else Path(path)
+        if not p.is_file():
+            raise ValueError(f"policy table {p} does not exist")
+        from ..policy_table import load_policy_table
+        try:
+            table = load_policy_table(p)
+        except Exception as exc:  # noqa: BLE001 - a corrupt file must become a clear error
+            text = str(exc)
+            if str(p) not in text:
+                text = f"policy table {p} could not be loaded: {type(exc).__name__}: {text}"
+            raise ValueError(text) from None
+        agent = cls(table, **kwargs)
+        agent.path = p
+        return agent
+
+    def decide(self, state, slope_rad) -> Decision:
+        """Choose the controller for the step from ``state`` whose upcoming slope is ``slope_rad``."""
+        x = validate_state(state)
+        s = validate_slope_rad(slope_rad, "lookahead slope")
+        slope_deg = math.degrees(s)
+        controller, distance, mesh_index = self.table.choose(x, slope_deg)
+        c = validate_controller(controller)
+        d = float(distance)
+        return Decision(c, d, int(mesh_index), bool(d > self.far_distance),
+                        int(_terrain.slope_index(slope_deg)))

@@ -1,0 +1,110 @@
+"""The closed loop in one process: terrain -> policy -> simulator (the reference for the ROS stack)."""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+
+import numpy as np
+
+from .agent import PolicyAgent
+from .names import STATE_DIM
+from .session import SimulatorSession
+from .terrain_stream import TerrainStream
+
+
+@dataclasses.dataclass
+class WalkLog:
+    """Per-decision record of a closed-loop run (arrays, one row per decision)."""
+
+    global_step: np.ndarray
+    walk: np.ndarray
+    walk_step: np.ndarray
+    sim_time_ns: np.ndarray
+    state: np.ndarray            # (K, 10)
+    slope_rad: np.ndarray
+    lookahead_rad: np.ndarray
+    controller: np.ndarray
+    distance: np.ndarray
+    mesh_index: np.ndarray
+    far: np.ndarray
+    failed: np.ndarray
+    reason: list
+    walks: list                  # WalkStats of every walk
+    wall_time_s: float
+    decision_time_s: np.ndarray  # time spent in PolicyAgent.decide per decision
+
+    @property
+    def steps(self) -> int:
+        return int(np.count_nonzero(~self.failed))
+
+    @property
+    def falls(self) -> int:
+        return int(np.count_nonzero(self.failed))
+
+    def __len__(self) -> int:
+        return int(self.global_step.size)
+
+
+def closed_loop_walk(agent: PolicyAgent, terrain: TerrainStream, session: SimulatorSession,
+                     *, max_decisions: int | None = None, clock=time.perf_counter) -> WalkLog:
+    """Run terrain -> policy -> simulator in one process until the session is finished.
+
+    The same objects built with the same parameters as the nodes' give the same per-step states,
+    slopes and choices as the three-process ROS loop. ``max_decisions`` is a safety cap for
+    sessions without limits.
+    """
+    if session.finished:
+        raise ValueError("the session is already finished")
+    if max_decisions is None and not (session.max_steps or session.max_falls
+                                      or not session.reset_on_fall):
+        raise ValueError("the session has no limit (max_steps, max_falls or reset_on_fall=False); "
+                         "pass max_decisions")
+    rows = {k: [] for k in ("global_step", "walk", "walk_step", "sim_time_ns", "state", "slope_rad",
+                            "lookahead_rad", "controller", "distance", "mesh_index", "far", "failed",
+                            "reason", "decision_time_s")}
+    t0 = clock()
+    n = 0
+    while not session.finished and (max_decisions is None or n < max_decisions):
+        cur = session.current
+        smp = terrain.sample(cur.global_step)
+        td = clock()
+        dec = agent.decide(cur.state, smp.lookahead_rad)
+        rows["decision_time_s"].append(clock() - td)
+        out = session.apply(dec.controller, smp.slope_rad)
+        rows["global_step"].append(cur.global_step)
+        rows["walk"].append(cur.walk)
+        rows["walk_step"].append(cur.walk_step)
+        rows["sim_time_ns"].append(cur.sim_time_ns)
+        rows["state"].append(cur.state)
+        rows["slope_rad"].append(smp.slope_rad)
+        rows["lookahead_rad"].append(smp.lookahead_rad)
+        rows["controller"].append(dec.controller)
+        rows["distance"].append(dec.distance)
+        rows["mesh_index"].append(dec.mesh_index)
+        rows["far"].append(dec.far)
+        rows["failed"].append(out.failed)
+        rows["reason"].append(out.reason)
+        n += 1
+    wall = clock() - t0
+    if not session.finished:
+        session.finish()
+    st = np.array(rows["state"], dtype=float).reshape(-1, STATE_DIM)
+    return WalkLog(
+        global_step=np.array(rows["global_step"], dtype=np.int64),
+        walk=np.array(rows["walk"], dtype=np.int64),
+        walk_step=np.array(rows["walk_step"], dtype=np.int64),
+        sim_time_ns=np.array(rows["sim_time_ns"], dtype=np.int64),
+        state=st,
+        slope_rad=np.array(rows["slope_rad"], dtype=float),
+        lookahead_rad=np.array(rows["lookahead_rad"], dtype=float),
+        controller=np.array(rows["controller"], dtype=np.int8),
+        distance=np.array(rows["distance"], dtype=float),
+        mesh_index=np.array(rows["mesh_index"], dtype=np.int64),
+        far=np.array(rows["far"], dtype=bool),
+        failed=np.array(rows["failed"], dtype=bool),
+        reason=rows["reason"],
+        walks=list(session.walks),
+        wall_time_s=wall,
+        decision_time_s=np.array(rows["decision_time_s"], dtype=float),
+    )

@@ -1,0 +1,121 @@
+"""Checks and wire conventions shared by the online cores, the nodes and the recordings.
+
+Validation of what crosses a process boundary (states, slopes, controllers), the step id text of
+older recordings, and the split of sim time [ns] into ``builtin_interfaces/Time``.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Sequence
+
+import numpy as np
+
+from .. import terrain as _terrain
+from .names import JOINT_NAMES, NUM_JOINTS, STATE_DIM
+
+CONTROLLERS = (1, 2)
+_SLOPE_TOL_DEG = 1e-9
+
+
+def validate_state(state, name: str = "pre-impact state") -> np.ndarray:
+    """Return ``state`` as a float64 array of shape (10,), or raise ValueError naming the problem."""
+    try:
+        a = np.asarray(state, dtype=float)
+    except (TypeError, ValueError):
+        raise ValueError(f"{name} must be 10 numbers (q1..q5 [rad], dq1..dq5 [rad/s])") from None
+    if a.ndim != 1 or a.shape[0] != STATE_DIM:
+        raise ValueError(f"{name} must have {STATE_DIM} values (q1..q5, dq1..dq5), got shape {a.shape}")
+    if not np.all(np.isfinite(a)):
+        bad = [i for i in range(STATE_DIM) if not math.isfinite(a[i])]
+        raise ValueError(f"{name} has non-finite values at positions {bad}")
+    return a
+
+
+def validate_slope_rad(slope_rad, name: str = "slope") -> float:
+    """Return ``slope_rad`` as float, or raise ValueError if non-finite or outside S's range."""
+    try:
+        s = float(slope_rad)
+    except (TypeError, ValueError):
+        raise ValueError(f"{name} must be a number [rad], got {slope_rad!r}") from None
+    if not math.isfinite(s):
+        raise ValueError(f"{name} must be finite, got {slope_rad!r}")
+    deg = math.degrees(s)
+    if deg < _terrain.SLOPE_MIN_DEG - _SLOPE_TOL_DEG or deg > _terrain.SLOPE_MAX_DEG + _SLOPE_TOL_DEG:
+        raise ValueError(f"{name} {deg:g} deg ({s:g} rad) is outside the slope set's range "
+                         f"[{_terrain.SLOPE_MIN_DEG:g}, {_terrain.SLOPE_MAX_DEG:g}] deg")
+    return s
+
+
+def validate_controller(controller) -> int:
+    """Return the controller as int 1 or 2, or raise ValueError."""
+    try:
+        f = float(controller)
+    except (TypeError, ValueError):
+        raise ValueError(f"controller must be 1 or 2, got {controller!r}") from None
+    if not math.isfinite(f) or f != int(f) or int(f) not in CONTROLLERS:
+        raise ValueError(f"controller must be 1 or 2, got {controller!r}")
+    return int(f)
+
+
+def format_step_id(global_step: int, walk: int, walk_step: int) -> str:
+    """Human-readable step identifier: ``"step/<global_step>/walk/<walk>/walk_step/<walk_step>"``.
+
+    Used in logs and diagnostics. The header *stamp* (sim time) is the join key of the step-loop
+    messages and ``biped/step_info`` names the step of each stamp; recordings made before that
+    topic existed carry this string in ``header.frame_id``.
+    """
+    return f"step/{int(global_step)}/walk/{int(walk)}/walk_step/{int(walk_step)}"
+
+
+def parse_step_id(frame_id: str) -> tuple[int, int, int]:
+    """Inverse of :func:`format_step_id`; raises ValueError for anything else."""
+    parts = str(frame_id).split("/")
+    if len(parts) != 6 or parts[0] != "step" or parts[2] != "walk" or parts[4] != "walk_step":
+        raise ValueError(f"frame_id {frame_id!r} is not a step id 'step/<g>/walk/<w>/walk_step/<k>'")
+    try:
+        g, w, k = int(parts[1]), int(parts[3]), int(parts[5])
+    except ValueError:
+        raise ValueError(f"frame_id {frame_id!r} has non-integer step indices") from None
+    if g < 0 or w < 0 or k < 0:
+        raise ValueError(f"frame_id {frame_id!r} has negative step indices")
+    return g, w, k
+
+
+def split_ns(t_ns: int) -> tuple[int, int]:
+    """Nanoseconds -> (sec, nanosec) of builtin_interfaces/Time."""
+    t = int(t_ns)
+    if t < 0:
+        raise ValueError(f"sim time must be >= 0, got {t} ns")
+    return t // 1_000_000_000, t % 1_000_000_000
+
+
+def join_ns(sec: int, nanosec: int) -> int:
+    return int(sec) * 1_000_000_000 + int(nanosec)
+
+
+def state_from_joint_arrays(names: Sequence[str], position: Sequence[float],
+                            velocity: Sequence[float]) -> np.ndarray:
+    """Pre-impact state from the fields of a sensor_msgs/JointState (validated, (10,) float64).
+
+    ``names`` may be empty (positional q1..q5) or a permutation of :data:`JOINT_NAMES`.
+    """
+    pos = list(position)
+    vel = list(velocity)
+    if len(pos) != NUM_JOINTS or len(vel) != NUM_JOINTS:
+        raise ValueError(f"pre-impact state needs {NUM_JOINTS} joint positions and {NUM_JOINTS} "
+                         f"velocities (q1..q5, dq1..dq5), got {len(pos)} positions and {len(vel)} velocities")
+    names = list(names)
+    if names:
+        if len(names) != NUM_JOINTS or sorted(names) != sorted(JOINT_NAMES):
+            raise ValueError(f"joint names {names} are not {list(JOINT_NAMES)}")
+        if names != list(JOINT_NAMES):
+            order = [names.index(n) for n in JOINT_NAMES]
+            pos = [pos[i] for i in order]
+            vel = [vel[i] for i in order]
+    return validate_state(pos + vel)
+
+
+def slope_deg_to_rad(slope_deg: float) -> float:
+    """The one conversion used for slopes on the wire (so in-process and ROS agree bit for bit)."""
+    return math.radians(float(slope_deg))
