@@ -25,20 +25,21 @@ from pathlib import Path
 
 import numpy as np
 
-from .online import STATE_DIM, join_ns, parse_step_id
+from .online import STATE_DIM, join_ns, names, parse_step_id
 
-STATE_TOPIC = "/biped/pre_impact_state"
-STEP_INFO_TOPIC = "/biped/step_info"
-SLOPES_AHEAD_TOPIC = "/terrain/slopes_ahead"
-SLOPE_TOPIC = "/terrain/slope"
-LOOKAHEAD_TOPIC = "/terrain/lookahead"
-CHOICE_TOPIC = "/policy/choice"
-DISTANCE_TOPIC = "/policy/mesh_distance"
-FALL_TOPIC = "/biped/fall"
-STATS_TOPIC = "/biped/walk_stats"
-CLOCK_TOPIC = "/clock"
-DIAGNOSTICS_TOPIC = "/diagnostics"
-FOREIGN_PREFIX = "/_foreign"  # metastable-walk records other publishers' messages on /_foreign<topic>
+# the recorded (root-namespace) names of metastable.online.names
+STATE_TOPIC = names.recorded(names.STATE)
+STEP_INFO_TOPIC = names.recorded(names.STEP_INFO)
+SLOPES_AHEAD_TOPIC = names.recorded(names.SLOPES_AHEAD)
+SLOPE_TOPIC = names.recorded(names.SLOPE)
+LOOKAHEAD_TOPIC = names.recorded(names.LOOKAHEAD)
+CHOICE_TOPIC = names.recorded(names.CHOICE)
+DISTANCE_TOPIC = names.recorded(names.DISTANCE)
+FALL_TOPIC = names.recorded(names.FALL)
+STATS_TOPIC = names.recorded(names.STATS)
+CLOCK_TOPIC = names.recorded(names.CLOCK)
+DIAGNOSTICS_TOPIC = names.recorded(names.DIAGNOSTICS)
+FOREIGN_PREFIX = names.FOREIGN_PREFIX  # metastable-walk records other publishers' messages there
 
 
 class RecordingError(ValueError):

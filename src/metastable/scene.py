@@ -14,10 +14,15 @@ from pathlib import Path
 
 import numpy as np
 
-from .online import join_ns
+from .online import join_ns, names
 from .recording import RecordingError, resolve_recording
 
-VIEWER_TOPICS = ("/robot_description", "/tf", "/tf_static", "/joint_states", "/terrain/markers")
+DESCRIPTION_TOPIC = names.recorded(names.ROBOT_DESCRIPTION)
+TF_TOPIC = names.recorded(names.TF)
+TF_STATIC_TOPIC = names.recorded(names.TF_STATIC)
+JOINT_STATES_TOPIC = names.recorded(names.JOINT_STATES)
+MARKERS_TOPIC = names.recorded(names.MARKERS)
+VIEWER_TOPICS = (DESCRIPTION_TOPIC, TF_TOPIC, TF_STATIC_TOPIC, JOINT_STATES_TOPIC, MARKERS_TOPIC)
 
 
 def _stamp(h) -> int:
@@ -34,7 +39,7 @@ class Scene:
     def tf_samples(self) -> list:
         """[(stamp_ns, {child: (parent, translation (3,), quaternion (4,))})] of /tf, by stamp."""
         out = []
-        for _, m in self.messages.get("/tf", []):
+        for _, m in self.messages.get(TF_TOPIC, []):
             d = {}
             stamp = None
             for t in m.transforms:
@@ -47,7 +52,7 @@ class Scene:
 
     def static(self) -> dict:
         d = {}
-        for _, m in self.messages.get("/tf_static", []):
+        for _, m in self.messages.get(TF_STATIC_TOPIC, []):
             for t in m.transforms:
                 tr, q = t.transform.translation, t.transform.rotation
                 d[t.child_frame_id] = (t.header.frame_id, np.array([tr.x, tr.y, tr.z]),
@@ -57,7 +62,7 @@ class Scene:
     def joint_states(self) -> dict:
         """stamp_ns -> (names, position, velocity, effort) of /joint_states."""
         return {_stamp(m.header): (list(m.name), np.asarray(m.position), np.asarray(m.velocity),
-                                   np.asarray(m.effort)) for _, m in self.messages.get("/joint_states", [])}
+                                   np.asarray(m.effort)) for _, m in self.messages.get(JOINT_STATES_TOPIC, [])}
 
 
 def read_scene(path, t_from_ns: int | None = None, t_to_ns: int | None = None) -> Scene:
@@ -68,20 +73,20 @@ def read_scene(path, t_from_ns: int | None = None, t_to_ns: int | None = None) -
     msgs = {}
     with AnyReader([p]) as reader:
         conns = [c for c in reader.connections if c.topic in VIEWER_TOPICS]
-        if not any(c.topic == "/tf" for c in conns):
+        if not any(c.topic == TF_TOPIC for c in conns):
             raise RecordingError(f"{p} has no /tf (recorded without motion?)")
         kw = {}
         if t_from_ns is not None:
             kw["start"] = int(t_from_ns)
         if t_to_ns is not None:
             kw["stop"] = int(t_to_ns) + 1
-        static = [c for c in conns if c.topic in ("/robot_description", "/tf_static")]
+        static = [c for c in conns if c.topic in (DESCRIPTION_TOPIC, TF_STATIC_TOPIC)]
         for conn, t, raw in reader.messages(connections=static):
             msgs.setdefault(conn.topic, []).append((t, reader.deserialize(raw, conn.msgtype)))
         moving = [c for c in conns if c not in static]
         for conn, t, raw in reader.messages(connections=moving, **kw):
             msgs.setdefault(conn.topic, []).append((t, reader.deserialize(raw, conn.msgtype)))
-    urdf = msgs.get("/robot_description", [(0, None)])[0][1]
+    urdf = msgs.get(DESCRIPTION_TOPIC, [(0, None)])[0][1]
     return Scene(urdf.data if urdf is not None else "", msgs)
 
 
@@ -148,7 +153,7 @@ def render_frames(path, out_png, times_s=None, n: int = 6, title: str | None = N
     fig, ax = plt.subplots(figsize=(11, 4.2))
     last_markers = None
     t_max = int(max(times_s) * 1e9)
-    for t_log, m in sc.messages.get("/terrain/markers", []):
+    for t_log, m in sc.messages.get(MARKERS_TOPIC, []):
         if t_log <= t_max:
             last_markers = m
     if last_markers is not None:

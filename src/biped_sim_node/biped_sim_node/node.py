@@ -25,197 +25,209 @@ publishes the next state. Messages (all with the header of the state they belong
 
 from __future__ import annotations
 
+import array
 import collections
 import json
 import sys
 import time
 
-import numpy as np
-import rclpy
 from builtin_interfaces.msg import Time
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
-from geometry_msgs.msg import Vector3Stamped
-from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor
-from rclpy.exceptions import ParameterUninitializedException
-from rclpy.node import Node
-from metastable_node_common.loop import (
-    STATE_TOPIC, SLOPE_TOPIC, CHOICE_TOPIC, FALL_TOPIC, STATS_TOPIC, CLOCK_TOPIC, DIAGNOSTICS_TOPIC,
-    MOTION_TOPIC, ROBOT_DESCRIPTION_TOPIC, SLOPES_AHEAD_TOPIC, STEP_INFO_TOPIC, ROBOT_FRAME, latched_qos,
-    step_qos)
+from geometry_msgs.msg import TransformStamped, Vector3Stamped
+from metastable import online, robot
+from metastable.online import names
+from metastable_node_common.loop import latched_qos, qos_profile, step_qos
+from metastable_node_common.node import descriptor, LoopNode, stamp_key as _key
 from metastable_node_common.runtime import run_node
+import numpy as np
+from rclpy.exceptions import ParameterUninitializedException
+from rclpy.parameter import Parameter
 from rosgraph_msgs.msg import Clock
 from sensor_msgs.msg import JointState
 from std_msgs.msg import String
 
-from metastable import online, robot
-
-PROG = "biped_sim_node"
-
-
-def _key(header) -> int:
-    return online.join_ns(header.stamp.sec, header.stamp.nanosec)
+PROG = 'biped_sim_node'
 
 
 def _kv(d: dict) -> list:
-    return [KeyValue(key=str(k), value=str(v).lower() if isinstance(v, bool) else str(v)) for k, v in d.items()]
+    return [KeyValue(key=str(k), value=str(v).lower() if isinstance(v, bool) else str(v))
+            for k, v in d.items()]
 
 
 def model_config_from_text(text: str):
-    """ModelConfig from a JSON object (options of metastable.config.ModelConfig); '' = default."""
+    """Return the ModelConfig of a JSON object of ``metastable.config.ModelConfig`` options.
+
+    Parameters
+    ----------
+    text : str
+        JSON object; ``''`` = ``DEFAULT_CONFIG``.
+
+    Raises
+    ------
+    ValueError
+        When the text is not a JSON object of valid options.
+    """
     from metastable.config import DEFAULT_CONFIG, ModelConfig
     if not text:
         return DEFAULT_CONFIG
     try:
         d = json.loads(text)
     except json.JSONDecodeError as exc:
-        raise ValueError(f"model_config_json is not valid JSON: {exc}") from None
+        raise ValueError(f'model_config_json is not valid JSON: {exc}') from None
     if not isinstance(d, dict):
-        raise ValueError("model_config_json must be a JSON object")
+        raise ValueError('model_config_json must be a JSON object')
     return ModelConfig.from_dict(d)
 
 
-class BipedSimNode(Node):
+class BipedSimNode(LoopNode):
+    """The simulator of the step loop (see the module docstring); parameters: docs/ros.md."""
+
     def __init__(self, *, session_factory=None, **kwargs):
         """``session_factory(params) -> SimulatorSession`` replaces the real model (tests only)."""
-        super().__init__("biped_sim_node", **kwargs)
+        super().__init__(PROG, **kwargs)
         self._declare()
         gp = self.get_parameter
-        self.expected_subscribers = int(gp("expected_state_subscribers").value)
-        self.expected_info_subscribers = int(gp("expected_step_info_subscribers").value)
-        self.start_timeout = float(gp("start_timeout_s").value)
-        self.stall_warn = float(gp("stall_warn_s").value)
-        self.speculate = bool(gp("speculate").value)
-        self.min_confidence = float(gp("speculate_min_confidence").value)
-        self.motion_rate = float(gp("motion_rate_hz").value)
-        self.live_viewer = bool(gp("live_viewer").value)
-        self.rtf = float(gp("real_time_factor").value)
-        params = {n: gp(n).value for n in ("gait_controller", "gait_slope_deg", "model_config_json",
-                                            "max_steps", "max_falls", "reset_on_fall")}
+        self.expected_subscribers = int(gp('expected_state_subscribers').value)
+        self.expected_info_subscribers = int(gp('expected_step_info_subscribers').value)
+        self.start_timeout = float(gp('start_timeout_s').value)
+        self.stall_warn = float(gp('stall_warn_s').value)
+        self.speculate = bool(gp('speculate').value)
+        self.min_confidence = float(gp('speculate_min_confidence').value)
+        self.motion_rate = float(gp('motion_rate_hz').value)
+        self.live_viewer = bool(gp('live_viewer').value)
+        self.rtf = float(gp('real_time_factor').value)
+        params = {n: gp(n).value for n in (
+            'gait_controller', 'gait_slope_deg', 'model_config_json', 'max_steps', 'max_falls',
+            'reset_on_fall')}
         try:
-            params["initial_state"] = gp("initial_state").value
+            params['initial_state'] = gp('initial_state').value
         except ParameterUninitializedException:
-            params["initial_state"] = None
+            params['initial_state'] = None
         t0 = time.monotonic()
         if session_factory is not None:
             self.session = session_factory(params)
         else:
-            config = model_config_from_text(params["model_config_json"])
-            limits = dict(max_steps=params["max_steps"], max_falls=params["max_falls"],
-                          reset_on_fall=params["reset_on_fall"], trajectory=self.motion_rate > 0)
-            if params["initial_state"] is not None and len(params["initial_state"]) > 0:
-                self.session = online.SimulatorSession(list(params["initial_state"]), config, **limits)
-                src = "the given initial state"
-            else:
-                self.session = online.SimulatorSession.from_gait(
-                    params["gait_controller"], params["gait_slope_deg"], config, **limits)
-                src = (f"the start state of controller {params['gait_controller']} for "
-                       f"{params['gait_slope_deg']:g} deg (metastable.gait.default_start_state)")
-            self.get_logger().info(f"walks start from {src} (model {config.model_hash()}, "
-                                   f"ready in {time.monotonic() - t0:.1f} s)")
-        qos = step_qos(int(gp("qos_depth").value))
-        from metastable_msgs.msg import StepInfo  # generated at set-up (scripts/build_interfaces.sh)
+            self.session = self._make_session(params)
+            self.get_logger().info(f'ready in {time.monotonic() - t0:.1f} s')
+        qos = step_qos(int(gp('qos_depth').value))
+        from metastable_msgs.msg import StepInfo  # generated at set-up (build_interfaces.sh)
         self._step_info_cls = StepInfo
-        self.pub_step_info = self.create_publisher(StepInfo, STEP_INFO_TOPIC, qos)
-        self.pub_state = self.create_publisher(JointState, STATE_TOPIC, qos)
-        self.pub_clock = self.create_publisher(Clock, CLOCK_TOPIC, qos)
-        self.pub_fall = self.create_publisher(DiagnosticArray, FALL_TOPIC, qos)
-        self.pub_stats = self.create_publisher(DiagnosticArray, STATS_TOPIC, qos)
-        self.pub_diag = self.create_publisher(DiagnosticArray, DIAGNOSTICS_TOPIC, 100)
-        self.config = getattr(self.session, "config", None)
-        self.pub_description = self.create_publisher(String, ROBOT_DESCRIPTION_TOPIC, latched_qos())
+        self.pub_step_info = self.create_publisher(StepInfo, names.STEP_INFO, qos)
+        self.pub_state = self.create_publisher(JointState, names.STATE, qos)
+        self.pub_clock = self.create_publisher(Clock, names.CLOCK, qos)
+        self.pub_fall = self.create_publisher(DiagnosticArray, names.FALL, qos)
+        self.pub_stats = self.create_publisher(DiagnosticArray, names.STATS, qos)
+        self.config = getattr(self.session, 'config', None)
+        self.pub_description = self.create_publisher(String, names.ROBOT_DESCRIPTION,
+                                                     latched_qos())
         self.pub_description.publish(String(data=robot.urdf_xml(self.config)))
         self.pub_motion = None
         self.odometry = robot.Odometry(self.config)
         if self.motion_rate > 0:
-            from metastable_msgs.msg import StepMotion  # generated at set-up (scripts/build_interfaces.sh)
+            from metastable_msgs.msg import StepMotion  # generated at set-up
             self._motion_cls = StepMotion
-            self.pub_motion = self.create_publisher(StepMotion, MOTION_TOPIC, qos)
+            self.pub_motion = self.create_publisher(StepMotion, names.MOTION, qos)
         self._paced = collections.deque()  # (due wall time [s], callable), in due order
         self._wall0 = None
         if self.live_viewer:
-            from tf2_msgs.msg import TFMessage  # generated at set-up (scripts/build_interfaces.sh)
+            from tf2_msgs.msg import TFMessage  # generated at set-up (build_interfaces.sh)
             self._tf_cls = TFMessage
-            self.pub_joint_states = self.create_publisher(JointState, "joint_states", 1000)
-            self.pub_tf = self.create_publisher(TFMessage, "/tf", 1000)
-            self.pub_tf_static = self.create_publisher(TFMessage, "/tf_static", latched_qos())
-            self.pub_tf_static.publish(self._tf_message(robot.static_transforms(self.config), 0))
+            live = qos_profile('volatile')
+            self.pub_joint_states = self.create_publisher(JointState, names.JOINT_STATES, live)
+            self.pub_tf = self.create_publisher(TFMessage, names.TF, live)
+            self.pub_tf_static = self.create_publisher(TFMessage, names.TF_STATIC, latched_qos())
+            self.pub_tf_static.publish(
+                self._tf_message(robot.static_transforms(self.config), 0))
         if self.rtf > 0:
             self._pace_timer = self.create_timer(0.002, self._pace)
-        self.slopes_ahead = bool(gp("slopes_ahead").value)
+        self.slopes_ahead = bool(gp('slopes_ahead').value)
         self._ahead: dict[int, float] = {}
         if self.slopes_ahead:  # the slope of every step is known before its state exists
             from metastable_msgs.msg import SlopesAhead
-            self.sub_slope = self.create_subscription(SlopesAhead, SLOPES_AHEAD_TOPIC, self.on_slopes_ahead, qos)
+            self.sub_slope = self.create_subscription(
+                SlopesAhead, names.SLOPES_AHEAD, self.on_slopes_ahead, qos)
         else:
-            self.sub_slope = self.create_subscription(Vector3Stamped, SLOPE_TOPIC, self.on_slope, qos)
-        self.sub_choice = self.create_subscription(Vector3Stamped, CHOICE_TOPIC, self.on_choice, qos)
+            self.sub_slope = self.create_subscription(
+                Vector3Stamped, names.SLOPE, self.on_slope, qos)
+        self.sub_choice = self.create_subscription(
+            Vector3Stamped, names.CHOICE, self.on_choice, qos)
         self._pending_key = None
         self._pending_header = None
-        self._pending_id = ""
+        self._pending_id = ''
         self._slope = None
         self._choice = None
         self._since = time.monotonic()
         self._warned = False
         self.started = False
-        self.errors = 0
         self._created = time.monotonic()
         self._timer = self.create_timer(0.01, self._wait_for_peers)
-        self.get_logger().info(f"waiting for {self.expected_subscribers} subscribers of {STATE_TOPIC}, "
-                               f"{self.expected_info_subscribers} of {STEP_INFO_TOPIC} "
-                               f"and publishers of {SLOPES_AHEAD_TOPIC if self.slopes_ahead else SLOPE_TOPIC}, "
-                               f"{CHOICE_TOPIC}")
+        slope_topic = names.SLOPES_AHEAD if self.slopes_ahead else names.SLOPE
+        self.get_logger().info(
+            f'waiting for {self.expected_subscribers} subscribers of {names.STATE}, '
+            f'{self.expected_info_subscribers} of {names.STEP_INFO} and publishers of '
+            f'{slope_topic}, {names.CHOICE}')
+
+    def _make_session(self, params: dict) -> online.SimulatorSession:
+        config = model_config_from_text(params['model_config_json'])
+        limits = dict(max_steps=params['max_steps'], max_falls=params['max_falls'],
+                      reset_on_fall=params['reset_on_fall'], trajectory=self.motion_rate > 0)
+        if params['initial_state'] is not None and len(params['initial_state']) > 0:
+            session = online.SimulatorSession(list(params['initial_state']), config, **limits)
+            src = 'the given initial state'
+        else:
+            session = online.SimulatorSession.from_gait(
+                params['gait_controller'], params['gait_slope_deg'], config, **limits)
+            src = (f"the start state of controller {params['gait_controller']} for "
+                   f"{params['gait_slope_deg']:g} deg (metastable.gait.default_start_state)")
+        self.get_logger().info(f'walks start from {src} (model {config.model_hash()})')
+        return session
 
     def _declare(self):
-        def d(name, default, desc, *, fr=None, ir=None):
-            kw = dict(description=desc, read_only=True)
-            if fr is not None:
-                kw["floating_point_range"] = [FloatingPointRange(from_value=fr[0], to_value=fr[1], step=0.0)]
-            if ir is not None:
-                kw["integer_range"] = [IntegerRange(from_value=ir[0], to_value=ir[1], step=1)]
-            self.declare_parameter(name, default, ParameterDescriptor(**kw))
-
-        from rclpy.parameter import Parameter
-        self.declare_parameter("initial_state", Parameter.Type.DOUBLE_ARRAY, ParameterDescriptor(
-            description="Pre-impact state every walk starts from: q1..q5 [rad], dq1..dq5 [rad/s]. "
-                        "Unset or empty = the gait fixed point of gait_controller on gait_slope_deg.",
-            read_only=True))
-        d("gait_controller", 1, "Controller (1 or 2) of the gait whose fixed point starts every walk "
-          "(metastable.gait.default_start_state: the gait on gait_slope_deg, or the nearest valid one "
-          "towards the controller's home slope).", ir=(1, 2))
-        d("gait_slope_deg", 0.0, "Slope of that gait [deg].", fr=(-10.0, 10.0))
-        d("model_config_json", "", "Model options as a JSON object (metastable.config.ModelConfig fields); "
-          "empty = DEFAULT_CONFIG.")
-        d("max_steps", 0, "Stop after this many successful steps in total (0 = no limit).", ir=(0, 2**62))
-        d("max_falls", 0, "Stop after this many falls (0 = no limit).", ir=(0, 2**62))
-        d("reset_on_fall", True, "After a fall start a new walk from the initial state (else stop).")
-        d("expected_state_subscribers", 2, "Do not take step 1 before this many subscribers (policy, recorder) "
-          "are matched on biped/pre_impact_state.", ir=(0, 1000))
-        d("expected_step_info_subscribers", 3, "... and this many (terrain, policy, recorder) on biped/step_info.",
-          ir=(0, 1000))
-        d("start_timeout_s", 0.0, "Give up (log an error, exit 1) if the peers are not matched within this "
-          "time [s]; 0 = wait forever.", fr=(0.0, 1e6))
-        d("stall_warn_s", 5.0, "Warn when the inputs of a step have not arrived within this time [s].",
-          fr=(0.0, 1e6))
-        d("speculate", True, "When the slope arrives before the choice, compute the step for the likely "
-          "controller while waiting (the step map is pure: a correct guess gives the identical result "
-          "sooner, a wrong one is recomputed). The guess comes from the decisions so far "
-          "(SimulatorSession.predict_controller).")
-        d("speculate_min_confidence", 0.75, "Guess only when the predicted controller's estimated "
-          "probability is at least this (a wrong guess costs a whole extra step).", fr=(0.5, 1.0))
-        d("slopes_ahead", False, "Take the slope of each step from terrain/slopes_ahead (published ahead by "
-          "terrain_node, keyed by step index) instead of waiting for terrain/slope of its state: no terrain "
-          "round trip in the loop, and the step is computed for the predicted controller while the policy "
-          "decides.")
-        d("live_viewer", False, "Also publish every motion sample live: joint_states (URDF joint names), /tf "
-          "and /tf_static (tf2_msgs, built at set-up), like robot_state_publisher. ~2 publishes per sample: "
-          "meant for walks paced with real_time_factor.")
-        d("real_time_factor", 0.0, "Pace the walk: sim time advances at this multiple of wall time (1 = real "
-          "time; the next state waits for its sim time, the motion samples are published at theirs). "
-          "0 = as fast as possible.", fr=(0.0, 1e6))
-        d("motion_rate_hz", 100.0, "Sample every step's swing phase at this rate of sim time [Hz] and publish "
-          "it on biped/motion (joint states, torques, base pose); 0 = no motion.", fr=(0.0, 10000.0))
-        d("qos_depth", 5000, "History depth of the step-loop topics (reliable, transient local, keep last).",
-          ir=(10, 1_000_000))
+        d = self.declare
+        self.declare_parameter('initial_state', Parameter.Type.DOUBLE_ARRAY, descriptor(
+            'Pre-impact state every walk starts from: q1..q5 [rad], dq1..dq5 [rad/s]. Unset or '
+            'empty = the gait fixed point of gait_controller on gait_slope_deg.'))
+        d('gait_controller', 1, 'Controller (1 or 2) of the gait whose fixed point starts every '
+          'walk (metastable.gait.default_start_state: the gait on gait_slope_deg, or the '
+          "nearest valid one towards the controller's home slope).", int_range=(1, 2))
+        d('gait_slope_deg', 0.0, 'Slope of that gait [deg].', float_range=(-10.0, 10.0))
+        d('model_config_json', '', 'Model options as a JSON object (metastable.config.ModelConfig '
+          'fields); empty = DEFAULT_CONFIG.')
+        d('max_steps', 0, 'Stop after this many successful steps in total (0 = no limit).',
+          int_range=(0, 2**62))
+        d('max_falls', 0, 'Stop after this many falls (0 = no limit).', int_range=(0, 2**62))
+        d('reset_on_fall', True, 'After a fall start a new walk from the initial state (else '
+          'stop).')
+        d('expected_state_subscribers', 2, 'Do not take step 1 before this many subscribers '
+          '(policy, recorder) are matched on biped/pre_impact_state.', int_range=(0, 1000))
+        d('expected_step_info_subscribers', 3, '... and this many (terrain, policy, recorder) on '
+          'biped/step_info.', int_range=(0, 1000))
+        d('start_timeout_s', 0.0, 'Give up (log an error, exit 1) if the peers are not matched '
+          'within this time [s]; 0 = wait forever.', float_range=(0.0, 1e6))
+        d('stall_warn_s', 5.0, 'Warn when the inputs of a step have not arrived within this '
+          'time [s].', float_range=(0.0, 1e6))
+        d('speculate', True, 'When the slope arrives before the choice, compute the step for the '
+          'likely controller while waiting (the step map is pure: a correct guess gives the '
+          'identical result sooner, a wrong one is recomputed). The guess comes from the '
+          'decisions so far (SimulatorSession.predict_controller).')
+        d('speculate_min_confidence', 0.75, "Guess only when the predicted controller's "
+          'estimated probability is at least this (a wrong guess costs a whole extra step).',
+          float_range=(0.5, 1.0))
+        d('slopes_ahead', False, 'Take the slope of each step from terrain/slopes_ahead '
+          '(published ahead by terrain_node, keyed by step index) instead of waiting for '
+          'terrain/slope of its state: no terrain round trip in the loop, and the step is '
+          'computed for the predicted controller while the policy decides.')
+        d('live_viewer', False, 'Also publish every motion sample live: joint_states (URDF joint '
+          'names), /tf and /tf_static (tf2_msgs, built at set-up), like robot_state_publisher. '
+          '~2 publishes per sample: meant for walks paced with real_time_factor.')
+        d('real_time_factor', 0.0, 'Pace the walk: sim time advances at this multiple of wall '
+          'time (1 = real time; the next state waits for its sim time, the motion samples are '
+          'published at theirs). 0 = as fast as possible.', float_range=(0.0, 1e6))
+        d('motion_rate_hz', 100.0, "Sample every step's swing phase at this rate of sim time "
+          '[Hz] and publish it on biped/motion (joint states, torques, base pose); 0 = no '
+          'motion.', float_range=(0.0, 10000.0))
+        d('qos_depth', names.STEP_QOS_DEPTH, 'History depth of the step-loop topics (reliable, '
+          'transient local, keep last).', int_range=(10, 1_000_000))
 
     # -- start -------------------------------------------------------------------------------
     def _wait_for_peers(self):
@@ -224,22 +236,25 @@ class BipedSimNode(Node):
             return
         subs = self.pub_state.get_subscription_count()
         info_subs = self.pub_step_info.get_subscription_count()
-        ok = (subs >= self.expected_subscribers and info_subs >= self.expected_info_subscribers
+        ok = (subs >= self.expected_subscribers
+              and info_subs >= self.expected_info_subscribers
               and self.sub_slope.get_publisher_count() >= 1
               and self.sub_choice.get_publisher_count() >= 1)
         if not ok:
             if self.start_timeout and time.monotonic() - self._created > self.start_timeout:
                 self.get_logger().error(
-                    f"peers not matched within {self.start_timeout:g} s: {subs}/{self.expected_subscribers} "
-                    f"state and {info_subs}/{self.expected_info_subscribers} step-info subscribers, "
-                    f"{self.sub_slope.get_publisher_count()} slope and "
-                    f"{self.sub_choice.get_publisher_count()} choice publishers")
+                    f'peers not matched within {self.start_timeout:g} s: '
+                    f'{subs}/{self.expected_subscribers} state and '
+                    f'{info_subs}/{self.expected_info_subscribers} step-info subscribers, '
+                    f'{self.sub_slope.get_publisher_count()} slope and '
+                    f'{self.sub_choice.get_publisher_count()} choice publishers')
                 raise SystemExit(1)
             return
         self.started = True
         self._timer.cancel()
         self._timer = self.create_timer(0.5, self._watchdog)
-        self.get_logger().info(f"peers matched after {time.monotonic() - self._created:.2f} s; walking")
+        self.get_logger().info(
+            f'peers matched after {time.monotonic() - self._created:.2f} s; walking')
         self._publish_state(self.session.current)
 
     def _watchdog(self):
@@ -248,8 +263,9 @@ class BipedSimNode(Node):
         waited = time.monotonic() - self._since
         if waited > self.stall_warn:
             self._warned = True
-            missing = [n for n, v in (("slope", self._slope), ("choice", self._choice)) if v is None]
-            self.get_logger().warning(f"step {self._pending_id!r} has waited {waited:.1f} s "
+            missing = [n for n, v in (('slope', self._slope), ('choice', self._choice))
+                       if v is None]
+            self.get_logger().warning(f'step {self._pending_id!r} has waited {waited:.1f} s '
                                       f"for its {' and '.join(missing)}")
 
     # -- publishing --------------------------------------------------------------------------
@@ -257,7 +273,7 @@ class BipedSimNode(Node):
         sec, ns = online.split_ns(p.sim_time_ns)
         h = JointState().header
         h.stamp = Time(sec=sec, nanosec=ns)
-        h.frame_id = ROBOT_FRAME
+        h.frame_id = names.ROBOT_FRAME
         return h
 
     def _publish_state(self, p: online.PreImpact):
@@ -270,48 +286,51 @@ class BipedSimNode(Node):
         self._warned = False
         info = self._step_info_cls(global_step=p.global_step, walk=p.walk, walk_step=p.walk_step)
         info.header.stamp = h.stamp
-        info.header.frame_id = robot.ODOM_FRAME
+        info.header.frame_id = names.ODOM_FRAME
         self.pub_step_info.publish(info)
         self._pending_id = online.format_step_id(p.global_step, p.walk, p.walk_step)
         m = JointState()
         m.header = h
-        m.name = list(online.JOINT_NAMES)
+        m.name = list(names.JOINT_NAMES)
         m.position = p.state[:5].tolist()
         m.velocity = p.state[5:].tolist()
         self.pub_state.publish(m)
         self.pub_clock.publish(Clock(clock=h.stamp))
         if self._wall0 is None:
-            self._wall0 = time.monotonic() - p.sim_time_ns * 1e-9 / self.rtf if self.rtf > 0 else time.monotonic()
+            self._wall0 = time.monotonic()
+            if self.rtf > 0:
+                self._wall0 -= p.sim_time_ns * 1e-9 / self.rtf
         if self.slopes_ahead:
             s = self._ahead.pop(p.global_step, None)
             if s is not None:
                 self._got_slope(s)
 
     def on_slopes_ahead(self, msg) -> None:
+        """Take the true slopes [rad] of coming steps, keyed by step index."""
         first = int(msg.first_step)
-        pending = None if self._pending_key is None or self._slope is not None else self.session.current
+        pending = (None if self._pending_key is None or self._slope is not None
+                   else self.session.current)
         for i, v in enumerate(msg.slope):
             g = first + i
             if self.session.current is not None and g < self.session.current.global_step:
                 continue
             try:
-                self._ahead[g] = online.validate_slope_rad(v, "true slope")
+                self._ahead[g] = online.validate_slope_rad(v, 'true slope')
             except ValueError as exc:
-                self._error(f"rejected slope ahead for step {g}: {exc}")
+                self._error(f'rejected slope ahead for step {g}: {exc}')
         if pending is not None and pending.global_step in self._ahead:
             self._got_slope(self._ahead.pop(pending.global_step))
 
-    def _publish_motion(self, out: online.StepOutcome, header) -> None:
-        """The swing phase of the step just taken, sampled (metastable.robot.step_motion)."""
-        import array
+    def _publish_motion(self, out: online.StepOutcome, header):
+        """Publish the swing phase of the step just taken, sampled (robot.step_motion)."""
         foot = self.odometry.impact(out.start.state)
-        mo = robot.step_motion(out.trajectory, out.start.sim_time_ns, out.duration_s, out.start.walk_step,
-                               foot, self.motion_rate, self.config)
+        mo = robot.step_motion(out.trajectory, out.start.sim_time_ns, out.duration_s,
+                               out.start.walk_step, foot, self.motion_rate, self.config)
         if out.failed:
             self.odometry.new_walk()
         m = self._motion_cls()
         m.header.stamp = header.stamp
-        m.header.frame_id = robot.ODOM_FRAME
+        m.header.frame_id = names.ODOM_FRAME
         m.global_step = out.start.global_step
         m.walk = out.start.walk
         m.walk_step = out.start.walk_step
@@ -322,10 +341,11 @@ class BipedSimNode(Node):
         m.stance_foot.x = float(foot[0])
         m.stance_foot.z = float(foot[1])
         m.joint_names = list(robot.JOINTS)
-        m.sample_offset_ns = array.array("q", (mo.stamp_ns - out.start.sim_time_ns).tobytes())
-        for name in ("position", "velocity", "effort", "base_pose"):
-            setattr(m, name, array.array("d", np.ascontiguousarray(getattr(mo, "base" if name == "base_pose" else name)).tobytes()))
-        m.base_rate = array.array("d", np.ascontiguousarray(mo.base_rate).tobytes())
+        m.sample_offset_ns = array.array('q', (mo.stamp_ns - out.start.sim_time_ns).tobytes())
+        for field, values in (('position', mo.position), ('velocity', mo.velocity),
+                              ('effort', mo.effort), ('base_pose', mo.base),
+                              ('base_rate', mo.base_rate)):
+            setattr(m, field, array.array('d', np.ascontiguousarray(values).tobytes()))
         self.pub_motion.publish(m)
         return mo
 
@@ -334,33 +354,23 @@ class BipedSimNode(Node):
         arr = DiagnosticArray()
         arr.header = header
         level = DiagnosticStatus.WARN if stats.fell else DiagnosticStatus.OK
-        how = f"fell ({stats.reason})" if stats.fell else "ended"
-        d = {"walk": stats.walk, "steps": stats.steps, "fell": stats.fell, "reason": stats.reason or "",
-             "distance_m": repr(stats.distance_m), "sim_duration_s": repr(stats.sim_duration_s),
-             "controller_1_steps": stats.controller_counts.get(1, 0),
-             "controller_2_steps": stats.controller_counts.get(2, 0),
-             "first_step": stats.first_global_step, "total_steps": s.total_steps, "total_falls": s.total_falls,
-             "walks": len(s.walks), "prefetch_hits": s.prefetch_hits, "prefetch_misses": s.prefetch_misses,
-             "done": done}
-        arr.status = [DiagnosticStatus(level=level, name="biped_sim_node: walk", hardware_id="biped_sim_node",
-                                       message=f"walk {stats.walk} {how} after {stats.steps} steps", values=_kv(d))]
+        how = f'fell ({stats.reason})' if stats.fell else 'ended'
+        d = {'walk': stats.walk, 'steps': stats.steps, 'fell': stats.fell,
+             'reason': stats.reason or '', 'distance_m': repr(stats.distance_m),
+             'sim_duration_s': repr(stats.sim_duration_s),
+             'controller_1_steps': stats.controller_counts.get(1, 0),
+             'controller_2_steps': stats.controller_counts.get(2, 0),
+             'first_step': stats.first_global_step, 'total_steps': s.total_steps,
+             'total_falls': s.total_falls, 'walks': len(s.walks),
+             'prefetch_hits': s.prefetch_hits, 'prefetch_misses': s.prefetch_misses,
+             'done': done}
+        arr.status = [DiagnosticStatus(
+            level=level, name='biped_sim_node: walk', hardware_id=PROG,
+            message=f'walk {stats.walk} {how} after {stats.steps} steps', values=_kv(d))]
         self.pub_stats.publish(arr)
         if done:
-            self.get_logger().info(f"run finished: {s.total_steps} steps, {s.total_falls} falls, "
-                                   f"{len(s.walks)} walks")
-
-    def _error(self, text: str, header=None):
-        self.errors += 1
-        self.get_logger().error(text)
-        arr = DiagnosticArray()
-        arr.header.stamp = self.get_clock().now().to_msg()
-        st = DiagnosticStatus(level=DiagnosticStatus.ERROR, name="biped_sim_node: input", message=text,
-                              hardware_id="biped_sim_node")
-        if header is not None:
-            st.values = [KeyValue(key="frame_id", value=str(header.frame_id)),
-                         KeyValue(key="stamp_ns", value=str(_key(header)))]
-        arr.status = [st]
-        self.pub_diag.publish(arr)
+            self.get_logger().info(f'run finished: {s.total_steps} steps, {s.total_falls} falls, '
+                                   f'{len(s.walks)} walks')
 
     # -- inputs ------------------------------------------------------------------------------
     def _for_pending(self, msg, what: str) -> bool:
@@ -368,19 +378,20 @@ class BipedSimNode(Node):
         if key == self._pending_key:
             return True
         if self._pending_key is None or key > self._pending_key:
-            pending = (f"{self._pending_id}, stamp {self._pending_key} ns" if self._pending_key is not None
-                       else "none")
-            self._error(f"{what} with stamp {key} ns does not belong to the step awaiting inputs ({pending}); "
-                        f"ignored", msg.header)
+            pending = (f'{self._pending_id}, stamp {self._pending_key} ns'
+                       if self._pending_key is not None else 'none')
+            self._error(f'{what} with stamp {key} ns does not belong to the step awaiting '
+                        f'inputs ({pending}); ignored', msg.header)
         return False  # older stamps: a late duplicate, silently ignored
 
     def on_slope(self, msg: Vector3Stamped) -> None:
-        if not self._for_pending(msg, "slope"):
+        """Take the stamped true slope [rad] of the pending step (terrain round trip)."""
+        if not self._for_pending(msg, 'slope'):
             return
         try:
-            s = online.validate_slope_rad(msg.vector.x, "true slope")
+            s = online.validate_slope_rad(msg.vector.x, 'true slope')
         except ValueError as exc:
-            self._error(f"rejected slope for {self._pending_id}: {exc}", msg.header)
+            self._error(f'rejected slope for {self._pending_id}: {exc}', msg.header)
             return
         self._got_slope(s)
 
@@ -393,12 +404,13 @@ class BipedSimNode(Node):
         self._try_step()
 
     def on_choice(self, msg: Vector3Stamped) -> None:
-        if not self._for_pending(msg, "choice"):
+        """Take the policy's controller for the pending step."""
+        if not self._for_pending(msg, 'choice'):
             return
         try:
             self._choice = online.validate_controller(msg.vector.x)
         except ValueError as exc:
-            self._error(f"rejected choice for {self._pending_id}: {exc}", msg.header)
+            self._error(f'rejected choice for {self._pending_id}: {exc}', msg.header)
             return
         self._try_step()
 
@@ -408,23 +420,24 @@ class BipedSimNode(Node):
         header = self._pending_header
         self._pending_key = None
         out = self.session.apply(self._choice, self._slope)
+        has_motion = self.pub_motion is not None and out.trajectory is not None
         if self.rtf > 0:  # paced: the samples at their sim times, then the next state at its own
-            mo = self._publish_motion(out, header) if self.pub_motion is not None and out.trajectory is not None \
-                else None
+            mo = self._publish_motion(out, header) if has_motion else None
             if mo is not None and self.live_viewer:
                 for i in range(len(mo)):
-                    self._paced.append((self._wall_of(int(mo.stamp_ns[i])), lambda i=i: self._publish_sample(mo, i, True)))
+                    self._paced.append((self._wall_of(int(mo.stamp_ns[i])),
+                                        lambda i=i: self._publish_sample(mo, i, True)))
             due = out.next.sim_time_ns if out.next is not None else self.session.sim_time_ns
             self._paced.append((self._wall_of(due), lambda: self._emit(out, header)))
             return
         self._emit(out, header)
-        if self.pub_motion is not None and out.trajectory is not None:
-            mo = self._publish_motion(out, header)  # after the next state: off the loop's critical path
+        if has_motion:
+            mo = self._publish_motion(out, header)  # after the next state: off the critical path
             if self.live_viewer:
                 for i in range(len(mo)):  # unpaced: a burst; /clock stays with the states
                     self._publish_sample(mo, i, False)
 
-    # -- pacing and live viewer topics ---------------------------------------------------------
+    # -- pacing and live viewer topics -------------------------------------------------------
     def _wall_of(self, t_ns: int) -> float:
         return self._wall0 + t_ns * 1e-9 / self.rtf
 
@@ -434,7 +447,6 @@ class BipedSimNode(Node):
             self._paced.popleft()[1]()
 
     def _tf_message(self, transforms, t_ns: int):
-        from geometry_msgs.msg import TransformStamped
         sec, ns = online.split_ns(t_ns)
         out = []
         for tr in transforms:
@@ -442,9 +454,9 @@ class BipedSimNode(Node):
             t.header.stamp = Time(sec=sec, nanosec=ns)
             t.header.frame_id = tr.parent
             t.child_frame_id = tr.child
-            t.transform.translation.x, t.transform.translation.y, t.transform.translation.z = tr.translation
-            (t.transform.rotation.x, t.transform.rotation.y, t.transform.rotation.z,
-             t.transform.rotation.w) = tr.rotation
+            tl, rot = t.transform.translation, t.transform.rotation
+            tl.x, tl.y, tl.z = tr.translation
+            rot.x, rot.y, rot.z, rot.w = tr.rotation
             out.append(t)
         return self._tf_cls(transforms=out)
 
@@ -458,21 +470,23 @@ class BipedSimNode(Node):
         js.velocity = mo.velocity[i].tolist()
         js.effort = mo.effort[i].tolist()
         self.pub_joint_states.publish(js)
-        self.pub_tf.publish(self._tf_message(robot.moving_transforms(mo.base[i], mo.position[i], self.config), t))
+        self.pub_tf.publish(self._tf_message(
+            robot.moving_transforms(mo.base[i], mo.position[i], self.config), t))
         if clock:
             self.pub_clock.publish(Clock(clock=js.header.stamp))
 
     def _emit(self, out: online.StepOutcome, header) -> None:
-        """What follows a step: its fall, the walk's statistics, the next state."""
+        """Publish what follows a step: its fall, the walk's statistics, the next state."""
         if out.failed:
             arr = DiagnosticArray()
             arr.header = header
             arr.status = [DiagnosticStatus(
-                level=DiagnosticStatus.ERROR, name="biped_sim_node: fall", hardware_id="biped_sim_node",
+                level=DiagnosticStatus.ERROR, name='biped_sim_node: fall', hardware_id=PROG,
                 message=out.reason,
-                values=_kv({"global_step": out.start.global_step, "walk": out.start.walk,
-                            "walk_step": out.start.walk_step, "controller": out.controller,
-                            "slope_rad": repr(out.slope_rad), "duration_s": repr(out.duration_s)}))]
+                values=_kv({'global_step': out.start.global_step, 'walk': out.start.walk,
+                            'walk_step': out.start.walk_step, 'controller': out.controller,
+                            'slope_rad': repr(out.slope_rad),
+                            'duration_s': repr(out.duration_s)}))]
             self.pub_fall.publish(arr)
         if out.walk_ended is not None:
             self._publish_walk_stats(out.walk_ended, header, done=self.session.finished)
@@ -483,8 +497,10 @@ class BipedSimNode(Node):
 
 
 def main(args=None) -> int:
-    return run_node(PROG, __doc__.splitlines()[0], BipedSimNode, args, config_errors=(ValueError, RuntimeError))
+    """Run the node until SIGINT/SIGTERM; returns the exit code (2 for bad parameters)."""
+    return run_node(PROG, __doc__.splitlines()[0], BipedSimNode, args,
+                    config_errors=(ValueError, RuntimeError))
 
 
-if __name__ == "__main__":
+if __name__ == '__main__':
     sys.exit(main())

@@ -13,8 +13,8 @@ from geometry_msgs.msg import Vector3Stamped
 from rosgraph_msgs.msg import Clock
 from sensor_msgs.msg import JointState
 
-from biped_sim_node.node import (CHOICE_TOPIC, CLOCK_TOPIC, FALL_TOPIC, SLOPE_TOPIC, STATE_TOPIC,
-                                 STATS_TOPIC, STEP_INFO_TOPIC, step_qos)
+from metastable.online import names
+from metastable_node_common.loop import step_qos
 from metastable import online
 
 pytestmark = pytest.mark.ros
@@ -38,14 +38,14 @@ class Peer:
         self.states, self.falls, self.stats, self.clock, self.diag = [], [], [], [], []
         self.infos = {}  # stamp -> (global step, walk, walk step) from biped/step_info
         self._unanswered = {}
-        self.pub_slope = g.node.create_publisher(Vector3Stamped, SLOPE_TOPIC, qos)
-        self.pub_choice = g.node.create_publisher(Vector3Stamped, CHOICE_TOPIC, qos)
+        self.pub_slope = g.node.create_publisher(Vector3Stamped, names.SLOPE, qos)
+        self.pub_choice = g.node.create_publisher(Vector3Stamped, names.CHOICE, qos)
         from metastable_msgs.msg import StepInfo
-        g.node.create_subscription(StepInfo, STEP_INFO_TOPIC, self.on_info, qos)
-        g.node.create_subscription(JointState, STATE_TOPIC, self.on_state, qos)
-        g.node.create_subscription(DiagnosticArray, FALL_TOPIC, self.falls.append, qos)
-        g.node.create_subscription(DiagnosticArray, STATS_TOPIC, self.stats.append, qos)
-        g.node.create_subscription(Clock, CLOCK_TOPIC, self.clock.append, qos)
+        g.node.create_subscription(StepInfo, names.STEP_INFO, self.on_info, qos)
+        g.node.create_subscription(JointState, names.STATE, self.on_state, qos)
+        g.node.create_subscription(DiagnosticArray, names.FALL, self.falls.append, qos)
+        g.node.create_subscription(DiagnosticArray, names.STATS, self.stats.append, qos)
+        g.node.create_subscription(Clock, names.CLOCK, self.clock.append, qos)
         g.node.create_subscription(DiagnosticArray, "/diagnostics", self.diag.append, 100)
 
     def send(self, header, slope_rad=None, controller=None):
@@ -93,7 +93,7 @@ def test_sim_node_walks_like_the_session_and_rejects_bad_inputs(ros_graph):
     # only one subscriber (this probe) but two expected: no step may be taken
     g.spin_for(4.0)
     assert peer.states == [] and sim.poll() is None
-    extra = g.node.create_subscription(JointState, STATE_TOPIC, lambda m: None, step_qos(1000))
+    extra = g.node.create_subscription(JointState, names.STATE, lambda m: None, step_qos(1000))
     g.spin_until(lambda: len(peer.states) == 1, 60, "the first state once the peers are matched")
     first = peer.states[0]
     g.spin_until(lambda: _stamp(first.header) in peer.infos, 20, "the first step's info")

@@ -15,12 +15,15 @@ from __future__ import annotations
 
 import dataclasses
 
+from ..robot import BASE_FRAME, JOINTS as URDF_JOINTS, ODOM_FRAME, WORLD_FRAME  # noqa: F401
+
 STATE_DIM = 10
 """Length of a pre-impact state x = [q1..q5, dq1..dq5] (rad, rad/s)."""
 NUM_JOINTS = 5
 JOINT_NAMES = ("q1_stance_hip", "q2_swing_hip", "q3_stance_knee", "q4_swing_knee", "q5_torso")
 """Names of the five generalised coordinates on ``biped/pre_impact_state`` (q5 is the torso's
-absolute angle). The URDF's joint names are :data:`metastable.robot.JOINTS`."""
+absolute angle). The URDF's joint names (on /joint_states) are :data:`URDF_JOINTS`, defined with the
+URDF in :mod:`metastable.robot`."""
 
 # -- the step loop ------------------------------------------------------------------------------
 STEP_INFO = "biped/step_info"
@@ -47,11 +50,11 @@ MARKERS = "terrain/markers"
 GLOBAL = (CLOCK, DIAGNOSTICS, TF, TF_STATIC)
 """Absolute names in the nodes' code; the runner remaps them into the run's namespace."""
 
-# header.frame_id of the step-loop messages (real frames of metastable.robot; a step is identified
-# by its header stamp and named on STEP_INFO)
-ROBOT_FRAME = "base_link"
-GROUND_FRAME = "world"
-ODOM_FRAME = "odom"
+# header.frame_id of the step-loop messages: real frames of the URDF (metastable.robot); a step is
+# identified by its header stamp and named on STEP_INFO
+ROBOT_FRAME = BASE_FRAME
+GROUND_FRAME = WORLD_FRAME
+
 
 
 # -- QoS --------------------------------------------------------------------------------------

@@ -24,23 +24,27 @@ import sys
 import time
 from pathlib import Path
 
+from metastable.online import names
 from metastable_node_common import provenance
 
 from . import msgdefs, topics as T
 
-FOREIGN_PREFIX = "/_foreign"  # messages of publishers that are not the run's own: /_foreign<topic>
+FOREIGN_PREFIX = names.FOREIGN_PREFIX  # messages of publishers that are not the run's own
 
 INFINITE = (9223372036, 854775807)  # rosbag2's "infinite" duration (sec, nsec)
 
 
 def _qos_for_metadata(kind: str, depth: int):
-    from rosbags.interfaces import Qos, QosDurability, QosHistory, QosLiveliness, QosReliability, QosTime
+    """Return the rosbags Qos of a QoS kind (metastable.online.names.QOS) for metadata.yaml."""
+    from rosbags.interfaces import (Qos, QosDurability, QosHistory, QosLiveliness,
+                                    QosReliability, QosTime)
+    spec = names.QOS[kind]
     inf = QosTime(*INFINITE)
-    if kind in ("step", "latched"):
-        return Qos(QosHistory.KEEP_LAST, depth if kind == "step" else 1, QosReliability.RELIABLE,
-                   QosDurability.TRANSIENT_LOCAL, inf, inf, QosLiveliness.AUTOMATIC, inf, False)
-    return Qos(QosHistory.KEEP_LAST, 100, QosReliability.RELIABLE, QosDurability.VOLATILE,
-               inf, inf, QosLiveliness.AUTOMATIC, inf, False)
+    rel = QosReliability.RELIABLE if spec.reliability == "reliable" else QosReliability.BEST_EFFORT
+    dur = (QosDurability.TRANSIENT_LOCAL if spec.durability == "transient_local"
+           else QosDurability.VOLATILE)
+    return Qos(QosHistory.KEEP_LAST, spec.resolved_depth(depth), rel, dur, inf, inf,
+               QosLiveliness.AUTOMATIC, inf, False)
 
 
 def stamp_ns(data: bytes) -> int:
@@ -224,20 +228,19 @@ def make_recorder_node(out_dir, *, namespace: str = "", topic_table=None, depth:
 
     ns = T.validate_namespace(namespace)
     table = T.loop_topics(ns) if topic_table is None else tuple(topic_table)
-    state_topic = T.resolve("biped/pre_impact_state", ns)
-    motion_topic = T.resolve("biped/motion", ns)
-    description_topic = T.resolve("robot_description", ns)
-    unstamped = {T.resolve("diagnostics", ns), description_topic}
+    state_topic = T.resolve(names.STATE, ns)
+    motion_topic = T.resolve(names.MOTION, ns)
+    description_topic = T.resolve(names.ROBOT_DESCRIPTION, ns)
+    unstamped = {T.resolve(names.DIAGNOSTICS, ns), description_topic}
     # the simulator's own time: the stamps of these topics define the run's sim time; every other
     # stamped message of the run echoes a stamp it was given (terrain, policy), so its log time is
     # never later than that (a forged far-future stamp echoed by a node must not stretch the bag)
-    clock_names = {"/biped/step_info", "/biped/pre_impact_state", "/clock"}
+    clock_names = {names.recorded(n) for n in (names.STEP_INFO, names.STATE, names.CLOCK)}
     clock_topics = {t for t, _, _ in table if T.recorded_name(t, ns) in clock_names}
     custom = {"namespace": ns or "/", **(custom_data or {})}
     recorded = [(T.recorded_name(t, ns), ty, k) for t, ty, k in table]
     if any(t == motion_topic for t, _, _ in table):
-        recorded += [(t, ty, "step" if t in (viewer.MARKERS_TOPIC,) else
-                      ("latched" if t == viewer.TF_STATIC_TOPIC else "volatile")) for t, ty in viewer.TOPICS]
+        recorded += [(t.recorded, t.msgtype, t.qos) for t in names.VIEWER_TOPICS]
 
     class RecorderNode(Node):
         def __init__(self):
@@ -263,7 +266,8 @@ def make_recorder_node(out_dir, *, namespace: str = "", topic_table=None, depth:
                 self._info[topic] = (T.recorded_name(topic, ns), msgtype, topic not in unstamped,
                                      topic == state_topic, topic == motion_topic, topic == description_topic,
                                      topic in clock_topics or not clock_topics)
-            self.pub_status = self.create_publisher(DiagnosticArray, T.resolve(T.RECORDER_STATUS, ns), 10)
+            self.pub_status = self.create_publisher(DiagnosticArray, T.resolve(T.RECORDER_STATUS, ns),
+                                                     T.qos_profile("diagnostics"))
             self.timer = self.create_timer(flush_period_s, self._tick)
             self.poll_timer = self.create_timer(poll_period_s, self.poll)
             self.get_logger().info(f"recording {len(table)} topics of namespace {ns or '/'} to {self.bag.path} "

@@ -28,9 +28,11 @@ import signal
 import sys
 import time
 
+from metastable.online import names
+
 from . import dds, topics as T
 
-LATCHED = ("/robot_description", "/tf_static")
+LATCHED = tuple(t.recorded for t in (*names.LOOP_TOPICS, *names.VIEWER_TOPICS) if t.qos == "latched")
 
 
 def read_raw(path):
@@ -112,7 +114,7 @@ def main(argv=None) -> int:
         for topic, msgtype in types.items():
             qos = T.qos_profile("latched") if topic in LATCHED else keep_all
             pubs[topic] = node.create_publisher(T.message_class(msgtype), f"{ns}{topic}", qos)
-        clock_pub = pubs.get("/clock") or node.create_publisher(Clock, f"{ns}/clock", keep_all)
+        clock_pub = pubs.get(names.CLOCK) or node.create_publisher(Clock, f"{ns}{names.CLOCK}", keep_all)
         if a.wait_subscribers > 0:
             end = time.monotonic() + a.wait_timeout
             while any(p.get_subscription_count() < a.wait_subscribers for p in pubs.values()):
@@ -139,11 +141,11 @@ def main(argv=None) -> int:
                 delay = t_wall0 + (t - t_sim0) * 1e-9 / a.rate - time.monotonic()
                 if delay > 0:
                     time.sleep(delay)
-            if tick and topic != "/clock" and (last_clock is None or t - last_clock >= tick):
+            if tick and topic != names.CLOCK and (last_clock is None or t - last_clock >= tick):
                 clock_pub.publish(Clock(clock=Time(sec=t // 1_000_000_000, nanosec=t % 1_000_000_000)))
                 last_clock = t
             pubs[topic].publish(data)
-            if topic == "/clock":
+            if topic == names.CLOCK:
                 last_clock = t
         # let reliable samples reach their readers before the participant goes away
         end = time.monotonic() + 1.0

@@ -30,6 +30,7 @@ import sys
 import time
 from pathlib import Path
 
+from metastable.online import names
 from metastable_node_common import provenance
 
 from . import dds, topics as T
@@ -47,6 +48,8 @@ NODE_MODULES = {
 }
 
 
+STEP_INPUTS = (names.SLOPE, names.LOOKAHEAD, names.CHOICE, names.DISTANCE)
+"""Topics with one message per step that the recorder must hold before the run may end."""
 RECORDER_NICE = 5  # the recorder only has to keep up on average (deep transient-local history)
 RECORDER_GRACE_S = 60.0  # after the walk, how long the recorder may take to catch up
 
@@ -256,8 +259,8 @@ class Monitor:
         self.walks = 0
         self.recorder_counts = {}
         self.recorder_closed = False
-        self.state_topic = T.resolve("biped/pre_impact_state", self.ns)
-        self.stats_topic = T.resolve("biped/walk_stats", self.ns)
+        self.state_topic = T.resolve(names.STATE, self.ns)
+        self.stats_topic = T.resolve(names.STATS, self.ns)
         # taken with their publisher GIDs by poll(), never by the executor (provenance.GidTap)
         self._tap = provenance.GidTap()
         self._tap_node = rclpy.create_node(f"metastable_walk_{os.getpid()}_tap", context=context)
@@ -265,7 +268,7 @@ class Monitor:
             (self._tap_node.create_subscription(DiagnosticArray, self.stats_topic, lambda _m: None,
                                                 T.qos_profile("step"), raw=True), self._on_stats),
             (self._tap_node.create_subscription(DiagnosticArray, T.resolve(T.RECORDER_STATUS, self.ns),
-                                                lambda _m: None, 10, raw=True), self._on_recorder)]
+                                                lambda _m: None, T.qos_profile("diagnostics"), raw=True), self._on_recorder)]
 
     def poll(self) -> None:
         """Handle the waiting messages of the run's own publishers (others are counted only)."""
@@ -311,8 +314,7 @@ class Monitor:
 
     def recorder_has(self, n: int) -> bool:
         c = self.recorder_counts
-        loop = [T.resolve(t, self.ns) for t in ("biped/pre_impact_state", "terrain/slope", "terrain/lookahead",
-                                                "policy/choice", "policy/mesh_distance")]
+        loop = [T.resolve(t, self.ns) for t in (names.STATE, *STEP_INPUTS)]
         return bool(c) and all(c.get(t, 0) >= n for t in loop) and c.get(self.stats_topic, 0) >= 1
 
     def recorder_lags(self) -> bool:
@@ -320,8 +322,7 @@ class Monitor:
         the step in flight: it has not (yet) matched the terrain's or the policy's publishers."""
         c = self.recorder_counts
         n = c.get(self.state_topic, 0)
-        inputs = [T.resolve(t, self.ns) for t in ("terrain/slope", "terrain/lookahead", "policy/choice",
-                                                  "policy/mesh_distance")]
+        inputs = [T.resolve(t, self.ns) for t in STEP_INPUTS]
         return n > 1 and any(c.get(t, 0) < n - 1 for t in inputs)
 
 

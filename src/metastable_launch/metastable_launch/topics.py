@@ -8,30 +8,15 @@ that happen to share a ROS_DOMAIN_ID still cannot exchange a single message.
 
 from __future__ import annotations
 
-from metastable_node_common import loop
+from metastable.online import names
+from metastable_node_common.loop import qos_profile  # noqa: F401 - part of this module's API
 
-STEP_QOS_DEPTH = 5000
+STEP_QOS_DEPTH = names.STEP_QOS_DEPTH
 
-# (name relative to the run namespace, type, qos) -- qos "step": reliable, transient local, keep
-# last STEP_QOS_DEPTH; "diagnostics": reliable, volatile, keep last 100; "latched": reliable,
-# transient local, keep last 1 (/robot_description).
-LOOP = (
-    (loop.STEP_INFO_TOPIC, "metastable_msgs/msg/StepInfo", "step"),
-    (loop.STATE_TOPIC, "sensor_msgs/msg/JointState", "step"),
-    (loop.LOOKAHEAD_TOPIC, "geometry_msgs/msg/Vector3Stamped", "step"),
-    (loop.SLOPE_TOPIC, "geometry_msgs/msg/Vector3Stamped", "step"),
-    (loop.CHOICE_TOPIC, "geometry_msgs/msg/Vector3Stamped", "step"),
-    (loop.DISTANCE_TOPIC, "geometry_msgs/msg/Vector3Stamped", "step"),
-    (loop.FALL_TOPIC, "diagnostic_msgs/msg/DiagnosticArray", "step"),
-    (loop.STATS_TOPIC, "diagnostic_msgs/msg/DiagnosticArray", "step"),
-    (loop.SLOPES_AHEAD_TOPIC, "metastable_msgs/msg/SlopesAhead", "step"),
-    (loop.MOTION_TOPIC, "metastable_msgs/msg/StepMotion", "step"),
-    (loop.ROBOT_DESCRIPTION_TOPIC, "std_msgs/msg/String", "latched"),
-    (loop.CLOCK_TOPIC.lstrip("/"), "rosgraph_msgs/msg/Clock", "step"),
-    (loop.DIAGNOSTICS_TOPIC.lstrip("/"), "diagnostic_msgs/msg/DiagnosticArray", "diagnostics"),
-)
-GLOBAL_NAMES = (loop.CLOCK_TOPIC.lstrip("/"), loop.DIAGNOSTICS_TOPIC.lstrip("/"), "tf", "tf_static")  # absolute (/clock, /diagnostics) in the nodes' code
-RECORDER_STATUS = "recorder/status"
+# (name relative to the run namespace, type, QoS kind of metastable.online.names.QOS)
+LOOP = tuple((t.name.lstrip('/'), t.msgtype, t.qos) for t in names.LOOP_TOPICS)
+GLOBAL_NAMES = tuple(n.lstrip('/') for n in names.GLOBAL)  # absolute in the nodes' code
+RECORDER_STATUS = names.RECORDER_STATUS
 
 
 def validate_namespace(ns: str) -> str:
@@ -46,7 +31,8 @@ def validate_namespace(ns: str) -> str:
 
 
 def resolve(name: str, namespace: str = "") -> str:
-    return f"{validate_namespace(namespace)}/{name}"
+    """Return the absolute name of topic ``name`` (relative or absolute) inside ``namespace``."""
+    return f"{validate_namespace(namespace)}/{name.lstrip('/')}"
 
 
 def recorded_name(topic: str, namespace: str = "") -> str:
@@ -74,20 +60,6 @@ def ros_remap_args(namespace: str) -> list:
     return args
 
 
-def qos_profile(kind: str, depth: int = STEP_QOS_DEPTH):
-    from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
-    if kind == "step":
-        return QoSProfile(reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.TRANSIENT_LOCAL,
-                          history=HistoryPolicy.KEEP_LAST, depth=depth)
-    if kind == "diagnostics":
-        return QoSProfile(reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.VOLATILE,
-                          history=HistoryPolicy.KEEP_LAST, depth=100)
-    if kind == "latched":
-        return QoSProfile(reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.TRANSIENT_LOCAL,
-                          history=HistoryPolicy.KEEP_LAST, depth=1)
-    raise ValueError(f"unknown QoS kind {kind!r}")
-
-
 def message_class(msgtype: str):
     """The Python class of 'pkg/msg/Type'."""
     import importlib
@@ -97,6 +69,6 @@ def message_class(msgtype: str):
 
 # root-namespace names (nodes started by hand, tests)
 LOOP_TOPICS = loop_topics("")
-STATE_TOPIC = resolve(loop.STATE_TOPIC)
-STATS_TOPIC = resolve(loop.STATS_TOPIC)
+STATE_TOPIC = resolve(names.STATE)
+STATS_TOPIC = resolve(names.STATS)
 RECORDER_STATUS_TOPIC = resolve(RECORDER_STATUS)

@@ -22,17 +22,13 @@ import struct
 import numpy as np
 
 from metastable import robot
+from metastable.online import names
 
-JOINT_STATES_TOPIC = "/joint_states"
-TF_TOPIC = "/tf"
-TF_STATIC_TOPIC = "/tf_static"
-MARKERS_TOPIC = "/terrain/markers"
-TOPICS = (
-    (JOINT_STATES_TOPIC, "sensor_msgs/msg/JointState"),
-    (TF_TOPIC, "tf2_msgs/msg/TFMessage"),
-    (TF_STATIC_TOPIC, "tf2_msgs/msg/TFMessage"),
-    (MARKERS_TOPIC, "visualization_msgs/msg/MarkerArray"),
-)
+JOINT_STATES_TOPIC = names.recorded(names.JOINT_STATES)
+TF_TOPIC = names.recorded(names.TF)
+TF_STATIC_TOPIC = names.recorded(names.TF_STATIC)
+MARKERS_TOPIC = names.recorded(names.MARKERS)
+TOPICS = tuple((t.recorded, t.msgtype) for t in names.VIEWER_TOPICS)
 
 _TYPESTORE = None
 

@@ -1,40 +1,54 @@
-"""Names and QoS of the step loop's topics, the one definition the three nodes share.
+"""rclpy QoS profiles of the step loop, built from the library's one definition.
 
-Names are relative (resolved in the run's namespace, see metastable_launch.topics) except the
-conventional absolute /clock and /diagnostics. Types, units and fields: docs/ros.md.
+Topic, frame and joint names and the QoS kinds are defined once, without rclpy, in
+:mod:`metastable.online.names`; this module turns a QoS kind into an rclpy ``QoSProfile`` for the
+nodes, the runner, the recorder and ``metastable replay``. Types, units and fields: docs/ros.md.
 """
 
 from __future__ import annotations
 
+from metastable.online import names
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 
-STATE_TOPIC = "biped/pre_impact_state"
-STEP_INFO_TOPIC = "biped/step_info"
-SLOPE_TOPIC = "terrain/slope"
-LOOKAHEAD_TOPIC = "terrain/lookahead"
-CHOICE_TOPIC = "policy/choice"
-DISTANCE_TOPIC = "policy/mesh_distance"
-FALL_TOPIC = "biped/fall"
-STATS_TOPIC = "biped/walk_stats"
-SLOPES_AHEAD_TOPIC = "terrain/slopes_ahead"
-MOTION_TOPIC = "biped/motion"
-ROBOT_DESCRIPTION_TOPIC = "robot_description"
-CLOCK_TOPIC = "/clock"
-DIAGNOSTICS_TOPIC = "/diagnostics"
+_RELIABILITY = {'reliable': ReliabilityPolicy.RELIABLE, 'best_effort': ReliabilityPolicy.BEST_EFFORT}
+_DURABILITY = {'transient_local': DurabilityPolicy.TRANSIENT_LOCAL,
+               'volatile': DurabilityPolicy.VOLATILE}
 
-# header.frame_id of the step-loop messages (real frames of metastable.robot; the step itself is
-# identified by the header stamp and named on STEP_INFO_TOPIC)
-ROBOT_FRAME = "base_link"
-GROUND_FRAME = "world"
+
+def qos_profile(kind: str, depth: int = names.STEP_QOS_DEPTH) -> QoSProfile:
+    """Return the rclpy profile of a QoS kind of :data:`metastable.online.names.QOS`.
+
+    Parameters
+    ----------
+    kind : str
+        ``"step"``, ``"latched"``, ``"diagnostics"`` or ``"volatile"``.
+    depth : int
+        Keep-last depth of the ``"step"`` kind [messages] (the ``qos_depth`` parameter).
+
+    Returns
+    -------
+    rclpy.qos.QoSProfile
+        Keep-last profile with the kind's reliability, durability and depth.
+
+    Raises
+    ------
+    ValueError
+        For an unknown kind.
+    """
+    try:
+        spec = names.QOS[kind]
+    except KeyError:
+        raise ValueError(f'unknown QoS kind {kind!r}; expected one of {sorted(names.QOS)}') from None
+    return QoSProfile(reliability=_RELIABILITY[spec.reliability],
+                      durability=_DURABILITY[spec.durability],
+                      history=HistoryPolicy.KEEP_LAST, depth=spec.resolved_depth(depth))
 
 
 def step_qos(depth: int) -> QoSProfile:
-    """QoS of the step loop: reliable, transient-local (late matches still get every sample), deep keep-last."""
-    return QoSProfile(reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.TRANSIENT_LOCAL,
-                      history=HistoryPolicy.KEEP_LAST, depth=depth)
+    """Return the step loop's QoS: reliable, transient local, keep last ``depth`` messages."""
+    return qos_profile('step', depth)
 
 
 def latched_qos() -> QoSProfile:
-    """QoS of /robot_description: reliable, transient local, keep last 1 (as robot_state_publisher)."""
-    return QoSProfile(reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.TRANSIENT_LOCAL,
-                      history=HistoryPolicy.KEEP_LAST, depth=1)
+    """Return the QoS of /robot_description and /tf_static: reliable, transient local, last 1."""
+    return qos_profile('latched')

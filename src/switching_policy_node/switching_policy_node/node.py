@@ -21,78 +21,71 @@ and the current table is kept.
 
 from __future__ import annotations
 
+from collections import OrderedDict
 import sys
 import time
-from collections import OrderedDict
 
-from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from geometry_msgs.msg import Vector3Stamped
-from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor, SetParametersResult
-from rclpy.node import Node
-from metastable_node_common.loop import (
-    STATE_TOPIC, LOOKAHEAD_TOPIC, CHOICE_TOPIC, DISTANCE_TOPIC, DIAGNOSTICS_TOPIC, SLOPES_AHEAD_TOPIC,
-    STEP_INFO_TOPIC, step_qos)
+from metastable import online
+from metastable.online import names
+from metastable_node_common.loop import step_qos
+from metastable_node_common.node import LoopNode, stamp_key as _key
 from metastable_node_common.runtime import run_node
+from rcl_interfaces.msg import SetParametersResult
 from sensor_msgs.msg import JointState
 
-from metastable import online
-
-PROG = "switching_policy_node"
+PROG = 'switching_policy_node'
 MAX_PENDING = 1000  # unmatched inputs kept per topic (oldest dropped first)
 
 
-def _key(header) -> int:
-    return online.join_ns(header.stamp.sec, header.stamp.nanosec)
+class SwitchingPolicyNode(LoopNode):
+    """The policy of the step loop (see the module docstring); parameters: docs/ros.md."""
 
-
-class SwitchingPolicyNode(Node):
     def __init__(self, **kwargs):
-        super().__init__("switching_policy_node", **kwargs)
-        self.declare_parameter("policy_path", "", ParameterDescriptor(
-            description="Policy table (.npz, metastable.policy_table format). Empty = the default table "
-                        "($METASTABLE_POLICY, ./policies/default.npz or <repo>/policies/default.npz). "
-                        "May be changed at run time; a table that does not load is rejected."))
-        self.declare_parameter("far_factor", 1.0, ParameterDescriptor(
-            description="A state is far from the mesh when its squared weighted distance exceeds "
-                        "far_factor * d_max of the table (warned, flagged in policy/mesh_distance.y).",
-            floating_point_range=[FloatingPointRange(from_value=1e-6, to_value=1e6, step=0.0)], read_only=True))
-        self.declare_parameter("far_warn_period_s", 5.0, ParameterDescriptor(
-            description="At most one far-from-mesh warning per this many seconds (they are counted anyway).",
-            floating_point_range=[FloatingPointRange(from_value=0.0, to_value=3600.0, step=0.0)], read_only=True))
-        self.declare_parameter("qos_depth", 5000, ParameterDescriptor(
-            description="History depth of the step-loop topics (reliable, transient local, keep last).",
-            integer_range=[IntegerRange(from_value=10, to_value=1_000_000, step=1)], read_only=True))
-        self.declare_parameter("slopes_ahead", False, ParameterDescriptor(
-            description="Take the lookahead of each step from terrain/slopes_ahead (published ahead by "
-                        "terrain_node, keyed by the step index that biped/step_info gives the state's stamp) instead of "
-                        "terrain/lookahead: the choice follows the state without waiting for the terrain.",
-            read_only=True))
-        self.slopes_ahead = bool(self.get_parameter("slopes_ahead").value)
+        super().__init__(PROG, **kwargs)
+        d = self.declare
+        d('policy_path', '', 'Policy table (.npz, metastable.policy_table format). Empty = the '
+          'default table ($METASTABLE_POLICY, else ./policies/default.npz). May be changed at '
+          'run time; a table that does not load is rejected.', read_only=False)
+        d('far_factor', 1.0, 'A state is far from the mesh when its squared weighted distance '
+          'exceeds far_factor * d_max of the table (warned, flagged in policy/mesh_distance.y).',
+          float_range=(1e-6, 1e6))
+        d('far_warn_period_s', 5.0, 'At most one far-from-mesh warning per this many seconds '
+          '[s] (they are counted anyway).', float_range=(0.0, 3600.0))
+        d('qos_depth', names.STEP_QOS_DEPTH, 'History depth of the step-loop topics (reliable, '
+          'transient local, keep last).', int_range=(10, 1_000_000))
+        d('slopes_ahead', False, 'Take the lookahead of each step from terrain/slopes_ahead '
+          '(published ahead by terrain_node, keyed by the step index that biped/step_info gives '
+          "the state's stamp) instead of terrain/lookahead: the choice follows the state "
+          'without waiting for the terrain.')
+        self.slopes_ahead = bool(self.get_parameter('slopes_ahead').value)
         self._ahead: dict[int, float] = {}
-        self._waiting: dict[int, int] = {}  # step index -> stamp of a state whose lookahead is not announced yet
-        self.far_factor = float(self.get_parameter("far_factor").value)
-        self.far_warn_period = float(self.get_parameter("far_warn_period_s").value)
-        qos = step_qos(int(self.get_parameter("qos_depth").value))
-        self.pub_choice = self.create_publisher(Vector3Stamped, CHOICE_TOPIC, qos)
-        self.pub_distance = self.create_publisher(Vector3Stamped, DISTANCE_TOPIC, qos)
-        self.pub_diag = self.create_publisher(DiagnosticArray, DIAGNOSTICS_TOPIC, 100)
+        # step index -> stamp of a state whose lookahead is not announced yet
+        self._waiting: dict[int, int] = {}
+        self.far_factor = float(self.get_parameter('far_factor').value)
+        self.far_warn_period = float(self.get_parameter('far_warn_period_s').value)
+        qos = step_qos(int(self.get_parameter('qos_depth').value))
+        self.pub_choice = self.create_publisher(Vector3Stamped, names.CHOICE, qos)
+        self.pub_distance = self.create_publisher(Vector3Stamped, names.DISTANCE, qos)
         self._states: OrderedDict[int, tuple] = OrderedDict()
         self._lookaheads: OrderedDict[int, float] = OrderedDict()
         self.decisions = 0
         self.far_count = 0
-        self.errors = 0
         self._last_far_warn = -1e18
         self.agent = None
-        self._load(self.get_parameter("policy_path").value, at_start=True)
+        self._load(self.get_parameter('policy_path').value, at_start=True)
         self.add_on_set_parameters_callback(self._on_set_parameters)
-        self.sub_state = self.create_subscription(JointState, STATE_TOPIC, self.on_state, qos)
+        self.sub_state = self.create_subscription(JointState, names.STATE, self.on_state, qos)
         if self.slopes_ahead:
-            from metastable_msgs.msg import SlopesAhead, StepInfo  # generated at set-up (scripts/build_interfaces.sh)
-            self.sub_lookahead = self.create_subscription(SlopesAhead, SLOPES_AHEAD_TOPIC, self.on_slopes_ahead, qos)
-            self._step_of: OrderedDict[int, int] = OrderedDict()  # stamp -> global step (biped/step_info)
-            self.sub_step_info = self.create_subscription(StepInfo, STEP_INFO_TOPIC, self.on_step_info, qos)
+            from metastable_msgs.msg import SlopesAhead, StepInfo  # generated at set-up
+            self.sub_lookahead = self.create_subscription(
+                SlopesAhead, names.SLOPES_AHEAD, self.on_slopes_ahead, qos)
+            self._step_of: OrderedDict[int, int] = OrderedDict()  # stamp -> global step
+            self.sub_step_info = self.create_subscription(
+                StepInfo, names.STEP_INFO, self.on_step_info, qos)
         else:
-            self.sub_lookahead = self.create_subscription(Vector3Stamped, LOOKAHEAD_TOPIC, self.on_lookahead, qos)
+            self.sub_lookahead = self.create_subscription(
+                Vector3Stamped, names.LOOKAHEAD, self.on_lookahead, qos)
 
     # -- table -------------------------------------------------------------------------------
     def _load(self, path: str, at_start: bool = False) -> str | None:
@@ -100,40 +93,28 @@ class SwitchingPolicyNode(Node):
         try:
             agent = online.PolicyAgent.from_file(path or None, far_factor=self.far_factor)
         except (ValueError, FileNotFoundError, OSError) as exc:
-            msg = f"policy table not loaded: {exc}"
+            msg = f'policy table not loaded: {exc}'
             if at_start or self.agent is None:
-                msg += " -- no choices will be published until a table loads (set policy_path)"
+                msg += ' -- no choices will be published until a table loads (set policy_path)'
             self._error(msg)
             return msg
         self.agent = agent
         meta = agent.metadata
         self.get_logger().info(
-            f"policy table {agent.path}: kind {meta.get('policy_kind', '?')}, mesh {meta.get('mesh_size', '?')} "
-            f"states, mean {meta.get('mean_deg', '?')} deg, far threshold {agent.far_distance:g}")
+            f"policy table {agent.path}: kind {meta.get('policy_kind', '?')}, mesh "
+            f"{meta.get('mesh_size', '?')} states, mean {meta.get('mean_deg', '?')} deg, "
+            f'far threshold {agent.far_distance:g}')
         return None
 
     def _on_set_parameters(self, params):
         for p in params:
-            if p.name == "policy_path":
+            if p.name == 'policy_path':
                 err = self._load(p.value)
                 if err:
                     return SetParametersResult(successful=False, reason=err)
         return SetParametersResult(successful=True)
 
     # -- inputs ------------------------------------------------------------------------------
-    def _error(self, text: str, header=None):
-        self.errors += 1
-        self.get_logger().error(text)
-        arr = DiagnosticArray()
-        arr.header.stamp = self.get_clock().now().to_msg()
-        st = DiagnosticStatus(level=DiagnosticStatus.ERROR, name="switching_policy_node: input",
-                              message=text, hardware_id="switching_policy_node")
-        if header is not None:
-            st.values = [KeyValue(key="frame_id", value=str(header.frame_id)),
-                         KeyValue(key="stamp_ns", value=str(_key(header)))]
-        arr.status = [st]
-        self.pub_diag.publish(arr)
-
     @staticmethod
     def _remember(d: OrderedDict, key, value):
         d[key] = value
@@ -141,11 +122,13 @@ class SwitchingPolicyNode(Node):
             d.popitem(last=False)
 
     def on_state(self, msg: JointState) -> None:
+        """Take a pre-impact state (q1..q5 [rad], dq1..dq5 [rad/s]); decide once joined."""
         t_in = time.perf_counter()
         try:
             x = online.state_from_joint_arrays(msg.name, msg.position, msg.velocity)
         except ValueError as exc:
-            self._error(f"rejected pre-impact state at stamp {_key(msg.header)} ns: {exc}", msg.header)
+            self._error(f'rejected pre-impact state at stamp {_key(msg.header)} ns: {exc}',
+                        msg.header)
             return
         key = _key(msg.header)
         self._remember(self._states, key, (x, msg.header))
@@ -155,13 +138,14 @@ class SwitchingPolicyNode(Node):
         self._try_decide(key, t_in)
 
     def on_step_info(self, msg) -> None:
+        """Take the step index of a stamp (biped/step_info)."""
         t_in = time.perf_counter()
         key = _key(msg.header)
         self._remember(self._step_of, key, int(msg.global_step))
         self._resolve(key, t_in)
 
     def _resolve(self, key: int, t_in: float) -> None:
-        """State and step info of ``key`` both here: its lookahead from the slopes ahead, then decide."""
+        """State and step info of ``key`` both here: its lookahead from the slopes ahead."""
         if key not in self._states or key not in self._step_of:
             return
         g = self._step_of.pop(key)
@@ -173,13 +157,14 @@ class SwitchingPolicyNode(Node):
         self._try_decide(key, t_in)
 
     def on_slopes_ahead(self, msg) -> None:
+        """Take the lookaheads [rad] of coming steps, keyed by step index."""
         t_in = time.perf_counter()
         first = int(msg.first_step)
         for i, v in enumerate(msg.lookahead):
             try:
-                self._ahead[first + i] = online.validate_slope_rad(v, "lookahead slope")
+                self._ahead[first + i] = online.validate_slope_rad(v, 'lookahead slope')
             except ValueError as exc:
-                self._error(f"rejected lookahead ahead for step {first + i}: {exc}")
+                self._error(f'rejected lookahead ahead for step {first + i}: {exc}')
         for g, key in list(self._waiting.items()):
             if g in self._ahead:
                 del self._waiting[g]
@@ -187,11 +172,12 @@ class SwitchingPolicyNode(Node):
                 self._try_decide(key, t_in)
 
     def on_lookahead(self, msg: Vector3Stamped) -> None:
+        """Take the stamped lookahead [rad] of one step (terrain round-trip protocol)."""
         t_in = time.perf_counter()
         try:
-            s = online.validate_slope_rad(msg.vector.x, "lookahead slope")
+            s = online.validate_slope_rad(msg.vector.x, 'lookahead slope')
         except ValueError as exc:
-            self._error(f"rejected lookahead at stamp {_key(msg.header)} ns: {exc}", msg.header)
+            self._error(f'rejected lookahead at stamp {_key(msg.header)} ns: {exc}', msg.header)
             return
         key = _key(msg.header)
         self._remember(self._lookaheads, key, s)
@@ -205,12 +191,12 @@ class SwitchingPolicyNode(Node):
         del self._states[key]
         x, header = st
         if self.agent is None:
-            self._error(f"no policy table loaded: no choice at stamp {_key(header)} ns", header)
+            self._error(f'no policy table loaded: no choice at stamp {_key(header)} ns', header)
             return
         try:
             dec = self.agent.decide(x, slope)
         except ValueError as exc:
-            self._error(f"no choice at stamp {_key(header)} ns: {exc}", header)
+            self._error(f'no choice at stamp {_key(header)} ns: {exc}', header)
             return
         ch = Vector3Stamped()
         ch.header = header
@@ -232,13 +218,15 @@ class SwitchingPolicyNode(Node):
             if now - self._last_far_warn >= self.far_warn_period:
                 self._last_far_warn = now
                 self.get_logger().warning(
-                    f"state at stamp {_key(header)} ns is far from the mesh: squared weighted distance "
-                    f"{dec.distance:.4g} > {self.agent.far_distance:.4g} ({self.far_count} far states so far)")
+                    f'state at stamp {_key(header)} ns is far from the mesh: squared weighted '
+                    f'distance {dec.distance:.4g} > {self.agent.far_distance:.4g} '
+                    f'({self.far_count} far states so far)')
 
 
 def main(args=None) -> int:
+    """Run the node until SIGINT/SIGTERM; returns the exit code."""
     return run_node(PROG, __doc__.splitlines()[0], SwitchingPolicyNode, args, config_errors=())
 
 
-if __name__ == "__main__":
+if __name__ == '__main__':
     sys.exit(main())

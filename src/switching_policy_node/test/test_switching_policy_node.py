@@ -13,7 +13,8 @@ from geometry_msgs.msg import Vector3Stamped
 from sensor_msgs.msg import JointState
 
 from metastable import online
-from switching_policy_node.node import CHOICE_TOPIC, DISTANCE_TOPIC, LOOKAHEAD_TOPIC, STATE_TOPIC, step_qos
+from metastable.online import names
+from metastable_node_common.loop import step_qos
 
 pytestmark = pytest.mark.ros
 
@@ -30,10 +31,10 @@ class Probe:
         qos = step_qos(1000)
         self.g = g
         self.choices, self.dist, self.diag = [], [], []
-        self.pub_state = g.node.create_publisher(JointState, STATE_TOPIC, qos)
-        self.pub_la = g.node.create_publisher(Vector3Stamped, LOOKAHEAD_TOPIC, qos)
-        g.node.create_subscription(Vector3Stamped, CHOICE_TOPIC, self.choices.append, qos)
-        g.node.create_subscription(Vector3Stamped, DISTANCE_TOPIC, self.dist.append, qos)
+        self.pub_state = g.node.create_publisher(JointState, names.STATE, qos)
+        self.pub_la = g.node.create_publisher(Vector3Stamped, names.LOOKAHEAD, qos)
+        g.node.create_subscription(Vector3Stamped, names.CHOICE, self.choices.append, qos)
+        g.node.create_subscription(Vector3Stamped, names.DISTANCE, self.dist.append, qos)
         g.node.create_subscription(DiagnosticArray, "/diagnostics", self.diag.append, 100)
 
     def matched(self):

@@ -16,109 +16,89 @@ for the terrain.
 
 from __future__ import annotations
 
+import array
 import sys
 
-from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from geometry_msgs.msg import Vector3Stamped
-from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor
-from rclpy.node import Node
-from metastable_node_common.loop import (
-    STATE_TOPIC, STEP_INFO_TOPIC, SLOPE_TOPIC, LOOKAHEAD_TOPIC, DIAGNOSTICS_TOPIC, SLOPES_AHEAD_TOPIC,
-    GROUND_FRAME, step_qos)
+from metastable import online
+from metastable.online import names
+from metastable_node_common.loop import step_qos
+from metastable_node_common.node import LoopNode
 from metastable_node_common.runtime import run_node
-from metastable import online, terrain
 
-PROG = "terrain_node"
+PROG = 'terrain_node'
 
 
-class TerrainNode(Node):
+class TerrainNode(LoopNode):
+    """The terrain of the step loop (see the module docstring); parameters: docs/ros.md."""
+
     def __init__(self, **kwargs):
-        super().__init__("terrain_node", **kwargs)
+        super().__init__(PROG, **kwargs)
         self._declare()
         p = {n: self.get_parameter(n).value for n in
-             ("mean_deg", "sigma_deg", "seed", "discretisation", "slope_file", "replay_loop",
-              "lookahead_noise_deg", "qos_depth", "max_jump", "ahead_steps", "ahead_block")}
-        if p["slope_file"]:
+             ('mean_deg', 'sigma_deg', 'seed', 'discretisation', 'slope_file', 'replay_loop',
+              'lookahead_noise_deg', 'qos_depth', 'max_jump', 'ahead_steps', 'ahead_block')}
+        if p['slope_file']:
             self.stream = online.TerrainStream.from_file(
-                p["slope_file"], seed=p["seed"], lookahead_noise_deg=p["lookahead_noise_deg"],
-                replay_loop=p["replay_loop"])
+                p['slope_file'], seed=p['seed'], lookahead_noise_deg=p['lookahead_noise_deg'],
+                replay_loop=p['replay_loop'])
             src = f"replaying {p['slope_file']}"
         else:
             self.stream = online.TerrainStream(
-                p["mean_deg"], p["sigma_deg"], p["seed"], lookahead_noise_deg=p["lookahead_noise_deg"],
-                discretisation=p["discretisation"])
-            src = f"N({p['mean_deg']:g}, {p['sigma_deg']:g}^2) deg on S ({p['discretisation']}), seed {p['seed']}"
-        qos = step_qos(p["qos_depth"])
-        self.pub_lookahead = self.create_publisher(Vector3Stamped, LOOKAHEAD_TOPIC, qos)
-        self.pub_slope = self.create_publisher(Vector3Stamped, SLOPE_TOPIC, qos)
-        self.pub_diag = self.create_publisher(DiagnosticArray, DIAGNOSTICS_TOPIC, 100)
-        from metastable_msgs.msg import StepInfo  # generated at set-up (scripts/build_interfaces.sh)
-        self.sub_state = self.create_subscription(StepInfo, STEP_INFO_TOPIC, self.on_step, qos)
+                p['mean_deg'], p['sigma_deg'], p['seed'],
+                lookahead_noise_deg=p['lookahead_noise_deg'], discretisation=p['discretisation'])
+            src = (f"N({p['mean_deg']:g}, {p['sigma_deg']:g}^2) deg on S ({p['discretisation']}), "
+                   f"seed {p['seed']}")
+        qos = step_qos(p['qos_depth'])
+        self.pub_lookahead = self.create_publisher(Vector3Stamped, names.LOOKAHEAD, qos)
+        self.pub_slope = self.create_publisher(Vector3Stamped, names.SLOPE, qos)
+        from metastable_msgs.msg import StepInfo  # generated at set-up (build_interfaces.sh)
+        self.sub_state = self.create_subscription(StepInfo, names.STEP_INFO, self.on_step, qos)
         self.published = 0
-        self.errors = 0
-        self.max_jump = int(p["max_jump"])
+        self.max_jump = int(p['max_jump'])
         self.guard = online.StepIndexGuard(self.max_jump)
-        self.ahead_steps = int(p["ahead_steps"])
-        self.ahead_block = int(p["ahead_block"])
+        self.ahead_steps = int(p['ahead_steps'])
+        self.ahead_block = int(p['ahead_block'])
         self.ahead_end = 0  # slopes of steps [0, ahead_end) have been published ahead
         self.pub_ahead = None
         if self.ahead_steps > 0:
-            from metastable_msgs.msg import SlopesAhead  # generated at set-up (scripts/build_interfaces.sh)
+            from metastable_msgs.msg import SlopesAhead  # generated at set-up
             self._ahead_cls = SlopesAhead
-            self.pub_ahead = self.create_publisher(SlopesAhead, SLOPES_AHEAD_TOPIC, qos)
+            self.pub_ahead = self.create_publisher(SlopesAhead, names.SLOPES_AHEAD, qos)
             self._publish_ahead(0)
-        self.get_logger().info(f"terrain: {src}; lookahead noise {p['lookahead_noise_deg']:g} deg")
+        self.get_logger().info(
+            f"terrain: {src}; lookahead noise {p['lookahead_noise_deg']:g} deg")
 
     def _declare(self):
-        def d(name, default, desc, *, fr=None, ir=None):
-            kw = dict(description=desc, read_only=True)
-            if fr is not None:
-                kw["floating_point_range"] = [FloatingPointRange(from_value=fr[0], to_value=fr[1], step=0.0)]
-            if ir is not None:
-                kw["integer_range"] = [IntegerRange(from_value=ir[0], to_value=ir[1], step=1)]
-            self.declare_parameter(name, default, ParameterDescriptor(**kw))
-
-        d("mean_deg", 0.0, "Mean of the slope distribution N(mean, sigma^2) [deg], positive uphill.",
-          fr=(-10.0, 10.0))
-        d("sigma_deg", 1.0, "Standard deviation of the slope distribution [deg]; 0 = constant slope.",
-          fr=(0.0, 10.0))
-        d("seed", 0, "Seed of the slope stream (child 0 of SeedSequence(seed); noise uses child 1).",
-          ir=(0, 2**31 - 1))
-        d("discretisation", "pdf", "How N(mean, sigma^2) is put on S: 'pdf' (the chain's law) or 'cdf' "
-          "(= a continuous draw snapped to the nearest slope of S).")
-        d("slope_file", "", "Replay slopes [deg] from this file (text or .npy, members of S) instead of "
-          "drawing them; empty = draw.")
-        d("replay_loop", True, "Start the replayed sequence again when it is exhausted (else no slope is "
-          "published for later steps and the walk stalls with a logged error).")
-        d("lookahead_noise_deg", 0.0, "Standard deviation of Gaussian noise added to the lookahead only [deg].",
-          fr=(0.0, 10.0))
-        d("max_jump", 100000, "Budget of step indices that may be skipped over in the whole run: a step "
-          "whose index jumps beyond the largest one served counts its gap against it, and is "
-          "rejected once the total would exceed this (corrupt or forged step ids must not make the node "
-          "draw millions of slopes; metastable.online.StepIndexGuard). Slopes ahead are announced "
-          "only beyond steps that were served.", ir=(1, 10**8))
-        d("ahead_steps", 512, "Publish the slopes of this many steps beyond the latest state on "
-          "terrain/slopes_ahead (0 = none).", ir=(0, 10**6))
-        d("ahead_block", 256, "Steps per terrain/slopes_ahead message.", ir=(1, 10**5))
-        d("qos_depth", 5000, "History depth of the step-loop topics (reliable, transient local, keep last).",
-          ir=(10, 1_000_000))
-
-    def _error(self, text: str, header=None):
-        self.errors += 1
-        self.get_logger().error(text)
-        arr = DiagnosticArray()
-        arr.header.stamp = self.get_clock().now().to_msg()
-        st = DiagnosticStatus(level=DiagnosticStatus.ERROR, name="terrain_node: input", message=text,
-                              hardware_id="terrain_node")
-        if header is not None:
-            st.values = [KeyValue(key="frame_id", value=str(header.frame_id)),
-                         KeyValue(key="stamp_ns", value=str(online.join_ns(header.stamp.sec, header.stamp.nanosec)))]
-        arr.status = [st]
-        self.pub_diag.publish(arr)
+        d = self.declare
+        d('mean_deg', 0.0, 'Mean of the slope distribution N(mean, sigma^2) [deg], positive '
+          'uphill.', float_range=(-10.0, 10.0))
+        d('sigma_deg', 1.0, 'Standard deviation of the slope distribution [deg]; 0 = constant '
+          'slope.', float_range=(0.0, 10.0))
+        d('seed', 0, 'Seed of the slope stream (child 0 of SeedSequence(seed); noise uses '
+          'child 1).', int_range=(0, 2**31 - 1))
+        d('discretisation', 'pdf', "How N(mean, sigma^2) is put on S: 'pdf' (the chain's law) "
+          "or 'cdf' (= a continuous draw snapped to the nearest slope of S).")
+        d('slope_file', '', 'Replay slopes [deg] from this file (text or .npy, members of S) '
+          'instead of drawing them; empty = draw.')
+        d('replay_loop', True, 'Start the replayed sequence again when it is exhausted (else no '
+          'slope is published for later steps and the walk stalls with a logged error).')
+        d('lookahead_noise_deg', 0.0, 'Standard deviation of Gaussian noise added to the '
+          'lookahead only [deg].', float_range=(0.0, 10.0))
+        d('max_jump', 100000, 'Budget of step indices that may be skipped over in the whole '
+          'run: a step whose index jumps beyond the largest one served counts its gap against '
+          'it, and is rejected once the total would exceed this (corrupt or forged step ids '
+          'must not make the node draw millions of slopes; metastable.online.StepIndexGuard). '
+          'Slopes ahead are announced only beyond steps that were served.',
+          int_range=(1, 10**8))
+        d('ahead_steps', 512, 'Publish the slopes of this many steps beyond the latest state on '
+          'terrain/slopes_ahead (0 = none).', int_range=(0, 10**6))
+        d('ahead_block', 256, 'Steps per terrain/slopes_ahead message.', int_range=(1, 10**5))
+        d('qos_depth', names.STEP_QOS_DEPTH, 'History depth of the step-loop topics (reliable, '
+          'transient local, keep last).', int_range=(10, 1_000_000))
 
     def _publish_ahead(self, g: int) -> None:
-        """Top up terrain/slopes_ahead until it covers steps up to g + ahead_steps."""
-        import array
+        """Top up terrain/slopes_ahead until it covers the steps up to ``g + ahead_steps``."""
         while self.ahead_end < g + self.ahead_steps:
             first = self.ahead_end
             sl, la = [], []
@@ -133,23 +113,24 @@ class TerrainNode(Node):
                 self.ahead_steps = 0  # a replayed sequence is exhausted: nothing more to announce
                 return
             m = self._ahead_cls()
-            m.header.frame_id = "world"
+            m.header.frame_id = names.GROUND_FRAME
             m.first_step = first
-            m.slope = array.array("d", sl)
-            m.lookahead = array.array("d", la)
+            m.slope = array.array('d', sl)
+            m.lookahead = array.array('d', la)
             self.pub_ahead.publish(m)
             self.ahead_end = first + len(sl)
 
     def on_step(self, msg) -> None:
+        """Answer a step info with the step's stamped slope and lookahead [rad]."""
         g = int(msg.global_step)
         step_id = online.format_step_id(g, msg.walk, msg.walk_step)
         try:
             self.guard.check(g)
             smp = self.stream.sample(g)
         except (ValueError, online.TerrainExhausted) as exc:
-            self._error(f"no slope for {step_id}: {exc}", msg.header)
+            self._error(f'no slope for {step_id}: {exc}', msg.header)
             return
-        msg.header.frame_id = GROUND_FRAME
+        msg.header.frame_id = names.GROUND_FRAME
         sl = Vector3Stamped()
         sl.header = msg.header
         sl.vector.x = smp.slope_rad
@@ -165,8 +146,9 @@ class TerrainNode(Node):
 
 
 def main(args=None) -> int:
+    """Run the node until SIGINT/SIGTERM; returns the exit code (0, or 2 for bad parameters)."""
     return run_node(PROG, __doc__.splitlines()[0], TerrainNode, args, config_errors=(ValueError,))
 
 
-if __name__ == "__main__":
+if __name__ == '__main__':
     sys.exit(main())

@@ -11,7 +11,8 @@ from diagnostic_msgs.msg import DiagnosticArray
 from geometry_msgs.msg import Vector3Stamped
 
 from metastable import online
-from terrain_node.node import LOOKAHEAD_TOPIC, SLOPE_TOPIC, STEP_INFO_TOPIC, step_qos
+from metastable.online import names
+from metastable_node_common.loop import step_qos
 
 pytestmark = pytest.mark.ros
 
@@ -30,9 +31,9 @@ def _probe(g):
     from metastable_msgs.msg import StepInfo
     qos = step_qos(1000)
     got = {"slope": [], "lookahead": [], "diag": []}
-    pub = g.node.create_publisher(StepInfo, STEP_INFO_TOPIC, qos)
-    g.node.create_subscription(Vector3Stamped, SLOPE_TOPIC, got["slope"].append, qos)
-    g.node.create_subscription(Vector3Stamped, LOOKAHEAD_TOPIC, got["lookahead"].append, qos)
+    pub = g.node.create_publisher(StepInfo, names.STEP_INFO, qos)
+    g.node.create_subscription(Vector3Stamped, names.SLOPE, got["slope"].append, qos)
+    g.node.create_subscription(Vector3Stamped, names.LOOKAHEAD, got["lookahead"].append, qos)
     g.node.create_subscription(DiagnosticArray, "/diagnostics", got["diag"].append, 100)
     return pub, got
 
@@ -140,12 +141,11 @@ def test_terrain_node_publishes_the_slopes_ahead_of_the_walk(ros_graph):
     """terrain/slopes_ahead: steps [0, ahead_steps) at start, topped up as states come; the values
     are the per-state ones bit for bit."""
     from metastable_msgs.msg import SlopesAhead
-    from terrain_node.node import SLOPES_AHEAD_TOPIC
 
     g = ros_graph
     pub, got = _probe(g)
     ahead = []
-    g.node.create_subscription(SlopesAhead, SLOPES_AHEAD_TOPIC, ahead.append, step_qos(1000))
+    g.node.create_subscription(SlopesAhead, names.SLOPES_AHEAD, ahead.append, step_qos(1000))
     proc = g.start(["terrain_node", "--ros-args", "-p", "seed:=9", "-p", "lookahead_noise_deg:=0.5",
                     "-p", "ahead_steps:=100", "-p", "ahead_block:=40"], name="terrain")
     g.spin_until(lambda: pub.get_subscription_count() >= 1 and len(ahead) >= 3, 30, "the first slopes ahead")
