@@ -1,3 +1,17 @@
+# Copyright 2026 metastable developers
+#
+# Licensed under the Apache License, Version 2.0 (the "License");
+# you may not use this file except in compliance with the License.
+# You may obtain a copy of the License at
+#
+#     http://www.apache.org/licenses/LICENSE-2.0
+#
+# Unless required by applicable law or agreed to in writing, software
+# distributed under the License is distributed on an "AS IS" BASIS,
+# WITHOUT WARRANTIES OR CONDITIONS OF ANY KIND, either express or implied.
+# See the License for the specific language governing permissions and
+# limitations under the License.
+
 from setuptools import find_packages, setup
 
 package_name = 'biped_sim_node'
@@ -16,7 +30,9 @@ setup(
     zip_safe=False,
     maintainer='metastable developers',
     maintainer_email='metastable@example.com',
-    description="Simulator node of metastable: the five-link biped's full-model step map, one pre-impact state per step, falls, resets, sim time on /clock and per-walk statistics.",
+    description=("Simulator node of metastable: the five-link biped's full-model step map, one "
+                 'pre-impact state per step, falls, resets, sim time on /clock and per-walk '
+                 'statistics.'),
     license='Apache-2.0',
     entry_points={
         'console_scripts': [

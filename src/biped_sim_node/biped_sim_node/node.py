@@ -1,4 +1,19 @@
-"""biped_sim_node: the full-model step map of the five-link biped, one pre-impact state per step.
+# Copyright 2026 metastable developers
+#
+# Licensed under the Apache License, Version 2.0 (the "License");
+# you may not use this file except in compliance with the License.
+# You may obtain a copy of the License at
+#
+#     http://www.apache.org/licenses/LICENSE-2.0
+#
+# Unless required by applicable law or agreed to in writing, software
+# distributed under the License is distributed on an "AS IS" BASIS,
+# WITHOUT WARRANTIES OR CONDITIONS OF ANY KIND, either express or implied.
+# See the License for the specific language governing permissions and
+# limitations under the License.
+
+"""
+biped_sim_node: the full-model step map of the five-link biped, one pre-impact state per step.
 
 A thin adapter over :class:`metastable.online.SimulatorSession` (which calls
 ``metastable.step.step``). It waits until every expected peer is matched, then publishes the
@@ -50,12 +65,15 @@ PROG = 'biped_sim_node'
 
 
 def _kv(d: dict) -> list:
-    return [KeyValue(key=str(k), value=str(v).lower() if isinstance(v, bool) else str(v))
-            for k, v in d.items()]
+    return [
+        KeyValue(key=str(k), value=str(v).lower() if isinstance(v, bool) else str(v))
+        for k, v in d.items()
+    ]
 
 
 def model_config_from_text(text: str):
-    """Return the ModelConfig of a JSON object of ``metastable.config.ModelConfig`` options.
+    """
+    Return the ModelConfig of a JSON object of ``metastable.config.ModelConfig`` options.
 
     Parameters
     ----------
@@ -66,8 +84,10 @@ def model_config_from_text(text: str):
     ------
     ValueError
         When the text is not a JSON object of valid options.
+
     """
     from metastable.config import DEFAULT_CONFIG, ModelConfig
+
     if not text:
         return DEFAULT_CONFIG
     try:
@@ -96,9 +116,17 @@ class BipedSimNode(LoopNode):
         self.motion_rate = float(gp('motion_rate_hz').value)
         self.live_viewer = bool(gp('live_viewer').value)
         self.rtf = float(gp('real_time_factor').value)
-        params = {n: gp(n).value for n in (
-            'gait_controller', 'gait_slope_deg', 'model_config_json', 'max_steps', 'max_falls',
-            'reset_on_fall')}
+        params = {
+            n: gp(n).value
+            for n in (
+                'gait_controller',
+                'gait_slope_deg',
+                'model_config_json',
+                'max_steps',
+                'max_falls',
+                'reset_on_fall',
+            )
+        }
         try:
             params['initial_state'] = gp('initial_state').value
         except ParameterUninitializedException:
@@ -111,6 +139,7 @@ class BipedSimNode(LoopNode):
             self.get_logger().info(f'ready in {time.monotonic() - t0:.1f} s')
         qos = step_qos(int(gp('qos_depth').value))
         from metastable_msgs.msg import StepInfo  # generated at set-up (build_interfaces.sh)
+
         self._step_info_cls = StepInfo
         self.pub_step_info = self.create_publisher(StepInfo, names.STEP_INFO, qos)
         self.pub_state = self.create_publisher(JointState, names.STATE, qos)
@@ -118,39 +147,45 @@ class BipedSimNode(LoopNode):
         self.pub_fall = self.create_publisher(DiagnosticArray, names.FALL, qos)
         self.pub_stats = self.create_publisher(DiagnosticArray, names.STATS, qos)
         self.config = getattr(self.session, 'config', None)
-        self.pub_description = self.create_publisher(String, names.ROBOT_DESCRIPTION,
-                                                     latched_qos())
+        self.pub_description = self.create_publisher(
+            String, names.ROBOT_DESCRIPTION, latched_qos()
+        )
         self.pub_description.publish(String(data=robot.urdf_xml(self.config)))
         self.pub_motion = None
         self.odometry = robot.Odometry(self.config)
         if self.motion_rate > 0:
             from metastable_msgs.msg import StepMotion  # generated at set-up
+
             self._motion_cls = StepMotion
             self.pub_motion = self.create_publisher(StepMotion, names.MOTION, qos)
         self._paced = collections.deque()  # (due wall time [s], callable), in due order
         self._wall0 = None
         if self.live_viewer:
             from tf2_msgs.msg import TFMessage  # generated at set-up (build_interfaces.sh)
+
             self._tf_cls = TFMessage
             live = qos_profile('volatile')
             self.pub_joint_states = self.create_publisher(JointState, names.JOINT_STATES, live)
             self.pub_tf = self.create_publisher(TFMessage, names.TF, live)
             self.pub_tf_static = self.create_publisher(TFMessage, names.TF_STATIC, latched_qos())
-            self.pub_tf_static.publish(
-                self._tf_message(robot.static_transforms(self.config), 0))
+            self.pub_tf_static.publish(self._tf_message(robot.static_transforms(self.config), 0))
         if self.rtf > 0:
             self._pace_timer = self.create_timer(0.002, self._pace)
         self.slopes_ahead = bool(gp('slopes_ahead').value)
         self._ahead: dict[int, float] = {}
         if self.slopes_ahead:  # the slope of every step is known before its state exists
             from metastable_msgs.msg import SlopesAhead
+
             self.sub_slope = self.create_subscription(
-                SlopesAhead, names.SLOPES_AHEAD, self.on_slopes_ahead, qos)
+                SlopesAhead, names.SLOPES_AHEAD, self.on_slopes_ahead, qos
+            )
         else:
             self.sub_slope = self.create_subscription(
-                Vector3Stamped, names.SLOPE, self.on_slope, qos)
+                Vector3Stamped, names.SLOPE, self.on_slope, qos
+            )
         self.sub_choice = self.create_subscription(
-            Vector3Stamped, names.CHOICE, self.on_choice, qos)
+            Vector3Stamped, names.CHOICE, self.on_choice, qos
+        )
         self._pending_key = None
         self._pending_header = None
         self._pending_id = ''
@@ -165,69 +200,147 @@ class BipedSimNode(LoopNode):
         self.get_logger().info(
             f'waiting for {self.expected_subscribers} subscribers of {names.STATE}, '
             f'{self.expected_info_subscribers} of {names.STEP_INFO} and publishers of '
-            f'{slope_topic}, {names.CHOICE}')
+            f'{slope_topic}, {names.CHOICE}'
+        )
 
     def _make_session(self, params: dict) -> online.SimulatorSession:
         config = model_config_from_text(params['model_config_json'])
-        limits = dict(max_steps=params['max_steps'], max_falls=params['max_falls'],
-                      reset_on_fall=params['reset_on_fall'], trajectory=self.motion_rate > 0)
+        limits = dict(
+            max_steps=params['max_steps'],
+            max_falls=params['max_falls'],
+            reset_on_fall=params['reset_on_fall'],
+            trajectory=self.motion_rate > 0,
+        )
         if params['initial_state'] is not None and len(params['initial_state']) > 0:
             session = online.SimulatorSession(list(params['initial_state']), config, **limits)
             src = 'the given initial state'
         else:
             session = online.SimulatorSession.from_gait(
-                params['gait_controller'], params['gait_slope_deg'], config, **limits)
-            src = (f"the start state of controller {params['gait_controller']} for "
-                   f"{params['gait_slope_deg']:g} deg (metastable.gait.default_start_state)")
+                params['gait_controller'], params['gait_slope_deg'], config, **limits
+            )
+            src = (
+                f"the start state of controller {params['gait_controller']} for "
+                f"{params['gait_slope_deg']:g} deg (metastable.gait.default_start_state)"
+            )
         self.get_logger().info(f'walks start from {src} (model {config.model_hash()})')
         return session
 
     def _declare(self):
         d = self.declare
-        self.declare_parameter('initial_state', Parameter.Type.DOUBLE_ARRAY, descriptor(
-            'Pre-impact state every walk starts from: q1..q5 [rad], dq1..dq5 [rad/s]. Unset or '
-            'empty = the gait fixed point of gait_controller on gait_slope_deg.'))
-        d('gait_controller', 1, 'Controller (1 or 2) of the gait whose fixed point starts every '
-          'walk (metastable.gait.default_start_state: the gait on gait_slope_deg, or the '
-          "nearest valid one towards the controller's home slope).", int_range=(1, 2))
+        self.declare_parameter(
+            'initial_state',
+            Parameter.Type.DOUBLE_ARRAY,
+            descriptor(
+                'Pre-impact state every walk starts from: q1..q5 [rad], dq1..dq5 [rad/s]. '
+                'Unset or '
+                'empty = the gait fixed point of gait_controller on gait_slope_deg.'
+            ),
+        )
+        d(
+            'gait_controller',
+            1,
+            'Controller (1 or 2) of the gait whose fixed point starts every '
+            'walk (metastable.gait.default_start_state: the gait on gait_slope_deg, or the '
+            "nearest valid one towards the controller's home slope).",
+            int_range=(1, 2),
+        )
         d('gait_slope_deg', 0.0, 'Slope of that gait [deg].', float_range=(-10.0, 10.0))
-        d('model_config_json', '', 'Model options as a JSON object (metastable.config.ModelConfig '
-          'fields); empty = DEFAULT_CONFIG.')
-        d('max_steps', 0, 'Stop after this many successful steps in total (0 = no limit).',
-          int_range=(0, 2**62))
+        d(
+            'model_config_json',
+            '',
+            'Model options as a JSON object (metastable.config.ModelConfig '
+            'fields); empty = DEFAULT_CONFIG.',
+        )
+        d(
+            'max_steps',
+            0,
+            'Stop after this many successful steps in total (0 = no limit).',
+            int_range=(0, 2**62),
+        )
         d('max_falls', 0, 'Stop after this many falls (0 = no limit).', int_range=(0, 2**62))
-        d('reset_on_fall', True, 'After a fall start a new walk from the initial state (else '
-          'stop).')
-        d('expected_state_subscribers', 2, 'Do not take step 1 before this many subscribers '
-          '(policy, recorder) are matched on biped/pre_impact_state.', int_range=(0, 1000))
-        d('expected_step_info_subscribers', 3, '... and this many (terrain, policy, recorder) on '
-          'biped/step_info.', int_range=(0, 1000))
-        d('start_timeout_s', 0.0, 'Give up (log an error, exit 1) if the peers are not matched '
-          'within this time [s]; 0 = wait forever.', float_range=(0.0, 1e6))
-        d('stall_warn_s', 5.0, 'Warn when the inputs of a step have not arrived within this '
-          'time [s].', float_range=(0.0, 1e6))
-        d('speculate', True, 'When the slope arrives before the choice, compute the step for the '
-          'likely controller while waiting (the step map is pure: a correct guess gives the '
-          'identical result sooner, a wrong one is recomputed). The guess comes from the '
-          'decisions so far (SimulatorSession.predict_controller).')
-        d('speculate_min_confidence', 0.75, "Guess only when the predicted controller's "
-          'estimated probability is at least this (a wrong guess costs a whole extra step).',
-          float_range=(0.5, 1.0))
-        d('slopes_ahead', False, 'Take the slope of each step from terrain/slopes_ahead '
-          '(published ahead by terrain_node, keyed by step index) instead of waiting for '
-          'terrain/slope of its state: no terrain round trip in the loop, and the step is '
-          'computed for the predicted controller while the policy decides.')
-        d('live_viewer', False, 'Also publish every motion sample live: joint_states (URDF joint '
-          'names), /tf and /tf_static (tf2_msgs, built at set-up), like robot_state_publisher. '
-          '~2 publishes per sample: meant for walks paced with real_time_factor.')
-        d('real_time_factor', 0.0, 'Pace the walk: sim time advances at this multiple of wall '
-          'time (1 = real time; the next state waits for its sim time, the motion samples are '
-          'published at theirs). 0 = as fast as possible.', float_range=(0.0, 1e6))
-        d('motion_rate_hz', 100.0, "Sample every step's swing phase at this rate of sim time "
-          '[Hz] and publish it on biped/motion (joint states, torques, base pose); 0 = no '
-          'motion.', float_range=(0.0, 10000.0))
-        d('qos_depth', names.STEP_QOS_DEPTH, 'History depth of the step-loop topics (reliable, '
-          'transient local, keep last).', int_range=(10, 1_000_000))
+        d(
+            'reset_on_fall',
+            True,
+            'After a fall start a new walk from the initial state (else stop).',
+        )
+        d(
+            'expected_state_subscribers',
+            2,
+            'Do not take step 1 before this many subscribers '
+            '(policy, recorder) are matched on biped/pre_impact_state.',
+            int_range=(0, 1000),
+        )
+        d(
+            'expected_step_info_subscribers',
+            3,
+            '... and this many (terrain, policy, recorder) on biped/step_info.',
+            int_range=(0, 1000),
+        )
+        d(
+            'start_timeout_s',
+            0.0,
+            'Give up (log an error, exit 1) if the peers are not matched '
+            'within this time [s]; 0 = wait forever.',
+            float_range=(0.0, 1e6),
+        )
+        d(
+            'stall_warn_s',
+            5.0,
+            'Warn when the inputs of a step have not arrived within this time [s].',
+            float_range=(0.0, 1e6),
+        )
+        d(
+            'speculate',
+            True,
+            'When the slope arrives before the choice, compute the step for the '
+            'likely controller while waiting (the step map is pure: a correct guess gives the '
+            'identical result sooner, a wrong one is recomputed). The guess comes from the '
+            'decisions so far (SimulatorSession.predict_controller).',
+        )
+        d(
+            'speculate_min_confidence',
+            0.75,
+            "Guess only when the predicted controller's "
+            'estimated probability is at least this (a wrong guess costs a whole extra step).',
+            float_range=(0.5, 1.0),
+        )
+        d(
+            'slopes_ahead',
+            False,
+            'Take the slope of each step from terrain/slopes_ahead '
+            '(published ahead by terrain_node, keyed by step index) instead of waiting for '
+            'terrain/slope of its state: no terrain round trip in the loop, and the step is '
+            'computed for the predicted controller while the policy decides.',
+        )
+        d(
+            'live_viewer',
+            False,
+            'Also publish every motion sample live: joint_states (URDF joint '
+            'names), /tf and /tf_static (tf2_msgs, built at set-up), like robot_state_publisher. '
+            '~2 publishes per sample: meant for walks paced with real_time_factor.',
+        )
+        d(
+            'real_time_factor',
+            0.0,
+            'Pace the walk: sim time advances at this multiple of wall '
+            'time (1 = real time; the next state waits for its sim time, the motion samples are '
+            'published at theirs). 0 = as fast as possible.',
+            float_range=(0.0, 1e6),
+        )
+        d(
+            'motion_rate_hz',
+            100.0,
+            "Sample every step's swing phase at this rate of sim time "
+            '[Hz] and publish it on biped/motion (joint states, torques, base pose); 0 = no '
+            'motion.',
+            float_range=(0.0, 10000.0),
+        )
+        d(
+            'qos_depth',
+            names.STEP_QOS_DEPTH,
+            'History depth of the step-loop topics (reliable, transient local, keep last).',
+            int_range=(10, 1_000_000),
+        )
 
     # -- start -------------------------------------------------------------------------------
     def _wait_for_peers(self):
@@ -236,10 +349,12 @@ class BipedSimNode(LoopNode):
             return
         subs = self.pub_state.get_subscription_count()
         info_subs = self.pub_step_info.get_subscription_count()
-        ok = (subs >= self.expected_subscribers
-              and info_subs >= self.expected_info_subscribers
-              and self.sub_slope.get_publisher_count() >= 1
-              and self.sub_choice.get_publisher_count() >= 1)
+        ok = (
+            subs >= self.expected_subscribers
+            and info_subs >= self.expected_info_subscribers
+            and self.sub_slope.get_publisher_count() >= 1
+            and self.sub_choice.get_publisher_count() >= 1
+        )
         if not ok:
             if self.start_timeout and time.monotonic() - self._created > self.start_timeout:
                 self.get_logger().error(
@@ -247,14 +362,16 @@ class BipedSimNode(LoopNode):
                     f'{subs}/{self.expected_subscribers} state and '
                     f'{info_subs}/{self.expected_info_subscribers} step-info subscribers, '
                     f'{self.sub_slope.get_publisher_count()} slope and '
-                    f'{self.sub_choice.get_publisher_count()} choice publishers')
+                    f'{self.sub_choice.get_publisher_count()} choice publishers'
+                )
                 raise SystemExit(1)
             return
         self.started = True
         self._timer.cancel()
         self._timer = self.create_timer(0.5, self._watchdog)
         self.get_logger().info(
-            f'peers matched after {time.monotonic() - self._created:.2f} s; walking')
+            f'peers matched after {time.monotonic() - self._created:.2f} s; walking'
+        )
         self._publish_state(self.session.current)
 
     def _watchdog(self):
@@ -263,10 +380,13 @@ class BipedSimNode(LoopNode):
         waited = time.monotonic() - self._since
         if waited > self.stall_warn:
             self._warned = True
-            missing = [n for n, v in (('slope', self._slope), ('choice', self._choice))
-                       if v is None]
-            self.get_logger().warning(f'step {self._pending_id!r} has waited {waited:.1f} s '
-                                      f"for its {' and '.join(missing)}")
+            missing = [
+                n for n, v in (('slope', self._slope), ('choice', self._choice)) if v is None
+            ]
+            self.get_logger().warning(
+                f'step {self._pending_id!r} has waited {waited:.1f} s '
+                f"for its {' and '.join(missing)}"
+            )
 
     # -- publishing --------------------------------------------------------------------------
     def _header(self, p: online.PreImpact):
@@ -308,8 +428,9 @@ class BipedSimNode(LoopNode):
     def on_slopes_ahead(self, msg) -> None:
         """Take the true slopes [rad] of coming steps, keyed by step index."""
         first = int(msg.first_step)
-        pending = (None if self._pending_key is None or self._slope is not None
-                   else self.session.current)
+        pending = (
+            None if self._pending_key is None or self._slope is not None else self.session.current
+        )
         for i, v in enumerate(msg.slope):
             g = first + i
             if self.session.current is not None and g < self.session.current.global_step:
@@ -324,8 +445,15 @@ class BipedSimNode(LoopNode):
     def _publish_motion(self, out: online.StepOutcome, header):
         """Publish the swing phase of the step just taken, sampled (robot.step_motion)."""
         foot = self.odometry.impact(out.start.state)
-        mo = robot.step_motion(out.trajectory, out.start.sim_time_ns, out.duration_s,
-                               out.start.walk_step, foot, self.motion_rate, self.config)
+        mo = robot.step_motion(
+            out.trajectory,
+            out.start.sim_time_ns,
+            out.duration_s,
+            out.start.walk_step,
+            foot,
+            self.motion_rate,
+            self.config,
+        )
         if out.failed:
             self.odometry.new_walk()
         m = self._motion_cls()
@@ -342,9 +470,13 @@ class BipedSimNode(LoopNode):
         m.stance_foot.z = float(foot[1])
         m.joint_names = list(robot.JOINTS)
         m.sample_offset_ns = array.array('q', (mo.stamp_ns - out.start.sim_time_ns).tobytes())
-        for field, values in (('position', mo.position), ('velocity', mo.velocity),
-                              ('effort', mo.effort), ('base_pose', mo.base),
-                              ('base_rate', mo.base_rate)):
+        for field, values in (
+            ('position', mo.position),
+            ('velocity', mo.velocity),
+            ('effort', mo.effort),
+            ('base_pose', mo.base),
+            ('base_rate', mo.base_rate),
+        ):
             setattr(m, field, array.array('d', np.ascontiguousarray(values).tobytes()))
         self.pub_motion.publish(m)
         return mo
@@ -355,22 +487,37 @@ class BipedSimNode(LoopNode):
         arr.header = header
         level = DiagnosticStatus.WARN if stats.fell else DiagnosticStatus.OK
         how = f'fell ({stats.reason})' if stats.fell else 'ended'
-        d = {'walk': stats.walk, 'steps': stats.steps, 'fell': stats.fell,
-             'reason': stats.reason or '', 'distance_m': repr(stats.distance_m),
-             'sim_duration_s': repr(stats.sim_duration_s),
-             'controller_1_steps': stats.controller_counts.get(1, 0),
-             'controller_2_steps': stats.controller_counts.get(2, 0),
-             'first_step': stats.first_global_step, 'total_steps': s.total_steps,
-             'total_falls': s.total_falls, 'walks': len(s.walks),
-             'prefetch_hits': s.prefetch_hits, 'prefetch_misses': s.prefetch_misses,
-             'done': done}
-        arr.status = [DiagnosticStatus(
-            level=level, name='biped_sim_node: walk', hardware_id=PROG,
-            message=f'walk {stats.walk} {how} after {stats.steps} steps', values=_kv(d))]
+        d = {
+            'walk': stats.walk,
+            'steps': stats.steps,
+            'fell': stats.fell,
+            'reason': stats.reason or '',
+            'distance_m': repr(stats.distance_m),
+            'sim_duration_s': repr(stats.sim_duration_s),
+            'controller_1_steps': stats.controller_counts.get(1, 0),
+            'controller_2_steps': stats.controller_counts.get(2, 0),
+            'first_step': stats.first_global_step,
+            'total_steps': s.total_steps,
+            'total_falls': s.total_falls,
+            'walks': len(s.walks),
+            'prefetch_hits': s.prefetch_hits,
+            'prefetch_misses': s.prefetch_misses,
+            'done': done,
+        }
+        arr.status = [
+            DiagnosticStatus(
+                level=level,
+                name='biped_sim_node: walk',
+                hardware_id=PROG,
+                message=f'walk {stats.walk} {how} after {stats.steps} steps',
+                values=_kv(d),
+            )
+        ]
         self.pub_stats.publish(arr)
         if done:
-            self.get_logger().info(f'run finished: {s.total_steps} steps, {s.total_falls} falls, '
-                                   f'{len(s.walks)} walks')
+            self.get_logger().info(
+                f'run finished: {s.total_steps} steps, {s.total_falls} falls, {len(s.walks)} walks'
+            )
 
     # -- inputs ------------------------------------------------------------------------------
     def _for_pending(self, msg, what: str) -> bool:
@@ -378,10 +525,16 @@ class BipedSimNode(LoopNode):
         if key == self._pending_key:
             return True
         if self._pending_key is None or key > self._pending_key:
-            pending = (f'{self._pending_id}, stamp {self._pending_key} ns'
-                       if self._pending_key is not None else 'none')
-            self._error(f'{what} with stamp {key} ns does not belong to the step awaiting '
-                        f'inputs ({pending}); ignored', msg.header)
+            pending = (
+                f'{self._pending_id}, stamp {self._pending_key} ns'
+                if self._pending_key is not None
+                else 'none'
+            )
+            self._error(
+                f'{what} with stamp {key} ns does not belong to the step awaiting '
+                f'inputs ({pending}); ignored',
+                msg.header,
+            )
         return False  # older stamps: a late duplicate, silently ignored
 
     def on_slope(self, msg: Vector3Stamped) -> None:
@@ -425,8 +578,12 @@ class BipedSimNode(LoopNode):
             mo = self._publish_motion(out, header) if has_motion else None
             if mo is not None and self.live_viewer:
                 for i in range(len(mo)):
-                    self._paced.append((self._wall_of(int(mo.stamp_ns[i])),
-                                        lambda i=i: self._publish_sample(mo, i, True)))
+                    self._paced.append(
+                        (
+                            self._wall_of(int(mo.stamp_ns[i])),
+                            lambda i=i: self._publish_sample(mo, i, True),
+                        )
+                    )
             due = out.next.sim_time_ns if out.next is not None else self.session.sim_time_ns
             self._paced.append((self._wall_of(due), lambda: self._emit(out, header)))
             return
@@ -470,8 +627,9 @@ class BipedSimNode(LoopNode):
         js.velocity = mo.velocity[i].tolist()
         js.effort = mo.effort[i].tolist()
         self.pub_joint_states.publish(js)
-        self.pub_tf.publish(self._tf_message(
-            robot.moving_transforms(mo.base[i], mo.position[i], self.config), t))
+        self.pub_tf.publish(
+            self._tf_message(robot.moving_transforms(mo.base[i], mo.position[i], self.config), t)
+        )
         if clock:
             self.pub_clock.publish(Clock(clock=js.header.stamp))
 
@@ -480,13 +638,24 @@ class BipedSimNode(LoopNode):
         if out.failed:
             arr = DiagnosticArray()
             arr.header = header
-            arr.status = [DiagnosticStatus(
-                level=DiagnosticStatus.ERROR, name='biped_sim_node: fall', hardware_id=PROG,
-                message=out.reason,
-                values=_kv({'global_step': out.start.global_step, 'walk': out.start.walk,
-                            'walk_step': out.start.walk_step, 'controller': out.controller,
+            arr.status = [
+                DiagnosticStatus(
+                    level=DiagnosticStatus.ERROR,
+                    name='biped_sim_node: fall',
+                    hardware_id=PROG,
+                    message=out.reason,
+                    values=_kv(
+                        {
+                            'global_step': out.start.global_step,
+                            'walk': out.start.walk,
+                            'walk_step': out.start.walk_step,
+                            'controller': out.controller,
                             'slope_rad': repr(out.slope_rad),
-                            'duration_s': repr(out.duration_s)}))]
+                            'duration_s': repr(out.duration_s),
+                        }
+                    ),
+                )
+            ]
             self.pub_fall.publish(arr)
         if out.walk_ended is not None:
             self._publish_walk_stats(out.walk_ended, header, done=self.session.finished)
@@ -498,8 +667,10 @@ class BipedSimNode(LoopNode):
 
 def main(args=None) -> int:
     """Run the node until SIGINT/SIGTERM; returns the exit code (2 for bad parameters)."""
-    return run_node(PROG, __doc__.splitlines()[0], BipedSimNode, args,
-                    config_errors=(ValueError, RuntimeError))
+    return run_node(
+        PROG, __doc__.strip().splitlines()[0], BipedSimNode, args,
+        config_errors=(ValueError, RuntimeError)
+    )
 
 
 if __name__ == '__main__':

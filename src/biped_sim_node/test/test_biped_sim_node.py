@@ -1,5 +1,23 @@
-"""biped_sim_node as a real process (real step map): waits for peers, steps exactly like the
-in-process session, rejects bad inputs without stepping, reports falls and walk statistics."""
+# Copyright 2026 metastable developers
+#
+# Licensed under the Apache License, Version 2.0 (the "License");
+# you may not use this file except in compliance with the License.
+# You may obtain a copy of the License at
+#
+#     http://www.apache.org/licenses/LICENSE-2.0
+#
+# Unless required by applicable law or agreed to in writing, software
+# distributed under the License is distributed on an "AS IS" BASIS,
+# WITHOUT WARRANTIES OR CONDITIONS OF ANY KIND, either express or implied.
+# See the License for the specific language governing permissions and
+# limitations under the License.
+
+"""
+biped_sim_node as a real process with the real step map.
+
+biped_sim_node as a real process (real step map): waits for peers, steps exactly like the
+in-process session, rejects bad inputs without stepping, reports falls and walk statistics.
+"""
 
 from __future__ import annotations
 
@@ -41,6 +59,7 @@ class Peer:
         self.pub_slope = g.node.create_publisher(Vector3Stamped, names.SLOPE, qos)
         self.pub_choice = g.node.create_publisher(Vector3Stamped, names.CHOICE, qos)
         from metastable_msgs.msg import StepInfo
+
         g.node.create_subscription(StepInfo, names.STEP_INFO, self.on_info, qos)
         g.node.create_subscription(JointState, names.STATE, self.on_state, qos)
         g.node.create_subscription(DiagnosticArray, names.FALL, self.falls.append, qos)
@@ -76,20 +95,38 @@ class Peer:
 
     def _answer(self, m):
         g = self.infos[_stamp(m.header)][0]
-        self.send(m.header, math.radians(self.slopes[g % len(self.slopes)]),
-                  self.controllers[g % len(self.controllers)])
+        self.send(
+            m.header,
+            math.radians(self.slopes[g % len(self.slopes)]),
+            self.controllers[g % len(self.controllers)],
+        )
 
 
 def test_sim_node_walks_like_the_session_and_rejects_bad_inputs(ros_graph):
     g = ros_graph
     rng = np.random.default_rng(0)
-    slopes = list(np.round(rng.normal(GAIT_SLOPE_DEG, 1.5, 400) * 4) / 4)  # on S, some too steep for zeta_1
+    slopes = list(
+        np.round(rng.normal(GAIT_SLOPE_DEG, 1.5, 400) * 4) / 4
+    )  # on S, some too steep for zeta_1
     controllers = [1] * 400
     peer = Peer(g, slopes, controllers, auto=False)
-    sim = g.start(["biped_sim_node", "--ros-args", "-p", f"gait_slope_deg:={GAIT_SLOPE_DEG}",
-                   "-p", "max_steps:=150", "-p", "max_falls:=3", "-p", "expected_state_subscribers:=2",
-                   "-p", "expected_step_info_subscribers:=1"],
-                  name="sim")
+    sim = g.start(
+        [
+            "biped_sim_node",
+            "--ros-args",
+            "-p",
+            f"gait_slope_deg:={GAIT_SLOPE_DEG}",
+            "-p",
+            "max_steps:=150",
+            "-p",
+            "max_falls:=3",
+            "-p",
+            "expected_state_subscribers:=2",
+            "-p",
+            "expected_step_info_subscribers:=1",
+        ],
+        name="sim",
+    )
     # only one subscriber (this probe) but two expected: no step may be taken
     g.spin_for(4.0)
     assert peer.states == [] and sim.poll() is None
@@ -114,15 +151,28 @@ def test_sim_node_walks_like_the_session_and_rejects_bad_inputs(ros_graph):
     g.spin_for(0.5)
     assert len(peer.states) == 1, "a bad input made the simulator step"
     out = g.output(sim)
-    for needle in ("rejected slope", "must be finite", "outside the slope set", "rejected choice",
-                   "controller must be 1 or 2", "does not belong to the step"):
+    for needle in (
+        "rejected slope",
+        "must be finite",
+        "outside the slope set",
+        "rejected choice",
+        "controller must be 1 or 2",
+        "does not belong to the step",
+    ):
         assert needle in out, needle
 
     # now answer properly: the walk runs to its end
     peer.auto = True
     peer.send(h, math.radians(slopes[0]), controllers[0])
-    g.spin_until(lambda: any(kv.key == "done" and kv.value == "true" for m in peer.stats
-                             for kv in m.status[0].values), 120, "the end of the run")
+    g.spin_until(
+        lambda: any(
+            kv.key == "done" and kv.value == "true"
+            for m in peer.stats
+            for kv in m.status[0].values
+        ),
+        120,
+        "the end of the run",
+    )
     g.spin_for(0.3)
 
     # the same walk in process, through the same session core and the real step map
@@ -133,7 +183,9 @@ def test_sim_node_walks_like_the_session_and_rejects_bad_inputs(ros_graph):
         ref_states.append(cur.state.copy())
         ref_stamps.append(cur.sim_time_ns)
         ref_ids.append(online.format_step_id(cur.global_step, cur.walk, cur.walk_step))
-        out = sess.apply(controllers[cur.global_step % 400], math.radians(slopes[cur.global_step % 400]))
+        out = sess.apply(
+            controllers[cur.global_step % 400], math.radians(slopes[cur.global_step % 400])
+        )
         if out.failed:
             ref_falls.append((cur.sim_time_ns, out.reason))
     got = np.array([list(m.position) + list(m.velocity) for m in peer.states])
@@ -143,10 +195,14 @@ def test_sim_node_walks_like_the_session_and_rejects_bad_inputs(ros_graph):
     assert [online.format_step_id(*peer.infos[_stamp(m.header)]) for m in peer.states] == ref_ids
     assert {m.header.frame_id for m in peer.states} == {"base_link"}
     assert [(_stamp(m.header), m.status[0].message) for m in peer.falls] == ref_falls
-    assert [_stamp(m.header) for m in peer.states] == [online.join_ns(c.clock.sec, c.clock.nanosec)
-                                                       for c in peer.clock]
+    assert [_stamp(m.header) for m in peer.states] == [
+        online.join_ns(c.clock.sec, c.clock.nanosec) for c in peer.clock
+    ]
     done = {kv.key: kv.value for kv in peer.stats[-1].status[0].values}
-    assert int(done["total_steps"]) == sess.total_steps and int(done["total_falls"]) == sess.total_falls
+    assert (
+        int(done["total_steps"]) == sess.total_steps
+        and int(done["total_falls"]) == sess.total_falls
+    )
     assert len(peer.stats) == len(sess.walks)
     assert sim.poll() is None
     assert g.stop(sim, signal.SIGINT) == 0
@@ -155,9 +211,14 @@ def test_sim_node_walks_like_the_session_and_rejects_bad_inputs(ros_graph):
 
 def test_sim_node_bad_parameters_exit_cleanly(ros_graph):
     g = ros_graph
-    p = g.start(["biped_sim_node", "--ros-args", "-p", "model_config_json:='{\"bogus\": 1}'"], name="sim-bad")
+    p = g.start(
+        ["biped_sim_node", "--ros-args", "-p", "model_config_json:='{\"bogus\": 1}'"],
+        name="sim-bad",
+    )
     assert p.wait(60) == 2
     assert "unknown model option" in g.output(p)
-    p = g.start(["biped_sim_node", "--ros-args", "-p", "initial_state:=[0.1, 0.2]"], name="sim-bad2")
+    p = g.start(
+        ["biped_sim_node", "--ros-args", "-p", "initial_state:=[0.1, 0.2]"], name="sim-bad2"
+    )
     assert p.wait(60) == 2
     assert "10 values" in g.output(p)

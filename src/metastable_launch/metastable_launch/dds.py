@@ -1,4 +1,19 @@
-"""DDS hygiene for every process of the stack: host-only discovery, own domain, own log folder.
+# Copyright 2026 metastable developers
+#
+# Licensed under the Apache License, Version 2.0 (the "License");
+# you may not use this file except in compliance with the License.
+# You may obtain a copy of the License at
+#
+#     http://www.apache.org/licenses/LICENSE-2.0
+#
+# Unless required by applicable law or agreed to in writing, software
+# distributed under the License is distributed on an "AS IS" BASIS,
+# WITHOUT WARRANTIES OR CONDITIONS OF ANY KIND, either express or implied.
+# See the License for the specific language governing permissions and
+# limitations under the License.
+
+"""
+DDS hygiene for every process of the stack: host-only discovery, own domain, own log folder.
 
 SPEC.md section 9: default discovery multicasts out of the network interface, so every process
 that touches ROS gets ``ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST`` *and*
@@ -20,13 +35,18 @@ SAFE_ENV = {
     "FASTDDS_BUILTIN_TRANSPORTS": "SHM",
 }
 # Variables that could widen discovery again (static peers, XML profiles, the old switch).
-_UNSAFE = ("ROS_STATIC_PEERS", "FASTRTPS_DEFAULT_PROFILES_FILE", "FASTDDS_DEFAULT_PROFILES_FILE",
-           "ROS_DISCOVERY_SERVER", "ROS_LOCALHOST_ONLY")
+_UNSAFE = (
+    "ROS_STATIC_PEERS",
+    "FASTRTPS_DEFAULT_PROFILES_FILE",
+    "FASTDDS_DEFAULT_PROFILES_FILE",
+    "ROS_DISCOVERY_SERVER",
+    "ROS_LOCALHOST_ONLY",
+)
 SHM_DIR = Path("/dev/shm")
 
 
 def domain_id_for(pid: int | None = None, offset: int = 0) -> int:
-    """A domain id in [1, 100] derived from a pid (so parallel runs rarely share one)."""
+    """Return a domain id in [1, 100] derived from a pid (so parallel runs rarely share one)."""
     pid = os.getpid() if pid is None else int(pid)
     return 1 + (pid + offset) % 100
 
@@ -38,14 +58,19 @@ def validate_domain_id(domain_id) -> int:
     return d
 
 
-def dds_env(domain_id: int | None = None, log_dir: str | os.PathLike | None = None,
-            base: dict | None = None) -> dict:
-    """Environment for a child process that touches ROS (a copy of ``base``, default os.environ)."""
+def dds_env(
+    domain_id: int | None = None,
+    log_dir: str | os.PathLike | None = None,
+    base: dict | None = None,
+) -> dict:
+    """Return the environment of a child process that touches ROS (a copy of ``base``)."""
     env = dict(os.environ if base is None else base)
     for k in _UNSAFE:
         env.pop(k, None)
     env.update(SAFE_ENV)
-    env["ROS_DOMAIN_ID"] = str(validate_domain_id(domain_id_for() if domain_id is None else domain_id))
+    env["ROS_DOMAIN_ID"] = str(
+        validate_domain_id(domain_id_for() if domain_id is None else domain_id)
+    )
     if log_dir is None:
         log_dir = tempfile.mkdtemp(prefix="metastable-roslog-")
     Path(log_dir).mkdir(parents=True, exist_ok=True)
@@ -69,7 +94,9 @@ def check_env(env: dict | None = None) -> None:
     env = os.environ if env is None else env
     for k, v in SAFE_ENV.items():
         if env.get(k) != v:
-            raise RuntimeError(f"refusing to touch ROS: {k} must be {v!r} (SPEC.md section 9), got {env.get(k)!r}")
+            raise RuntimeError(
+                f"refusing to touch ROS: {k} must be {v!r} (SPEC.md section 9), got {env.get(k)!r}"
+            )
     if "ROS_DOMAIN_ID" not in env:
         raise RuntimeError("refusing to touch ROS: ROS_DOMAIN_ID is not set")
     validate_domain_id(env["ROS_DOMAIN_ID"])
@@ -104,7 +131,8 @@ def _open_shm_files(ignore_pids=(), shm_dir: Path = SHM_DIR) -> set[str]:
 
 
 class ShmJanitor:
-    """Remember /dev/shm at start; :meth:`clean` removes files created since that nobody holds open.
+    """
+    Remember /dev/shm at start; :meth:`clean` removes files created since that nobody holds open.
 
     Only files that appeared after the snapshot are candidates, so other people's segments are
     never touched; of those, files still mapped or open by a live process (a parallel run) stay.
@@ -124,17 +152,24 @@ class ShmJanitor:
         return self._listing() - self.before
 
     def clean(self, exiting: bool = False) -> list[str]:
-        """Remove new, unheld Fast DDS files. ``exiting=True``: this process is about to exit (its
-        participants are destroyed), so files only it still maps (Fast DDS caches the segments of
-        peers it talked to) count as unheld."""
+        """
+        Remove new, unheld Fast DDS files.
+
+        ``exiting=True``: this process is about to exit (its participants are destroyed), so files
+        only it still maps (Fast DDS caches the segments of peers it talked to) count as unheld.
+        """
         new = self.new_files()
         if not new:
             return []
         held = _open_shm_files(ignore_pids=(os.getpid(),) if exiting else (), shm_dir=self.dir)
         removed = []
         for name in sorted(new - held):
-            if not (name.startswith("fastrtps_") or name.startswith("fast_datasharing")
-                    or name.startswith("sem.fastrtps_") or name.startswith("fastdds")):
+            if not (
+                name.startswith("fastrtps_")
+                or name.startswith("fast_datasharing")
+                or name.startswith("sem.fastrtps_")
+                or name.startswith("fastdds")
+            ):
                 continue
             try:
                 (self.dir / name).unlink()
@@ -148,8 +183,12 @@ _FASTDDS_PREFIXES = ("fastrtps_", "fastdds_", "fast_datasharing", "sem.fastrtps_
 
 
 def _shm_group(name: str) -> str:
-    """The segment a Fast DDS /dev/shm file belongs to: ``fastrtps_X`` for ``fastrtps_X``,
-    ``fastrtps_X_el``/``_sl`` (its lock files) and ``sem.fastrtps_X_mutex`` (its semaphore)."""
+    """
+    Return the segment a Fast DDS /dev/shm file belongs to.
+
+    The segment a Fast DDS /dev/shm file belongs to: ``fastrtps_X`` for ``fastrtps_X``,
+    ``fastrtps_X_el``/``_sl`` (its lock files) and ``sem.fastrtps_X_mutex`` (its semaphore).
+    """
     if name.startswith("sem."):
         name = name[4:].removesuffix("_mutex")
     for suffix in ("_el", "_sl"):
@@ -159,8 +198,12 @@ def _shm_group(name: str) -> str:
 
 
 def _lock_is_free(path: Path) -> bool:
-    """True if nobody holds the Fast DDS lock file ``path`` (a live segment's owner keeps an
-    flock on it); the probe lock is released at once."""
+    """
+    Return whether nobody holds the Fast DDS lock file ``path``.
+
+    True if nobody holds the Fast DDS lock file ``path`` (a live segment's owner keeps an
+    flock on it); the probe lock is released at once.
+    """
     import fcntl
 
     try:
@@ -177,7 +220,8 @@ def _lock_is_free(path: Path) -> bool:
 
 
 def clean_dead_shm(shm_dir: Path = SHM_DIR, min_age_s: float = 2.0) -> list[str]:
-    """Remove the /dev/shm files of Fast DDS participants that are dead (a SIGKILLed run's).
+    """
+    Remove the /dev/shm files of Fast DDS participants that are dead (a SIGKILLed run's).
 
     A segment counts as dead only if no live process has any of its files open or mapped
     (/proc/*/fd, /proc/*/maps), nobody holds its ``_el`` lock, and all its files are older than

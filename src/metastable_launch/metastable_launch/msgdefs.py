@@ -1,4 +1,19 @@
-"""ros2msg schemas and type hashes of the installed interfaces (from the venv's share/<pkg>/msg).
+# Copyright 2026 metastable developers
+#
+# Licensed under the Apache License, Version 2.0 (the "License");
+# you may not use this file except in compliance with the License.
+# You may obtain a copy of the License at
+#
+#     http://www.apache.org/licenses/LICENSE-2.0
+#
+# Unless required by applicable law or agreed to in writing, software
+# distributed under the License is distributed on an "AS IS" BASIS,
+# WITHOUT WARRANTIES OR CONDITIONS OF ANY KIND, either express or implied.
+# See the License for the specific language governing permissions and
+# limitations under the License.
+
+"""
+ros2msg schemas and type hashes of the installed interfaces (from the venv's share/<pkg>/msg).
 
 The schema of a type is its .msg text, then for every (transitive) dependency a line of 80 '=',
 ``MSG: pkg/Type`` and that type's .msg text -- the layout rosbag2 writes into MCAP files and that
@@ -14,16 +29,32 @@ import re
 import sys
 from pathlib import Path
 
-PRIMITIVES = {"bool", "byte", "char", "float32", "float64", "int8", "uint8", "int16", "uint16", "int32",
-              "uint32", "int64", "uint64", "string", "wstring"}
+PRIMITIVES = {
+    "bool",
+    "byte",
+    "char",
+    "float32",
+    "float64",
+    "int8",
+    "uint8",
+    "int16",
+    "uint16",
+    "int32",
+    "uint32",
+    "int64",
+    "uint64",
+    "string",
+    "wstring",
+}
 SEPARATOR = "=" * 80
 
 
 def share_dirs() -> list[Path]:
-    """Folders that may hold share/<pkg>/msg (the interpreter prefix first, then parents of site-packages)."""
+    """Return the folders that may hold share/<pkg>/msg (the prefix, then site-packages')."""
     out = [Path(sys.prefix) / "share", Path(sys.base_prefix) / "share"]
     try:
         import std_msgs
+
         p = Path(std_msgs.__file__).resolve()
         for parent in p.parents:
             if (parent / "share" / "std_msgs").is_dir():
@@ -40,7 +71,7 @@ def share_dirs() -> list[Path]:
 
 
 def _split(msgtype: str) -> tuple[str, str]:
-    """'sensor_msgs/msg/JointState' or 'sensor_msgs/JointState' -> ('sensor_msgs', 'JointState')."""
+    """Split 'sensor_msgs/msg/JointState' or 'sensor_msgs/JointState' into (package, type)."""
     parts = msgtype.split("/")
     if len(parts) == 3 and parts[1] == "msg":
         return parts[0], parts[2]
@@ -82,7 +113,7 @@ def _field_types(text: str, pkg: str) -> list[str]:
 
 @functools.lru_cache(maxsize=None)
 def msgdef(msgtype: str) -> str:
-    """The ros2msg schema text of ``msgtype`` with all dependencies appended."""
+    """Return the ros2msg schema text of ``msgtype`` with all dependencies appended."""
     pkg, name = _split(msgtype)
     top = msg_file(msgtype).read_text()
     sections, order = {}, []

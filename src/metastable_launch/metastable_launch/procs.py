@@ -1,4 +1,19 @@
-"""Child-process management: no orphans, ordered stops.
+# Copyright 2026 metastable developers
+#
+# Licensed under the Apache License, Version 2.0 (the "License");
+# you may not use this file except in compliance with the License.
+# You may obtain a copy of the License at
+#
+#     http://www.apache.org/licenses/LICENSE-2.0
+#
+# Unless required by applicable law or agreed to in writing, software
+# distributed under the License is distributed on an "AS IS" BASIS,
+# WITHOUT WARRANTIES OR CONDITIONS OF ANY KIND, either express or implied.
+# See the License for the specific language governing permissions and
+# limitations under the License.
+
+"""
+Child-process management: no orphans, ordered stops.
 
 Children are started with ``PR_SET_PDEATHSIG`` (Linux ``prctl``): the kernel sends them a signal
 when the thread that forked them dies, even if the runner is SIGKILLed. SIGTERM is used so that
@@ -26,7 +41,8 @@ def _prctl():
 
 
 def pdeathsig_preexec(sig: int = signal.SIGTERM, nice: int = 0):
-    """A ``preexec_fn`` for Popen: deliver ``sig`` to the child when its parent dies.
+    """
+    Return a ``preexec_fn`` for Popen: deliver ``sig`` to the child when its parent dies.
 
     Also exits at once if the parent already died between fork and exec (the race prctl leaves).
     ``nice`` > 0 lowers the child's CPU priority (for work off the critical path, e.g. recording).
@@ -41,6 +57,7 @@ def pdeathsig_preexec(sig: int = signal.SIGTERM, nice: int = 0):
             os._exit(122)
         if nice > 0:
             os.nice(nice)
+
     return preexec
 
 
@@ -59,9 +76,13 @@ def script_path(name: str) -> str:
 
 
 def stop_process(proc: subprocess.Popen, sig=signal.SIGINT, timeout: float = 10.0) -> int | None:
-    """Signal ``proc`` (``sig=None``: it was signalled already) and wait; escalate to SIGTERM, then
+    """
+    Stop a process: signal it, wait, escalate; return its exit code.
+
+    Signal ``proc`` (``sig=None``: it was signalled already) and wait; escalate to SIGTERM, then
     SIGKILL. Returns its exit code. A second SIGINT is never sent: a process that has finished its
-    rclpy shutdown has the default disposition again and would die of it."""
+    rclpy shutdown has the default disposition again and would die of it.
+    """
     if proc.poll() is not None:
         return proc.returncode
     for s, t in ((sig, timeout), (signal.SIGTERM, 3.0), (signal.SIGKILL, 3.0)):

@@ -1,4 +1,19 @@
-"""metastable-record: record the step loop's wire bytes into a rosbag2 directory (MCAP storage).
+# Copyright 2026 metastable developers
+#
+# Licensed under the Apache License, Version 2.0 (the "License");
+# you may not use this file except in compliance with the License.
+# You may obtain a copy of the License at
+#
+#     http://www.apache.org/licenses/LICENSE-2.0
+#
+# Unless required by applicable law or agreed to in writing, software
+# distributed under the License is distributed on an "AS IS" BASIS,
+# WITHOUT WARRANTIES OR CONDITIONS OF ANY KIND, either express or implied.
+# See the License for the specific language governing permissions and
+# limitations under the License.
+
+"""
+metastable-record: record the step loop's wire bytes into a rosbag2 directory (MCAP storage).
 
 Subscriptions are ``raw=True``, so the bytes written are exactly the CDR bytes on the wire. The
 directory is what ``ros2 bag record -s mcap`` writes: ``metadata.yaml`` (rosbag2 version 9) and
@@ -36,15 +51,34 @@ INFINITE = (9223372036, 854775807)  # rosbag2's "infinite" duration (sec, nsec)
 
 def _qos_for_metadata(kind: str, depth: int):
     """Return the rosbags Qos of a QoS kind (metastable.online.names.QOS) for metadata.yaml."""
-    from rosbags.interfaces import (Qos, QosDurability, QosHistory, QosLiveliness,
-                                    QosReliability, QosTime)
+    from rosbags.interfaces import (
+        Qos,
+        QosDurability,
+        QosHistory,
+        QosLiveliness,
+        QosReliability,
+        QosTime,
+    )
+
     spec = names.QOS[kind]
     inf = QosTime(*INFINITE)
     rel = QosReliability.RELIABLE if spec.reliability == "reliable" else QosReliability.BEST_EFFORT
-    dur = (QosDurability.TRANSIENT_LOCAL if spec.durability == "transient_local"
-           else QosDurability.VOLATILE)
-    return Qos(QosHistory.KEEP_LAST, spec.resolved_depth(depth), rel, dur, inf, inf,
-               QosLiveliness.AUTOMATIC, inf, False)
+    dur = (
+        QosDurability.TRANSIENT_LOCAL
+        if spec.durability == "transient_local"
+        else QosDurability.VOLATILE
+    )
+    return Qos(
+        QosHistory.KEEP_LAST,
+        spec.resolved_depth(depth),
+        rel,
+        dur,
+        inf,
+        inf,
+        QosLiveliness.AUTOMATIC,
+        inf,
+        False,
+    )
 
 
 def stamp_ns(data: bytes) -> int:
@@ -55,18 +89,32 @@ def stamp_ns(data: bytes) -> int:
 
 
 def _rosbag2_channel_metadata(storage):
-    """Make rosbags' MCAP storage write channel metadata as rosbag2 (Jazzy) does: the offered QoS
-    profiles *and* ``topic_type_hash`` (the RIHS01 hash of the type)."""
+    """
+    Make rosbags' MCAP storage write channel metadata as rosbag2 (Jazzy) does.
+
+    Make rosbags' MCAP storage write channel metadata as rosbag2 (Jazzy) does: the offered QoS
+    profiles *and* ``topic_type_hash`` (the RIHS01 hash of the type).
+    """
     from io import BytesIO
     from rosbags.rosbag2 import storage_mcap as sm
 
     def add_connection(connection, offered_qos_profiles: str) -> None:
         meta = BytesIO()
-        for k, v in (("offered_qos_profiles", offered_qos_profiles), ("topic_type_hash", connection.digest or "")):
+        for k, v in (
+            ("offered_qos_profiles", offered_qos_profiles),
+            ("topic_type_hash", connection.digest or ""),
+        ):
             sm.write_string(meta, k)
             sm.write_string(meta, v)
-        storage.channels.append(sm.Channel(connection.id, connection.msgtype, connection.topic,
-                                           connection.ext.serialization_format, meta.getvalue()))
+        storage.channels.append(
+            sm.Channel(
+                connection.id,
+                connection.msgtype,
+                connection.topic,
+                connection.ext.serialization_format,
+                meta.getvalue(),
+            )
+        )
         storage.channel_stats[connection.id] = 0
         sm.write_channel(storage.chunk.bio, storage.channels[-1], storage.schemas)
 
@@ -85,8 +133,13 @@ ROS_DISTRO = "jazzy"
 class BagWriter:
     """rosbags' rosbag2 Writer (v9, MCAP, zstd chunks) plus chunk flushing and early metadata."""
 
-    def __init__(self, path, topic_table=T.LOOP_TOPICS, depth: int = T.STEP_QOS_DEPTH,
-                 custom_data: dict | None = None):
+    def __init__(
+        self,
+        path,
+        topic_table=T.LOOP_TOPICS,
+        depth: int = T.STEP_QOS_DEPTH,
+        custom_data: dict | None = None,
+    ):
         from rosbags.rosbag2 import StoragePlugin, Writer
         from rosbags.rosbag2.enums import CompressionFormat, CompressionMode
 
@@ -100,8 +153,13 @@ class BagWriter:
         self.connections = {}
         for topic, msgtype, kind in topic_table:
             self.connections[topic] = self.writer.add_connection(
-                topic, msgtype, msgdef=msgdefs.msgdef(msgtype), rihs01=msgdefs.rihs01(msgtype),
-                serialization_format="cdr", offered_qos_profiles=[_qos_for_metadata(kind, depth)])
+                topic,
+                msgtype,
+                msgdef=msgdefs.msgdef(msgtype),
+                rihs01=msgdefs.rihs01(msgtype),
+                serialization_format="cdr",
+                offered_qos_profiles=[_qos_for_metadata(kind, depth)],
+            )
         self.counts = {t: 0 for t in self.connections}
         self._types = {topic: (msgtype, kind) for topic, msgtype, kind in topic_table}
         self._depth = depth
@@ -118,27 +176,39 @@ class BagWriter:
         self.unflushed += 1
 
     def write_foreign(self, topic: str, log_time_ns: int, data: bytes, gid: str) -> None:
-        """Record a message of a publisher that is not the run's own on ``/_foreign<topic>``, apart
-        from the run's messages (readers never mix them in) but kept as evidence."""
+        """
+        Record a message of a foreign publisher on ``/_foreign<topic>``.
+
+        Record a message of a publisher that is not the run's own on ``/_foreign<topic>``, apart
+        from the run's messages (readers never mix them in) but kept as evidence.
+        """
         ftopic = FOREIGN_PREFIX + topic
         if ftopic not in self.connections:
             msgtype, kind = self._types[topic]
             self.connections[ftopic] = self.writer.add_connection(
-                ftopic, msgtype, msgdef=msgdefs.msgdef(msgtype), rihs01=msgdefs.rihs01(msgtype),
-                serialization_format="cdr", offered_qos_profiles=[_qos_for_metadata(kind, self._depth)])
+                ftopic,
+                msgtype,
+                msgdef=msgdefs.msgdef(msgtype),
+                rihs01=msgdefs.rihs01(msgtype),
+                serialization_format="cdr",
+                offered_qos_profiles=[_qos_for_metadata(kind, self._depth)],
+            )
             self.counts[ftopic] = 0
         self.write(ftopic, log_time_ns, data)
         self.foreign_publishers[gid] = self.foreign_publishers.get(gid, 0) + 1
 
     def set_provenance(self, trust) -> None:
-        """Note in custom_data how the messages were attributed (see metastable_launch.provenance)."""
+        """Note in custom_data how the messages were attributed (see the provenance module)."""
         w = self.writer
         w.set_custom_data("provenance", "publisher GIDs checked" if trust.checked else "unchecked")
         w.set_custom_data("trusted_publishers", ",".join(sorted(trust.gids)))
-        w.set_custom_data("foreign_publishers", ",".join(f"{g}:{n}" for g, n in sorted(self.foreign_publishers.items())))
+        w.set_custom_data(
+            "foreign_publishers",
+            ",".join(f"{g}:{n}" for g, n in sorted(self.foreign_publishers.items())),
+        )
 
     def flush(self) -> None:
-        """Close the open chunk (if any) and flush the file: what is written so far survives a kill."""
+        """Close the open chunk (if any) and flush the file: what is written survives a kill."""
         st = self.writer.storage
         if st is None:
             return
@@ -158,20 +228,41 @@ class BagWriter:
         start = w.min_timestamp if count else 0
         duration = max(0, w.max_timestamp - w.min_timestamp) if count else 0
         name = f"{self.path.name}.mcap"
-        meta = {"rosbag2_bagfile_information": {
-            "version": 9, "storage_identifier": "mcap", "relative_file_paths": [name],
-            "duration": {"nanoseconds": duration}, "starting_time": {"nanoseconds_since_epoch": start},
-            "message_count": count,
-            "topics_with_message_count": [
-                {"topic_metadata": {"name": c.topic, "type": c.msgtype,
-                                    "serialization_format": c.ext.serialization_format,
-                                    "offered_qos_profiles": dump_qos_v9(c.ext.offered_qos_profiles),
-                                    "type_description_hash": c.digest},
-                 "message_count": w.counts[c.id]} for c in w.connections],
-            "compression_format": "", "compression_mode": "",
-            "files": [{"path": name, "starting_time": {"nanoseconds_since_epoch": start},
-                       "duration": {"nanoseconds": duration}, "message_count": count}],
-            "custom_data": dict(w.custom_data) or None, "ros_distro": ROS_DISTRO}}
+        meta = {
+            "rosbag2_bagfile_information": {
+                "version": 9,
+                "storage_identifier": "mcap",
+                "relative_file_paths": [name],
+                "duration": {"nanoseconds": duration},
+                "starting_time": {"nanoseconds_since_epoch": start},
+                "message_count": count,
+                "topics_with_message_count": [
+                    {
+                        "topic_metadata": {
+                            "name": c.topic,
+                            "type": c.msgtype,
+                            "serialization_format": c.ext.serialization_format,
+                            "offered_qos_profiles": dump_qos_v9(c.ext.offered_qos_profiles),
+                            "type_description_hash": c.digest,
+                        },
+                        "message_count": w.counts[c.id],
+                    }
+                    for c in w.connections
+                ],
+                "compression_format": "",
+                "compression_mode": "",
+                "files": [
+                    {
+                        "path": name,
+                        "starting_time": {"nanoseconds_since_epoch": start},
+                        "duration": {"nanoseconds": duration},
+                        "message_count": count,
+                    }
+                ],
+                "custom_data": dict(w.custom_data) or None,
+                "ros_distro": ROS_DISTRO,
+            }
+        }
         yaml = YAML(typ="safe")
         yaml.default_flow_style = False
         s = io.StringIO()
@@ -196,14 +287,28 @@ class BagWriter:
             self.writer.close()  # final chunk, summary, footer and the final metadata.yaml
             self.closed = True
             meta = self.path / "metadata.yaml"  # rosbags writes ros_distro: rosbags
-            meta.write_text(meta.read_text().replace("ros_distro: rosbags", f"ros_distro: {ROS_DISTRO}"))
+            meta.write_text(
+                meta.read_text().replace("ros_distro: rosbags", f"ros_distro: {ROS_DISTRO}")
+            )
 
 
-def make_recorder_node(out_dir, *, namespace: str = "", topic_table=None, depth: int = T.STEP_QOS_DEPTH,
-                       flush_period_s: float = 0.1, custom_data: dict | None = None,
-                       node_name: str = "metastable_recorder", context=None, trust=None,
-                       poll_period_s: float = 0.005):
-    """A node that records the loop topics of ``namespace`` (or ``topic_table``) into ``out_dir``
+def make_recorder_node(
+    out_dir,
+    *,
+    namespace: str = "",
+    topic_table=None,
+    depth: int = T.STEP_QOS_DEPTH,
+    flush_period_s: float = 0.1,
+    custom_data: dict | None = None,
+    node_name: str = "metastable_recorder",
+    context=None,
+    trust=None,
+    poll_period_s: float = 0.005,
+):
+    """
+    Create the recorder node of a run.
+
+    A node that records the loop topics of ``namespace`` (or ``topic_table``) into ``out_dir``
     (which must not exist yet).
 
     Messages are taken with their publisher GID (:class:`metastable_node_common.provenance.GidTap`,
@@ -256,22 +361,39 @@ def make_recorder_node(out_dir, *, namespace: str = "", topic_table=None, depth:
             self._pending = []  # (receive time, topic, data, gid) of publishers not known yet
             self._tap = provenance.GidTap()
             # the subscriptions live on a node no executor spins: only the tap takes their messages
-            self._tap_node = rclpy.create_node(f"{node_name}_tap", namespace=ns or None, context=context)
+            self._tap_node = rclpy.create_node(
+                f"{node_name}_tap", namespace=ns or None, context=context
+            )
             self.subs = []
-            self._info = {}  # topic -> (recorded name, type, stamped, state, motion, description, clock)
+            # topic -> (recorded name, type, stamped, state, motion, description, clock)
+            self._info = {}
             for topic, msgtype, kind in table:
                 sub = self._tap_node.create_subscription(
-                    T.message_class(msgtype), topic, lambda _m: None, T.qos_profile(kind, depth), raw=True)
+                    T.message_class(msgtype),
+                    topic,
+                    lambda _m: None,
+                    T.qos_profile(kind, depth),
+                    raw=True,
+                )
                 self.subs.append((topic, sub))
-                self._info[topic] = (T.recorded_name(topic, ns), msgtype, topic not in unstamped,
-                                     topic == state_topic, topic == motion_topic, topic == description_topic,
-                                     topic in clock_topics or not clock_topics)
-            self.pub_status = self.create_publisher(DiagnosticArray, T.resolve(T.RECORDER_STATUS, ns),
-                                                     T.qos_profile("diagnostics"))
+                self._info[topic] = (
+                    T.recorded_name(topic, ns),
+                    msgtype,
+                    topic not in unstamped,
+                    topic == state_topic,
+                    topic == motion_topic,
+                    topic == description_topic,
+                    topic in clock_topics or not clock_topics,
+                )
+            self.pub_status = self.create_publisher(
+                DiagnosticArray, T.resolve(T.RECORDER_STATUS, ns), T.qos_profile("diagnostics")
+            )
             self.timer = self.create_timer(flush_period_s, self._tick)
             self.poll_timer = self.create_timer(poll_period_s, self.poll)
-            self.get_logger().info(f"recording {len(table)} topics of namespace {ns or '/'} to {self.bag.path} "
-                                   f"({'own publishers only' if self.trust.checked else 'every publisher'})")
+            self.get_logger().info(
+                f"recording {len(table)} topics of namespace {ns or '/'} to {self.bag.path} "
+                f"({'own publishers only' if self.trust.checked else 'every publisher'})"
+            )
 
         def poll(self) -> int:
             """Take and record every waiting message; returns how many."""
@@ -288,7 +410,9 @@ def make_recorder_node(out_dir, *, namespace: str = "", topic_table=None, depth:
             got.sort(key=lambda r: r[0])
             if self._pending:
                 self.trust.refresh()
-                if self.trust.complete or any(self.trust.trusted(r[3]) is not None for r in self._pending):
+                if self.trust.complete or any(
+                    self.trust.trusted(r[3]) is not None for r in self._pending
+                ):
                     got = sorted(self._pending + got, key=lambda r: r[0])
                     self._pending = []
             for t_ns, topic, data, gid in got:
@@ -304,9 +428,11 @@ def make_recorder_node(out_dir, *, namespace: str = "", topic_table=None, depth:
             return fresh
 
         def _record(self, topic: str, t_recv_ns: int, data: bytes) -> None:
-            """A message of the run's own publishers: its stable name, its sim time, viewer topics."""
+            """Record a message of the run's publishers: stable name, sim time, viewer topics."""
             bag = self.bag
-            name, msgtype, stamped, is_state, is_motion, is_description, is_clock = self._info[topic]
+            name, msgtype, stamped, is_state, is_motion, is_description, is_clock = self._info[
+                topic
+            ]
             if is_state:
                 if bag.unflushed:
                     bag.flush()  # a new step begins: everything of the previous steps is on disk
@@ -328,17 +454,24 @@ def make_recorder_node(out_dir, *, namespace: str = "", topic_table=None, depth:
                 self._description(data)
 
         def _record_foreign(self, topic: str, data: bytes, gid: str) -> None:
-            """A message of any other publisher: kept apart at the run's latest sim time (its own
-            stamp may be anything and must not shape the recording's time line)."""
+            """
+            Record a message of any other publisher apart, at the run's latest sim time.
+
+            A message of any other publisher: kept apart at the run's latest sim time (its own
+            stamp may be anything and must not shape the recording's time line).
+            """
             self.bag.write_foreign(self._info[topic][0], self.sim_now, data, gid)
 
         def _description(self, data: bytes):
             from rclpy.serialization import deserialize_message
             from std_msgs.msg import String
+
             if self.encoder is not None:
                 return
             self.encoder = viewer.ViewerEncoder(deserialize_message(data, String).data)
-            self.bag.write(viewer.TF_STATIC_TOPIC, self.sim_now, self.encoder.static_tf(self.sim_now))
+            self.bag.write(
+                viewer.TF_STATIC_TOPIC, self.sim_now, self.encoder.static_tf(self.sim_now)
+            )
             pending, self._pending_motion = self._pending_motion, []
             for d, ty in pending:
                 self._motion(d, ty)
@@ -348,6 +481,7 @@ def make_recorder_node(out_dir, *, namespace: str = "", topic_table=None, depth:
                 self._pending_motion.append((data, msgtype))
                 return
             from rclpy.serialization import deserialize_message
+
             m = deserialize_message(data, T.message_class(msgtype))
             for topic, t, raw in self.encoder.motion(m):
                 self.bag.write(topic, t, raw)
@@ -375,22 +509,38 @@ def make_recorder_node(out_dir, *, namespace: str = "", topic_table=None, depth:
             arr = DiagnosticArray()
             arr.header.stamp = self.get_clock().now().to_msg()
             # counts under the names the run uses (the runner waits on them)
-            vals = [KeyValue(key=(ns + t) if ns and t.startswith("/") and not t.startswith(ns + "/") else t,
-                             value=str(n)) for t, n in self.bag.counts.items()]
+            vals = [
+                KeyValue(
+                    key=(ns + t) if ns and t.startswith("/") and not t.startswith(ns + "/") else t,
+                    value=str(n),
+                )
+                for t, n in self.bag.counts.items()
+            ]
             vals.append(KeyValue(key="closed", value=str(self.bag.closed).lower()))
-            arr.status = [DiagnosticStatus(level=DiagnosticStatus.OK, name="metastable_recorder",
-                                           message=str(self.bag.path), hardware_id="metastable_recorder",
-                                           values=vals)]
+            arr.status = [
+                DiagnosticStatus(
+                    level=DiagnosticStatus.OK,
+                    name="metastable_recorder",
+                    message=str(self.bag.path),
+                    hardware_id="metastable_recorder",
+                    values=vals,
+                )
+            ]
             self.pub_status.publish(arr)
 
         def matched(self) -> int:
-            """Number of recorded topics with at least one matched publisher."""
+            """Return how many recorded topics have at least one matched publisher."""
             return sum(1 for _, s in self.subs if s.get_publisher_count() > 0)
 
         def close(self):
             if not self.bag.closed:
                 self.poll()
-                for _, topic, data, gid in self._pending:  # still unknown at the end: not the run's
+                for (
+                    _,
+                    topic,
+                    data,
+                    gid,
+                ) in self._pending:  # still unknown at the end: not the run's
                     self._record_foreign(topic, data, gid)
                 self._pending = []
                 self._wall_custom()
@@ -406,31 +556,53 @@ def make_recorder_node(out_dir, *, namespace: str = "", topic_table=None, depth:
 
 
 def drain(executor, node, quiet_s: float = 0.3, max_s: float = 5.0) -> None:
-    """Keep spinning until no message arrived for ``quiet_s`` (at most ``max_s``). A recorder that
-    has received nothing yet while a publisher is matched waits up to ``max_s`` for the first
-    message (transient-local history still on its way after a late match)."""
+    """
+    Keep spinning until no message arrived for ``quiet_s`` (at most ``max_s``).
+
+    A recorder that has received nothing yet while a publisher is matched waits up to ``max_s`` for
+    the first message (transient-local history still on its way after a late match).
+    """
     start = time.monotonic()
     end = start + max_s
 
     def waiting_for_first() -> bool:
         return not any(node.bag.counts.values()) and node.matched() > 0
 
-    while time.monotonic() < end and (time.monotonic() - max(node.last_message, start) < quiet_s
-                                      or waiting_for_first()):
+    while time.monotonic() < end and (
+        time.monotonic() - max(node.last_message, start) < quiet_s or waiting_for_first()
+    ):
         executor.spin_once(timeout_sec=0.02)
 
 
 def parse_args(argv):
-    ap = argparse.ArgumentParser(prog="metastable-record", description=__doc__.splitlines()[0])
+    ap = argparse.ArgumentParser(prog="metastable-record",
+                                 description=__doc__.strip().splitlines()[0])
     ap.add_argument("out", help="bag directory to create (must not exist)")
-    ap.add_argument("--namespace", default="", help="namespace of the run whose loop topics are recorded")
+    ap.add_argument(
+        "--namespace", default="", help="namespace of the run whose loop topics are recorded"
+    )
     ap.add_argument("--qos-depth", type=int, default=T.STEP_QOS_DEPTH)
-    ap.add_argument("--flush-period", type=float, default=0.1, help="longest time between flushes [s]")
-    ap.add_argument("--custom", action="append", default=[], metavar="KEY=VALUE",
-                    help="custom_data entry of metadata.yaml (repeatable)")
-    ap.add_argument("--trust-dir", default="", help="trust folder of the run (metastable_launch.provenance): only "
-                    "the publishers listed there are the run's own; others are recorded as foreign")
-    ap.add_argument("--expect", default="", help="comma-separated node names whose trust files complete the list")
+    ap.add_argument(
+        "--flush-period", type=float, default=0.1, help="longest time between flushes [s]"
+    )
+    ap.add_argument(
+        "--custom",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="custom_data entry of metadata.yaml (repeatable)",
+    )
+    ap.add_argument(
+        "--trust-dir",
+        default="",
+        help="trust folder of the run (metastable_launch.provenance): only "
+        "the publishers listed there are the run's own; others are recorded as foreign",
+    )
+    ap.add_argument(
+        "--expect",
+        default="",
+        help="comma-separated node names whose trust files complete the list",
+    )
     return ap.parse_args(argv)
 
 
@@ -453,22 +625,35 @@ def main(args=None) -> int:
     rc = 0
     try:
         from rclpy.experimental import EventsExecutor
+
         ex = EventsExecutor()
         trust = None
         if opts.trust_dir:
             trust = provenance.TrustList(opts.trust_dir, [n for n in opts.expect.split(",") if n])
-        node = make_recorder_node(opts.out, namespace=opts.namespace, depth=opts.qos_depth,
-                                  flush_period_s=opts.flush_period, custom_data=custom, trust=trust)
+        node = make_recorder_node(
+            opts.out,
+            namespace=opts.namespace,
+            depth=opts.qos_depth,
+            flush_period_s=opts.flush_period,
+            custom_data=custom,
+            trust=trust,
+        )
         if opts.trust_dir:
-            provenance.write_trust_file(node, opts.trust_dir)  # the runner trusts the recorder's status
+            provenance.write_trust_file(
+                node, opts.trust_dir
+            )  # the runner trusts the recorder's status
         ex.add_node(node)
         while stop["sig"] is None and rclpy.ok():
             ex.spin_once(timeout_sec=0.1)
         drain(ex, node)
     except OSError as exc:  # a full or read-only disk: what is flushed so far stays readable
         from metastable.safeio import os_error_line
-        print(f"metastable-record: error: {os_error_line(exc)}; the chunks written so far are kept "
-              "(metastable inspect --recover)", file=sys.stderr)
+
+        print(
+            f"metastable-record: error: {os_error_line(exc)}; the chunks written so far are kept "
+            "(metastable inspect --recover)",
+            file=sys.stderr,
+        )
         rc = 2
     except Exception as exc:  # noqa: BLE001
         print(f"metastable-record: {type(exc).__name__}: {exc}", file=sys.stderr)
@@ -478,9 +663,12 @@ def main(args=None) -> int:
             try:
                 node.close()
                 node.publish_status()
-            except Exception as exc:  # noqa: BLE001 - e.g. the disk is still full: one line, keep the rest
+            except Exception as exc:  # noqa: BLE001 - e.g. the disk is still full: one line
                 if rc == 0:
-                    print(f"metastable-record: closing the bag failed: {type(exc).__name__}: {exc}", file=sys.stderr)
+                    print(
+                        f"metastable-record: closing the bag failed: {type(exc).__name__}: {exc}",
+                        file=sys.stderr,
+                    )
                     rc = 2 if isinstance(exc, OSError) else 1
             finally:
                 node.destroy_node()

@@ -1,4 +1,19 @@
-"""metastable replay: publish a walk recording back onto live ROS topics, paced by its sim time.
+# Copyright 2026 metastable developers
+#
+# Licensed under the Apache License, Version 2.0 (the "License");
+# you may not use this file except in compliance with the License.
+# You may obtain a copy of the License at
+#
+#     http://www.apache.org/licenses/LICENSE-2.0
+#
+# Unless required by applicable law or agreed to in writing, software
+# distributed under the License is distributed on an "AS IS" BASIS,
+# WITHOUT WARRANTIES OR CONDITIONS OF ANY KIND, either express or implied.
+# See the License for the specific language governing permissions and
+# limitations under the License.
+
+"""
+metastable replay: publish a walk recording back onto live ROS topics, paced by its sim time.
 
 Every recorded message is published with its recorded bytes (rclpy publishes serialized CDR
 directly), in log-time order, under its recorded (stable) name -- or inside ``--namespace`` --
@@ -21,7 +36,7 @@ within --wait-timeout, 2 bad arguments or unreadable recording (one line on stde
 
 from __future__ import annotations
 
-import argparse
+
 import math
 import os
 import signal
@@ -32,12 +47,18 @@ from metastable.online import names
 
 from . import dds, topics as T
 
-LATCHED = tuple(t.recorded for t in (*names.LOOP_TOPICS, *names.VIEWER_TOPICS) if t.qos == "latched")
+LATCHED = tuple(
+    t.recorded for t in (*names.LOOP_TOPICS, *names.VIEWER_TOPICS) if t.qos == "latched"
+)
 
 
 def read_raw(path):
-    """(connections {topic: msgtype}, [(log_time_ns, topic, bytes)] sorted by log time), without
-    the messages of foreign publishers (/_foreign/...)."""
+    """
+    Read a recording for replay: its connections and its messages in log-time order.
+
+    (connections {topic: msgtype}, [(log_time_ns, topic, bytes)] sorted by log time), without
+    the messages of foreign publishers (/_foreign/...).
+    """
     from rosbags.highlevel import AnyReader
 
     from metastable.recording import FOREIGN_PREFIX, resolve_recording
@@ -54,12 +75,28 @@ def read_raw(path):
 def build_parser():
     from metastable.cli import OneLineParser  # a bad argument is one line and exit status 2
 
-    ap = OneLineParser(prog="metastable replay", description=__doc__.splitlines()[0])
+    ap = OneLineParser(prog="metastable replay", description=__doc__.strip().splitlines()[0])
     ap.add_argument("recording", help="bag directory, .mcap file or metastable-walk run folder")
-    ap.add_argument("--rate", type=float, default=1.0, help="sim seconds per wall second (0 = no pacing)")
-    ap.add_argument("--namespace", default="", help="publish inside this namespace (default: the recorded names)")
-    ap.add_argument("--clock-hz", type=float, default=100.0, help="extra /clock ticks per sim second (0 = only the recorded ones)")
-    ap.add_argument("--wait-subscribers", type=int, default=0, help="wait until every topic has this many subscribers")
+    ap.add_argument(
+        "--rate", type=float, default=1.0, help="sim seconds per wall second (0 = no pacing)"
+    )
+    ap.add_argument(
+        "--namespace",
+        default="",
+        help="publish inside this namespace (default: the recorded names)",
+    )
+    ap.add_argument(
+        "--clock-hz",
+        type=float,
+        default=100.0,
+        help="extra /clock ticks per sim second (0 = only the recorded ones)",
+    )
+    ap.add_argument(
+        "--wait-subscribers",
+        type=int,
+        default=0,
+        help="wait until every topic has this many subscribers",
+    )
     ap.add_argument("--wait-timeout", type=float, default=30.0, help="[s]")
     ap.add_argument("--topics", nargs="*", default=None, help="replay only these (recorded names)")
     ap.add_argument("--quiet", action="store_true")
@@ -68,10 +105,21 @@ def build_parser():
 
 def main(argv=None) -> int:
     a = build_parser().parse_args(sys.argv[1:] if argv is None else argv)
-    if not (math.isfinite(a.rate) and a.rate >= 0 and math.isfinite(a.clock_hz) and a.clock_hz >= 0
-            and math.isfinite(a.wait_timeout) and a.wait_timeout >= 0 and a.wait_subscribers >= 0):
-        print("metastable replay: error: --rate, --clock-hz, --wait-timeout and --wait-subscribers must be "
-              "finite and >= 0", file=sys.stderr)
+    if not (
+        math.isfinite(a.rate)
+        and a.rate >= 0
+        and math.isfinite(a.clock_hz)
+        and a.clock_hz >= 0
+        and math.isfinite(a.wait_timeout)
+        and a.wait_timeout >= 0
+        and a.wait_subscribers >= 0
+    ):
+        print(
+            "metastable replay: error: --rate, --clock-hz, --wait-timeout and --wait-subscribers "
+            "must be "
+            "finite and >= 0",
+            file=sys.stderr,
+        )
         return 2
     try:
         ns = T.validate_namespace(a.namespace)
@@ -79,14 +127,18 @@ def main(argv=None) -> int:
         print(f"metastable replay: error: {exc}", file=sys.stderr)
         return 2
     from metastable.recording import RecordingError
+
     try:
         types, msgs = read_raw(a.recording)
     except (RecordingError, OSError, ValueError) as exc:
         print(f"metastable replay: error: {exc}", file=sys.stderr)
         return 2
-    except Exception as exc:  # noqa: BLE001 - e.g. a truncated bag (use metastable inspect --recover)
-        print(f"metastable replay: error: {a.recording} is not a readable recording ({exc}); "
-              "an incomplete one can be rewritten with metastable inspect RECORDING --recover", file=sys.stderr)
+    except Exception as exc:  # noqa: BLE001 - e.g. a truncated bag (inspect --recover)
+        print(
+            f"metastable replay: error: {a.recording} is not a readable recording ({exc}); "
+            "an incomplete one can be rewritten with metastable inspect RECORDING --recover",
+            file=sys.stderr,
+        )
         return 2
     if a.topics is not None:
         msgs = [m for m in msgs if m[1] in a.topics]
@@ -108,32 +160,46 @@ def main(argv=None) -> int:
     rc = 0
     try:
         from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
-        keep_all = QoSProfile(reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.VOLATILE,
-                              history=HistoryPolicy.KEEP_ALL, depth=1)
+
+        keep_all = QoSProfile(
+            reliability=ReliabilityPolicy.RELIABLE,
+            durability=DurabilityPolicy.VOLATILE,
+            history=HistoryPolicy.KEEP_ALL,
+            depth=1,
+        )
         pubs = {}
         for topic, msgtype in types.items():
             qos = T.qos_profile("latched") if topic in LATCHED else keep_all
             pubs[topic] = node.create_publisher(T.message_class(msgtype), f"{ns}{topic}", qos)
-        clock_pub = pubs.get(names.CLOCK) or node.create_publisher(Clock, f"{ns}{names.CLOCK}", keep_all)
+        clock_pub = pubs.get(names.CLOCK) or node.create_publisher(
+            Clock, f"{ns}{names.CLOCK}", keep_all
+        )
         if a.wait_subscribers > 0:
             end = time.monotonic() + a.wait_timeout
             while any(p.get_subscription_count() < a.wait_subscribers for p in pubs.values()):
                 if time.monotonic() > end or stop["sig"] is not None:
                     if stop["sig"] is None:
-                        print(f"metastable replay: subscribers not matched within {a.wait_timeout:g} s",
-                              file=sys.stderr)
+                        print(
+                            f"metastable replay: subscribers not matched within "
+                            f"{a.wait_timeout:g} s",
+                            file=sys.stderr,
+                        )
                         rc = 1
                     return rc
                 rclpy.spin_once(node, timeout_sec=0.02)
         if not a.quiet:
-            print(f"[metastable replay] {len(msgs)} messages on {len(pubs)} topics, "
-                  f"{(msgs[-1][0] - msgs[0][0]) * 1e-9 if msgs else 0:.1f} s of sim time at rate {a.rate:g}",
-                  flush=True)
+            print(
+                f"[metastable replay] {len(msgs)} messages on {len(pubs)} topics, "
+                f"{(msgs[-1][0] - msgs[0][0]) * 1e-9 if msgs else 0:.1f} s of sim time "
+                f"at rate {a.rate:g}",
+                flush=True,
+            )
         t_sim0 = msgs[0][0] if msgs else 0
         t_wall0 = time.monotonic()
         tick = int(1e9 / a.clock_hz) if a.clock_hz > 0 else 0
         last_clock = None
         from builtin_interfaces.msg import Time
+
         for t, topic, data in msgs:
             if stop["sig"] is not None:
                 break
@@ -142,7 +208,9 @@ def main(argv=None) -> int:
                 if delay > 0:
                     time.sleep(delay)
             if tick and topic != names.CLOCK and (last_clock is None or t - last_clock >= tick):
-                clock_pub.publish(Clock(clock=Time(sec=t // 1_000_000_000, nanosec=t % 1_000_000_000)))
+                clock_pub.publish(
+                    Clock(clock=Time(sec=t // 1_000_000_000, nanosec=t % 1_000_000_000))
+                )
                 last_clock = t
             pubs[topic].publish(data)
             if topic == names.CLOCK:

@@ -1,4 +1,19 @@
-"""metastable-walk: run the closed loop (terrain, simulator, policy) and record it to MCAP.
+# Copyright 2026 metastable developers
+#
+# Licensed under the Apache License, Version 2.0 (the "License");
+# you may not use this file except in compliance with the License.
+# You may obtain a copy of the License at
+#
+#     http://www.apache.org/licenses/LICENSE-2.0
+#
+# Unless required by applicable law or agreed to in writing, software
+# distributed under the License is distributed on an "AS IS" BASIS,
+# WITHOUT WARRANTIES OR CONDITIONS OF ANY KIND, either express or implied.
+# See the License for the specific language governing permissions and
+# limitations under the License.
+
+"""
+metastable-walk: run the closed loop (terrain, simulator, policy) and record it to MCAP.
 
 Starts ``terrain_node``, ``switching_policy_node``, ``biped_sim_node`` and the recorder as separate
 processes (``--single-process``: all in this one), each with host-only DDS on its own domain
@@ -64,59 +79,138 @@ class RunError(Exception):
 # configuration
 # --------------------------------------------------------------------------------------------
 
+
 def build_parser():
     from metastable.cli import OneLineParser  # a bad argument is one line and exit status 2
 
-    ap = OneLineParser(prog="metastable-walk", description=__doc__.split("\n\n")[0],
-                       formatter_class=argparse.ArgumentDefaultsHelpFormatter)
-    ap.add_argument("--steps", type=int, default=1000, help="stop after this many successful steps (0 = no limit)")
-    ap.add_argument("--max-falls", type=int, default=100, help="stop after this many falls (0 = no limit)")
-    ap.add_argument("--no-reset-on-fall", action="store_true", help="end the run at the first fall")
-    ap.add_argument("--policy", default=None,
-                    help="policy table (.npz); default: $METASTABLE_POLICY, ./policies/default.npz, "
-                         "<repo>/policies/default.npz")
-    ap.add_argument("--mean-deg", type=float, default=None,
-                    help="terrain mean [deg] (default: the table's mean_deg, else 0)")
-    ap.add_argument("--sigma-deg", type=float, default=None,
-                    help="terrain standard deviation [deg] (default: the table's sigma_deg, else 1)")
+    ap = OneLineParser(
+        prog="metastable-walk",
+        description=__doc__.strip().split("\n\n")[0],
+        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+    )
+    ap.add_argument(
+        "--steps",
+        type=int,
+        default=1000,
+        help="stop after this many successful steps (0 = no limit)",
+    )
+    ap.add_argument(
+        "--max-falls", type=int, default=100, help="stop after this many falls (0 = no limit)"
+    )
+    ap.add_argument(
+        "--no-reset-on-fall", action="store_true", help="end the run at the first fall"
+    )
+    ap.add_argument(
+        "--policy",
+        default=None,
+        help="policy table (.npz); default: $METASTABLE_POLICY, ./policies/default.npz, "
+        "<repo>/policies/default.npz",
+    )
+    ap.add_argument(
+        "--mean-deg",
+        type=float,
+        default=None,
+        help="terrain mean [deg] (default: the table's mean_deg, else 0)",
+    )
+    ap.add_argument(
+        "--sigma-deg",
+        type=float,
+        default=None,
+        help="terrain standard deviation [deg] (default: the table's sigma_deg, else 1)",
+    )
     ap.add_argument("--discretisation", choices=("pdf", "cdf"), default="pdf")
     ap.add_argument("--seed", type=int, default=0, help="terrain seed")
-    ap.add_argument("--slope-file", default="", help="replay these slopes [deg] instead of drawing them")
-    ap.add_argument("--lookahead-noise-deg", type=float, default=0.0,
-                    help="Gaussian noise on the policy's lookahead only [deg]")
-    ap.add_argument("--gait-controller", type=int, choices=(1, 2), default=1,
-                    help="walks start from this controller's gait (metastable.gait.default_start_state)")
-    ap.add_argument("--gait-slope-deg", type=float, default=0.0,
-                    help="slope of that gait [deg] (the nearest valid gait towards the controller's home slope "
-                         "if it is invalid there)")
-    ap.add_argument("--model-config", default="table",
-                    help="'table' (the model the policy table was built for, else the default), "
-                         "'default', or a JSON file of ModelConfig options")
-    ap.add_argument("--no-speculate", action="store_true",
-                    help="the simulator waits for the choice before computing the step (no guess)")
-    ap.add_argument("--no-slopes-ahead", action="store_true",
-                    help="the simulator and the policy wait for the terrain's reply to every state "
-                         "(terrain/slope, terrain/lookahead) instead of reading terrain/slopes_ahead")
-    ap.add_argument("--real-time-factor", type=float, default=0.0,
-                    help="pace the walk: sim time runs at this multiple of wall time (1 = real time; 0 = as fast "
-                         "as possible)")
-    ap.add_argument("--live-viewer", action="store_true",
-                    help="the simulator also publishes joint_states, /tf and /tf_static live (with "
-                         "--real-time-factor: at the samples' sim times), for RViz/Foxglove watching the run")
-    ap.add_argument("--motion-rate", type=float, default=100.0,
-                    help="sample each step's swing phase at this rate of sim time [Hz] for /biped/motion and the "
-                         "recording's /joint_states and /tf (0 = none)")
-    ap.add_argument("--far-factor", type=float, default=1.0, help="far-from-mesh threshold in units of d_max")
-    ap.add_argument("--out", default=None, help="run folder (default runs/walk-<time>-<pid>); the bag is <out>/bag")
-    ap.add_argument("--domain-id", type=int, default=None,
-                    help="ROS_DOMAIN_ID (0..101; default: $ROS_DOMAIN_ID if set, else derived from the pid)")
-    ap.add_argument("--namespace", default=None,
-                    help="ROS namespace of the run's nodes and topics (default /walk_<pid>: runs sharing a "
-                         "domain stay apart; '/' = the root namespace)")
+    ap.add_argument(
+        "--slope-file", default="", help="replay these slopes [deg] instead of drawing them"
+    )
+    ap.add_argument(
+        "--lookahead-noise-deg",
+        type=float,
+        default=0.0,
+        help="Gaussian noise on the policy's lookahead only [deg]",
+    )
+    ap.add_argument(
+        "--gait-controller",
+        type=int,
+        choices=(1, 2),
+        default=1,
+        help="walks start from this controller's gait (metastable.gait.default_start_state)",
+    )
+    ap.add_argument(
+        "--gait-slope-deg",
+        type=float,
+        default=0.0,
+        help="slope of that gait [deg] (the nearest valid gait towards the controller's home "
+        "slope "
+        "if it is invalid there)",
+    )
+    ap.add_argument(
+        "--model-config",
+        default="table",
+        help="'table' (the model the policy table was built for, else the default), "
+        "'default', or a JSON file of ModelConfig options",
+    )
+    ap.add_argument(
+        "--no-speculate",
+        action="store_true",
+        help="the simulator waits for the choice before computing the step (no guess)",
+    )
+    ap.add_argument(
+        "--no-slopes-ahead",
+        action="store_true",
+        help="the simulator and the policy wait for the terrain's reply to every state "
+        "(terrain/slope, terrain/lookahead) instead of reading terrain/slopes_ahead",
+    )
+    ap.add_argument(
+        "--real-time-factor",
+        type=float,
+        default=0.0,
+        help="pace the walk: sim time runs at this multiple of wall time (1 = real time; "
+        "0 = as fast "
+        "as possible)",
+    )
+    ap.add_argument(
+        "--live-viewer",
+        action="store_true",
+        help="the simulator also publishes joint_states, /tf and /tf_static live (with "
+        "--real-time-factor: at the samples' sim times), for RViz/Foxglove watching the run",
+    )
+    ap.add_argument(
+        "--motion-rate",
+        type=float,
+        default=100.0,
+        help="sample each step's swing phase at this rate of sim time [Hz] for /biped/motion "
+        "and the "
+        "recording's /joint_states and /tf (0 = none)",
+    )
+    ap.add_argument(
+        "--far-factor", type=float, default=1.0, help="far-from-mesh threshold in units of d_max"
+    )
+    ap.add_argument(
+        "--out",
+        default=None,
+        help="run folder (default runs/walk-<time>-<pid>); the bag is <out>/bag",
+    )
+    ap.add_argument(
+        "--domain-id",
+        type=int,
+        default=None,
+        help="ROS_DOMAIN_ID (0..101; default: $ROS_DOMAIN_ID if set, else derived from the pid)",
+    )
+    ap.add_argument(
+        "--namespace",
+        default=None,
+        help="ROS namespace of the run's nodes and topics (default /walk_<pid>: runs sharing a "
+        "domain stay apart; '/' = the root namespace)",
+    )
     ap.add_argument("--single-process", action="store_true", help="run all nodes in this process")
     ap.add_argument("--executor", choices=("events", "single"), default="events")
-    ap.add_argument("--timeout", type=float, default=0.0, help="give up after this many seconds (0 = never)")
-    ap.add_argument("--discovery-timeout", type=float, default=60.0, help="seconds allowed for discovery")
+    ap.add_argument(
+        "--timeout", type=float, default=0.0, help="give up after this many seconds (0 = never)"
+    )
+    ap.add_argument(
+        "--discovery-timeout", type=float, default=60.0, help="seconds allowed for discovery"
+    )
     ap.add_argument("--json", action="store_true", help="print the summary as JSON")
     ap.add_argument("--quiet", action="store_true", help="no progress lines")
     return ap
@@ -131,12 +225,21 @@ def resolve_config(a) -> dict:
     if not (math.isfinite(a.real_time_factor) and 0 <= a.real_time_factor <= 1e6):
         raise RunError(f"--real-time-factor must be within [0, 1e6], got {a.real_time_factor:g}")
     if not (math.isfinite(a.motion_rate) and 0 <= a.motion_rate <= MAX_MOTION_RATE_HZ):
-        raise RunError(f"--motion-rate must be within [0, {MAX_MOTION_RATE_HZ:g}] Hz, got {a.motion_rate:g}")
+        raise RunError(
+            f"--motion-rate must be within [0, {MAX_MOTION_RATE_HZ:g}] Hz, got {a.motion_rate:g}"
+        )
     if a.steps == 0 and a.max_falls == 0 and not a.no_reset_on_fall:
         raise RunError("the run needs an end: --steps, --max-falls or --no-reset-on-fall")
     if not -10.0 <= a.gait_slope_deg <= 10.0 or not math.isfinite(a.gait_slope_deg):
         raise RunError(f"--gait-slope-deg must be within [-10, 10], got {a.gait_slope_deg:g}")
-    for name in ("mean_deg", "sigma_deg", "lookahead_noise_deg", "far_factor", "timeout", "discovery_timeout"):
+    for name in (
+        "mean_deg",
+        "sigma_deg",
+        "lookahead_noise_deg",
+        "far_factor",
+        "timeout",
+        "discovery_timeout",
+    ):
         v = getattr(a, name)
         if v is not None and not math.isfinite(v):
             raise RunError(f"--{name.replace('_', '-')} must be a finite number, got {v}")
@@ -145,7 +248,9 @@ def resolve_config(a) -> dict:
     if a.sigma_deg is not None and not 0.0 <= a.sigma_deg <= 10.0:
         raise RunError(f"--sigma-deg must be within [0, 10], got {a.sigma_deg:g}")
     if not 0.0 <= a.lookahead_noise_deg <= 10.0:
-        raise RunError(f"--lookahead-noise-deg must be within [0, 10], got {a.lookahead_noise_deg:g}")
+        raise RunError(
+            f"--lookahead-noise-deg must be within [0, 10], got {a.lookahead_noise_deg:g}"
+        )
     if not a.far_factor > 0 or a.timeout < 0 or not a.discovery_timeout > 0:
         raise RunError("--far-factor and --discovery-timeout must be > 0, --timeout >= 0")
     if not 0 <= a.seed <= 2**31 - 1:
@@ -163,32 +268,46 @@ def resolve_config(a) -> dict:
     meta = agent.metadata
     try:
         mean = a.mean_deg if a.mean_deg is not None else float(meta.get("mean_deg", 0.0) or 0.0)
-        sigma = a.sigma_deg if a.sigma_deg is not None else float(meta.get("sigma_deg", 1.0) or 1.0)
+        sigma = (
+            a.sigma_deg if a.sigma_deg is not None else float(meta.get("sigma_deg", 1.0) or 1.0)
+        )
     except (TypeError, ValueError):
-        raise RunError(f"policy table {policy}: mean_deg/sigma_deg in its metadata are not numbers; "
-                       "give --mean-deg and --sigma-deg") from None
-    if not (math.isfinite(mean) and -10 <= mean <= 10 and math.isfinite(sigma) and 0 <= sigma <= 10):
+        raise RunError(
+            f"policy table {policy}: mean_deg/sigma_deg in its metadata are not numbers; "
+            "give --mean-deg and --sigma-deg"
+        ) from None
+    if not (
+        math.isfinite(mean) and -10 <= mean <= 10 and math.isfinite(sigma) and 0 <= sigma <= 10
+    ):
         raise RunError(f"terrain N({mean:g}, {sigma:g}^2) deg is outside [-10, 10] x [0, 10]")
     if a.model_config == "table":
         mc = meta.get("model_config")
         model_json = json.dumps(mc, sort_keys=True) if isinstance(mc, dict) else ""
         if model_json:
             from metastable.config import ModelConfig
+
             try:
                 ModelConfig.from_dict(mc)
             except (TypeError, ValueError) as exc:
-                raise RunError(f"the policy table's model_config is not usable here: {exc} "
-                               "(use --model-config default or a JSON file)") from None
+                raise RunError(
+                    f"the policy table's model_config is not usable here: {exc} "
+                    "(use --model-config default or a JSON file)"
+                ) from None
     elif a.model_config == "default":
         model_json = ""
     else:
         from metastable.config import ModelConfig
         from metastable.safeio import PathError, check_input_file
+
         try:
             check_input_file(a.model_config, "--model-config file")
-            model_json = json.dumps(ModelConfig.from_file(a.model_config).to_dict(), sort_keys=True)
+            model_json = json.dumps(
+                ModelConfig.from_file(a.model_config).to_dict(), sort_keys=True
+            )
         except UnicodeDecodeError:
-            raise RunError(f"--model-config file {a.model_config} is not text (not UTF-8 JSON)") from None
+            raise RunError(
+                f"--model-config file {a.model_config} is not text (not UTF-8 JSON)"
+            ) from None
         except (PathError, ValueError, TypeError) as exc:
             raise RunError(str(exc)) from None
     if a.slope_file:
@@ -197,42 +316,76 @@ def resolve_config(a) -> dict:
         except ValueError as exc:
             raise RunError(str(exc)) from None
     try:
-        online.TerrainStream(mean, sigma, a.seed, lookahead_noise_deg=a.lookahead_noise_deg,
-                             discretisation=a.discretisation)
+        online.TerrainStream(
+            mean,
+            sigma,
+            a.seed,
+            lookahead_noise_deg=a.lookahead_noise_deg,
+            discretisation=a.discretisation,
+        )
     except ValueError as exc:
         raise RunError(str(exc)) from None
     return {
-        "terrain_node": {"mean_deg": float(mean), "sigma_deg": float(sigma), "seed": int(a.seed),
-                         "discretisation": a.discretisation,
-                         "slope_file": str(Path(a.slope_file).resolve()) if a.slope_file else "",
-                         "lookahead_noise_deg": float(a.lookahead_noise_deg), "qos_depth": T.STEP_QOS_DEPTH,
-                         "ahead_steps": 0 if a.no_slopes_ahead else 512},
-        "switching_policy_node": {"policy_path": str(policy.resolve()), "far_factor": float(a.far_factor),
-                                  "qos_depth": T.STEP_QOS_DEPTH, "slopes_ahead": not a.no_slopes_ahead},
-        "biped_sim_node": {"gait_controller": int(a.gait_controller), "gait_slope_deg": float(a.gait_slope_deg),
-                           "model_config_json": model_json, "max_steps": int(a.steps),
-                           "max_falls": int(a.max_falls), "reset_on_fall": not a.no_reset_on_fall,
-                           "expected_state_subscribers": 2, "expected_step_info_subscribers": 3, "start_timeout_s": float(a.discovery_timeout),
-                           "speculate": not a.no_speculate, "motion_rate_hz": float(a.motion_rate),
-                           "slopes_ahead": not a.no_slopes_ahead, "live_viewer": bool(a.live_viewer),
-                           "real_time_factor": float(a.real_time_factor),
-                           "qos_depth": T.STEP_QOS_DEPTH},
+        "terrain_node": {
+            "mean_deg": float(mean),
+            "sigma_deg": float(sigma),
+            "seed": int(a.seed),
+            "discretisation": a.discretisation,
+            "slope_file": str(Path(a.slope_file).resolve()) if a.slope_file else "",
+            "lookahead_noise_deg": float(a.lookahead_noise_deg),
+            "qos_depth": T.STEP_QOS_DEPTH,
+            "ahead_steps": 0 if a.no_slopes_ahead else 512,
+        },
+        "switching_policy_node": {
+            "policy_path": str(policy.resolve()),
+            "far_factor": float(a.far_factor),
+            "qos_depth": T.STEP_QOS_DEPTH,
+            "slopes_ahead": not a.no_slopes_ahead,
+        },
+        "biped_sim_node": {
+            "gait_controller": int(a.gait_controller),
+            "gait_slope_deg": float(a.gait_slope_deg),
+            "model_config_json": model_json,
+            "max_steps": int(a.steps),
+            "max_falls": int(a.max_falls),
+            "reset_on_fall": not a.no_reset_on_fall,
+            "expected_state_subscribers": 2,
+            "expected_step_info_subscribers": 3,
+            "start_timeout_s": float(a.discovery_timeout),
+            "speculate": not a.no_speculate,
+            "motion_rate_hz": float(a.motion_rate),
+            "slopes_ahead": not a.no_slopes_ahead,
+            "live_viewer": bool(a.live_viewer),
+            "real_time_factor": float(a.real_time_factor),
+            "qos_depth": T.STEP_QOS_DEPTH,
+        },
     }
 
 
 def recording_custom_data(params: dict) -> dict:
-    """custom_data of the bag: the model the walk used (every ModelConfig field, so the recording
-    alone can be re-simulated) and the parameters of every node."""
+    """
+    Return the custom_data of the bag: the walk's model and every node's parameters.
+
+    custom_data of the bag: the model the walk used (every ModelConfig field, so the recording
+    alone can be re-simulated) and the parameters of every node.
+    """
     from metastable.config import DEFAULT_CONFIG, ModelConfig
+
     mj = params["biped_sim_node"].get("model_config_json", "")
     config = ModelConfig.from_dict(json.loads(mj)) if mj else DEFAULT_CONFIG
-    return {"model_config": json.dumps(config.to_dict(), sort_keys=True),
-            "params": json.dumps(params, sort_keys=True)}
+    return {
+        "model_config": json.dumps(config.to_dict(), sort_keys=True),
+        "params": json.dumps(params, sort_keys=True),
+    }
 
 
 def write_params_yaml(params: dict, path: Path, namespace: str = "") -> Path:
-    """A ROS 2 parameters file keyed by fully qualified node names (JSON is valid YAML; strings stay
-    strings)."""
+    """
+    Write a ROS 2 parameters file of every node's parameters; return its path.
+
+    A ROS 2 parameters file keyed by fully qualified node names (JSON is valid YAML; strings stay
+    strings).
+    """
     doc = {f"{namespace}/{node}": {"ros__parameters": p} for node, p in params.items()}
     path.write_text(json.dumps(doc, indent=2) + "\n")
     return path
@@ -242,12 +395,17 @@ def write_params_yaml(params: dict, path: Path, namespace: str = "") -> Path:
 # the run
 # --------------------------------------------------------------------------------------------
 
+
 class Monitor:
     """The runner's own node: watches walk statistics and the recorder's counts."""
 
     def __init__(self, namespace: str = "", context=None, trust=None):
-        """``trust``: the run's own publishers (provenance.TrustList); walk statistics and recorder
-        counts of any other publisher are ignored (a forged "done" must not end the run)."""
+        """
+        Create the monitor node of the run in ``namespace``.
+
+        ``trust``: the run's own publishers (provenance.TrustList); walk statistics and recorder
+        counts of any other publisher are ignored (a forged "done" must not end the run).
+        """
         import rclpy
         from diagnostic_msgs.msg import DiagnosticArray
 
@@ -265,10 +423,27 @@ class Monitor:
         self._tap = provenance.GidTap()
         self._tap_node = rclpy.create_node(f"metastable_walk_{os.getpid()}_tap", context=context)
         self._subs = [
-            (self._tap_node.create_subscription(DiagnosticArray, self.stats_topic, lambda _m: None,
-                                                T.qos_profile("step"), raw=True), self._on_stats),
-            (self._tap_node.create_subscription(DiagnosticArray, T.resolve(T.RECORDER_STATUS, self.ns),
-                                                lambda _m: None, T.qos_profile("diagnostics"), raw=True), self._on_recorder)]
+            (
+                self._tap_node.create_subscription(
+                    DiagnosticArray,
+                    self.stats_topic,
+                    lambda _m: None,
+                    T.qos_profile("step"),
+                    raw=True,
+                ),
+                self._on_stats,
+            ),
+            (
+                self._tap_node.create_subscription(
+                    DiagnosticArray,
+                    T.resolve(T.RECORDER_STATUS, self.ns),
+                    lambda _m: None,
+                    T.qos_profile("diagnostics"),
+                    raw=True,
+                ),
+                self._on_recorder,
+            ),
+        ]
 
     def poll(self) -> None:
         """Handle the waiting messages of the run's own publishers (others are counted only)."""
@@ -301,7 +476,9 @@ class Monitor:
     def _on_recorder(self, msg):
         for st in msg.status:
             kv = {v.key: v.value for v in st.values}
-            self.recorder_counts = {k: int(v) for k, v in kv.items() if k.startswith("/") and v.isdigit()}
+            self.recorder_counts = {
+                k: int(v) for k, v in kv.items() if k.startswith("/") and v.isdigit()
+            }
             self.recorder_closed = kv.get("closed") == "true"
 
     def decisions_done(self) -> int | None:
@@ -318,8 +495,12 @@ class Monitor:
         return bool(c) and all(c.get(t, 0) >= n for t in loop) and c.get(self.stats_topic, 0) >= 1
 
     def recorder_lags(self) -> bool:
-        """The recorder holds states whose inputs (slopes, choice, mesh distance) it lacks, beyond
-        the step in flight: it has not (yet) matched the terrain's or the policy's publishers."""
+        """
+        Return whether the recorder lacks inputs of states it holds.
+
+        The recorder holds states whose inputs (slopes, choice, mesh distance) it lacks, beyond
+        the step in flight: it has not (yet) matched the terrain's or the policy's publishers.
+        """
         c = self.recorder_counts
         n = c.get(self.state_topic, 0)
         inputs = [T.resolve(t, self.ns) for t in STEP_INPUTS]
@@ -337,7 +518,11 @@ def run(a) -> int:
     except RunError as exc:
         print(f"metastable-walk: error: {exc}", file=sys.stderr)
         return exc.code
-    out = Path(a.out) if a.out else Path("runs") / f"walk-{time.strftime('%Y%m%d-%H%M%S')}-{os.getpid()}"
+    out = (
+        Path(a.out)
+        if a.out
+        else Path("runs") / f"walk-{time.strftime('%Y%m%d-%H%M%S')}-{os.getpid()}"
+    )
     bag = out / "bag"
     if bag.exists():
         print(f"metastable-walk: error: {bag} exists already", file=sys.stderr)
@@ -345,6 +530,7 @@ def run(a) -> int:
     logs = out / "logs"
     trust_dir = out / "trust"
     from metastable.safeio import PathError, check_output_dir, os_error_line
+
     try:
         check_output_dir(out, "--out folder")
         logs.mkdir(exist_ok=True)
@@ -387,6 +573,7 @@ def run(a) -> int:
 
     old = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
     import rclpy
+
     rclpy.init(signal_handler_options=rclpy.signals.SignalHandlerOptions.NO, domain_id=domain)
     procs: dict[str, subprocess.Popen] = {}
     inproc = []
@@ -395,21 +582,40 @@ def run(a) -> int:
     exit_codes: dict = {}
     t_start = time.monotonic()
     try:
-        trust = (provenance.TrustList(checked=True) if a.single_process   # filled in by _start_in_process
-                 else provenance.TrustList(trust_dir, (*LOOP_NODES, RECORDER_NODE)))
+        trust = (
+            provenance.TrustList(checked=True)
+            if a.single_process  # filled in by _start_in_process
+            else provenance.TrustList(trust_dir, (*LOOP_NODES, RECORDER_NODE))
+        )
         monitor = Monitor(ns, trust=trust)
         from rclpy.experimental import EventsExecutor
         from rclpy.executors import SingleThreadedExecutor
+
         ex = EventsExecutor() if a.executor == "events" else SingleThreadedExecutor()
         ex.add_node(monitor.node)
-        _say(a, f"domain {domain}, namespace {ns or '/'}, policy {params['switching_policy_node']['policy_path']}, "
-                f"out {out}")
+        _say(
+            a,
+            f"domain {domain}, namespace {ns or '/'}, "
+            f"policy {params['switching_policy_node']['policy_path']}, "
+            f"out {out}",
+        )
         if a.single_process:
             inproc = _start_in_process(params, bag, a, ex, ns, trust, monitor)
         else:
-            procs = _start_processes(params_file, bag, env, logs, a, ns, trust_dir, recording_custom_data(params))
-        (out / "pids.json").write_text(json.dumps({"runner": os.getpid(), "domain_id": domain, "namespace": ns,
-                                                   **{n: p.pid for n, p in procs.items()}}) + "\n")
+            procs = _start_processes(
+                params_file, bag, env, logs, a, ns, trust_dir, recording_custom_data(params)
+            )
+        (out / "pids.json").write_text(
+            json.dumps(
+                {
+                    "runner": os.getpid(),
+                    "domain_id": domain,
+                    "namespace": ns,
+                    **{n: p.pid for n, p in procs.items()},
+                }
+            )
+            + "\n"
+        )
         rc = _supervise(a, ex, monitor, procs, stop, t_start)
     except RunError as exc:
         print(f"metastable-walk: error: {exc}", file=sys.stderr)
@@ -420,16 +626,22 @@ def run(a) -> int:
     except Exception as exc:  # noqa: BLE001 - e.g. a node's callback failing in --single-process
         if os.environ.get("METASTABLE_TRACEBACK"):
             import traceback
+
             traceback.print_exc()
         print(f"metastable-walk: error: {type(exc).__name__}: {exc}", file=sys.stderr)
         rc = 1
     finally:
-        codes = _stop_all(procs, inproc, settle=lambda: _settle(ex, monitor) if monitor is not None else None)
+        codes = _stop_all(
+            procs, inproc, settle=lambda: _settle(ex, monitor) if monitor is not None else None
+        )
         exit_codes.update(codes)
         for name, code in codes.items():
             if code not in (0, None) and rc == 0 and stop["sig"] is None:
-                print(f"metastable-walk: {name} exited with code {code} (log: {logs / (name + '.log')})",
-                      file=sys.stderr)
+                print(
+                    f"metastable-walk: {name} exited with code {code} "
+                    f"(log: {logs / (name + '.log')})",
+                    file=sys.stderr,
+                )
                 rc = 1
         if monitor is not None:
             monitor.close()
@@ -437,8 +649,16 @@ def run(a) -> int:
         for s, h in old.items():
             signal.signal(s, h)
         janitor.clean(exiting=True)
-    return _report(a, out, bag, rc, stop, time.monotonic() - t_start, exit_codes,
-                   foreign_status=monitor.foreign if monitor is not None else 0)
+    return _report(
+        a,
+        out,
+        bag,
+        rc,
+        stop,
+        time.monotonic() - t_start,
+        exit_codes,
+        foreign_status=monitor.foreign if monitor is not None else 0,
+    )
 
 
 def _start_processes(params_file, bag, env, logs, a, ns, trust_dir, custom=None) -> dict:
@@ -446,8 +666,17 @@ def _start_processes(params_file, bag, env, logs, a, ns, trust_dir, custom=None)
     for name, module in NODE_MODULES.items():
         args = [sys.executable, "-m", module]
         if name == "recorder":
-            args += [str(bag), "--qos-depth", str(T.STEP_QOS_DEPTH), "--namespace", ns,
-                     "--trust-dir", str(trust_dir), "--expect", ",".join(LOOP_NODES)]
+            args += [
+                str(bag),
+                "--qos-depth",
+                str(T.STEP_QOS_DEPTH),
+                "--namespace",
+                ns,
+                "--trust-dir",
+                str(trust_dir),
+                "--expect",
+                ",".join(LOOP_NODES),
+            ]
             for k, v in (custom or {}).items():
                 args += ["--custom", f"{k}={v}"]
             args += ["--ros-args"]
@@ -455,9 +684,17 @@ def _start_processes(params_file, bag, env, logs, a, ns, trust_dir, custom=None)
             args += ["--executor", a.executor]
             args += ["--ros-args", "--params-file", str(params_file), *T.ros_remap_args(ns)]
         fh = open(logs / f"{name}.log", "wb")
-        procs[name] = subprocess.Popen(args, env=env, stdin=subprocess.DEVNULL, stdout=fh, stderr=subprocess.STDOUT,
-                                       preexec_fn=pdeathsig_preexec(signal.SIGTERM, nice=RECORDER_NICE if name == "recorder" else 0),
-                                       process_group=0)
+        procs[name] = subprocess.Popen(
+            args,
+            env=env,
+            stdin=subprocess.DEVNULL,
+            stdout=fh,
+            stderr=subprocess.STDOUT,
+            preexec_fn=pdeathsig_preexec(
+                signal.SIGTERM, nice=RECORDER_NICE if name == "recorder" else 0
+            ),
+            process_group=0,
+        )
         fh.close()
     return procs
 
@@ -478,15 +715,19 @@ def _start_in_process(params, bag, a, ex, ns, trust, monitor) -> list:
         return k
 
     try:
-        loop_nodes = [SwitchingPolicyNode(**kw(params["switching_policy_node"])),
-                      TerrainNode(**kw(params["terrain_node"])),
-                      BipedSimNode(**kw(params["biped_sim_node"]))]
+        loop_nodes = [
+            SwitchingPolicyNode(**kw(params["switching_policy_node"])),
+            TerrainNode(**kw(params["terrain_node"])),
+            BipedSimNode(**kw(params["biped_sim_node"])),
+        ]
         # the run's own publishers, known before the recorder subscribes (what the nodes published
         # while starting -- /robot_description, the first slopes ahead -- reaches it later, as
         # transient-local history)
         for n in loop_nodes:
             trust.gids.update(provenance.node_publisher_gids(n))
-        rec = make_recorder_node(bag, namespace=ns, trust=trust, custom_data=recording_custom_data(params))
+        rec = make_recorder_node(
+            bag, namespace=ns, trust=trust, custom_data=recording_custom_data(params)
+        )
         trust.gids.update(provenance.node_publisher_gids(rec))
         nodes = [rec, *loop_nodes]
     except (ValueError, RuntimeError) as exc:
@@ -508,7 +749,9 @@ def _supervise(a, ex, monitor, procs, stop, t_start) -> int:
             return 0
         for name, p in procs.items():
             if p.poll() is not None:
-                raise RunError(f"{name} exited with code {p.returncode} before the walk ended", code=1)
+                raise RunError(
+                    f"{name} exited with code {p.returncode} before the walk ended", code=1
+                )
         n_state = monitor.recorder_counts.get(monitor.state_topic, 0)
         if t_first is None and n_state > 0:
             t_first = time.monotonic()
@@ -517,31 +760,44 @@ def _supervise(a, ex, monitor, procs, stop, t_start) -> int:
         now = time.monotonic()
         if n_done is not None:
             if monitor.recorder_has(n_done):
-                _say(a, f"walk finished: {monitor.done['total_steps']} steps, {monitor.done['total_falls']} falls")
+                _say(
+                    a,
+                    f"walk finished: {monitor.done['total_steps']} steps, "
+                    f"{monitor.done['total_falls']} falls",
+                )
                 return 0
             t_done = t_done or now
             if now - t_done > RECORDER_GRACE_S:
-                raise RunError(f"the walk finished ({n_done} decisions) but the recorder holds only "
-                               f"{monitor.recorder_counts.get(monitor.state_topic, 0)} states after "
-                               f"{RECORDER_GRACE_S:g} s", code=1)
+                raise RunError(
+                    f"the walk finished ({n_done} decisions) but the recorder holds only "
+                    f"{monitor.recorder_counts.get(monitor.state_topic, 0)} states after "
+                    f"{RECORDER_GRACE_S:g} s",
+                    code=1,
+                )
         if a.timeout and now - t_start > a.timeout:
             _say(a, f"timeout after {a.timeout:g} s: stopping")
             return 1
         if t_first is None and now - t_start > a.discovery_timeout + 30:
-            raise RunError("the walk did not start (discovery or startup failed); see the logs", code=1)
+            raise RunError(
+                "the walk did not start (discovery or startup failed); see the logs", code=1
+            )
         if not a.quiet and now - last > 2.0:
             last = now
             _say(a, f"{n_state} decisions recorded")
 
 
-def _settle(ex, monitor, quiet_s: float = 0.3, max_s: float = 3.0, catch_up_s: float = 15.0) -> None:
-    """Spin until the recorder's counts have not changed for ``quiet_s`` (at most ``max_s``).
+def _settle(
+    ex, monitor, quiet_s: float = 0.3, max_s: float = 3.0, catch_up_s: float = 15.0
+) -> None:
+    """
+    Spin until the recorder's counts have not changed for ``quiet_s`` (at most ``max_s``).
 
     While the recorder lacks the terrain's or the policy's messages for the states it holds
     (``Monitor.recorder_lags``: discovery between the recorder and that node is still under way,
     0.3-2.5 s and more under load; a walk stopped early by a signal can end before it), it waits
     up to ``catch_up_s``: once matched, the node's transient-local history arrives, but only while
-    the node still runs, and the terrain and the policy are stopped after this."""
+    the node still runs, and the terrain and the policy are stopped after this.
+    """
     start = time.monotonic()
     last, since = dict(monitor.recorder_counts), start
     while True:
@@ -558,11 +814,17 @@ def _settle(ex, monitor, quiet_s: float = 0.3, max_s: float = 3.0, catch_up_s: f
 
 
 def _stop_all(procs: dict, inproc: list, settle=None) -> dict:
-    """Stop in dependency order: the simulator (no new step starts), then -- once the step in
-    flight has been answered and recorded (``settle``) -- terrain and policy, the recorder last."""
+    """
+    Stop the run's processes in dependency order; return their exit codes.
+
+    Stop in dependency order: the simulator (no new step starts), then -- once the step in
+    flight has been answered and recorded (``settle``) -- terrain and policy, the recorder last.
+    """
     codes = {}
     if "biped_sim_node" in procs:
-        codes["biped_sim_node"] = stop_process(procs["biped_sim_node"], signal.SIGINT, timeout=10.0)
+        codes["biped_sim_node"] = stop_process(
+            procs["biped_sim_node"], signal.SIGINT, timeout=10.0
+        )
         if settle is not None:
             settle()
     rest = [n for n in ("terrain_node", "switching_policy_node") if n in procs]
@@ -595,31 +857,55 @@ def _report(a, out, bag, rc, stop, wall, exit_codes, foreign_status: int = 0) ->
         print(f"metastable-walk: the recording could not be read: {exc}", file=sys.stderr)
         return rc or 1
     except OSError as exc:
-        print(f"metastable-walk: the recording could not be read: {os_error_line(exc)}", file=sys.stderr)
+        print(
+            f"metastable-walk: the recording could not be read: {os_error_line(exc)}",
+            file=sys.stderr,
+        )
         return rc or 1
     s = recording.summary(tab)
-    s.update({"recording": str(bag), "exit_code": rc, "run_wall_time_s": wall, "node_exit_codes": exit_codes,
-              "stopped_by_signal": signal.Signals(stop["sig"]).name if stop["sig"] else None,
-              "foreign_status_messages": int(foreign_status)})
-    try:  # atomically: a full disk leaves no empty or half summary.json, and the bag stays as recorded
+    s.update(
+        {
+            "recording": str(bag),
+            "exit_code": rc,
+            "run_wall_time_s": wall,
+            "node_exit_codes": exit_codes,
+            "stopped_by_signal": signal.Signals(stop["sig"]).name if stop["sig"] else None,
+            "foreign_status_messages": int(foreign_status),
+        }
+    )
+    # atomically: a full disk leaves no empty or half summary.json, the bag stays as recorded
+    try:
         atomic_write_text(out / "summary.json", json.dumps(s, indent=2) + "\n")
     except OSError as exc:
-        print(f"metastable-walk: error: cannot write the summary: {os_error_line(exc, out / 'summary.json')}; "
-              f"the recording {bag} is kept", file=sys.stderr)
+        print(
+            "metastable-walk: error: cannot write the summary: "
+            f"{os_error_line(exc, out / 'summary.json')}; "
+            f"the recording {bag} is kept",
+            file=sys.stderr,
+        )
         return 2
     if a.json:
         print(json.dumps(s, indent=2))
     else:
         lat = s["decision_latency_mean_ms"]
-        print(f"steps {s['steps']}  falls {s['falls']}  walks {s['walks']}  decisions {s['decisions']}\n"
-              f"steps/s {s['steps_per_s']:.1f} (wall {s['wall_time_s']:.2f} s, sim {s['sim_time_s']:.1f} s)\n"
-              f"controller usage  1: {s['controller_usage']['1']}  2: {s['controller_usage']['2']}\n"
-              f"decision latency  mean {lat:.3f} ms  p50 {s['decision_latency_p50_ms']:.3f} ms  "
-              f"p99 {s['decision_latency_p99_ms']:.3f} ms\n"
-              f"far from mesh {s['far_from_mesh']}  fall reasons {s['fall_reasons'] or '-'}\n"
-              + (f"foreign messages (not the run's publishers; recorded apart, not counted above) "
-                 f"{s['foreign_messages']}\n" if s.get("foreign_messages") else "") +
-              f"recording {bag}" + ("" if s["complete_recording"] else " (incomplete)"))
+        print(
+            f"steps {s['steps']}  falls {s['falls']}  walks {s['walks']}  "
+            f"decisions {s['decisions']}\n"
+            f"steps/s {s['steps_per_s']:.1f} (wall {s['wall_time_s']:.2f} s, "
+            f"sim {s['sim_time_s']:.1f} s)\n"
+            f"controller usage  1: {s['controller_usage']['1']}  2: {s['controller_usage']['2']}\n"
+            f"decision latency  mean {lat:.3f} ms  p50 {s['decision_latency_p50_ms']:.3f} ms  "
+            f"p99 {s['decision_latency_p99_ms']:.3f} ms\n"
+            f"far from mesh {s['far_from_mesh']}  fall reasons {s['fall_reasons'] or '-'}\n"
+            + (
+                f"foreign messages (not the run's publishers; recorded apart, not counted above) "
+                f"{s['foreign_messages']}\n"
+                if s.get("foreign_messages")
+                else ""
+            )
+            + f"recording {bag}"
+            + ("" if s["complete_recording"] else " (incomplete)")
+        )
     if rc == 0 and stop["sig"] is None and not s["complete_recording"]:
         return 1
     return rc

@@ -1,8 +1,24 @@
-"""Helpers for tests that start real nodes: a private ROS graph per test, child processes, waits.
+# Copyright 2026 metastable developers
+#
+# Licensed under the Apache License, Version 2.0 (the "License");
+# you may not use this file except in compliance with the License.
+# You may obtain a copy of the License at
+#
+#     http://www.apache.org/licenses/LICENSE-2.0
+#
+# Unless required by applicable law or agreed to in writing, software
+# distributed under the License is distributed on an "AS IS" BASIS,
+# WITHOUT WARRANTIES OR CONDITIONS OF ANY KIND, either express or implied.
+# See the License for the specific language governing permissions and
+# limitations under the License.
+
+"""
+Helpers for tests that start real nodes: a private ROS graph per test, child processes, waits.
 
 Every graph gets its own ROS_DOMAIN_ID (derived from the pid and a counter), host-only DDS
 (metastable_launch.dds) and a temporary ROS_LOG_DIR; /dev/shm files its processes leave are
-removed at the end. Import the fixture in a conftest.py: ``from metastable_launch.testing import ros_graph``.
+removed at the end. Import the fixture in a conftest.py:
+``from metastable_launch.testing import ros_graph``.
 """
 
 from __future__ import annotations
@@ -25,7 +41,7 @@ _counter = itertools.count()
 
 
 class RosGraph:
-    """A test's private graph: a node in the test process plus child processes on the same domain."""
+    """A test's private graph: a node in the test process plus child processes on its domain."""
 
     def __init__(self, domain_id: int, log_dir: str):
         import rclpy
@@ -37,8 +53,11 @@ class RosGraph:
         self.env = dds.dds_env(domain_id, log_dir)
         dds.apply_dds_env(domain_id, log_dir)  # for this process's own participant
         self.context = Context()
-        rclpy.init(context=self.context, domain_id=domain_id,
-                   signal_handler_options=rclpy.signals.SignalHandlerOptions.NO)
+        rclpy.init(
+            context=self.context,
+            domain_id=domain_id,
+            signal_handler_options=rclpy.signals.SignalHandlerOptions.NO,
+        )
         self.node = rclpy.create_node(f"test_probe_{os.getpid()}", context=self.context)
         self.executor = SingleThreadedExecutor(context=self.context)
         self.executor.add_node(self.node)
@@ -47,14 +66,20 @@ class RosGraph:
 
     # -- processes ---------------------------------------------------------------------------
     def start(self, args, name: str | None = None, env: dict | None = None) -> subprocess.Popen:
-        """Start a child (stdout+stderr to a log file); killed with the test process (PDEATHSIG)."""
+        """Start a child (output to a log file); it is killed with the test process (PDEATHSIG)."""
         name = name or Path(str(args[0])).name
         log = Path(self.log_dir) / f"{name}-{len(self.procs)}.log"
         fh = open(log, "wb")
         args = [script_path(str(args[0]))] + [str(a) for a in args[1:]]
-        p = subprocess.Popen(args, env=env or self.env, stdout=fh, stderr=subprocess.STDOUT,
-                             stdin=subprocess.DEVNULL, preexec_fn=pdeathsig_preexec(signal.SIGTERM),
-                             cwd=self.log_dir)
+        p = subprocess.Popen(
+            args,
+            env=env or self.env,
+            stdout=fh,
+            stderr=subprocess.STDOUT,
+            stdin=subprocess.DEVNULL,
+            preexec_fn=pdeathsig_preexec(signal.SIGTERM),
+            cwd=self.log_dir,
+        )
         fh.close()
         p.log_path = log
         self.procs.append(p)
@@ -62,7 +87,9 @@ class RosGraph:
         return p
 
     def start_module(self, module: str, *args, name: str | None = None, env: dict | None = None):
-        return self.start([sys.executable, "-m", module, *args], name=name or module.split(".")[0], env=env)
+        return self.start(
+            [sys.executable, "-m", module, *args], name=name or module.split(".")[0], env=env
+        )
 
     @staticmethod
     def output(proc) -> str:
@@ -96,6 +123,7 @@ class RosGraph:
 
     def close(self) -> None:
         import rclpy
+
         for p in self.procs:
             if p.poll() is None:
                 self.stop(p, signal.SIGINT, timeout=10)
@@ -116,7 +144,7 @@ def _session_shm_janitor():
 
 @pytest.fixture
 def ros_graph(_session_shm_janitor):
-    """A private ROS graph for one test (own domain id, host-only DDS, temporary log dir)."""
+    """Give one test a private ROS graph (own domain id, host-only DDS, temporary log dir)."""
     janitor = dds.ShmJanitor()
     domain = dds.domain_id_for(os.getpid(), offset=7 * next(_counter))
     with tempfile.TemporaryDirectory(prefix="metastable-rostest-") as log_dir:

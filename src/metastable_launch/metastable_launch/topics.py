@@ -1,4 +1,19 @@
-"""The topics of the step loop, their types and QoS, resolved in a run's namespace.
+# Copyright 2026 metastable developers
+#
+# Licensed under the Apache License, Version 2.0 (the "License");
+# you may not use this file except in compliance with the License.
+# You may obtain a copy of the License at
+#
+#     http://www.apache.org/licenses/LICENSE-2.0
+#
+# Unless required by applicable law or agreed to in writing, software
+# distributed under the License is distributed on an "AS IS" BASIS,
+# WITHOUT WARRANTIES OR CONDITIONS OF ANY KIND, either express or implied.
+# See the License for the specific language governing permissions and
+# limitations under the License.
+
+"""
+The topics of the step loop, their types and QoS, resolved in a run's namespace.
 
 The nodes use relative names (``biped/pre_impact_state`` ...) plus the conventional absolute
 ``/clock`` and ``/diagnostics``. ``metastable-walk`` starts every node of a run in its own
@@ -25,7 +40,11 @@ def validate_namespace(ns: str) -> str:
     if ns and not ns.startswith("/"):
         ns = "/" + ns
     for part in ns.split("/")[1:]:
-        if not part or not (part[0].isalpha() or part[0] == "_") or not all(c.isalnum() or c == "_" for c in part):
+        if (
+            not part
+            or not (part[0].isalpha() or part[0] == "_")
+            or not all(c.isalnum() or c == "_" for c in part)
+        ):
             raise ValueError(f"invalid ROS namespace {ns!r}")
     return ns
 
@@ -36,8 +55,13 @@ def resolve(name: str, namespace: str = "") -> str:
 
 
 def recorded_name(topic: str, namespace: str = "") -> str:
-    """The stable name a topic of the run in ``namespace`` is recorded under (the root-namespace
-    name: ``/walk_4711/biped/fall`` -> ``/biped/fall``), so that saved viewer layouts keep working."""
+    """
+    Return the stable (root-namespace) name a topic of the run is recorded under.
+
+    The stable name a topic of the run in ``namespace`` is recorded under (the root-namespace
+    name: ``/walk_4711/biped/fall`` -> ``/biped/fall``), so that saved viewer layouts keep
+    working.
+    """
     ns = validate_namespace(namespace)
     if ns and topic.startswith(ns + "/"):
         return topic[len(ns):]
@@ -61,8 +85,9 @@ def ros_remap_args(namespace: str) -> list:
 
 
 def message_class(msgtype: str):
-    """The Python class of 'pkg/msg/Type'."""
+    """Return the Python class of 'pkg/msg/Type'."""
     import importlib
+
     pkg, _, name = msgtype.split("/")
     return getattr(importlib.import_module(f"{pkg}.msg"), name)
 

@@ -1,3 +1,17 @@
+# Copyright 2026 metastable developers
+#
+# Licensed under the Apache License, Version 2.0 (the "License");
+# you may not use this file except in compliance with the License.
+# You may obtain a copy of the License at
+#
+#     http://www.apache.org/licenses/LICENSE-2.0
+#
+# Unless required by applicable law or agreed to in writing, software
+# distributed under the License is distributed on an "AS IS" BASIS,
+# WITHOUT WARRANTIES OR CONDITIONS OF ANY KIND, either express or implied.
+# See the License for the specific language governing permissions and
+# limitations under the License.
+
 """DDS environment, /dev/shm janitor and the no-orphans process start (no ROS graph needed)."""
 
 from __future__ import annotations
@@ -15,15 +29,21 @@ from metastable_launch import dds, procs
 
 
 def test_dds_env_keeps_discovery_on_this_host(tmp_path):
-    env = dds.dds_env(17, tmp_path / "log", base={"PATH": "/bin", "ROS_STATIC_PEERS": "10.0.0.1",
-                                                    "ROS_DOMAIN_ID": "233"})
+    env = dds.dds_env(
+        17,
+        tmp_path / "log",
+        base={"PATH": "/bin", "ROS_STATIC_PEERS": "10.0.0.1", "ROS_DOMAIN_ID": "233"},
+    )
     assert env["ROS_AUTOMATIC_DISCOVERY_RANGE"] == "LOCALHOST"
     assert env["FASTDDS_BUILTIN_TRANSPORTS"] == "SHM"
     assert env["ROS_DOMAIN_ID"] == "17" and "ROS_STATIC_PEERS" not in env
     assert (tmp_path / "log").is_dir() and env["ROS_LOG_DIR"] == str(tmp_path / "log")
     dds.check_env(env)
-    for bad in ({**env, "FASTDDS_BUILTIN_TRANSPORTS": "UDPv4"}, {**env, "ROS_DOMAIN_ID": "233"},
-                {k: v for k, v in env.items() if k != "ROS_LOG_DIR"}):
+    for bad in (
+        {**env, "FASTDDS_BUILTIN_TRANSPORTS": "UDPv4"},
+        {**env, "ROS_DOMAIN_ID": "233"},
+        {k: v for k, v in env.items() if k != "ROS_LOG_DIR"},
+    ):
         with pytest.raises((RuntimeError, ValueError)):
             dds.check_env(bad)
 
@@ -40,28 +60,43 @@ def test_janitor_removes_only_new_unheld_fastdds_files(tmp_path):
     (tmp_path / "fastrtps_old").write_bytes(b"x")
     (tmp_path / "someone_else").write_bytes(b"x")
     j = dds.ShmJanitor(tmp_path)
-    for name in ("fastrtps_0123abcd", "fastrtps_0123abcd_el", "sem.fastrtps_port7411_mutex", "not_dds"):
+    for name in (
+        "fastrtps_0123abcd",
+        "fastrtps_0123abcd_el",
+        "sem.fastrtps_port7411_mutex",
+        "not_dds",
+    ):
         (tmp_path / name).write_bytes(b"x")
     held = tmp_path / "fastrtps_held"
     held.write_bytes(b"x")
     with open(held, "rb"):  # a live process (this one) holds it: it stays
         removed = j.clean()
-    assert sorted(removed) == ["fastrtps_0123abcd", "fastrtps_0123abcd_el", "sem.fastrtps_port7411_mutex"]
-    assert sorted(p.name for p in tmp_path.iterdir()) == ["fastrtps_held", "fastrtps_old", "not_dds",
-                                                           "someone_else"]
+    assert sorted(removed) == [
+        "fastrtps_0123abcd",
+        "fastrtps_0123abcd_el",
+        "sem.fastrtps_port7411_mutex",
+    ]
+    assert sorted(p.name for p in tmp_path.iterdir()) == [
+        "fastrtps_held",
+        "fastrtps_old",
+        "not_dds",
+        "someone_else",
+    ]
 
 
 def test_children_die_with_their_parent(tmp_path):
-    """A middle process starts a child with PR_SET_PDEATHSIG and is SIGKILLed: the child goes too."""
+    """A middle process starts a child with PR_SET_PDEATHSIG, is SIGKILLed: the child goes too."""
     script = tmp_path / "middle.py"
-    script.write_text(textwrap.dedent(f"""
+    script.write_text(
+        textwrap.dedent(f"""
         import subprocess, sys, signal, time
         sys.path.insert(0, {str(os.path.dirname(os.path.dirname(procs.__file__)))!r})
         from metastable_launch.procs import pdeathsig_preexec
         p = subprocess.Popen(["sleep", "60"], preexec_fn=pdeathsig_preexec(signal.SIGTERM))
         print(p.pid, flush=True)
         time.sleep(60)
-    """))
+    """)
+    )
     middle = subprocess.Popen([sys.executable, str(script)], stdout=subprocess.PIPE, text=True)
     child = int(middle.stdout.readline())
     assert os.path.exists(f"/proc/{child}")
@@ -75,13 +110,22 @@ def test_children_die_with_their_parent(tmp_path):
         except OSError:
             break
         time.sleep(0.05)
-    alive = os.path.exists(f"/proc/{child}") and open(f"/proc/{child}/stat").read().split(")")[-1].split()[0] != "Z"
+    alive = (
+        os.path.exists(f"/proc/{child}")
+        and open(f"/proc/{child}/stat").read().split(")")[-1].split()[0] != "Z"
+    )
     assert not alive, "the grandchild outlived its SIGKILLed parent"
 
 
 def test_stop_process_escalates(tmp_path):
-    p = subprocess.Popen([sys.executable, "-c", "import signal, time; signal.signal(signal.SIGINT, signal.SIG_IGN); "
-                          "signal.signal(signal.SIGTERM, signal.SIG_IGN); time.sleep(60)"])
+    p = subprocess.Popen(
+        [
+            sys.executable,
+            "-c",
+            "import signal, time; signal.signal(signal.SIGINT, signal.SIG_IGN); "
+            "signal.signal(signal.SIGTERM, signal.SIG_IGN); time.sleep(60)",
+        ]
+    )
     time.sleep(0.3)
     t0 = time.monotonic()
     assert procs.stop_process(p, signal.SIGINT, timeout=0.5) == -signal.SIGKILL

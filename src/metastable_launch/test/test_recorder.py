@@ -1,3 +1,17 @@
+# Copyright 2026 metastable developers
+#
+# Licensed under the Apache License, Version 2.0 (the "License");
+# you may not use this file except in compliance with the License.
+# You may obtain a copy of the License at
+#
+#     http://www.apache.org/licenses/LICENSE-2.0
+#
+# Unless required by applicable law or agreed to in writing, software
+# distributed under the License is distributed on an "AS IS" BASIS,
+# WITHOUT WARRANTIES OR CONDITIONS OF ANY KIND, either express or implied.
+# See the License for the specific language governing permissions and
+# limitations under the License.
+
 """The MCAP recorder: schemas, wire bytes, readers (rosbags, mcap_ros2), crash safety."""
 
 from __future__ import annotations
@@ -31,8 +45,10 @@ def test_schemas_parse_and_match_the_type_hashes():
 
 def _publishers(g):
     qos = T.qos_profile("step")
-    return (g.node.create_publisher(JointState, T.STATE_TOPIC, qos),
-            g.node.create_publisher(Vector3Stamped, "/terrain/slope", qos))
+    return (
+        g.node.create_publisher(JointState, T.STATE_TOPIC, qos),
+        g.node.create_publisher(Vector3Stamped, "/terrain/slope", qos),
+    )
 
 
 def _publish_steps(pubs, start, n):
@@ -41,8 +57,12 @@ def _publish_steps(pubs, start, n):
         h = JointState().header
         h.stamp = Time(sec=gi, nanosec=123)
         h.frame_id = online.format_step_id(gi, 0, gi)
-        m = JointState(header=h, name=list(online.JOINT_NAMES), position=[0.1 * gi] * 5,
-                       velocity=[-0.01 * gi] * 5)
+        m = JointState(
+            header=h,
+            name=list(online.JOINT_NAMES),
+            position=[0.1 * gi] * 5,
+            velocity=[-0.01 * gi] * 5,
+        )
         ps.publish(m)
         sl = Vector3Stamped(header=h)
         sl.vector.x = math.radians(0.25 * (gi % 9))
@@ -50,7 +70,9 @@ def _publish_steps(pubs, start, n):
 
 
 def _wait_matched(g, pubs):
-    g.spin_until(lambda: all(p.get_subscription_count() >= 1 for p in pubs), 30, "the recorder to subscribe")
+    g.spin_until(
+        lambda: all(p.get_subscription_count() >= 1 for p in pubs), 30, "the recorder to subscribe"
+    )
 
 
 @pytest.mark.ros
@@ -58,7 +80,9 @@ def test_recorder_writes_a_bag_rosbags_and_mcap_ros2_read(ros_graph, tmp_path):
     g = ros_graph
     bag = tmp_path / "bag"
     pubs = _publishers(g)
-    rec = g.start_module("metastable_launch.recorder", str(bag), "--custom", "run=test", name="rec")
+    rec = g.start_module(
+        "metastable_launch.recorder", str(bag), "--custom", "run=test", name="rec"
+    )
     _wait_matched(g, pubs)
     _publish_steps(pubs, 0, 300)
     g.spin_for(0.5)
@@ -76,6 +100,7 @@ def test_recorder_writes_a_bag_rosbags_and_mcap_ros2_read(ros_graph, tmp_path):
 
     # the bag as rosbag2 describes it
     from rosbags.rosbag2 import Reader
+
     with Reader(bag) as r:
         assert r.message_count == 600
         conns = {c.topic: c for c in r.connections}
@@ -84,6 +109,7 @@ def test_recorder_writes_a_bag_rosbags_and_mcap_ros2_read(ros_graph, tmp_path):
     # mcap_ros2 decodes the same messages; chunks are zstd, profile ros2
     from mcap.reader import make_reader
     from mcap_ros2.reader import read_ros2_messages
+
     f = next(bag.glob("*.mcap"))
     states = [m.ros_msg for m in read_ros2_messages(f, topics=[T.STATE_TOPIC])]
     assert len(states) == 300 and list(states[5].position) == [0.1 * 5] * 5

@@ -1,4 +1,19 @@
-"""What every node of the step loop shares: stamp keys, parameter declarations, error reports.
+# Copyright 2026 metastable developers
+#
+# Licensed under the Apache License, Version 2.0 (the "License");
+# you may not use this file except in compliance with the License.
+# You may obtain a copy of the License at
+#
+#     http://www.apache.org/licenses/LICENSE-2.0
+#
+# Unless required by applicable law or agreed to in writing, software
+# distributed under the License is distributed on an "AS IS" BASIS,
+# WITHOUT WARRANTIES OR CONDITIONS OF ANY KIND, either express or implied.
+# See the License for the specific language governing permissions and
+# limitations under the License.
+
+"""
+What every node of the step loop shares: stamp keys, parameter declarations, error reports.
 
 :class:`LoopNode` is the base class of ``terrain_node``, ``biped_sim_node`` and
 ``switching_policy_node``; :func:`stamp_key` is the join key of a step's messages.
@@ -15,7 +30,8 @@ from .loop import qos_profile
 
 
 def stamp_key(header) -> int:
-    """Return a header's stamp as integer nanoseconds [ns]: the join key of one step's messages.
+    """
+    Return a header's stamp as integer nanoseconds [ns]: the join key of one step's messages.
 
     Parameters
     ----------
@@ -26,13 +42,16 @@ def stamp_key(header) -> int:
     -------
     int
         ``sec * 10**9 + nanosec``.
+
     """
     return join_ns(header.stamp.sec, header.stamp.nanosec)
 
 
-def descriptor(description: str, *, float_range=None, int_range=None,
-               read_only: bool = True) -> ParameterDescriptor:
-    """Return a ParameterDescriptor with a description and an optional range.
+def descriptor(
+    description: str, *, float_range=None, int_range=None, read_only: bool = True
+) -> ParameterDescriptor:
+    """
+    Return a ParameterDescriptor with a description and an optional range.
 
     Parameters
     ----------
@@ -48,19 +67,25 @@ def descriptor(description: str, *, float_range=None, int_range=None,
     Returns
     -------
     rcl_interfaces.msg.ParameterDescriptor
+
     """
     kw = dict(description=description, read_only=read_only)
     if float_range is not None:
-        kw['floating_point_range'] = [FloatingPointRange(from_value=float(float_range[0]),
-                                                         to_value=float(float_range[1]), step=0.0)]
+        kw['floating_point_range'] = [
+            FloatingPointRange(
+                from_value=float(float_range[0]), to_value=float(float_range[1]), step=0.0
+            )
+        ]
     if int_range is not None:
-        kw['integer_range'] = [IntegerRange(from_value=int(int_range[0]),
-                                            to_value=int(int_range[1]), step=1)]
+        kw['integer_range'] = [
+            IntegerRange(from_value=int(int_range[0]), to_value=int(int_range[1]), step=1)
+        ]
     return ParameterDescriptor(**kw)
 
 
 class LoopNode(Node):
-    """A node of the step loop: declares described parameters and reports bad input.
+    """
+    A node of the step loop: declares described parameters and reports bad input.
 
     Parameters
     ----------
@@ -75,22 +100,38 @@ class LoopNode(Node):
         Inputs rejected so far (each reported by :meth:`_error`).
     pub_diag : rclpy.publisher.Publisher
         The node's /diagnostics publisher.
+
     """
 
     def __init__(self, name: str, **kwargs):
         super().__init__(name, **kwargs)
         self.errors = 0
-        self.pub_diag = self.create_publisher(DiagnosticArray, names.DIAGNOSTICS,
-                                              qos_profile('diagnostics'))
+        self.pub_diag = self.create_publisher(
+            DiagnosticArray, names.DIAGNOSTICS, qos_profile('diagnostics')
+        )
 
-    def declare(self, name: str, default, description: str, *, float_range=None,
-                int_range=None, read_only: bool = True):
+    def declare(
+        self,
+        name: str,
+        default,
+        description: str,
+        *,
+        float_range=None,
+        int_range=None,
+        read_only: bool = True,
+    ):
         """Declare a parameter with its description and range (see :func:`descriptor`)."""
-        return self.declare_parameter(name, default, descriptor(
-            description, float_range=float_range, int_range=int_range, read_only=read_only))
+        return self.declare_parameter(
+            name,
+            default,
+            descriptor(
+                description, float_range=float_range, int_range=int_range, read_only=read_only
+            ),
+        )
 
     def _error(self, text: str, header=None) -> None:
-        """Log an input error and publish it on /diagnostics (level ERROR, the step's stamp).
+        """
+        Log an input error and publish it on /diagnostics (level ERROR, the step's stamp).
 
         Parameters
         ----------
@@ -98,16 +139,23 @@ class LoopNode(Node):
             What was wrong and what the node did about it.
         header : std_msgs.msg.Header, optional
             Header of the offending message: its frame and stamp [ns] go into the status values.
+
         """
         self.errors += 1
         self.get_logger().error(text)
         arr = DiagnosticArray()
         arr.header.stamp = self.get_clock().now().to_msg()
-        st = DiagnosticStatus(level=DiagnosticStatus.ERROR, name=f'{self.get_name()}: input',
-                              message=text, hardware_id=self.get_name())
+        st = DiagnosticStatus(
+            level=DiagnosticStatus.ERROR,
+            name=f'{self.get_name()}: input',
+            message=text,
+            hardware_id=self.get_name(),
+        )
         if header is not None:
-            st.values = [KeyValue(key='frame_id', value=str(header.frame_id)),
-                         KeyValue(key='stamp_ns', value=str(stamp_key(header)))]
+            st.values = [
+                KeyValue(key='frame_id', value=str(header.frame_id)),
+                KeyValue(key='stamp_ns', value=str(stamp_key(header))),
+            ]
         arr.status = [st]
         try:
             self.pub_diag.publish(arr)

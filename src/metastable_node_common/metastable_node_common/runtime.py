@@ -1,4 +1,19 @@
-"""The life of a metastable node process: arguments, signals, executor, spin loop, shutdown.
+# Copyright 2026 metastable developers
+#
+# Licensed under the Apache License, Version 2.0 (the "License");
+# you may not use this file except in compliance with the License.
+# You may obtain a copy of the License at
+#
+#     http://www.apache.org/licenses/LICENSE-2.0
+#
+# Unless required by applicable law or agreed to in writing, software
+# distributed under the License is distributed on an "AS IS" BASIS,
+# WITHOUT WARRANTIES OR CONDITIONS OF ANY KIND, either express or implied.
+# See the License for the specific language governing permissions and
+# limitations under the License.
+
+"""
+The life of a metastable node process: arguments, signals, executor, spin loop, shutdown.
 
 Facts of rclpy 7.1 from pip on this machine that shape it (see docs/ros.md):
 
@@ -44,12 +59,14 @@ def stop_requested() -> bool:
 
 
 def make_executor(kind: str):
-    """Return an executor: ``"events"`` (EventsExecutor, lowest latency) or ``"single"``.
+    """
+    Return an executor: ``"events"`` (EventsExecutor, lowest latency) or ``"single"``.
 
     Raises
     ------
     ValueError
         For any other kind (MultiThreadedExecutor stalls 50-350 ms here: not for the loop).
+
     """
     if kind == 'events':
         from rclpy.experimental import EventsExecutor
@@ -61,7 +78,8 @@ def make_executor(kind: str):
 
 
 def spin(ex, timeout_s: float = SPIN_TIMEOUT_S) -> None:
-    """Spin ``ex`` until SIGINT/SIGTERM or until the context shuts down.
+    """
+    Spin ``ex`` until SIGINT/SIGTERM or until the context shuts down.
 
     Parameters
     ----------
@@ -69,6 +87,7 @@ def spin(ex, timeout_s: float = SPIN_TIMEOUT_S) -> None:
         With the node(s) added.
     timeout_s : float
         Longest wait of one ``spin_once`` [s]: how late a signal is noticed at most.
+
     """
     while rclpy.ok() and not _STOP:
         ex.spin_once(timeout_sec=timeout_s)
@@ -76,15 +95,20 @@ def spin(ex, timeout_s: float = SPIN_TIMEOUT_S) -> None:
 
 def _parse_args(prog: str, description: str, argv):
     ap = argparse.ArgumentParser(prog=prog, description=description)
-    ap.add_argument('--executor', choices=('events', 'single'), default='events',
-                    help='rclpy executor: EventsExecutor (default, lowest latency) or '
-                         'SingleThreadedExecutor')
+    ap.add_argument(
+        '--executor',
+        choices=('events', 'single'),
+        default='events',
+        help='rclpy executor: EventsExecutor (default, lowest latency) or SingleThreadedExecutor',
+    )
     return ap.parse_args(argv)
 
 
-def run_node(prog: str, description: str, node_factory, args=None,
-             config_errors: tuple = (ValueError,)) -> int:
-    """Run one node to completion and return the process exit code.
+def run_node(
+    prog: str, description: str, node_factory, args=None, config_errors: tuple = (ValueError,)
+) -> int:
+    """
+    Run one node to completion and return the process exit code.
 
     Parameters
     ----------
@@ -105,6 +129,7 @@ def run_node(prog: str, description: str, node_factory, args=None,
         0: stopped by SIGINT/SIGTERM or finished (a node may end itself with
         ``SystemExit(code)``); 2: malformed arguments, or ``node_factory`` raised one of
         ``config_errors`` (reported in one line). Other errors propagate (a bug).
+
     """
     argv = sys.argv if args is None else args
     try:
@@ -119,6 +144,7 @@ def run_node(prog: str, description: str, node_factory, args=None,
     try:
         node = node_factory()
         from .provenance import write_trust_file
+
         write_trust_file(node)  # $METASTABLE_TRUST_DIR: the runner learns the publisher GIDs
         if not _STOP:
             ex = make_executor(opts.executor)

@@ -1,3 +1,17 @@
+# Copyright 2026 metastable developers
+#
+# Licensed under the Apache License, Version 2.0 (the "License");
+# you may not use this file except in compliance with the License.
+# You may obtain a copy of the License at
+#
+#     http://www.apache.org/licenses/LICENSE-2.0
+#
+# Unless required by applicable law or agreed to in writing, software
+# distributed under the License is distributed on an "AS IS" BASIS,
+# WITHOUT WARRANTIES OR CONDITIONS OF ANY KIND, either express or implied.
+# See the License for the specific language governing permissions and
+# limitations under the License.
+
 """run_node without a ROS graph: argument errors and configuration errors exit 2 in one line."""
 
 import os
@@ -25,9 +39,17 @@ def _env():
     return env
 
 
-@pytest.mark.parametrize("extra,msg", [([], "parameter seed must be >= 0"), (["--executor", "bogus"], "invalid choice")])
+@pytest.mark.parametrize(
+    "extra,msg", [([], "parameter seed must be >= 0"), (["--executor", "bogus"], "invalid choice")]
+)
 def test_run_node_exits_2_with_one_line(extra, msg):
-    p = subprocess.run([sys.executable, "-c", CODE, *extra], capture_output=True, text=True, timeout=120, env=_env())
+    p = subprocess.run(
+        [sys.executable, "-c", CODE, *extra],
+        capture_output=True,
+        text=True,
+        timeout=120,
+        env=_env(),
+    )
     assert p.returncode == 2 and msg in p.stderr
 
 

@@ -1,4 +1,19 @@
-"""switching_policy_node: the controller for each step, from an offline policy table.
+# Copyright 2026 metastable developers
+#
+# Licensed under the Apache License, Version 2.0 (the "License");
+# you may not use this file except in compliance with the License.
+# You may obtain a copy of the License at
+#
+#     http://www.apache.org/licenses/LICENSE-2.0
+#
+# Unless required by applicable law or agreed to in writing, software
+# distributed under the License is distributed on an "AS IS" BASIS,
+# WITHOUT WARRANTIES OR CONDITIONS OF ANY KIND, either express or implied.
+# See the License for the specific language governing permissions and
+# limitations under the License.
+
+"""
+switching_policy_node: the controller for each step, from an offline policy table.
 
 A thin adapter over :class:`metastable.online.PolicyAgent` (which wraps
 ``metastable.policy_table``: nearest mesh state by KD-tree in the table's weighted space, then the
@@ -44,20 +59,42 @@ class SwitchingPolicyNode(LoopNode):
     def __init__(self, **kwargs):
         super().__init__(PROG, **kwargs)
         d = self.declare
-        d('policy_path', '', 'Policy table (.npz, metastable.policy_table format). Empty = the '
-          'default table ($METASTABLE_POLICY, else ./policies/default.npz). May be changed at '
-          'run time; a table that does not load is rejected.', read_only=False)
-        d('far_factor', 1.0, 'A state is far from the mesh when its squared weighted distance '
-          'exceeds far_factor * d_max of the table (warned, flagged in policy/mesh_distance.y).',
-          float_range=(1e-6, 1e6))
-        d('far_warn_period_s', 5.0, 'At most one far-from-mesh warning per this many seconds '
-          '[s] (they are counted anyway).', float_range=(0.0, 3600.0))
-        d('qos_depth', names.STEP_QOS_DEPTH, 'History depth of the step-loop topics (reliable, '
-          'transient local, keep last).', int_range=(10, 1_000_000))
-        d('slopes_ahead', False, 'Take the lookahead of each step from terrain/slopes_ahead '
-          '(published ahead by terrain_node, keyed by the step index that biped/step_info gives '
-          "the state's stamp) instead of terrain/lookahead: the choice follows the state "
-          'without waiting for the terrain.')
+        d(
+            'policy_path',
+            '',
+            'Policy table (.npz, metastable.policy_table format). Empty = the '
+            'default table ($METASTABLE_POLICY, else ./policies/default.npz). May be changed at '
+            'run time; a table that does not load is rejected.',
+            read_only=False,
+        )
+        d(
+            'far_factor',
+            1.0,
+            'A state is far from the mesh when its squared weighted distance '
+            'exceeds far_factor * d_max of the table (warned, flagged in policy/mesh_distance.y).',
+            float_range=(1e-6, 1e6),
+        )
+        d(
+            'far_warn_period_s',
+            5.0,
+            'At most one far-from-mesh warning per this many seconds '
+            '[s] (they are counted anyway).',
+            float_range=(0.0, 3600.0),
+        )
+        d(
+            'qos_depth',
+            names.STEP_QOS_DEPTH,
+            'History depth of the step-loop topics (reliable, transient local, keep last).',
+            int_range=(10, 1_000_000),
+        )
+        d(
+            'slopes_ahead',
+            False,
+            'Take the lookahead of each step from terrain/slopes_ahead '
+            '(published ahead by terrain_node, keyed by the step index that biped/step_info gives '
+            "the state's stamp) instead of terrain/lookahead: the choice follows the state "
+            'without waiting for the terrain.',
+        )
         self.slopes_ahead = bool(self.get_parameter('slopes_ahead').value)
         self._ahead: dict[int, float] = {}
         # step index -> stamp of a state whose lookahead is not announced yet
@@ -78,14 +115,18 @@ class SwitchingPolicyNode(LoopNode):
         self.sub_state = self.create_subscription(JointState, names.STATE, self.on_state, qos)
         if self.slopes_ahead:
             from metastable_msgs.msg import SlopesAhead, StepInfo  # generated at set-up
+
             self.sub_lookahead = self.create_subscription(
-                SlopesAhead, names.SLOPES_AHEAD, self.on_slopes_ahead, qos)
+                SlopesAhead, names.SLOPES_AHEAD, self.on_slopes_ahead, qos
+            )
             self._step_of: OrderedDict[int, int] = OrderedDict()  # stamp -> global step
             self.sub_step_info = self.create_subscription(
-                StepInfo, names.STEP_INFO, self.on_step_info, qos)
+                StepInfo, names.STEP_INFO, self.on_step_info, qos
+            )
         else:
             self.sub_lookahead = self.create_subscription(
-                Vector3Stamped, names.LOOKAHEAD, self.on_lookahead, qos)
+                Vector3Stamped, names.LOOKAHEAD, self.on_lookahead, qos
+            )
 
     # -- table -------------------------------------------------------------------------------
     def _load(self, path: str, at_start: bool = False) -> str | None:
@@ -103,7 +144,8 @@ class SwitchingPolicyNode(LoopNode):
         self.get_logger().info(
             f"policy table {agent.path}: kind {meta.get('policy_kind', '?')}, mesh "
             f"{meta.get('mesh_size', '?')} states, mean {meta.get('mean_deg', '?')} deg, "
-            f'far threshold {agent.far_distance:g}')
+            f'far threshold {agent.far_distance:g}'
+        )
         return None
 
     def _on_set_parameters(self, params):
@@ -127,8 +169,9 @@ class SwitchingPolicyNode(LoopNode):
         try:
             x = online.state_from_joint_arrays(msg.name, msg.position, msg.velocity)
         except ValueError as exc:
-            self._error(f'rejected pre-impact state at stamp {_key(msg.header)} ns: {exc}',
-                        msg.header)
+            self._error(
+                f'rejected pre-impact state at stamp {_key(msg.header)} ns: {exc}', msg.header
+            )
             return
         key = _key(msg.header)
         self._remember(self._states, key, (x, msg.header))
@@ -220,12 +263,14 @@ class SwitchingPolicyNode(LoopNode):
                 self.get_logger().warning(
                     f'state at stamp {_key(header)} ns is far from the mesh: squared weighted '
                     f'distance {dec.distance:.4g} > {self.agent.far_distance:.4g} '
-                    f'({self.far_count} far states so far)')
+                    f'({self.far_count} far states so far)'
+                )
 
 
 def main(args=None) -> int:
     """Run the node until SIGINT/SIGTERM; returns the exit code."""
-    return run_node(PROG, __doc__.splitlines()[0], SwitchingPolicyNode, args, config_errors=())
+    return run_node(PROG, __doc__.strip().splitlines()[0], SwitchingPolicyNode, args,
+                    config_errors=())
 
 
 if __name__ == '__main__':

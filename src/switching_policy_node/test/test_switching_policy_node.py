@@ -1,3 +1,17 @@
+# Copyright 2026 metastable developers
+#
+# Licensed under the Apache License, Version 2.0 (the "License");
+# you may not use this file except in compliance with the License.
+# You may obtain a copy of the License at
+#
+#     http://www.apache.org/licenses/LICENSE-2.0
+#
+# Unless required by applicable law or agreed to in writing, software
+# distributed under the License is distributed on an "AS IS" BASIS,
+# WITHOUT WARRANTIES OR CONDITIONS OF ANY KIND, either express or implied.
+# See the License for the specific language governing permissions and
+# limitations under the License.
+
 """switching_policy_node as a real process: choices by stamp, bad input, missing/corrupt tables."""
 
 from __future__ import annotations
@@ -23,6 +37,7 @@ pytestmark = pytest.mark.ros
 def table(tmp_path_factory):
     pytest.importorskip("metastable.policy_table")
     from metastable_launch.tables import make_threshold_table
+
     return make_threshold_table(tmp_path_factory.mktemp("tables") / "tiny.npz", n_states=25)
 
 
@@ -38,7 +53,10 @@ class Probe:
         g.node.create_subscription(DiagnosticArray, "/diagnostics", self.diag.append, 100)
 
     def matched(self):
-        return self.pub_state.get_subscription_count() >= 1 and self.pub_la.get_subscription_count() >= 1
+        return (
+            self.pub_state.get_subscription_count() >= 1
+            and self.pub_la.get_subscription_count() >= 1
+        )
 
     def header(self, gi, t_ns):
         h = JointState().header
@@ -50,8 +68,12 @@ class Probe:
     def send(self, gi, t_ns, position=None, velocity=None, slope_rad=0.0, names=None):
         h = self.header(gi, t_ns)
         if position is not None:
-            m = JointState(header=h, name=list(online.JOINT_NAMES) if names is None else names,
-                           position=list(position), velocity=list(velocity))
+            m = JointState(
+                header=h,
+                name=list(online.JOINT_NAMES) if names is None else names,
+                position=list(position),
+                velocity=list(velocity),
+            )
             self.pub_state.publish(m)
         if slope_rad is not None:
             la = Vector3Stamped(header=h)
@@ -62,7 +84,9 @@ class Probe:
 def test_policy_node_chooses_like_the_agent_and_survives_bad_input(ros_graph, table):
     g = ros_graph
     probe = Probe(g)
-    proc = g.start(["switching_policy_node", "--ros-args", "-p", f"policy_path:={table}"], name="policy")
+    proc = g.start(
+        ["switching_policy_node", "--ros-args", "-p", f"policy_path:={table}"], name="policy"
+    )
     g.spin_until(probe.matched, 30, "the policy node to subscribe")
     agent = online.PolicyAgent.from_file(table)
     states = agent.table.mesh_states if hasattr(agent.table, "mesh_states") else None
@@ -87,25 +111,38 @@ def test_policy_node_chooses_like_the_agent_and_survives_bad_input(ros_graph, ta
         dec = agent.decide(x, s)
         m = by[1000 + i]
         assert m.header.frame_id == online.format_step_id(i, 0, i)
-        assert (m.vector.x, m.vector.y, m.vector.z) == (dec.controller, dec.mesh_index, dec.slope_index)
-        assert dist[1000 + i].vector.x == dec.distance and dist[1000 + i].vector.y == float(dec.far)
+        assert (m.vector.x, m.vector.y, m.vector.z) == (
+            dec.controller,
+            dec.mesh_index,
+            dec.slope_index,
+        )
+        assert dist[1000 + i].vector.x == dec.distance and dist[1000 + i].vector.y == float(
+            dec.far
+        )
         assert 0 < dist[1000 + i].vector.z < 0.5  # decision latency [s]
     assert {int(m.vector.x) for m in probe.choices} == {1, 2}
 
     # bad input: each gets a logged error and a diagnostic, no choice; the node stays up
     n_before = len(probe.choices)
     x = cases[0][0]
-    probe.send(100, 5000, x[:4], x[5:9], slope_rad=0.0)                       # 4 joints
-    probe.send(101, 5001, np.r_[x[:4], np.nan], x[5:], slope_rad=0.0)         # NaN
-    probe.send(102, 5002, x[:5], x[5:], slope_rad=math.radians(15.0))         # slope outside S
-    probe.send(103, 5003, x[:5], x[5:], slope_rad=float("nan"))               # NaN slope
-    probe.send(104, 5004, x[:5], x[5:], slope_rad=0.0, names=["a", "b", "c", "d", "e"])  # unknown joints
+    probe.send(100, 5000, x[:4], x[5:9], slope_rad=0.0)  # 4 joints
+    probe.send(101, 5001, np.r_[x[:4], np.nan], x[5:], slope_rad=0.0)  # NaN
+    probe.send(102, 5002, x[:5], x[5:], slope_rad=math.radians(15.0))  # slope outside S
+    probe.send(103, 5003, x[:5], x[5:], slope_rad=float("nan"))  # NaN slope
+    probe.send(
+        104, 5004, x[:5], x[5:], slope_rad=0.0, names=["a", "b", "c", "d", "e"]
+    )  # unknown joints
     g.spin_until(lambda: len(probe.diag) >= 5, 20, "five error diagnostics")
     g.spin_for(0.5)
     assert len(probe.choices) == n_before, "a choice was published for bad input"
     out = g.output(proc)
-    for needle in ("5 joint positions", "non-finite values", "outside the slope set", "must be finite",
-                   "joint names"):
+    for needle in (
+        "5 joint positions",
+        "non-finite values",
+        "outside the slope set",
+        "must be finite",
+        "joint names",
+    ):
         assert needle in out, needle
     assert all(d.status[0].level == DiagnosticStatus.ERROR for d in probe.diag)
     probe.send(105, 5005, x[:5], x[5:], slope_rad=0.0)
@@ -120,20 +157,32 @@ def _set_policy_path(g, value: str):
 
     cli = g.node.create_client(SetParameters, "/switching_policy_node/set_parameters")
     g.spin_until(lambda: cli.service_is_ready(), 40, "the parameter service")
-    fut = cli.call_async(SetParameters.Request(parameters=[Parameter(
-        name="policy_path", value=ParameterValue(type=ParameterType.PARAMETER_STRING, string_value=value))]))
+    fut = cli.call_async(
+        SetParameters.Request(
+            parameters=[
+                Parameter(
+                    name="policy_path",
+                    value=ParameterValue(type=ParameterType.PARAMETER_STRING, string_value=value),
+                )
+            ]
+        )
+    )
     g.spin_until(fut.done, 40, "set_parameters")
     return fut.result().results[0]
 
 
 @pytest.mark.parametrize("start_with", ["missing", "corrupt"])
-def test_policy_node_without_a_usable_table_stays_alive_and_silent(ros_graph, table, tmp_path, start_with):
+def test_policy_node_without_a_usable_table_stays_alive_and_silent(
+    ros_graph, table, tmp_path, start_with
+):
     g = ros_graph
     bad = tmp_path / "table.npz"
     if start_with == "corrupt":
         bad.write_bytes(b"this is not an npz file")
     probe = Probe(g)
-    proc = g.start(["switching_policy_node", "--ros-args", "-p", f"policy_path:={bad}"], name="policy")
+    proc = g.start(
+        ["switching_policy_node", "--ros-args", "-p", f"policy_path:={bad}"], name="policy"
+    )
     g.spin_until(probe.matched, 30, "the policy node to subscribe")
     x = np.zeros(10)
     probe.send(0, 10, x[:5], x[5:], slope_rad=0.0)

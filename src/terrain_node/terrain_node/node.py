@@ -1,4 +1,19 @@
-"""terrain_node: the slope of every step, for the simulator (true) and the policy (lookahead).
+# Copyright 2026 metastable developers
+#
+# Licensed under the Apache License, Version 2.0 (the "License");
+# you may not use this file except in compliance with the License.
+# You may obtain a copy of the License at
+#
+#     http://www.apache.org/licenses/LICENSE-2.0
+#
+# Unless required by applicable law or agreed to in writing, software
+# distributed under the License is distributed on an "AS IS" BASIS,
+# WITHOUT WARRANTIES OR CONDITIONS OF ANY KIND, either express or implied.
+# See the License for the specific language governing permissions and
+# limitations under the License.
+
+"""
+terrain_node: the slope of every step, for the simulator (true) and the policy (lookahead).
 
 A thin adapter over :class:`metastable.online.TerrainStream`. For every step announced on
 ``biped/step_info`` (metastable_msgs/StepInfo: the global step index of the coming pre-impact
@@ -35,24 +50,47 @@ class TerrainNode(LoopNode):
     def __init__(self, **kwargs):
         super().__init__(PROG, **kwargs)
         self._declare()
-        p = {n: self.get_parameter(n).value for n in
-             ('mean_deg', 'sigma_deg', 'seed', 'discretisation', 'slope_file', 'replay_loop',
-              'lookahead_noise_deg', 'qos_depth', 'max_jump', 'ahead_steps', 'ahead_block')}
+        p = {
+            n: self.get_parameter(n).value
+            for n in (
+                'mean_deg',
+                'sigma_deg',
+                'seed',
+                'discretisation',
+                'slope_file',
+                'replay_loop',
+                'lookahead_noise_deg',
+                'qos_depth',
+                'max_jump',
+                'ahead_steps',
+                'ahead_block',
+            )
+        }
         if p['slope_file']:
             self.stream = online.TerrainStream.from_file(
-                p['slope_file'], seed=p['seed'], lookahead_noise_deg=p['lookahead_noise_deg'],
-                replay_loop=p['replay_loop'])
+                p['slope_file'],
+                seed=p['seed'],
+                lookahead_noise_deg=p['lookahead_noise_deg'],
+                replay_loop=p['replay_loop'],
+            )
             src = f"replaying {p['slope_file']}"
         else:
             self.stream = online.TerrainStream(
-                p['mean_deg'], p['sigma_deg'], p['seed'],
-                lookahead_noise_deg=p['lookahead_noise_deg'], discretisation=p['discretisation'])
-            src = (f"N({p['mean_deg']:g}, {p['sigma_deg']:g}^2) deg on S ({p['discretisation']}), "
-                   f"seed {p['seed']}")
+                p['mean_deg'],
+                p['sigma_deg'],
+                p['seed'],
+                lookahead_noise_deg=p['lookahead_noise_deg'],
+                discretisation=p['discretisation'],
+            )
+            src = (
+                f"N({p['mean_deg']:g}, {p['sigma_deg']:g}^2) deg on S ({p['discretisation']}), "
+                f"seed {p['seed']}"
+            )
         qos = step_qos(p['qos_depth'])
         self.pub_lookahead = self.create_publisher(Vector3Stamped, names.LOOKAHEAD, qos)
         self.pub_slope = self.create_publisher(Vector3Stamped, names.SLOPE, qos)
         from metastable_msgs.msg import StepInfo  # generated at set-up (build_interfaces.sh)
+
         self.sub_state = self.create_subscription(StepInfo, names.STEP_INFO, self.on_step, qos)
         self.published = 0
         self.max_jump = int(p['max_jump'])
@@ -63,39 +101,80 @@ class TerrainNode(LoopNode):
         self.pub_ahead = None
         if self.ahead_steps > 0:
             from metastable_msgs.msg import SlopesAhead  # generated at set-up
+
             self._ahead_cls = SlopesAhead
             self.pub_ahead = self.create_publisher(SlopesAhead, names.SLOPES_AHEAD, qos)
             self._publish_ahead(0)
-        self.get_logger().info(
-            f"terrain: {src}; lookahead noise {p['lookahead_noise_deg']:g} deg")
+        self.get_logger().info(f"terrain: {src}; lookahead noise {p['lookahead_noise_deg']:g} deg")
 
     def _declare(self):
         d = self.declare
-        d('mean_deg', 0.0, 'Mean of the slope distribution N(mean, sigma^2) [deg], positive '
-          'uphill.', float_range=(-10.0, 10.0))
-        d('sigma_deg', 1.0, 'Standard deviation of the slope distribution [deg]; 0 = constant '
-          'slope.', float_range=(0.0, 10.0))
-        d('seed', 0, 'Seed of the slope stream (child 0 of SeedSequence(seed); noise uses '
-          'child 1).', int_range=(0, 2**31 - 1))
-        d('discretisation', 'pdf', "How N(mean, sigma^2) is put on S: 'pdf' (the chain's law) "
-          "or 'cdf' (= a continuous draw snapped to the nearest slope of S).")
-        d('slope_file', '', 'Replay slopes [deg] from this file (text or .npy, members of S) '
-          'instead of drawing them; empty = draw.')
-        d('replay_loop', True, 'Start the replayed sequence again when it is exhausted (else no '
-          'slope is published for later steps and the walk stalls with a logged error).')
-        d('lookahead_noise_deg', 0.0, 'Standard deviation of Gaussian noise added to the '
-          'lookahead only [deg].', float_range=(0.0, 10.0))
-        d('max_jump', 100000, 'Budget of step indices that may be skipped over in the whole '
-          'run: a step whose index jumps beyond the largest one served counts its gap against '
-          'it, and is rejected once the total would exceed this (corrupt or forged step ids '
-          'must not make the node draw millions of slopes; metastable.online.StepIndexGuard). '
-          'Slopes ahead are announced only beyond steps that were served.',
-          int_range=(1, 10**8))
-        d('ahead_steps', 512, 'Publish the slopes of this many steps beyond the latest state on '
-          'terrain/slopes_ahead (0 = none).', int_range=(0, 10**6))
+        d(
+            'mean_deg',
+            0.0,
+            'Mean of the slope distribution N(mean, sigma^2) [deg], positive uphill.',
+            float_range=(-10.0, 10.0),
+        )
+        d(
+            'sigma_deg',
+            1.0,
+            'Standard deviation of the slope distribution [deg]; 0 = constant slope.',
+            float_range=(0.0, 10.0),
+        )
+        d(
+            'seed',
+            0,
+            'Seed of the slope stream (child 0 of SeedSequence(seed); noise uses child 1).',
+            int_range=(0, 2**31 - 1),
+        )
+        d(
+            'discretisation',
+            'pdf',
+            "How N(mean, sigma^2) is put on S: 'pdf' (the chain's law) "
+            "or 'cdf' (= a continuous draw snapped to the nearest slope of S).",
+        )
+        d(
+            'slope_file',
+            '',
+            'Replay slopes [deg] from this file (text or .npy, members of S) '
+            'instead of drawing them; empty = draw.',
+        )
+        d(
+            'replay_loop',
+            True,
+            'Start the replayed sequence again when it is exhausted (else no '
+            'slope is published for later steps and the walk stalls with a logged error).',
+        )
+        d(
+            'lookahead_noise_deg',
+            0.0,
+            'Standard deviation of Gaussian noise added to the lookahead only [deg].',
+            float_range=(0.0, 10.0),
+        )
+        d(
+            'max_jump',
+            100000,
+            'Budget of step indices that may be skipped over in the whole '
+            'run: a step whose index jumps beyond the largest one served counts its gap against '
+            'it, and is rejected once the total would exceed this (corrupt or forged step ids '
+            'must not make the node draw millions of slopes; metastable.online.StepIndexGuard). '
+            'Slopes ahead are announced only beyond steps that were served.',
+            int_range=(1, 10**8),
+        )
+        d(
+            'ahead_steps',
+            512,
+            'Publish the slopes of this many steps beyond the latest state on '
+            'terrain/slopes_ahead (0 = none).',
+            int_range=(0, 10**6),
+        )
         d('ahead_block', 256, 'Steps per terrain/slopes_ahead message.', int_range=(1, 10**5))
-        d('qos_depth', names.STEP_QOS_DEPTH, 'History depth of the step-loop topics (reliable, '
-          'transient local, keep last).', int_range=(10, 1_000_000))
+        d(
+            'qos_depth',
+            names.STEP_QOS_DEPTH,
+            'History depth of the step-loop topics (reliable, transient local, keep last).',
+            int_range=(10, 1_000_000),
+        )
 
     def _publish_ahead(self, g: int) -> None:
         """Top up terrain/slopes_ahead until it covers the steps up to ``g + ahead_steps``."""
@@ -147,7 +226,8 @@ class TerrainNode(LoopNode):
 
 def main(args=None) -> int:
     """Run the node until SIGINT/SIGTERM; returns the exit code (0, or 2 for bad parameters)."""
-    return run_node(PROG, __doc__.splitlines()[0], TerrainNode, args, config_errors=(ValueError,))
+    return run_node(PROG, __doc__.strip().splitlines()[0], TerrainNode, args,
+                    config_errors=(ValueError,))
 
 
 if __name__ == '__main__':

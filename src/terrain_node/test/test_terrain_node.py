@@ -1,3 +1,17 @@
+# Copyright 2026 metastable developers
+#
+# Licensed under the Apache License, Version 2.0 (the "License");
+# you may not use this file except in compliance with the License.
+# You may obtain a copy of the License at
+#
+#     http://www.apache.org/licenses/LICENSE-2.0
+#
+# Unless required by applicable law or agreed to in writing, software
+# distributed under the License is distributed on an "AS IS" BASIS,
+# WITHOUT WARRANTIES OR CONDITIONS OF ANY KIND, either express or implied.
+# See the License for the specific language governing permissions and
+# limitations under the License.
+
 """terrain_node as a real process: slopes per step id, lookahead noise, bad input, SIGINT."""
 
 from __future__ import annotations
@@ -18,8 +32,9 @@ pytestmark = pytest.mark.ros
 
 
 def _state(g: int, t_ns: int):
-    """The step info biped_sim_node publishes before the pre-impact state of step g."""
+    """Return the step info biped_sim_node publishes before the pre-impact state of step g."""
     from metastable_msgs.msg import StepInfo
+
     m = StepInfo(global_step=g, walk=0, walk_step=g)
     sec, ns = online.split_ns(t_ns)
     m.header.stamp = Time(sec=sec, nanosec=ns)
@@ -29,6 +44,7 @@ def _state(g: int, t_ns: int):
 
 def _probe(g):
     from metastable_msgs.msg import StepInfo
+
     qos = step_qos(1000)
     got = {"slope": [], "lookahead": [], "diag": []}
     pub = g.node.create_publisher(StepInfo, names.STEP_INFO, qos)
@@ -41,17 +57,34 @@ def _probe(g):
 def test_terrain_node_serves_the_seeded_stream(ros_graph):
     g = ros_graph
     pub, got = _probe(g)
-    proc = g.start(["terrain_node", "--ros-args", "-p", "mean_deg:=1.5", "-p", "seed:=42",
-                    "-p", "lookahead_noise_deg:=0.5"], name="terrain")
+    proc = g.start(
+        [
+            "terrain_node",
+            "--ros-args",
+            "-p",
+            "mean_deg:=1.5",
+            "-p",
+            "seed:=42",
+            "-p",
+            "lookahead_noise_deg:=0.5",
+        ],
+        name="terrain",
+    )
     g.spin_until(lambda: pub.get_subscription_count() >= 1, 30, "terrain_node to subscribe")
     n = 200
-    order = list(range(0, n, 2)) + list(range(1, n, 2))  # out of order on purpose: slopes follow the index
+    order = list(range(0, n, 2)) + list(
+        range(1, n, 2)
+    )  # out of order on purpose: slopes follow the index
     for i, gi in enumerate(order):
         pub.publish(_state(gi, 1000 + 7 * gi))
     g.spin_until(lambda: len(got["slope"]) >= n and len(got["lookahead"]) >= n, 30, "slopes")
     ref = online.TerrainStream(1.5, 1.0, 42, lookahead_noise_deg=0.5)
-    by_stamp = {online.join_ns(m.header.stamp.sec, m.header.stamp.nanosec): m for m in got["slope"]}
-    la_by_stamp = {online.join_ns(m.header.stamp.sec, m.header.stamp.nanosec): m for m in got["lookahead"]}
+    by_stamp = {
+        online.join_ns(m.header.stamp.sec, m.header.stamp.nanosec): m for m in got["slope"]
+    }
+    la_by_stamp = {
+        online.join_ns(m.header.stamp.sec, m.header.stamp.nanosec): m for m in got["lookahead"]
+    }
     for gi in range(n):
         s = by_stamp[1000 + 7 * gi]
         assert s.header.frame_id == "world"
@@ -80,15 +113,18 @@ def test_terrain_node_replays_a_file_and_rejects_bad_files(ros_graph, tmp_path):
     good = tmp_path / "slopes.txt"
     good.write_text("0.25\n-1\n2.5\n")
     pub, got = _probe(g)
-    proc = g.start(["terrain_node", "--ros-args", "-p", f"slope_file:={good}", "-p", "replay_loop:=false"],
-                   name="terrain")
+    proc = g.start(
+        ["terrain_node", "--ros-args", "-p", f"slope_file:={good}", "-p", "replay_loop:=false"],
+        name="terrain",
+    )
     g.spin_until(lambda: pub.get_subscription_count() >= 1, 30, "terrain_node to subscribe")
     for gi in range(4):
         pub.publish(_state(gi, 100 + gi))
     g.spin_until(lambda: len(got["slope"]) >= 3 and len(got["diag"]) >= 1, 20, "replayed slopes")
     g.spin_for(0.3)
-    assert [m.vector.x for m in sorted(got["slope"], key=lambda m: m.header.stamp.nanosec)] == \
-        [math.radians(v) for v in (0.25, -1.0, 2.5)]
+    assert [m.vector.x for m in sorted(got["slope"], key=lambda m: m.header.stamp.nanosec)] == [
+        math.radians(v) for v in (0.25, -1.0, 2.5)
+    ]
     assert "has none" in got["diag"][0].status[0].message
     assert g.stop(proc, signal.SIGTERM) == 0
 
@@ -100,12 +136,18 @@ def test_terrain_node_replays_a_file_and_rejects_bad_files(ros_graph, tmp_path):
 
 
 def test_max_jump_bounds_the_total_not_each_jump(ros_graph):
-    """Issue 12, defect 4: thirty states each max_jump beyond the last were all served (and the
-    stream's cache grew by 46 MB); the indices skipped over now count against one budget."""
+    """
+    max_jump bounds the total of skipped indices, not each jump.
+
+    Issue 12, defect 4: thirty states each max_jump beyond the last were all served (and the
+    stream's cache grew by 46 MB); the indices skipped over now count against one budget.
+    """
     from rclpy.parameter import Parameter
     from terrain_node.node import TerrainNode
 
-    node = TerrainNode(context=ros_graph.context, parameter_overrides=[Parameter("max_jump", value=5000)])
+    node = TerrainNode(
+        context=ros_graph.context, parameter_overrides=[Parameter("max_jump", value=5000)]
+    )
     try:
         for g in range(3):
             node.on_step(_state(g, g * 10**9))
@@ -116,7 +158,7 @@ def test_max_jump_bounds_the_total_not_each_jump(ros_graph):
         assert node.published == 4 and node.errors == 29  # only the first jump fits the budget
         assert len(node.stream._slope_blocks) <= (3 + 5000) // 1024 + 1
         node.on_step(_state(4003, 4003 * 10**9))  # the walk goes on from there
-        node.on_step(_state(5, 5 * 10**9))       # a repeat or a restarted simulator: no new slopes
+        node.on_step(_state(5, 5 * 10**9))  # a repeat or a restarted simulator: no new slopes
         assert node.published == 6
     finally:
         node.destroy_node()
@@ -138,17 +180,36 @@ def test_step_index_guard_unit():
 
 
 def test_terrain_node_publishes_the_slopes_ahead_of_the_walk(ros_graph):
-    """terrain/slopes_ahead: steps [0, ahead_steps) at start, topped up as states come; the values
-    are the per-state ones bit for bit."""
+    """
+    The terrain announces the slopes ahead and tops them up as states come.
+
+    terrain/slopes_ahead: steps [0, ahead_steps) at start, topped up as states come; the values
+    are the per-state ones bit for bit.
+    """
     from metastable_msgs.msg import SlopesAhead
 
     g = ros_graph
     pub, got = _probe(g)
     ahead = []
     g.node.create_subscription(SlopesAhead, names.SLOPES_AHEAD, ahead.append, step_qos(1000))
-    proc = g.start(["terrain_node", "--ros-args", "-p", "seed:=9", "-p", "lookahead_noise_deg:=0.5",
-                    "-p", "ahead_steps:=100", "-p", "ahead_block:=40"], name="terrain")
-    g.spin_until(lambda: pub.get_subscription_count() >= 1 and len(ahead) >= 3, 30, "the first slopes ahead")
+    proc = g.start(
+        [
+            "terrain_node",
+            "--ros-args",
+            "-p",
+            "seed:=9",
+            "-p",
+            "lookahead_noise_deg:=0.5",
+            "-p",
+            "ahead_steps:=100",
+            "-p",
+            "ahead_block:=40",
+        ],
+        name="terrain",
+    )
+    g.spin_until(
+        lambda: pub.get_subscription_count() >= 1 and len(ahead) >= 3, 30, "the first slopes ahead"
+    )
     assert [m.first_step for m in ahead] == [0, 40, 80]  # covers [0, 100)
     pub.publish(_state(30, 1000))  # within 100 of the end (120): top up to cover 130
     g.spin_until(lambda: len(ahead) >= 4 and len(got["slope"]) >= 1, 20, "the top-up")
