@@ -3,11 +3,21 @@
 <package format="3">
   <name>metastable_node_common</name>
   <version>0.1.0</version>
-  <description>Process runtime shared by the metastable ROS 2 nodes: SIGINT/SIGTERM handling, executor choice, the spin loop and main().</description>
+  <description>What the metastable ROS 2 nodes share: the process runtime (SIGINT/SIGTERM, executor, spin loop, main), the node base class (described parameters, error reports, stamp keys), rclpy QoS from the library's names, publisher provenance and package checks.</description>
   <maintainer email="metastable@example.com">metastable developers</maintainer>
   <license>Apache-2.0</license>
 
   <exec_depend>rclpy</exec_depend>
+  <exec_depend>rcl_interfaces</exec_depend>
+  <exec_depend>diagnostic_msgs</exec_depend>
+  <exec_depend>metastable</exec_depend>
+  <exec_depend>python3-numpy</exec_depend>
+  <exec_depend>python3-scipy</exec_depend>
+  <exec_depend>python3-numba</exec_depend>
+
+  <test_depend>ament_flake8</test_depend>
+  <test_depend>ament_pep257</test_depend>
+  <test_depend>ament_copyright</test_depend>
   <test_depend>python3-pytest</test_depend>
 
   <export>

@@ -51,3 +51,10 @@ def test_copyright():
         if not COPYRIGHT.search(top) or LICENSE not in top:
             missing.append(str(f.relative_to(PACKAGE)))
     assert not missing, f'no copyright or license notice in {missing}'
+
+
+def test_package_xml_declares_every_import():
+    from metastable_node_common.package_checks import undeclared_imports
+
+    missing = undeclared_imports(PACKAGE)
+    assert not missing, f'package.xml does not declare {missing}'

@@ -13,9 +13,13 @@
 # limitations under the License.
 
 """
-Process runtime shared by the metastable ROS 2 nodes: see :mod:`metastable_node_common.runtime`.
+What the metastable ROS 2 nodes share; import from the submodules.
 
-Import from the submodule (``from metastable_node_common.runtime import run_node``): in the
-project's editable venv the package folder is also reachable as a namespace package through the
-``src`` path entry, where this ``__init__`` is not executed.
+- :mod:`.runtime`: the life of a node process (signals, executor, spin loop, ``run_node``);
+- :mod:`.node`: :class:`~.node.LoopNode`, the nodes' base class (described parameters, error
+  reports on /diagnostics, stamp keys);
+- :mod:`.loop`: rclpy QoS profiles from the library's one definition
+  (:mod:`metastable.online.names`);
+- :mod:`.provenance`: publisher GIDs and the run's trust folder;
+- :mod:`.package_checks`: package.xml against the imports (for the packages' tests).
 """
