@@ -362,3 +362,34 @@ def test_predictor_learns_alternation_and_persistence():
     for _ in range(10):
         s2.apply(2, 0.0)
     assert s2.predict_controller()[0] == 2 and s2.predict_controller()[1] > 0.9
+
+
+def test_default_policy_is_never_looked_for_beside_the_installed_package(tmp_path, monkeypatch):
+    """Issue I: the default table is $METASTABLE_POLICY or ./policies/default.npz, nothing
+    relative to the package's files (a non-editable install has no repository around it)."""
+    monkeypatch.delenv("METASTABLE_POLICY", raising=False)
+    monkeypatch.chdir(tmp_path)
+    assert online.default_policy_candidates() == [tmp_path / "policies" / "default.npz"]
+    with pytest.raises(FileNotFoundError, match=r"\$METASTABLE_POLICY is unset"):
+        online.default_policy_path()
+    (tmp_path / "policies").mkdir()
+    (tmp_path / "policies" / "default.npz").write_bytes(b"")
+    assert online.default_policy_path() == tmp_path / "policies" / "default.npz"
+
+
+def test_editable_install_is_strict_src_is_not_on_sys_path():
+    """Issue I: scripts/setup.sh installs editable with editable_mode=strict, so src/ is not a
+    path entry and its other folders (interfaces/, ...) do not import as namespace packages."""
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    src = Path(__file__).resolve().parents[1] / "src"
+    code = ("import sys, importlib.util; print(repr(sys.path)); "
+            "print(importlib.util.find_spec('interfaces'))")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                         cwd="/", timeout=60).stdout.splitlines()
+    assert str(src) not in eval(out[0])
+    assert out[1] == "None"
+    import metastable.online
+    assert "__editable__" in metastable.online.__file__  # the strict link tree, not src/

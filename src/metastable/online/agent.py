@@ -20,33 +20,45 @@ class Decision:
     slope_index: int     # index into S of the lookahead used for the lookup
 
 
+POLICY_ENV = "METASTABLE_POLICY"
+"""Environment variable naming the default policy table (a path to a .npz)."""
+CWD_POLICY = Path("policies") / "default.npz"
+"""The default table relative to the working directory (the repository's committed table)."""
+
+
 def default_policy_candidates() -> list[Path]:
-    """Where the default policy table is looked for, in order."""
-    cands = []
-    env = os.environ.get("METASTABLE_POLICY")
-    if env:
-        cands.append(Path(env))
-    cands.append(Path.cwd() / "policies" / "default.npz")
-    repo = Path(__file__).resolve().parents[2]  # src/metastable/online.py -> repository root
-    cands.append(repo / "policies" / "default.npz")
-    out = []
-    for c in cands:
-        if c not in out:
-            out.append(c)
-    return out
+    """Return where the default policy table is looked for, in order.
+
+    ``$METASTABLE_POLICY`` when set, else ``./policies/default.npz`` of the working directory
+    (the repository root for ``scripts/main.sh``, the tests and the benchmarks). Nothing is
+    looked for relative to the installed package, which works for non-editable installs too.
+
+    Returns
+    -------
+    list of pathlib.Path
+    """
+    env = os.environ.get(POLICY_ENV)
+    return [Path(env)] if env else [Path.cwd() / CWD_POLICY]
 
 
 def default_policy_path() -> Path:
-    """The default policy table (``$METASTABLE_POLICY``, ./policies/default.npz, <repo>/policies/default.npz).
+    """Return the default policy table: ``$METASTABLE_POLICY``, else ./policies/default.npz.
 
-    Raises FileNotFoundError listing every place looked at when none exists.
+    Raises
+    ------
+    FileNotFoundError
+        Naming the place looked at and how to give a table, when there is none.
     """
     cands = default_policy_candidates()
     for c in cands:
         if c.is_file():
             return c
-    raise FileNotFoundError("no default policy table: looked for " + ", ".join(str(c) for c in cands)
-                            + "; build one (metastable policy ...) or pass a table explicitly")
+    where = (f"${POLICY_ENV} names {cands[0]}, which does not exist" if os.environ.get(POLICY_ENV)
+             else f"${POLICY_ENV} is unset and {cands[0]} does not exist")
+    raise FileNotFoundError(f"no default policy table: {where}; pass a table explicitly "
+                            f"(metastable-walk --policy, the policy node's policy_path), set "
+                            f"${POLICY_ENV}, or run from the repository root (build one with "
+                            f"metastable policy ...)")
 
 
 class PolicyAgent:

@@ -103,8 +103,7 @@ def build_parser():
     ap.add_argument(
         "--policy",
         default=None,
-        help="policy table (.npz); default: $METASTABLE_POLICY, ./policies/default.npz, "
-        "<repo>/policies/default.npz",
+        help="policy table (.npz); default: $METASTABLE_POLICY, else ./policies/default.npz",
     )
     ap.add_argument(
         "--mean-deg",
