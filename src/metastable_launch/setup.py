@@ -12,6 +12,8 @@
 # See the License for the specific language governing permissions and
 # limitations under the License.
 
+from glob import glob
+
 from setuptools import find_packages, setup
 
 package_name = 'metastable_launch'
@@ -20,9 +22,14 @@ setup(
     name=package_name,
     version='0.1.0',
     packages=find_packages(exclude=['test']),
+    # the launch description and its default parameters: package data (metastable-walk reads
+    # them from the package) and, for ros2 launch, share/metastable_launch/{launch,config}
+    package_data={package_name: ['launch/*.launch.yaml', 'config/*.yaml']},
     data_files=[
         ('share/ament_index/resource_index/packages', ['resource/' + package_name]),
         ('share/' + package_name, ['package.xml']),
+        ('share/' + package_name + '/launch', glob(package_name + '/launch/*.launch.yaml')),
+        ('share/' + package_name + '/config', glob(package_name + '/config/*.yaml')),
     ],
     # The metastable library, rclpy and the message packages come from the project's venv
     # (scripts/setup.sh installs them); they are not PyPI names of these projects.

@@ -48,19 +48,20 @@ from pathlib import Path
 from metastable.online import names
 from metastable_node_common import provenance
 
-from . import dds, topics as T
+from . import dds, launch_file, topics as T
 from .procs import pdeathsig_preexec, stop_process
 
-LOOP_NODES = ("terrain_node", "switching_policy_node", "biped_sim_node")
-RECORDER_NODE = "metastable_recorder"
+LAUNCH = launch_file.load()
+"""The run's processes, from launch/walk.launch.yaml (the file ``ros2 launch`` would run)."""
+RECORDER_EXEC = "metastable-record"
+RECORDER_NODE = next(n.name for n in LAUNCH.nodes if n.exec == RECORDER_EXEC)
+LOOP_NODES = tuple(n.name for n in LAUNCH.nodes if n.exec != RECORDER_EXEC)
 MAX_MOTION_RATE_HZ = 10000.0  # biped_sim_node's motion_rate_hz range
 
-NODE_MODULES = {
-    "recorder": "metastable_launch.recorder",
-    "switching_policy_node": "switching_policy_node.node",
-    "terrain_node": "terrain_node.node",
-    "biped_sim_node": "biped_sim_node.node",
-}
+
+def process_key(node: launch_file.LaunchNode) -> str:
+    """Return the key of a launched node in pids.json, the logs and the exit codes."""
+    return "recorder" if node.exec == RECORDER_EXEC else node.name
 
 
 STEP_INPUTS = (names.SLOPE, names.LOOKAHEAD, names.CHOICE, names.DISTANCE)
@@ -378,6 +379,24 @@ def recording_custom_data(params: dict) -> dict:
     }
 
 
+LAUNCH_DEFAULTS_ARGS = ("--mean-deg", "0", "--sigma-deg", "1", "--model-config", "default")
+"""The runner's arguments behind config/walk_params.yaml (terrain and model not from a table)."""
+
+
+def launch_default_params() -> dict:
+    """
+    Return the parameters file ``ros2 launch`` uses by default (config/walk_params.yaml).
+
+    What ``metastable-walk`` gives the nodes with its default arguments, on N(0, 1) deg terrain
+    and the default model, with ``policy_path`` = '' (the policy node's default table: see
+    ``metastable.online.default_policy_path``). Keys are ``/**/<node>``, for any namespace.
+    Needs a readable default table (the runner checks it).
+    """
+    params = resolve_config(build_parser().parse_args(list(LAUNCH_DEFAULTS_ARGS)))
+    params["switching_policy_node"]["policy_path"] = ""
+    return {f"/**/{node}": {"ros__parameters": p} for node, p in params.items()}
+
+
 def write_params_yaml(params: dict, path: Path, namespace: str = "") -> Path:
     """
     Write a ROS 2 parameters file of every node's parameters; return its path.
@@ -661,36 +680,35 @@ def run(a) -> int:
 
 
 def _start_processes(params_file, bag, env, logs, a, ns, trust_dir, custom=None) -> dict:
+    """
+    Start the launch file's nodes as processes, in its order; return them by process key.
+
+    Each runs ``python -m <module of its executable>`` with the launch file's arguments and
+    ROS arguments (namespace, ``params_file``, remappings), output to ``logs/<key>.log``,
+    PR_SET_PDEATHSIG and its own process group. The recorder also gets the run's trust folder
+    and the recording's custom data, and runs at nice ``RECORDER_NICE``.
+    """
     procs = {}
-    for name, module in NODE_MODULES.items():
-        args = [sys.executable, "-m", module]
-        if name == "recorder":
-            args += [
-                str(bag),
-                "--qos-depth",
-                str(T.STEP_QOS_DEPTH),
-                "--namespace",
-                ns,
-                "--trust-dir",
-                str(trust_dir),
-                "--expect",
-                ",".join(LOOP_NODES),
-            ]
+    values = {"namespace": ns, "bag": str(bag), "executor": a.executor,
+              "params_file": str(params_file)}
+    for node in LAUNCH.nodes:
+        key = process_key(node)
+        args = [sys.executable, "-m", node.module, *node.argv(values)]
+        if key == "recorder":
+            args += ["--qos-depth", str(T.STEP_QOS_DEPTH), "--trust-dir", str(trust_dir),
+                     "--expect", ",".join(LOOP_NODES)]
             for k, v in (custom or {}).items():
                 args += ["--custom", f"{k}={v}"]
-            args += ["--ros-args"]
-        else:
-            args += ["--executor", a.executor]
-            args += ["--ros-args", "--params-file", str(params_file), *T.ros_remap_args(ns)]
-        fh = open(logs / f"{name}.log", "wb")
-        procs[name] = subprocess.Popen(
+        args += ["--ros-args", *node.ros_args(values, params_file)]
+        fh = open(logs / f"{key}.log", "wb")
+        procs[key] = subprocess.Popen(
             args,
             env=env,
             stdin=subprocess.DEVNULL,
             stdout=fh,
             stderr=subprocess.STDOUT,
             preexec_fn=pdeathsig_preexec(
-                signal.SIGTERM, nice=RECORDER_NICE if name == "recorder" else 0
+                signal.SIGTERM, nice=RECORDER_NICE if key == "recorder" else 0
             ),
             process_group=0,
         )
