@@ -138,19 +138,19 @@ def controller(value) -> int:
     else, including booleans and 1.5.
     """
     if isinstance(value, (bool, np.bool_)):
-        raise ValueError(f"unknown controller {value!r}; expected 1 or 2")
+        raise ValueError(f"unknown controller {value!r}: controller must be 1 or 2")
     if isinstance(value, numbers.Integral):
         c = int(value)
     else:
         try:
             f = float(value.strip() if isinstance(value, str) else value)
         except (TypeError, ValueError, AttributeError):
-            raise ValueError(f"unknown controller {value!r}; expected 1 or 2") from None
+            raise ValueError(f"unknown controller {value!r}: controller must be 1 or 2") from None
         if not math.isfinite(f) or f != int(f):
-            raise ValueError(f"unknown controller {value!r}; expected 1 or 2")
+            raise ValueError(f"unknown controller {value!r}: controller must be 1 or 2")
         c = int(f)
     if c not in CONTROLLERS:
-        raise ValueError(f"unknown controller {value!r}; expected 1 or 2")
+        raise ValueError(f"unknown controller {value!r}: controller must be 1 or 2")
     return c
 
 

@@ -1,4 +1,19 @@
-"""The topics of the step loop, their types and QoS, resolved in a run's namespace.
+# Copyright 2026 metastable developers
+#
+# Licensed under the Apache License, Version 2.0 (the "License");
+# you may not use this file except in compliance with the License.
+# You may obtain a copy of the License at
+#
+#     http://www.apache.org/licenses/LICENSE-2.0
+#
+# Unless required by applicable law or agreed to in writing, software
+# distributed under the License is distributed on an "AS IS" BASIS,
+# WITHOUT WARRANTIES OR CONDITIONS OF ANY KIND, either express or implied.
+# See the License for the specific language governing permissions and
+# limitations under the License.
+
+"""
+The topics of the step loop, their types and QoS, resolved in a run's namespace.
 
 The nodes use relative names (``biped/pre_impact_state`` ...) plus the conventional absolute
 ``/clock`` and ``/diagnostics``. ``metastable-walk`` starts every node of a run in its own
@@ -8,30 +23,15 @@ that happen to share a ROS_DOMAIN_ID still cannot exchange a single message.
 
 from __future__ import annotations
 
-from metastable_node_common import loop
+from metastable.online import names
+from metastable_node_common.loop import qos_profile  # noqa: F401 - part of this module's API
 
-STEP_QOS_DEPTH = 5000
+STEP_QOS_DEPTH = names.STEP_QOS_DEPTH
 
-# (name relative to the run namespace, type, qos) -- qos "step": reliable, transient local, keep
-# last STEP_QOS_DEPTH; "diagnostics": reliable, volatile, keep last 100; "latched": reliable,
-# transient local, keep last 1 (/robot_description).
-LOOP = (
-    (loop.STEP_INFO_TOPIC, "metastable_msgs/msg/StepInfo", "step"),
-    (loop.STATE_TOPIC, "sensor_msgs/msg/JointState", "step"),
-    (loop.LOOKAHEAD_TOPIC, "geometry_msgs/msg/Vector3Stamped", "step"),
-    (loop.SLOPE_TOPIC, "geometry_msgs/msg/Vector3Stamped", "step"),
-    (loop.CHOICE_TOPIC, "geometry_msgs/msg/Vector3Stamped", "step"),
-    (loop.DISTANCE_TOPIC, "geometry_msgs/msg/Vector3Stamped", "step"),
-    (loop.FALL_TOPIC, "diagnostic_msgs/msg/DiagnosticArray", "step"),
-    (loop.STATS_TOPIC, "diagnostic_msgs/msg/DiagnosticArray", "step"),
-    (loop.SLOPES_AHEAD_TOPIC, "metastable_msgs/msg/SlopesAhead", "step"),
-    (loop.MOTION_TOPIC, "metastable_msgs/msg/StepMotion", "step"),
-    (loop.ROBOT_DESCRIPTION_TOPIC, "std_msgs/msg/String", "latched"),
-    (loop.CLOCK_TOPIC.lstrip("/"), "rosgraph_msgs/msg/Clock", "step"),
-    (loop.DIAGNOSTICS_TOPIC.lstrip("/"), "diagnostic_msgs/msg/DiagnosticArray", "diagnostics"),
-)
-GLOBAL_NAMES = (loop.CLOCK_TOPIC.lstrip("/"), loop.DIAGNOSTICS_TOPIC.lstrip("/"), "tf", "tf_static")  # absolute (/clock, /diagnostics) in the nodes' code
-RECORDER_STATUS = "recorder/status"
+# (name relative to the run namespace, type, QoS kind of metastable.online.names.QOS)
+LOOP = tuple((t.name.lstrip('/'), t.msgtype, t.qos) for t in names.LOOP_TOPICS)
+GLOBAL_NAMES = tuple(n.lstrip('/') for n in names.GLOBAL)  # absolute in the nodes' code
+RECORDER_STATUS = names.RECORDER_STATUS
 
 
 def validate_namespace(ns: str) -> str:
@@ -40,18 +40,28 @@ def validate_namespace(ns: str) -> str:
     if ns and not ns.startswith("/"):
         ns = "/" + ns
     for part in ns.split("/")[1:]:
-        if not part or not (part[0].isalpha() or part[0] == "_") or not all(c.isalnum() or c == "_" for c in part):
+        if (
+            not part
+            or not (part[0].isalpha() or part[0] == "_")
+            or not all(c.isalnum() or c == "_" for c in part)
+        ):
             raise ValueError(f"invalid ROS namespace {ns!r}")
     return ns
 
 
 def resolve(name: str, namespace: str = "") -> str:
-    return f"{validate_namespace(namespace)}/{name}"
+    """Return the absolute name of topic ``name`` (relative or absolute) inside ``namespace``."""
+    return f"{validate_namespace(namespace)}/{name.lstrip('/')}"
 
 
 def recorded_name(topic: str, namespace: str = "") -> str:
-    """The stable name a topic of the run in ``namespace`` is recorded under (the root-namespace
-    name: ``/walk_4711/biped/fall`` -> ``/biped/fall``), so that saved viewer layouts keep working."""
+    """
+    Return the stable (root-namespace) name a topic of the run is recorded under.
+
+    The stable name a topic of the run in ``namespace`` is recorded under (the root-namespace
+    name: ``/walk_4711/biped/fall`` -> ``/biped/fall``), so that saved viewer layouts keep
+    working.
+    """
     ns = validate_namespace(namespace)
     if ns and topic.startswith(ns + "/"):
         return topic[len(ns):]
@@ -74,29 +84,16 @@ def ros_remap_args(namespace: str) -> list:
     return args
 
 
-def qos_profile(kind: str, depth: int = STEP_QOS_DEPTH):
-    from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
-    if kind == "step":
-        return QoSProfile(reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.TRANSIENT_LOCAL,
-                          history=HistoryPolicy.KEEP_LAST, depth=depth)
-    if kind == "diagnostics":
-        return QoSProfile(reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.VOLATILE,
-                          history=HistoryPolicy.KEEP_LAST, depth=100)
-    if kind == "latched":
-        return QoSProfile(reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.TRANSIENT_LOCAL,
-                          history=HistoryPolicy.KEEP_LAST, depth=1)
-    raise ValueError(f"unknown QoS kind {kind!r}")
-
-
 def message_class(msgtype: str):
-    """The Python class of 'pkg/msg/Type'."""
+    """Return the Python class of 'pkg/msg/Type'."""
     import importlib
+
     pkg, _, name = msgtype.split("/")
     return getattr(importlib.import_module(f"{pkg}.msg"), name)
 
 
 # root-namespace names (nodes started by hand, tests)
 LOOP_TOPICS = loop_topics("")
-STATE_TOPIC = resolve(loop.STATE_TOPIC)
-STATS_TOPIC = resolve(loop.STATS_TOPIC)
+STATE_TOPIC = resolve(names.STATE)
+STATS_TOPIC = resolve(names.STATS)
 RECORDER_STATUS_TOPIC = resolve(RECORDER_STATUS)
