@@ -37,16 +37,20 @@ def run(tables, noises, walkers, max_steps, seed, out: Path, progress: bool) -> 
     from metastable.io.safeio import append_jsonl
 
     done = {r["key"]: r for r in _read(out)}
-    for path in tables:
+    loaded = {}
+    for path in tables:  # every table with its mesh and chain, loaded once
         table = load_policy_table(path)
         meta = table.metadata
         cfg = ModelConfig.from_dict(meta["model_config"])
         mesh = load_mesh(meta["mesh_file"], expected_model_hash=cfg.model_hash())
         tmap = _transition_map(mesh, meta["mesh_file"], meta.get("transitions") or "paper", cfg, progress)
-        for noise in noises:
+        loaded[path] = (table, meta, cfg, mesh, tmap)
+    for noise in noises:  # noise outermost: the policies are compared at each level as soon as it is done
+        for path in tables:
             key = _key(path, noise, walkers, max_steps, seed)
             if key in done:
                 continue
+            table, meta, cfg, mesh, tmap = loaded[path]
             res = validate_policy(mesh, tmap, table.choice, cfg, mean_deg=float(meta["mean_deg"]),
                                   sigma_deg=float(meta["sigma_deg"]), walkers=walkers, max_steps=max_steps,
                                   seed=seed, lookahead_noise_deg=float(noise), progress=progress,
