@@ -1,0 +1,74 @@
+#!/usr/bin/env python
+"""Two-step lookahead study (issue G, part 2): how many more steps does seeing gamma[n+1] buy?
+
+For each terrain mean, the one-step optimal policy zeta_o(mean) (eq. 36) and the two-step optimal
+policy (metastable.analysis.two_step) are computed on the same chain, and their mean steps to
+failure from the runner's start state are compared (chain predictions). Results are appended to
+a JSON-lines file, so an interrupted study resumes.
+
+    .venv/bin/python scripts/two_step_study.py --mesh meshes/default/mesh.npz --transitions kernel:0.5 \
+        --means -2 -1 0 1 2 --sigma-deg 1 --out docs/two_step_gain.jsonl
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+
+def main(argv=None) -> int:
+    from metastable import terrain
+    from metastable.analysis.mesh import load_mesh
+    from metastable.analysis.two_step import two_step_passage_time_from, two_step_value_iteration
+    from metastable.analysis.validation import nearest_mesh_state
+    from metastable.cli.pipeline import _transition_map
+    from metastable.config import DEFAULT_CONFIG
+    from metastable.io.safeio import append_jsonl
+    from metastable.online import gait_initial_state
+    from metastable.transitions import passage_time_from, value_iteration_map
+
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--mesh", required=True)
+    ap.add_argument("--transitions", default="kernel:0.5")
+    ap.add_argument("--means", nargs="+", type=float, default=[-2.0, -1.0, 0.0, 1.0, 2.0])
+    ap.add_argument("--sigma-deg", type=float, default=1.0)
+    ap.add_argument("--out", required=True, help="JSON-lines results (resumed)")
+    a = ap.parse_args(argv)
+    cfg = DEFAULT_CONFIG
+    mesh = load_mesh(a.mesh, expected_model_hash=cfg.model_hash())
+    tmap = _transition_map(mesh, a.mesh, a.transitions, cfg, True)
+    i0, _ = nearest_mesh_state(mesh.states, mesh.weights_r, gait_initial_state(1, 0.0, cfg))
+    out = Path(a.out)
+    done = set()
+    if out.exists():
+        done = {json.loads(line)["key"] for line in out.read_text().splitlines() if line.strip()}
+    for mean in a.means:
+        key = f"{Path(a.mesh).parent.name}|{a.transitions}|{mean:g}|{a.sigma_deg:g}"
+        if key in done:
+            continue
+        probs = terrain.slope_probabilities(mean, a.sigma_deg)
+        t0 = time.perf_counter()
+        one, _ = value_iteration_map(tmap, probs)
+        t_one = time.perf_counter() - t0
+        psi_one = passage_time_from(tmap, one, probs, i0)
+        t0 = time.perf_counter()
+        two, _ = two_step_value_iteration(tmap, probs, tol=1e-9)
+        t_two = time.perf_counter() - t0
+        t0 = time.perf_counter()
+        psi_two = two_step_passage_time_from(tmap, two, probs, i0)
+        t_mfpt = time.perf_counter() - t0
+        row = {"key": key, "mesh": a.mesh, "n_states": mesh.n_states, "transitions": a.transitions,
+               "mean_deg": mean, "sigma_deg": a.sigma_deg, "one_step_mfpt": psi_one, "two_step_mfpt": psi_two,
+               "gain": psi_two / psi_one, "one_step_vi_s": t_one, "two_step_vi_s": t_two,
+               "two_step_mfpt_s": t_mfpt, "two_step_table_mb": two.nbytes / 1e6}
+        append_jsonl(out, row)
+        print(f"mean {mean:g}: one-step {psi_one:.5g}, two-step {psi_two:.5g} (x{psi_two / psi_one:.3f}); "
+              f"VI {t_one:.1f} s / {t_two:.1f} s, two-step MFPT {t_mfpt:.1f} s", file=sys.stderr, flush=True)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
