@@ -74,6 +74,29 @@ def test_report_writes_tables_and_figures(mesh_file, capsys, tmp_path):
     assert t4["zeta_o_mu"]["mfpt_at_0"] >= max(t4["zeta_1"]["mfpt_at_0"], t4["zeta_2"]["mfpt_at_0"]) * (1 - 1e-9)
 
 
+def test_report_extended_ranks_the_lookahead_policies(mesh_file, capsys, tmp_path):
+    path, _ = mesh_file
+    val = tmp_path / "val.jsonl"
+    val.write_text(json.dumps({"policy_row": "zeta_o(0)", "simulated": {"falls": 3, "walker_steps": 3000,
+                                                                       "rate_mfpt": 1000.0, "rate_ci_low": 300.0,
+                                                                       "rate_ci_high": 4000.0}}) + "\n")
+    rc, out, _ = run(capsys, "report", "--mesh", str(path), "--out", str(tmp_path / "ext"), "--extended",
+                     "--lookahead-noise-deg", "1", "--means-step", "2", "--validated", str(val), "--no-progress")
+    assert rc == 0 and "Extended Table IV" in out and "1000 [300, 4000]" in out
+    rep = json.loads((tmp_path / "ext" / "extended_table_iv.json").read_text())
+    mfpt = {r["policy"]: r["mfpt_at_design"] for r in rep["rows"]}
+    # at the design mean, on this chain: seeing further helps, noise hurts, the robust table does best under noise
+    # (expected, not theorems: value iteration maximises the discounted value, not the system MFPT of eq. 23)
+    assert mfpt["zeta_o2(0)"] >= mfpt["zeta_o(0)"] * (1 - 1e-9)
+    assert mfpt["zeta_o(0) told with noise"] <= mfpt["zeta_o(0)"] * (1 + 1e-9)
+    assert mfpt["zeta_r(0) told with noise"] >= mfpt["zeta_o(0) told with noise"] * (1 - 1e-6)
+    rows = (tmp_path / "ext" / "fig7_extended.csv").read_text().splitlines()
+    assert len(rows) == 1 + 9 and (tmp_path / "ext" / "fig7_extended.png").stat().st_size > 1000
+    rc, _, err = run(capsys, "report", "--mesh", str(path), "--out", str(tmp_path / "ext"), "--extended",
+                     "--means-step", "0")
+    assert rc == 2 and "--means-step" in err
+
+
 def test_bad_mesh_file_is_a_clear_error(tmp_path, capsys):
     bad = tmp_path / "m.npz"
     bad.write_text("not a mesh")

@@ -235,3 +235,129 @@ def report_markdown(summary: dict) -> str:
     if t:
         lines.append("Timings: " + ", ".join(f"{k} {v:.1f} s" for k, v in t.items()))
     return "\n".join(lines) + "\n"
+
+
+# --------------------------------------------------------------------------------------------
+# beyond the paper: an extended Table IV and a Fig. 7-style plot (issue G)
+# --------------------------------------------------------------------------------------------
+
+EXTENDED_POLICIES = ("zeta_o(0)", "zeta_o(0) told with noise", "zeta_r(0) told with noise", "zeta_o2(0)")
+"""The extended rows: ζo(0) (one-step, exact lookahead), the same table and the robust ζr(0) when the
+policy is told the slope with noise σn, and the two-step ζo2(0) (exact lookahead of two slopes)."""
+
+
+def extended_curves(tmap, means_deg, sigma_deg: float = 1.0, noise_deg: float = 1.0, *, design_mean_deg: float = 0.0,
+                    alpha: float = 0.95, progress: bool = False) -> dict:
+    """System MFPT (eq. 23, quasi-stationary) over terrain means of the policies optimised at
+    ``design_mean_deg``: :data:`EXTENDED_POLICIES`, on the transition map ``tmap``.
+
+    Slopes and noise in degrees. Returns {"means_deg", "sigma_deg", "noise_deg", "curves", "timings"}.
+    """
+    from metastable.analysis.lookahead import noisy_choice, robust_value_iteration
+    from metastable.analysis.two_step import augmented_chain, two_step_value_iteration
+    from metastable.transitions import value_iteration_map
+
+    means = np.asarray(means_deg, dtype=float)
+    p0 = terrain.slope_probabilities(design_mean_deg, sigma_deg)
+    timings = {}
+    t0 = time.perf_counter()
+    one, _ = value_iteration_map(tmap, p0, alpha=alpha)
+    timings["one_step_vi_s"] = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    rob, _ = robust_value_iteration(tmap, p0, noise_deg, alpha=alpha, tol=1e-9)
+    timings["robust_vi_s"] = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    two, _ = two_step_value_iteration(tmap, p0, alpha=alpha, tol=1e-9)
+    timings["two_step_vi_s"] = time.perf_counter() - t0
+    tables = {"zeta_o(0)": one, "zeta_o(0) told with noise": noisy_choice(one, noise_deg),
+              "zeta_r(0) told with noise": noisy_choice(rob, noise_deg)}
+    curves = {name: np.empty(means.size) for name in EXTENDED_POLICIES}
+    it = enumerate(means)
+    if progress:
+        import sys
+
+        from tqdm import tqdm
+
+        it = tqdm(list(it), desc="extended Table IV", unit="mean", file=sys.stderr, leave=False)
+    t0 = time.perf_counter()
+    for k, m in it:
+        probs = terrain.slope_probabilities(float(m), sigma_deg)
+        for name, choice in tables.items():
+            ch = tmap.chain(choice, probs)
+            curves[name][k] = markov.quasi_stationary(ch.Q, ch.p_fail).mfpt
+        ch = augmented_chain(tmap, two, probs)
+        curves["zeta_o2(0)"][k] = markov.quasi_stationary(ch.Q, ch.p_fail).mfpt
+    timings["curves_s"] = time.perf_counter() - t0
+    return {"means_deg": means, "sigma_deg": sigma_deg, "noise_deg": noise_deg, "design_mean_deg": design_mean_deg,
+            "transitions": tmap.method, "curves": curves, "timings": timings}
+
+
+def extended_table4(res: dict, validated: list | None = None) -> list:
+    """Rows of the extended Table IV: MFPT at the design mean, safe mean range and its length, and
+    where given the full model's walks at the design terrain (``validated``: rows of
+    ``scripts/lookahead_noise_study.py`` or ``metastable validate --json`` with a ``policy_row`` key)."""
+    means = res["means_deg"]
+    k0 = int(np.argmin(np.abs(means - res["design_mean_deg"])))
+    rows = []
+    for name in EXTENDED_POLICIES:
+        y = res["curves"][name]
+        smr = safe_mean_range(means, y)
+        full = next((v for v in (validated or []) if v.get("policy_row") == name), None)
+        rows.append({"policy": name, "mfpt_at_design": float(y[k0]), "smr": smr,
+                     "smr_length": None if smr is None else smr[1] - smr[0], "full_model": full})
+    return rows
+
+
+def write_extended(res: dict, out_dir, validated: list | None = None) -> Path:
+    """``extended_table_iv.md``, ``.json``, ``fig7_extended.csv`` and ``fig7_extended.png`` into out_dir."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from metastable.io.jsonio import jsonable
+
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    means = res["means_deg"]
+    with open(out / "fig7_extended.csv", "w", newline="") as fh:
+        w = csv.writer(fh)
+        w.writerow(["mean_deg"] + list(EXTENDED_POLICIES))
+        for k, m in enumerate(means):
+            w.writerow([f"{m:g}"] + [f"{res['curves'][n][k]:.10g}" for n in EXTENDED_POLICIES])
+    f, ax = plt.subplots(figsize=(6.4, 4.2))
+    for name in EXTENDED_POLICIES:
+        ax.semilogy(means, np.maximum(res["curves"][name], 1.0), marker=".", label=name.replace("zeta", "ζ"))
+    ax.axhline(SMR_LEVEL, color="0.6", lw=0.8, ls=":")
+    ax.set_xlabel(f"mean slope μ [deg] (σ = {res['sigma_deg']:g} deg; told with noise σn = {res['noise_deg']:g} deg)")
+    ax.set_ylabel("MFPT [steps] (chain)")
+    ax.set_title(f"Fig. 7 extended: lookahead policies on {res['transitions']}", fontsize=10)
+    ax.grid(True, which="both", alpha=0.3)
+    ax.legend(fontsize=8)
+    f.tight_layout()
+    f.savefig(out / "fig7_extended.png", dpi=110)
+    plt.close(f)
+    rows = extended_table4(res, validated)
+    (out / "extended_table_iv.json").write_text(json.dumps(jsonable({"rows": rows, "timings_s": res["timings"],
+                                                                     "transitions": res["transitions"],
+                                                                     "sigma_deg": res["sigma_deg"],
+                                                                     "noise_deg": res["noise_deg"]}), indent=1))
+    lines = ["# Extended Table IV: policies beyond the paper", "",
+             f"Chain `{res['transitions']}`; terrain σ = {res['sigma_deg']:g}°, design mean "
+             f"{res['design_mean_deg']:g}°; told-with-noise rows: σn = {res['noise_deg']:g}°. MFPT and safe mean "
+             "ranges are chain predictions (eq. 23); the last column is the full model at the design terrain "
+             "(`metastable validate`: walker-steps per fall, 95 % interval), where measured.", "",
+             "| policy | MFPT at design mean (chain) | SMR (chain) | length | full model |", "|---|---|---|---|---|"]
+    for r in rows:
+        smr = r["smr"]
+        fm = r["full_model"]
+        fm_text = "—" if not fm else (f"{fm['falls']} falls in {fm['walker_steps']} walker-steps "
+                                      f"(≥ {_fmt(fm['rate_ci_low'])})" if fm["falls"] == 0 else
+                                      f"{_fmt(fm['rate_mfpt'])} [{_fmt(fm['rate_ci_low'])}, {_fmt(fm['rate_ci_high'])}]")
+        lines.append(f"| {r['policy']} | {_fmt(r['mfpt_at_design'])} | "
+                     f"{'none' if smr is None else f'({smr[0]:.3f}, {smr[1]:.3f})'} | {_fmt(r['smr_length'])} | {fm_text} |")
+    p = paper.TABLE_IV["zeta_o(0)"]
+    lines += ["", f"Paper, ζo(0) with an exact one-step lookahead: MFPT {p[0]:.3e}, SMR ({p[1][0]}, {p[1][1]}), "
+              f"length {p[2]} (its own mesh of 139,241 states and the snapped T_d).", ""]
+    (out / "extended_table_iv.md").write_text("\n".join(lines) + "\n")
+    return out

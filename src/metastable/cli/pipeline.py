@@ -248,6 +248,8 @@ def cmd_report(a) -> int:
     sim = _read_simulation(a.simulation) if a.simulation else None
     out_dir = check_output_dir(a.out, "--out folder", note=_note("report"))
     mesh = _load_mesh(a.mesh, cfg)
+    if a.extended:
+        return _report_extended(a, mesh, cfg, out_dir)
     if sim is None and a.simulate:
         from metastable.analysis.montecarlo import walk_monte_carlo
 
@@ -262,6 +264,47 @@ def cmd_report(a) -> int:
                                           "metadata": mesh.metadata})
     print((out / "report.md").read_text())
     return 0
+
+
+def _report_extended(a, mesh, cfg, out_dir) -> int:
+    """``report --extended``: the extended Table IV and the Fig. 7-style plot (issue G)."""
+    from metastable.analysis.report import extended_curves, write_extended
+
+    if not (a.means_step > 0 and math.isfinite(a.means_step)):
+        raise cli.CliError(f"--means-step must be a positive number of degrees, got {a.means_step:g}")
+    if not (math.isfinite(a.lookahead_noise_deg) and a.lookahead_noise_deg >= 0):
+        raise cli.CliError(f"--lookahead-noise-deg must be finite and >= 0, got {a.lookahead_noise_deg:g}")
+    validated = []
+    for path in a.validated or []:
+        validated += _read_validated(path)
+    tmap = _transition_map(mesh, a.mesh, a.transitions, cfg, not a.no_progress)
+    means = terrain.MEANS_DEG[::max(1, int(round(a.means_step / terrain.SLOPE_STEP_DEG)))]
+    res = extended_curves(tmap, means, 1.0, a.lookahead_noise_deg, progress=not a.no_progress)
+    out = write_extended(res, out_dir, validated)
+    print((out / "extended_table_iv.md").read_text())
+    return 0
+
+
+def _read_validated(path) -> list:
+    """Full-model rows for the extended Table IV: JSON lines, each with ``policy_row`` (a row name of
+    ``EXTENDED_POLICIES``) and the ``simulated`` object of ``metastable validate --json``."""
+    from metastable.io.safeio import PathError, check_input_file
+
+    try:
+        text = check_input_file(path, "--validated file").read_text()
+    except (PathError, UnicodeDecodeError) as exc:
+        raise cli.CliError(f"--validated {path}: {exc}") from None
+    rows = []
+    for n, line in enumerate(text.splitlines(), 1):
+        if not line.strip():
+            continue
+        try:
+            r = json.loads(line)
+            rows.append({"policy_row": str(r["policy_row"]), **{k: r["simulated"][k] for k in
+                         ("falls", "walker_steps", "rate_mfpt", "rate_ci_low", "rate_ci_high")}})
+        except (json.JSONDecodeError, KeyError, TypeError) as exc:
+            raise cli.CliError(f"--validated {path} line {n}: not a validate row with policy_row ({exc})") from None
+    return rows
 
 
 def _read_simulation(path) -> list:
@@ -588,6 +631,16 @@ def register(sub) -> None:
     p.add_argument("--walkers", type=cli.integer_arg, default=20000, help="Monte Carlo walkers on the chain for Estimation 1")
     p.add_argument("--thresholds-step", type=cli.number_arg, default=None, metavar="DEG",
                    help="grid of candidate gamma* (default: every slope of S)")
+    p.add_argument("--extended", action="store_true",
+                   help="instead: the extended Table IV and a Fig. 7-style plot of the lookahead policies beyond "
+                   "the paper (zeta_o(0), it and the robust zeta_r(0) told with noise, the two-step zeta_o2(0))")
+    p.add_argument("--transitions", default="paper", help="with --extended: the chain (paper, knn:K, kernel:H, cell:K)")
+    p.add_argument("--lookahead-noise-deg", type=cli.number_arg, default=1.0, metavar="SN",
+                   help="with --extended: the noise of the told-with-noise rows [deg]")
+    p.add_argument("--means-step", type=cli.number_arg, default=1.0, metavar="DEG",
+                   help="with --extended: spacing of the terrain means (a multiple of 0.25 deg)")
+    p.add_argument("--validated", nargs="*", metavar="FILE",
+                   help="with --extended: JSON lines of full-model validations (policy_row + simulated)")
     p.add_argument("--no-progress", action="store_true")
     add_config(p)
     p.set_defaults(func=cmd_report)
