@@ -77,36 +77,71 @@ def _read(out: Path) -> list[dict]:
     return rows
 
 
-def plot(rows: list[dict], path) -> None:
-    """MFPT against lookahead noise: the chain's prediction (dashed) and the full model's
-    walker-steps per fall with its 95 % interval (solid), one colour per policy."""
+def chain_curves(tables, noises) -> dict:
+    """The chain's prediction (passage time from the start state's mesh state) of every table at
+    every lookahead noise in ``noises`` [deg]: {table: [psi, ...]} (no walks; cheap)."""
+    from metastable import terrain
+    from metastable.analysis.lookahead import noisy_choice
+    from metastable.analysis.mesh import load_mesh
+    from metastable.analysis.validation import nearest_mesh_state
+    from metastable.cli.pipeline import _transition_map
+    from metastable.config import ModelConfig
+    from metastable.io.policy_table import load_policy_table
+    from metastable.online import gait_initial_state
+    from metastable.transitions import passage_time_from
+
+    out = {}
+    for path in tables:
+        table = load_policy_table(path)
+        meta = table.metadata
+        cfg = ModelConfig.from_dict(meta["model_config"])
+        mesh = load_mesh(meta["mesh_file"], expected_model_hash=cfg.model_hash())
+        tmap = _transition_map(mesh, meta["mesh_file"], meta.get("transitions") or "paper", cfg, False)
+        i0, _ = nearest_mesh_state(mesh.states, mesh.weights_r, gait_initial_state(1, 0.0, cfg))
+        probs = terrain.slope_probabilities(float(meta["mean_deg"]), float(meta["sigma_deg"]))
+        out[str(path)] = [passage_time_from(tmap, noisy_choice(table.choice, n) if n > 0 else table.choice, probs, i0)
+                          for n in noises]
+    return out
+
+
+def plot(rows: list[dict], path, curves: dict | None = None, grid=None) -> None:
+    """MFPT against lookahead noise: the chain's prediction (dashed, on ``grid`` when given) and the
+    full model's walker-steps per fall with its 95 % interval (points), one colour per policy;
+    a walk set without a fall shows its lower bound (triangle)."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
     fig, ax = plt.subplots(figsize=(6.4, 4.2))
-    for k, table in enumerate(sorted({r["table"] for r in rows})):
+    tables = sorted({r["table"] for r in rows} | set(curves or {}))
+    for k, table in enumerate(tables):
         rs = sorted((r for r in rows if r["table"] == table), key=lambda r: r["noise_deg"])
-        x = [r["noise_deg"] for r in rs]
         col = f"C{k}"
         name = Path(table).stem
-        ax.plot(x, [r["predicted_mfpt"] for r in rs], "--", color=col, label=f"{name}: chain")
-        # walker-steps per fall and its exact Poisson interval; no fall: only the lower bound (^)
-        for r in rs:
-            sim = r["simulated"]
-            if sim["falls"] == 0 or sim["rate_ci_high"] is None:
-                ax.plot([r["noise_deg"]], [sim["rate_ci_low"] or sim["walker_steps"]], "^", color=col)
-        pts = [r for r in rs if r["simulated"]["falls"] > 0 and r["simulated"]["rate_ci_high"] is not None]
-        rate = [r["simulated"]["rate_mfpt"] for r in pts]
-        lo = [rate[i] - r["simulated"]["rate_ci_low"] for i, r in enumerate(pts)]
-        hi = [r["simulated"]["rate_ci_high"] - rate[i] for i, r in enumerate(pts)]
-        ax.errorbar([r["noise_deg"] for r in pts], rate, yerr=[lo, hi], fmt="o-", color=col, capsize=3,
-                    label=f"{name}: full model (walker-steps per fall, 95 %)")
+        if curves and table in curves:
+            ax.plot(grid, curves[table], "--", color=col, label=f"{name}: chain")
+        else:
+            ax.plot([r["noise_deg"] for r in rs], [r["predicted_mfpt"] for r in rs], "--", color=col,
+                    label=f"{name}: chain")
+        bounds = [r for r in rs if r["simulated"]["falls"] == 0 or r["simulated"]["rate_ci_high"] is None]
+        if bounds:
+            ax.plot([r["noise_deg"] + 0.02 * (k - 0.5) for r in bounds],
+                    [r["simulated"]["rate_ci_low"] or r["simulated"]["walker_steps"] for r in bounds], "^",
+                    color=col, label=f"{name}: full model, no fall (95 % lower bound)")
+        pts = [r for r in rs if r not in bounds]
+        if pts:
+            rate = [r["simulated"]["rate_mfpt"] for r in pts]
+            lo = [rate[i] - r["simulated"]["rate_ci_low"] for i, r in enumerate(pts)]
+            hi = [r["simulated"]["rate_ci_high"] - rate[i] for i, r in enumerate(pts)]
+            ax.errorbar([r["noise_deg"] for r in pts], rate, yerr=[lo, hi], fmt="o", color=col, capsize=3,
+                        label=f"{name}: full model (walker-steps per fall, 95 %)")
     ax.set_yscale("log")
     ax.set_xlabel("lookahead noise σn [deg]")
     ax.set_ylabel("mean steps to failure")
-    ax.set_title("Policies under a noisy lookahead, N(0°, 1°²)", fontsize=10)
+    terr = {(r["mean_deg"], r["sigma_deg"]) for r in rows}
+    where = ", ".join(f"N({m:g}°, {s:g}°²)" for m, s in sorted(terr))
+    ax.set_title(f"Policies under a noisy lookahead, {where}", fontsize=10)
     ax.legend(fontsize=7)
     fig.tight_layout()
     fig.savefig(path, dpi=120)
@@ -130,7 +165,8 @@ def main(argv=None) -> int:
     a = ap.parse_args(argv)
     rows = run(a.tables, a.noise, a.walkers, a.max_steps, a.seed, Path(a.out), not a.no_progress)
     if a.plot:
-        plot(rows, a.plot)
+        grid = [i * 0.125 for i in range(17)]
+        plot(rows, a.plot, chain_curves(a.tables, grid), grid)
     for r in sorted(rows, key=lambda r: (r["table"], r["noise_deg"])):
         s = r["simulated"]
         print(f"| {Path(r['table']).stem} | {r['noise_deg']:g} | {r['predicted_mfpt']:.4g} | "
