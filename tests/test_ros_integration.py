@@ -142,9 +142,10 @@ def test_three_processes_match_the_in_process_loop(table, tmp_path, _session_shm
     assert set(ref.controller.tolist()) == {1, 2}, "the test walk should use both controllers"
     assert not np.array_equal(tab.lookahead_rad, tab.slope_rad)
     # every topic of the loop holds one message per step
-    for topic in (recording.STATE_TOPIC, recording.SLOPE_TOPIC, recording.LOOKAHEAD_TOPIC,
-                  recording.CHOICE_TOPIC, recording.DISTANCE_TOPIC, recording.CLOCK_TOPIC):
+    for topic in (recording.STATE_TOPIC, recording.SLOPE_TOPIC, recording.CHOICE_TOPIC,
+                  recording.CLOCK_TOPIC):
         assert raw.count(topic) == len(ref), topic
+    assert raw.msgtypes[raw.topic(recording.CHOICE_TOPIC)] == "metastable_msgs/msg/PolicyChoice"
     assert raw.count(recording.FALL_TOPIC) == ref.falls
     assert raw.count(recording.STATS_TOPIC) == len(ref.walks)
     # the printed summary
@@ -248,9 +249,8 @@ def test_injected_messages_are_counted_apart_and_change_nothing(table, tmp_path,
     and counted as foreign."""
     from builtin_interfaces.msg import Time
     from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
-    from geometry_msgs.msg import Vector3Stamped
-    from metastable_msgs.msg import SlopesAhead, StepInfo
-    from sensor_msgs.msg import JointState
+    from metastable_msgs.msg import PolicyChoice, SlopesAhead, StepSlope, StepState
+    from std_msgs.msg import Header
     from metastable_launch import topics as T
 
     g = ros_graph
@@ -261,26 +261,21 @@ def test_injected_messages_are_counted_apart_and_change_nothing(table, tmp_path,
     ns = _wait_walking(out, proc)["namespace"]  # the run's own namespace
     qos = T.qos_profile("step")
     pubs = {t: g.node.create_publisher(ty, ns + t, qos) for t, ty in (
-        ("/biped/pre_impact_state", JointState), ("/terrain/lookahead", Vector3Stamped),
-        ("/terrain/slope", Vector3Stamped), ("/policy/choice", Vector3Stamped),
-        ("/policy/mesh_distance", Vector3Stamped), ("/biped/fall", DiagnosticArray),
-        ("/biped/walk_stats", DiagnosticArray), ("/terrain/slopes_ahead", SlopesAhead),
-        ("/biped/step_info", StepInfo))}
+        ("/biped/pre_impact_state", StepState), ("/terrain/slope", StepSlope),
+        ("/policy/choice", PolicyChoice), ("/biped/fall", DiagnosticArray),
+        ("/biped/walk_stats", DiagnosticArray), ("/terrain/slopes_ahead", SlopesAhead))}
     real = []
-    g.node.create_subscription(JointState, ns + "/biped/pre_impact_state", real.append, qos)
-    # subscribers: the recorder everywhere, besides it the policy (state), the simulator (choice),
-    # the runner (walk_stats), simulator + policy (slopes ahead), terrain + policy (step info)
-    need = {"/biped/pre_impact_state": 2, "/policy/choice": 2, "/biped/walk_stats": 2,
-            "/terrain/slopes_ahead": 3, "/biped/step_info": 3}
+    g.node.create_subscription(StepState, ns + "/biped/pre_impact_state", real.append, qos)
+    # subscribers: the recorder everywhere, besides it terrain + policy (state), the simulator
+    # (choice), the runner (walk_stats), simulator + policy (slopes ahead)
+    need = {"/biped/pre_impact_state": 3, "/policy/choice": 2, "/biped/walk_stats": 2,
+            "/terrain/slopes_ahead": 3}
     g.spin_until(lambda: all(p.get_subscription_count() >= need.get(t, 1) for t, p in pubs.items())
                  and len(real) > 20, 30, "the loop's nodes and some real states")
     BOGUS = 1_999_999_999  # the sim time the forged states claim (s)
 
-    def header(i, step=None):
-        h = JointState().header
-        h.stamp = Time(sec=BOGUS - i, nanosec=0)
-        h.frame_id = online.format_step_id(10**7 + i if step is None else step, 0, 0)
-        return h
+    def header(i):
+        return Header(stamp=Time(sec=BOGUS - i, nanosec=0), frame_id="base_link")
 
     sent = {}
 
@@ -289,38 +284,34 @@ def test_injected_messages_are_counted_apart_and_change_nothing(table, tmp_path,
         sent[topic] = sent.get(topic, 0) + 1
 
     # garbage
-    send("/biped/pre_impact_state", JointState(header=header(0), position=[0.1] * 4, velocity=[0.0] * 4))
-    send("/biped/pre_impact_state", JointState(header=header(1), position=[float("nan")] * 5, velocity=[0.0] * 5))
-    for i, (topic, x) in enumerate([("/terrain/lookahead", math.radians(15.0)), ("/terrain/slope", float("nan")),
-                                    ("/policy/choice", float("nan")), ("/policy/choice", 3.0)]):
-        m = Vector3Stamped(header=header(2 + i))
-        m.vector.x = x
-        send(topic, m)
+    send("/biped/pre_impact_state", StepState(header=header(0), global_step=10**7,
+                                              position=[float("nan")] * 5, velocity=[0.0] * 5))
+    send("/biped/pre_impact_state", StepState(header=header(1), global_step=10**7 + 1,
+                                              position=[0.1] * 5, velocity=[float("inf")] * 5))
+    send("/terrain/slope", StepSlope(header=header(2), global_step=10**7 + 2,
+                                     slope=float("nan"), lookahead=math.radians(15.0)))
+    for i, c in enumerate((3, 0)):
+        send("/policy/choice", PolicyChoice(header=header(3 + i), global_step=10**7 + 3 + i,
+                                            controller=c, mesh_distance=float("nan")))
     ahead = SlopesAhead(first_step=10**7)  # a slope ahead that is not finite, for a far step
     ahead.slope = [float("nan")]
     ahead.lookahead = [math.radians(15.0)]
     send("/terrain/slopes_ahead", ahead)
     # forged plausible messages: 32 states copied from the real walk under far-away stamps and
-    # step ids the terrain will serve, and decisions for them
+    # step indices the terrain will serve, and decisions for them ("far from the mesh")
     src = real[10]
     for i in range(32):
-        h = header(10 + i, step=2100 + i)
-        send("/biped/step_info", StepInfo(header=h, global_step=2100 + i, walk=0, walk_step=0))
-        send("/biped/pre_impact_state", JointState(header=h, name=list(src.name), position=list(src.position),
-                                                   velocity=list(src.velocity)))
-        m = Vector3Stamped(header=h)
-        m.vector.x, m.vector.y, m.vector.z = 2.0, 0.0, 1e-4
-        send("/policy/choice", m)
-        m = Vector3Stamped(header=h)
-        m.vector.x, m.vector.y, m.vector.z = 1e-3, 1.0, 1e-4  # "far from the mesh"
-        send("/policy/mesh_distance", m)
+        h = header(10 + i)
+        send("/biped/pre_impact_state", StepState(header=h, global_step=2100 + i, walk=0,
+                                                  walk_step=0, position=src.position,
+                                                  velocity=src.velocity))
+        send("/policy/choice", PolicyChoice(header=h, global_step=2100 + i, controller=2,
+                                            mesh_distance=1e-3, far=True, decision_latency=1e-4))
     # a fall and a wrong choice for a step the walk really took, and a walk_stats saying "done"
     old = real[5].header
     send("/biped/fall", DiagnosticArray(header=old, status=[DiagnosticStatus(level=2, name="biped_sim_node: fall",
                                                                              message="stance_slip")]))
-    m = Vector3Stamped(header=old)
-    m.vector.x = 2.0
-    send("/policy/choice", m)
+    send("/policy/choice", PolicyChoice(header=old, global_step=real[5].global_step, controller=2))
     done = {"walk": "0", "steps": "5", "fell": "false", "total_steps": "5", "total_falls": "0", "walks": "1",
             "done": "true"}
     send("/biped/walk_stats", DiagnosticArray(header=old, status=[DiagnosticStatus(

@@ -620,7 +620,10 @@ def step_table(rec: RawRecording) -> StepTable:
     by = {}
     for topic in (SLOPE_TOPIC, LOOKAHEAD_TOPIC, CHOICE_TOPIC, DISTANCE_TOPIC, FALL_TOPIC):
         by[topic] = {_stamp_ns(m): m for _, m in rec.get(topic)}
-    info = {_stamp_ns(m): (int(m.global_step), int(m.walk), int(m.walk_step)) for _, m in rec.get(STEP_INFO_TOPIC)}
+    # recordings before metastable_msgs/StepState: the indices on biped/step_info (or, older,
+    # in the state's frame_id), the state a sensor_msgs/JointState
+    info = {_stamp_ns(m): (int(m.global_step), int(m.walk), int(m.walk_step))
+            for _, m in rec.get(STEP_INFO_TOPIC)}
     rows = []
     seen = set()
     invalid: dict = {}
@@ -629,7 +632,9 @@ def step_table(rec: RawRecording) -> StepTable:
         if key in seen:
             continue
         seen.add(key)
-        if key in info:  # biped/step_info names the step of this stamp
+        if hasattr(m, "global_step"):  # metastable_msgs/StepState names its step
+            g, w, k = int(m.global_step), int(m.walk), int(m.walk_step)
+        elif key in info:  # biped/step_info named the step of this stamp
             g, w, k = info[key]
         else:  # recordings before step_info carried the step id in the state's frame_id
             try:
@@ -664,18 +669,26 @@ def step_table(rec: RawRecording) -> StepTable:
     for i, r in enumerate(rows):
         key = r[0]
         if (m := by[SLOPE_TOPIC].get(key)) is not None:
-            tab.slope_rad[i] = m.vector.x
+            if hasattr(m, "lookahead"):  # metastable_msgs/StepSlope: both slopes of the step
+                tab.slope_rad[i], tab.lookahead_rad[i] = m.slope, m.lookahead
+            else:  # older recordings: geometry_msgs/Vector3Stamped, x = slope
+                tab.slope_rad[i] = m.vector.x
         if (m := by[LOOKAHEAD_TOPIC].get(key)) is not None:
             tab.lookahead_rad[i] = m.vector.x
         if (m := by[CHOICE_TOPIC].get(key)) is not None:
-            c = _as_int(m.vector.x, allowed=(1, 2))
-            j = _as_int(m.vector.y, minimum=-1)
+            named = hasattr(m, "controller")  # metastable_msgs/PolicyChoice
+            c = _as_int(m.controller if named else m.vector.x, allowed=(1, 2))
+            j = _as_int(m.mesh_index if named else m.vector.y, minimum=-1)
             if c is None or j is None:
                 bad(CHOICE_TOPIC)
             else:
                 tab.controller[i] = c
                 tab.mesh_index[i] = j
-        if (m := by[DISTANCE_TOPIC].get(key)) is not None:
+            if named:
+                tab.distance[i] = m.mesh_distance
+                tab.far[i] = bool(m.far)
+                tab.latency_s[i] = m.decision_latency
+        if (m := by[DISTANCE_TOPIC].get(key)) is not None:  # older recordings
             tab.distance[i] = m.vector.x
             tab.far[i] = m.vector.y > 0.5
             tab.latency_s[i] = m.vector.z

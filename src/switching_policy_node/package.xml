@@ -10,8 +10,6 @@
   <exec_depend>rclpy</exec_depend>
   <exec_depend>metastable_node_common</exec_depend>
   <exec_depend>metastable_msgs</exec_depend>
-  <exec_depend>sensor_msgs</exec_depend>
-  <exec_depend>geometry_msgs</exec_depend>
   <exec_depend>diagnostic_msgs</exec_depend>
   <exec_depend>builtin_interfaces</exec_depend>
   <exec_depend>rcl_interfaces</exec_depend>
@@ -21,6 +19,7 @@
   <exec_depend>python3-numba</exec_depend>
 
   <test_depend>metastable_launch</test_depend>
+  <test_depend>std_msgs</test_depend>
   <test_depend>ament_flake8</test_depend>
   <test_depend>ament_pep257</test_depend>
   <test_depend>ament_copyright</test_depend>

@@ -17,15 +17,14 @@ biped_sim_node: the full-model step map of the five-link biped, one pre-impact s
 
 A thin adapter over :class:`metastable.online.SimulatorSession` (which calls
 ``metastable.step.step``). It waits until every expected peer is matched, then publishes the
-first pre-impact state; for each state it waits for the true slope (``terrain/slope``) and the
-controller (``policy/choice``) carrying *that state's* header stamp, applies the step and
-publishes the next state. Messages (all with the header of the state they belong to):
+first pre-impact state; for each state it waits for the true slope (``terrain/slopes_ahead`` by
+step index, or ``terrain/slope``) and the controller (``policy/choice``) carrying *that state's*
+header stamp, applies the step and publishes the next state. Messages (all with the header of
+the state they belong to):
 
-- ``biped/step_info`` (metastable_msgs/StepInfo): global step, walk and walk step of the state
-  that follows, same stamp, frame_id ``odom``;
-- ``biped/pre_impact_state`` (sensor_msgs/JointState): position = q1..q5 [rad], velocity =
-  dq1..dq5 [rad/s], names :data:`metastable.online.JOINT_NAMES`; header.stamp = sim time of the
-  state (the step's join key), header.frame_id = ``base_link``;
+- ``biped/pre_impact_state`` (metastable_msgs/StepState): the step's ``global_step``, ``walk``
+  and ``walk_step``, position = q1..q5 [rad], velocity = dq1..dq5 [rad/s]; header.stamp = sim
+  time of the state (the step's join key), header.frame_id = ``base_link``;
 - ``/clock`` (rosgraph_msgs/Clock): the sim time of each new state;
 - ``biped/fall`` (diagnostic_msgs/DiagnosticArray): a step from that state failed; status
   message = the failure reason (``metastable.step.FAILURE_REASONS``);
@@ -48,7 +47,7 @@ import time
 
 from builtin_interfaces.msg import Time
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
-from geometry_msgs.msg import TransformStamped, Vector3Stamped
+from geometry_msgs.msg import TransformStamped
 from metastable import online, robot
 from metastable.online import names
 from metastable_node_common.loop import latched_qos, qos_profile, step_qos
@@ -108,7 +107,6 @@ class BipedSimNode(LoopNode):
         self._declare()
         gp = self.get_parameter
         self.expected_subscribers = int(gp('expected_state_subscribers').value)
-        self.expected_info_subscribers = int(gp('expected_step_info_subscribers').value)
         self.start_timeout = float(gp('start_timeout_s').value)
         self.stall_warn = float(gp('stall_warn_s').value)
         self.speculate = bool(gp('speculate').value)
@@ -138,11 +136,11 @@ class BipedSimNode(LoopNode):
             self.session = self._make_session(params)
             self.get_logger().info(f'ready in {time.monotonic() - t0:.1f} s')
         qos = step_qos(int(gp('qos_depth').value))
-        from metastable_msgs.msg import StepInfo  # generated at set-up (build_interfaces.sh)
+        # generated at set-up (scripts/build_interfaces.sh)
+        from metastable_msgs.msg import PolicyChoice, StepSlope, StepState
 
-        self._step_info_cls = StepInfo
-        self.pub_step_info = self.create_publisher(StepInfo, names.STEP_INFO, qos)
-        self.pub_state = self.create_publisher(JointState, names.STATE, qos)
+        self._state_cls = StepState
+        self.pub_state = self.create_publisher(StepState, names.STATE, qos)
         self.pub_clock = self.create_publisher(Clock, names.CLOCK, qos)
         self.pub_fall = self.create_publisher(DiagnosticArray, names.FALL, qos)
         self.pub_stats = self.create_publisher(DiagnosticArray, names.STATS, qos)
@@ -181,10 +179,10 @@ class BipedSimNode(LoopNode):
             )
         else:
             self.sub_slope = self.create_subscription(
-                Vector3Stamped, names.SLOPE, self.on_slope, qos
+                StepSlope, names.SLOPE, self.on_slope, qos
             )
         self.sub_choice = self.create_subscription(
-            Vector3Stamped, names.CHOICE, self.on_choice, qos
+            PolicyChoice, names.CHOICE, self.on_choice, qos
         )
         self._pending_key = None
         self._pending_header = None
@@ -199,7 +197,7 @@ class BipedSimNode(LoopNode):
         slope_topic = names.SLOPES_AHEAD if self.slopes_ahead else names.SLOPE
         self.get_logger().info(
             f'waiting for {self.expected_subscribers} subscribers of {names.STATE}, '
-            f'{self.expected_info_subscribers} of {names.STEP_INFO} and publishers of '
+            f'and publishers of '
             f'{slope_topic}, {names.CHOICE}'
         )
 
@@ -265,15 +263,9 @@ class BipedSimNode(LoopNode):
         )
         d(
             'expected_state_subscribers',
-            2,
-            'Do not take step 1 before this many subscribers '
-            '(policy, recorder) are matched on biped/pre_impact_state.',
-            int_range=(0, 1000),
-        )
-        d(
-            'expected_step_info_subscribers',
             3,
-            '... and this many (terrain, policy, recorder) on biped/step_info.',
+            'Do not take step 1 before this many subscribers '
+            '(terrain, policy, recorder) are matched on biped/pre_impact_state.',
             int_range=(0, 1000),
         )
         d(
@@ -348,10 +340,8 @@ class BipedSimNode(LoopNode):
             self._watchdog()
             return
         subs = self.pub_state.get_subscription_count()
-        info_subs = self.pub_step_info.get_subscription_count()
         ok = (
             subs >= self.expected_subscribers
-            and info_subs >= self.expected_info_subscribers
             and self.sub_slope.get_publisher_count() >= 1
             and self.sub_choice.get_publisher_count() >= 1
         )
@@ -359,8 +349,7 @@ class BipedSimNode(LoopNode):
             if self.start_timeout and time.monotonic() - self._created > self.start_timeout:
                 self.get_logger().error(
                     f'peers not matched within {self.start_timeout:g} s: '
-                    f'{subs}/{self.expected_subscribers} state and '
-                    f'{info_subs}/{self.expected_info_subscribers} step-info subscribers, '
+                    f'{subs}/{self.expected_subscribers} state subscribers, '
                     f'{self.sub_slope.get_publisher_count()} slope and '
                     f'{self.sub_choice.get_publisher_count()} choice publishers'
                 )
@@ -404,16 +393,10 @@ class BipedSimNode(LoopNode):
         self._choice = None
         self._since = time.monotonic()
         self._warned = False
-        info = self._step_info_cls(global_step=p.global_step, walk=p.walk, walk_step=p.walk_step)
-        info.header.stamp = h.stamp
-        info.header.frame_id = names.ODOM_FRAME
-        self.pub_step_info.publish(info)
         self._pending_id = online.format_step_id(p.global_step, p.walk, p.walk_step)
-        m = JointState()
+        m = self._state_cls(global_step=p.global_step, walk=p.walk, walk_step=p.walk_step,
+                            position=p.state[:5], velocity=p.state[5:])
         m.header = h
-        m.name = list(names.JOINT_NAMES)
-        m.position = p.state[:5].tolist()
-        m.velocity = p.state[5:].tolist()
         self.pub_state.publish(m)
         self.pub_clock.publish(Clock(clock=h.stamp))
         if self._wall0 is None:
@@ -537,12 +520,12 @@ class BipedSimNode(LoopNode):
             )
         return False  # older stamps: a late duplicate, silently ignored
 
-    def on_slope(self, msg: Vector3Stamped) -> None:
+    def on_slope(self, msg) -> None:
         """Take the stamped true slope [rad] of the pending step (terrain round trip)."""
         if not self._for_pending(msg, 'slope'):
             return
         try:
-            s = online.validate_slope_rad(msg.vector.x, 'true slope')
+            s = online.validate_slope_rad(msg.slope, 'true slope')
         except ValueError as exc:
             self._error(f'rejected slope for {self._pending_id}: {exc}', msg.header)
             return
@@ -556,12 +539,12 @@ class BipedSimNode(LoopNode):
                 self.session.prefetch(guess, self._slope)
         self._try_step()
 
-    def on_choice(self, msg: Vector3Stamped) -> None:
+    def on_choice(self, msg) -> None:
         """Take the policy's controller for the pending step."""
         if not self._for_pending(msg, 'choice'):
             return
         try:
-            self._choice = online.validate_controller(msg.vector.x)
+            self._choice = online.validate_controller(msg.controller)
         except ValueError as exc:
             self._error(f'rejected choice for {self._pending_id}: {exc}', msg.header)
             return

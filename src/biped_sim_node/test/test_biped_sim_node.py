@@ -27,9 +27,7 @@ import signal
 import numpy as np
 import pytest
 from diagnostic_msgs.msg import DiagnosticArray
-from geometry_msgs.msg import Vector3Stamped
 from rosgraph_msgs.msg import Clock
-from sensor_msgs.msg import JointState
 
 from metastable.online import names
 from metastable_node_common.loop import step_qos
@@ -48,58 +46,42 @@ class Peer:
     """Plays terrain and policy for the simulator: answers every state (or only when told to)."""
 
     def __init__(self, g, slopes_deg, controllers, auto=True):
+        from metastable_msgs.msg import PolicyChoice, StepSlope, StepState
+
         qos = step_qos(1000)
         self.g = g
         self.slopes = slopes_deg
         self.controllers = controllers
         self.auto = auto
         self.states, self.falls, self.stats, self.clock, self.diag = [], [], [], [], []
-        self.infos = {}  # stamp -> (global step, walk, walk step) from biped/step_info
-        self._unanswered = {}
-        self.pub_slope = g.node.create_publisher(Vector3Stamped, names.SLOPE, qos)
-        self.pub_choice = g.node.create_publisher(Vector3Stamped, names.CHOICE, qos)
-        from metastable_msgs.msg import StepInfo
-
-        g.node.create_subscription(StepInfo, names.STEP_INFO, self.on_info, qos)
-        g.node.create_subscription(JointState, names.STATE, self.on_state, qos)
+        self._slope_cls, self._choice_cls = StepSlope, PolicyChoice
+        self.pub_slope = g.node.create_publisher(StepSlope, names.SLOPE, qos)
+        self.pub_choice = g.node.create_publisher(PolicyChoice, names.CHOICE, qos)
+        g.node.create_subscription(StepState, names.STATE, self.on_state, qos)
         g.node.create_subscription(DiagnosticArray, names.FALL, self.falls.append, qos)
         g.node.create_subscription(DiagnosticArray, names.STATS, self.stats.append, qos)
         g.node.create_subscription(Clock, names.CLOCK, self.clock.append, qos)
-        g.node.create_subscription(DiagnosticArray, "/diagnostics", self.diag.append, 100)
+        g.node.create_subscription(DiagnosticArray, '/diagnostics', self.diag.append, 100)
 
     def send(self, header, slope_rad=None, controller=None):
         if slope_rad is not None:
-            m = Vector3Stamped()
+            m = self._slope_cls(slope=float(slope_rad), lookahead=0.0)
             m.header = header
-            m.vector.x = float(slope_rad)
             self.pub_slope.publish(m)
         if controller is not None:
-            m = Vector3Stamped()
+            m = self._choice_cls(controller=int(controller))
             m.header = header
-            m.vector.x = float(controller)
             self.pub_choice.publish(m)
-
-    def on_info(self, m):
-        key = _stamp(m.header)
-        self.infos[key] = (int(m.global_step), int(m.walk), int(m.walk_step))
-        if key in self._unanswered:
-            self._answer(self._unanswered.pop(key))
 
     def on_state(self, m):
         self.states.append(m)
         if self.auto:
-            if _stamp(m.header) in self.infos:
-                self._answer(m)
-            else:  # the step's info comes on another topic: answer once it is here
-                self._unanswered[_stamp(m.header)] = m
-
-    def _answer(self, m):
-        g = self.infos[_stamp(m.header)][0]
-        self.send(
-            m.header,
-            math.radians(self.slopes[g % len(self.slopes)]),
-            self.controllers[g % len(self.controllers)],
-        )
+            g = int(m.global_step)
+            self.send(
+                m.header,
+                math.radians(self.slopes[g % len(self.slopes)]),
+                self.controllers[g % len(self.controllers)],
+            )
 
 
 def test_sim_node_walks_like_the_session_and_rejects_bad_inputs(ros_graph):
@@ -122,27 +104,27 @@ def test_sim_node_walks_like_the_session_and_rejects_bad_inputs(ros_graph):
             "max_falls:=3",
             "-p",
             "expected_state_subscribers:=2",
-            "-p",
-            "expected_step_info_subscribers:=1",
         ],
         name="sim",
     )
     # only one subscriber (this probe) but two expected: no step may be taken
     g.spin_for(4.0)
     assert peer.states == [] and sim.poll() is None
-    extra = g.node.create_subscription(JointState, names.STATE, lambda m: None, step_qos(1000))
+    from metastable_msgs.msg import StepState
+
+    extra = g.node.create_subscription(StepState, names.STATE, lambda m: None, step_qos(1000))
     g.spin_until(lambda: len(peer.states) == 1, 60, "the first state once the peers are matched")
     first = peer.states[0]
-    g.spin_until(lambda: _stamp(first.header) in peer.infos, 20, "the first step's info")
-    assert first.header.frame_id == "base_link" and peer.infos[_stamp(first.header)] == (0, 0, 0)
-    assert _stamp(first.header) == 0 and list(first.name) == list(online.JOINT_NAMES)
+    assert first.header.frame_id == "base_link"
+    assert (first.global_step, first.walk, first.walk_step) == (0, 0, 0)
+    assert _stamp(first.header) == 0
 
     # bad inputs for step 0: each is rejected with an error, no step is taken
     h = first.header
     peer.send(h, slope_rad=float("nan"))
     peer.send(h, slope_rad=math.radians(12.0))
     peer.send(h, controller=3)
-    peer.send(h, controller=1.5)
+    peer.send(h, controller=0)
     wrong = type(h)()
     wrong.stamp.sec, wrong.stamp.nanosec = 99, 0
     wrong.frame_id = h.frame_id
@@ -192,7 +174,8 @@ def test_sim_node_walks_like_the_session_and_rejects_bad_inputs(ros_graph):
     assert len(peer.states) == len(ref_states)
     assert np.array_equal(got, np.array(ref_states)), "states differ from the in-process session"
     assert [_stamp(m.header) for m in peer.states] == ref_stamps
-    assert [online.format_step_id(*peer.infos[_stamp(m.header)]) for m in peer.states] == ref_ids
+    assert [online.format_step_id(m.global_step, m.walk, m.walk_step)
+            for m in peer.states] == ref_ids
     assert {m.header.frame_id for m in peer.states} == {"base_link"}
     assert [(_stamp(m.header), m.status[0].message) for m in peer.falls] == ref_falls
     assert [_stamp(m.header) for m in peer.states] == [

@@ -13,5 +13,6 @@ foreach(dep geometry_msgs std_msgs builtin_interfaces)
   endif()
 endforeach()
 rosidl_generate_interfaces(${PROJECT_NAME} "msg/StepMotion.msg" "msg/SlopesAhead.msg" "msg/StepInfo.msg"
+  "msg/StepState.msg" "msg/StepSlope.msg" "msg/PolicyChoice.msg"
   DEPENDENCIES std_msgs geometry_msgs)
 ament_package()

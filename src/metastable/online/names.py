@@ -26,13 +26,14 @@ absolute angle). The URDF's joint names (on /joint_states) are :data:`URDF_JOINT
 URDF in :mod:`metastable.robot`."""
 
 # -- the step loop ------------------------------------------------------------------------------
-STEP_INFO = "biped/step_info"
-STATE = "biped/pre_impact_state"
-SLOPE = "terrain/slope"
-LOOKAHEAD = "terrain/lookahead"
-SLOPES_AHEAD = "terrain/slopes_ahead"
-CHOICE = "policy/choice"
-DISTANCE = "policy/mesh_distance"
+STATE = "biped/pre_impact_state"      # metastable_msgs/StepState: the state and its step indices
+SLOPE = "terrain/slope"               # metastable_msgs/StepSlope: true slope and lookahead
+SLOPES_AHEAD = "terrain/slopes_ahead"  # metastable_msgs/SlopesAhead: by step index, ahead
+CHOICE = "policy/choice"              # metastable_msgs/PolicyChoice: controller, mesh, latency
+# topics of recordings made before the step loop had its own messages (still read, never written)
+STEP_INFO = "biped/step_info"         # metastable_msgs/StepInfo beside a sensor_msgs/JointState
+LOOKAHEAD = "terrain/lookahead"       # geometry_msgs/Vector3Stamped, x = lookahead
+DISTANCE = "policy/mesh_distance"     # geometry_msgs/Vector3Stamped, x/y/z = distance/far/latency
 FALL = "biped/fall"
 STATS = "biped/walk_stats"
 MOTION = "biped/motion"
@@ -107,12 +108,9 @@ class Topic:
 
 
 LOOP_TOPICS = (
-    Topic(STEP_INFO, "metastable_msgs/msg/StepInfo", "step"),
-    Topic(STATE, "sensor_msgs/msg/JointState", "step"),
-    Topic(LOOKAHEAD, "geometry_msgs/msg/Vector3Stamped", "step"),
-    Topic(SLOPE, "geometry_msgs/msg/Vector3Stamped", "step"),
-    Topic(CHOICE, "geometry_msgs/msg/Vector3Stamped", "step"),
-    Topic(DISTANCE, "geometry_msgs/msg/Vector3Stamped", "step"),
+    Topic(STATE, "metastable_msgs/msg/StepState", "step"),
+    Topic(SLOPE, "metastable_msgs/msg/StepSlope", "step"),
+    Topic(CHOICE, "metastable_msgs/msg/PolicyChoice", "step"),
     Topic(FALL, "diagnostic_msgs/msg/DiagnosticArray", "step"),
     Topic(STATS, "diagnostic_msgs/msg/DiagnosticArray", "step"),
     Topic(SLOPES_AHEAD, "metastable_msgs/msg/SlopesAhead", "step"),

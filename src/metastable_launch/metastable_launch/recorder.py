@@ -340,7 +340,7 @@ def make_recorder_node(
     # the simulator's own time: the stamps of these topics define the run's sim time; every other
     # stamped message of the run echoes a stamp it was given (terrain, policy), so its log time is
     # never later than that (a forged far-future stamp echoed by a node must not stretch the bag)
-    clock_names = {names.recorded(n) for n in (names.STEP_INFO, names.STATE, names.CLOCK)}
+    clock_names = {names.recorded(n) for n in (names.STATE, names.CLOCK)}
     clock_topics = {t for t, _, _ in table if T.recorded_name(t, ns) in clock_names}
     custom = {"namespace": ns or "/", **(custom_data or {})}
     recorded = [(T.recorded_name(t, ns), ty, k) for t, ty, k in table]

@@ -64,7 +64,7 @@ def process_key(node: launch_file.LaunchNode) -> str:
     return "recorder" if node.exec == RECORDER_EXEC else node.name
 
 
-STEP_INPUTS = (names.SLOPE, names.LOOKAHEAD, names.CHOICE, names.DISTANCE)
+STEP_INPUTS = (names.SLOPE, names.CHOICE)
 """Topics with one message per step that the recorder must hold before the run may end."""
 RECORDER_NICE = 5  # the recorder only has to keep up on average (deep transient-local history)
 RECORDER_GRACE_S = 60.0  # after the walk, how long the recorder may take to catch up
@@ -349,8 +349,7 @@ def resolve_config(a) -> dict:
             "max_steps": int(a.steps),
             "max_falls": int(a.max_falls),
             "reset_on_fall": not a.no_reset_on_fall,
-            "expected_state_subscribers": 2,
-            "expected_step_info_subscribers": 3,
+            "expected_state_subscribers": 3,
             "start_timeout_s": float(a.discovery_timeout),
             "speculate": not a.no_speculate,
             "motion_rate_hz": float(a.motion_rate),
@@ -395,6 +394,27 @@ def launch_default_params() -> dict:
     params = resolve_config(build_parser().parse_args(list(LAUNCH_DEFAULTS_ARGS)))
     params["switching_policy_node"]["policy_path"] = ""
     return {f"/**/{node}": {"ros__parameters": p} for node, p in params.items()}
+
+
+LAUNCH_DEFAULTS_HEADER = """\
+# Default parameters of walk.launch.yaml: what metastable-walk gives the nodes with its default
+# arguments on N(0, 1) deg terrain and the default model (runner.launch_default_params; a test
+# keeps the two equal: regenerate with runner.write_launch_defaults()). policy_path '' =
+# $METASTABLE_POLICY or ./policies/default.npz. model_config_json '' = the default model: give
+# the one the table was built for (metastable-walk --model-config table does) or use a run's
+# params.yaml.
+"""
+
+
+def write_launch_defaults(path=None) -> Path:
+    """Write :func:`launch_default_params` to config/walk_params.yaml (or ``path``)."""
+    import yaml
+
+    default = launch_file.LAUNCH_FILE.parents[1] / "config" / "walk_params.yaml"
+    path = Path(path) if path else default
+    doc = yaml.safe_dump(launch_default_params(), sort_keys=True, default_flow_style=False)
+    path.write_text(LAUNCH_DEFAULTS_HEADER + doc)
+    return path
 
 
 def write_params_yaml(params: dict, path: Path, namespace: str = "") -> Path:

@@ -23,10 +23,9 @@ import time
 import numpy as np
 import pytest
 from builtin_interfaces.msg import Time
-from geometry_msgs.msg import Vector3Stamped
-from sensor_msgs.msg import JointState
+from std_msgs.msg import Header
 
-from metastable import online, recording
+from metastable import recording
 from metastable_launch import msgdefs
 from metastable_launch import topics as T
 
@@ -44,29 +43,26 @@ def test_schemas_parse_and_match_the_type_hashes():
 
 
 def _publishers(g):
-    qos = T.qos_profile("step")
+    from metastable_msgs.msg import StepSlope, StepState
+
+    qos = T.qos_profile('step')
     return (
-        g.node.create_publisher(JointState, T.STATE_TOPIC, qos),
-        g.node.create_publisher(Vector3Stamped, "/terrain/slope", qos),
+        g.node.create_publisher(StepState, T.STATE_TOPIC, qos),
+        g.node.create_publisher(StepSlope, '/terrain/slope', qos),
     )
 
 
 def _publish_steps(pubs, start, n):
+    from metastable_msgs.msg import StepSlope, StepState
+
     ps, pl = pubs
     for gi in range(start, start + n):
-        h = JointState().header
-        h.stamp = Time(sec=gi, nanosec=123)
-        h.frame_id = online.format_step_id(gi, 0, gi)
-        m = JointState(
-            header=h,
-            name=list(online.JOINT_NAMES),
-            position=[0.1 * gi] * 5,
-            velocity=[-0.01 * gi] * 5,
-        )
+        h = Header(stamp=Time(sec=gi, nanosec=123), frame_id='base_link')
+        m = StepState(header=h, global_step=gi, walk=0, walk_step=gi,
+                      position=[0.1 * gi] * 5, velocity=[-0.01 * gi] * 5)
         ps.publish(m)
-        sl = Vector3Stamped(header=h)
-        sl.vector.x = math.radians(0.25 * (gi % 9))
-        pl.publish(sl)
+        slope = math.radians(0.25 * (gi % 9))
+        pl.publish(StepSlope(header=h, global_step=gi, slope=slope, lookahead=slope))
 
 
 def _wait_matched(g, pubs):

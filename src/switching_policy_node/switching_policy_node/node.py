@@ -17,21 +17,20 @@ switching_policy_node: the controller for each step, from an offline policy tabl
 
 A thin adapter over :class:`metastable.online.PolicyAgent` (which wraps
 ``metastable.policy_table``: nearest mesh state by KD-tree in the table's weighted space, then the
-table's choice for the lookahead slope). For every step it joins, by header stamp (the sim time
-of the pre-impact state), the state on ``biped/pre_impact_state`` and the lookahead on
-``terrain/lookahead``, and publishes with that header:
+table's choice for the lookahead slope). For every pre-impact state on ``biped/pre_impact_state``
+(metastable_msgs/StepState) it takes the step's lookahead -- from ``terrain/slopes_ahead`` by the
+state's global step (``slopes_ahead``), else from ``terrain/slope`` (metastable_msgs/StepSlope)
+joined by header stamp -- and publishes with the state's header and global step:
 
-- ``policy/choice`` (geometry_msgs/Vector3Stamped): ``x`` = controller (1.0 or 2.0),
-  ``y`` = index of the nearest mesh state, ``z`` = index into S of the lookahead used;
-- ``policy/mesh_distance`` (geometry_msgs/Vector3Stamped): ``x`` = squared weighted distance to
-  the nearest mesh state (eq. 15, same units as the table's d_max), ``y`` = 1.0 if the state is
-  far from the mesh (x > far_factor * d_max) else 0.0, ``z`` = decision latency [s] (the later
-  input received -> choice published).
+- ``policy/choice`` (metastable_msgs/PolicyChoice): ``controller`` (1 or 2), ``mesh_index`` (the
+  nearest mesh state), ``slope_index`` (into S, of the lookahead used), ``mesh_distance`` (the
+  squared weighted distance of eq. 15, in the table's d_max units), ``far`` (mesh_distance >
+  far_factor * d_max) and ``decision_latency`` [s] (the later input received -> choice ready).
 
-Bad input (wrong number of joints, non-finite values, a slope outside S, no usable table) is
-logged as an error and reported on /diagnostics; nothing is published for that step and the node
-keeps running. ``policy_path`` may be changed at run time; a file that does not load is rejected
-and the current table is kept.
+Bad input (non-finite values, a slope outside S, no usable table) is logged as an error and
+reported on /diagnostics; nothing is published for that step and the node keeps running.
+``policy_path`` may be changed at run time; a file that does not load is rejected and the current
+table is kept.
 """
 
 from __future__ import annotations
@@ -40,14 +39,13 @@ from collections import OrderedDict
 import sys
 import time
 
-from geometry_msgs.msg import Vector3Stamped
 from metastable import online
 from metastable.online import names
 from metastable_node_common.loop import step_qos
 from metastable_node_common.node import LoopNode, stamp_key as _key
 from metastable_node_common.runtime import run_node
+import numpy as np
 from rcl_interfaces.msg import SetParametersResult
-from sensor_msgs.msg import JointState
 
 PROG = 'switching_policy_node'
 MAX_PENDING = 1000  # unmatched inputs kept per topic (oldest dropped first)
@@ -91,9 +89,8 @@ class SwitchingPolicyNode(LoopNode):
             'slopes_ahead',
             False,
             'Take the lookahead of each step from terrain/slopes_ahead '
-            '(published ahead by terrain_node, keyed by the step index that biped/step_info gives '
-            "the state's stamp) instead of terrain/lookahead: the choice follows the state "
-            'without waiting for the terrain.',
+            "(published ahead by terrain_node, keyed by the state's global_step) instead of "
+            'terrain/slope: the choice follows the state without waiting for the terrain.',
         )
         self.slopes_ahead = bool(self.get_parameter('slopes_ahead').value)
         self._ahead: dict[int, float] = {}
@@ -102,8 +99,10 @@ class SwitchingPolicyNode(LoopNode):
         self.far_factor = float(self.get_parameter('far_factor').value)
         self.far_warn_period = float(self.get_parameter('far_warn_period_s').value)
         qos = step_qos(int(self.get_parameter('qos_depth').value))
-        self.pub_choice = self.create_publisher(Vector3Stamped, names.CHOICE, qos)
-        self.pub_distance = self.create_publisher(Vector3Stamped, names.DISTANCE, qos)
+        # generated at set-up (scripts/build_interfaces.sh)
+        from metastable_msgs.msg import PolicyChoice, SlopesAhead, StepSlope, StepState
+        self._choice_cls = PolicyChoice
+        self.pub_choice = self.create_publisher(PolicyChoice, names.CHOICE, qos)
         self._states: OrderedDict[int, tuple] = OrderedDict()
         self._lookaheads: OrderedDict[int, float] = OrderedDict()
         self.decisions = 0
@@ -112,20 +111,14 @@ class SwitchingPolicyNode(LoopNode):
         self.agent = None
         self._load(self.get_parameter('policy_path').value, at_start=True)
         self.add_on_set_parameters_callback(self._on_set_parameters)
-        self.sub_state = self.create_subscription(JointState, names.STATE, self.on_state, qos)
+        self.sub_state = self.create_subscription(StepState, names.STATE, self.on_state, qos)
         if self.slopes_ahead:
-            from metastable_msgs.msg import SlopesAhead, StepInfo  # generated at set-up
-
             self.sub_lookahead = self.create_subscription(
                 SlopesAhead, names.SLOPES_AHEAD, self.on_slopes_ahead, qos
             )
-            self._step_of: OrderedDict[int, int] = OrderedDict()  # stamp -> global step
-            self.sub_step_info = self.create_subscription(
-                StepInfo, names.STEP_INFO, self.on_step_info, qos
-            )
         else:
             self.sub_lookahead = self.create_subscription(
-                Vector3Stamped, names.LOOKAHEAD, self.on_lookahead, qos
+                StepSlope, names.SLOPE, self.on_slope, qos
             )
 
     # -- table -------------------------------------------------------------------------------
@@ -163,40 +156,23 @@ class SwitchingPolicyNode(LoopNode):
         while len(d) > MAX_PENDING:
             d.popitem(last=False)
 
-    def on_state(self, msg: JointState) -> None:
+    def on_state(self, msg) -> None:
         """Take a pre-impact state (q1..q5 [rad], dq1..dq5 [rad/s]); decide once joined."""
         t_in = time.perf_counter()
+        key = _key(msg.header)
         try:
-            x = online.state_from_joint_arrays(msg.name, msg.position, msg.velocity)
+            x = online.validate_state(np.concatenate((msg.position, msg.velocity)))
         except ValueError as exc:
-            self._error(
-                f'rejected pre-impact state at stamp {_key(msg.header)} ns: {exc}', msg.header
-            )
+            self._error(f'rejected pre-impact state at stamp {key} ns: {exc}', msg.header)
             return
-        key = _key(msg.header)
-        self._remember(self._states, key, (x, msg.header))
+        g = int(msg.global_step)
+        self._remember(self._states, key, (x, msg.header, g))
         if self.slopes_ahead:
-            self._resolve(key, t_in)
-            return
-        self._try_decide(key, t_in)
-
-    def on_step_info(self, msg) -> None:
-        """Take the step index of a stamp (biped/step_info)."""
-        t_in = time.perf_counter()
-        key = _key(msg.header)
-        self._remember(self._step_of, key, int(msg.global_step))
-        self._resolve(key, t_in)
-
-    def _resolve(self, key: int, t_in: float) -> None:
-        """State and step info of ``key`` both here: its lookahead from the slopes ahead."""
-        if key not in self._states or key not in self._step_of:
-            return
-        g = self._step_of.pop(key)
-        s = self._ahead.pop(g, None)
-        if s is None:  # its slope has not been announced yet: wait for terrain/slopes_ahead
-            self._waiting[g] = key
-            return
-        self._remember(self._lookaheads, key, s)
+            s = self._ahead.pop(g, None)
+            if s is None:  # its slope has not been announced yet: wait for terrain/slopes_ahead
+                self._waiting[g] = key
+                return
+            self._remember(self._lookaheads, key, s)
         self._try_decide(key, t_in)
 
     def on_slopes_ahead(self, msg) -> None:
@@ -214,11 +190,11 @@ class SwitchingPolicyNode(LoopNode):
                 self._remember(self._lookaheads, key, self._ahead.pop(g))
                 self._try_decide(key, t_in)
 
-    def on_lookahead(self, msg: Vector3Stamped) -> None:
+    def on_slope(self, msg) -> None:
         """Take the stamped lookahead [rad] of one step (terrain round-trip protocol)."""
         t_in = time.perf_counter()
         try:
-            s = online.validate_slope_rad(msg.vector.x, 'lookahead slope')
+            s = online.validate_slope_rad(msg.lookahead, 'lookahead slope')
         except ValueError as exc:
             self._error(f'rejected lookahead at stamp {_key(msg.header)} ns: {exc}', msg.header)
             return
@@ -232,7 +208,7 @@ class SwitchingPolicyNode(LoopNode):
             return
         slope = self._lookaheads.pop(key)
         del self._states[key]
-        x, header = st
+        x, header, g = st
         if self.agent is None:
             self._error(f'no policy table loaded: no choice at stamp {_key(header)} ns', header)
             return
@@ -241,19 +217,12 @@ class SwitchingPolicyNode(LoopNode):
         except ValueError as exc:
             self._error(f'no choice at stamp {_key(header)} ns: {exc}', header)
             return
-        ch = Vector3Stamped()
+        ch = self._choice_cls(global_step=g, controller=dec.controller,
+                              mesh_index=dec.mesh_index, slope_index=dec.slope_index,
+                              mesh_distance=dec.distance, far=dec.far)
         ch.header = header
-        ch.vector.x = float(dec.controller)
-        ch.vector.y = float(dec.mesh_index)
-        ch.vector.z = float(dec.slope_index)
+        ch.decision_latency = time.perf_counter() - t_in
         self.pub_choice.publish(ch)
-        latency = time.perf_counter() - t_in
-        dm = Vector3Stamped()
-        dm.header = header
-        dm.vector.x = dec.distance
-        dm.vector.y = 1.0 if dec.far else 0.0
-        dm.vector.z = latency
-        self.pub_distance.publish(dm)
         self.decisions += 1
         if dec.far:
             self.far_count += 1

@@ -23,8 +23,7 @@ import numpy as np
 import pytest
 from builtin_interfaces.msg import Time
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
-from geometry_msgs.msg import Vector3Stamped
-from sensor_msgs.msg import JointState
+from std_msgs.msg import Header
 
 from metastable import online
 from metastable.online import names
@@ -43,14 +42,16 @@ def table(tmp_path_factory):
 
 class Probe:
     def __init__(self, g):
+        from metastable_msgs.msg import PolicyChoice, StepSlope, StepState
+
         qos = step_qos(1000)
         self.g = g
-        self.choices, self.dist, self.diag = [], [], []
-        self.pub_state = g.node.create_publisher(JointState, names.STATE, qos)
-        self.pub_la = g.node.create_publisher(Vector3Stamped, names.LOOKAHEAD, qos)
-        g.node.create_subscription(Vector3Stamped, names.CHOICE, self.choices.append, qos)
-        g.node.create_subscription(Vector3Stamped, names.DISTANCE, self.dist.append, qos)
-        g.node.create_subscription(DiagnosticArray, "/diagnostics", self.diag.append, 100)
+        self.choices, self.diag = [], []
+        self._state_cls, self._slope_cls = StepState, StepSlope
+        self.pub_state = g.node.create_publisher(StepState, names.STATE, qos)
+        self.pub_la = g.node.create_publisher(StepSlope, names.SLOPE, qos)
+        g.node.create_subscription(PolicyChoice, names.CHOICE, self.choices.append, qos)
+        g.node.create_subscription(DiagnosticArray, '/diagnostics', self.diag.append, 100)
 
     def matched(self):
         return (
@@ -58,26 +59,23 @@ class Probe:
             and self.pub_la.get_subscription_count() >= 1
         )
 
-    def header(self, gi, t_ns):
-        h = JointState().header
+    def header(self, t_ns):
+        h = Header()
         sec, ns = online.split_ns(t_ns)
         h.stamp = Time(sec=sec, nanosec=ns)
-        h.frame_id = online.format_step_id(gi, 0, gi)
+        h.frame_id = 'base_link'
         return h
 
-    def send(self, gi, t_ns, position=None, velocity=None, slope_rad=0.0, names=None):
-        h = self.header(gi, t_ns)
+    def send(self, gi, t_ns, position=None, velocity=None, slope_rad=0.0):
+        h = self.header(t_ns)
         if position is not None:
-            m = JointState(
-                header=h,
-                name=list(online.JOINT_NAMES) if names is None else names,
-                position=list(position),
-                velocity=list(velocity),
-            )
+            m = self._state_cls(global_step=gi, walk=0, walk_step=gi, position=position,
+                                velocity=velocity)
+            m.header = h
             self.pub_state.publish(m)
         if slope_rad is not None:
-            la = Vector3Stamped(header=h)
-            la.vector.x = float(slope_rad)
+            la = self._slope_cls(global_step=gi, slope=0.0, lookahead=float(slope_rad))
+            la.header = h
             self.pub_la.publish(la)
 
 
@@ -85,11 +83,11 @@ def test_policy_node_chooses_like_the_agent_and_survives_bad_input(ros_graph, ta
     g = ros_graph
     probe = Probe(g)
     proc = g.start(
-        ["switching_policy_node", "--ros-args", "-p", f"policy_path:={table}"], name="policy"
+        ['switching_policy_node', '--ros-args', '-p', f'policy_path:={table}'], name='policy'
     )
-    g.spin_until(probe.matched, 30, "the policy node to subscribe")
+    g.spin_until(probe.matched, 30, 'the policy node to subscribe')
     agent = online.PolicyAgent.from_file(table)
-    states = agent.table.mesh_states if hasattr(agent.table, "mesh_states") else None
+    states = agent.table.mesh_states if hasattr(agent.table, 'mesh_states') else None
     rng = np.random.default_rng(1)
     base = np.asarray(states[0] if states is not None else np.zeros(10))
     cases = []
@@ -104,49 +102,37 @@ def test_policy_node_chooses_like_the_agent_and_survives_bad_input(ros_graph, ta
             probe.send(i, 1000 + i, x[:5], x[5:], slope_rad=None)
         else:
             probe.send(i, 1000 + i, x[:5], x[5:], slope_rad=s)
-    g.spin_until(lambda: len(probe.choices) >= 40 and len(probe.dist) >= 40, 30, "40 choices")
+    g.spin_until(lambda: len(probe.choices) >= 40, 30, '40 choices')
     by = {online.join_ns(m.header.stamp.sec, m.header.stamp.nanosec): m for m in probe.choices}
-    dist = {online.join_ns(m.header.stamp.sec, m.header.stamp.nanosec): m for m in probe.dist}
     for i, (x, s) in enumerate(cases):
         dec = agent.decide(x, s)
         m = by[1000 + i]
-        assert m.header.frame_id == online.format_step_id(i, 0, i)
-        assert (m.vector.x, m.vector.y, m.vector.z) == (
+        assert m.header.frame_id == 'base_link' and m.global_step == i
+        assert (m.controller, m.mesh_index, m.slope_index) == (
             dec.controller,
             dec.mesh_index,
             dec.slope_index,
         )
-        assert dist[1000 + i].vector.x == dec.distance and dist[1000 + i].vector.y == float(
-            dec.far
-        )
-        assert 0 < dist[1000 + i].vector.z < 0.5  # decision latency [s]
-    assert {int(m.vector.x) for m in probe.choices} == {1, 2}
+        assert m.mesh_distance == dec.distance and m.far == dec.far
+        assert 0 < m.decision_latency < 0.5  # [s]
+    assert {int(m.controller) for m in probe.choices} == {1, 2}
 
     # bad input: each gets a logged error and a diagnostic, no choice; the node stays up
     n_before = len(probe.choices)
     x = cases[0][0]
-    probe.send(100, 5000, x[:4], x[5:9], slope_rad=0.0)  # 4 joints
     probe.send(101, 5001, np.r_[x[:4], np.nan], x[5:], slope_rad=0.0)  # NaN
     probe.send(102, 5002, x[:5], x[5:], slope_rad=math.radians(15.0))  # slope outside S
-    probe.send(103, 5003, x[:5], x[5:], slope_rad=float("nan"))  # NaN slope
-    probe.send(
-        104, 5004, x[:5], x[5:], slope_rad=0.0, names=["a", "b", "c", "d", "e"]
-    )  # unknown joints
-    g.spin_until(lambda: len(probe.diag) >= 5, 20, "five error diagnostics")
+    probe.send(103, 5003, x[:5], x[5:], slope_rad=float('nan'))  # NaN slope
+    probe.send(104, 5004, x[:5], np.r_[np.inf, x[6:]], slope_rad=0.0)  # infinite velocity
+    g.spin_until(lambda: len(probe.diag) >= 4, 20, 'four error diagnostics')
     g.spin_for(0.5)
-    assert len(probe.choices) == n_before, "a choice was published for bad input"
+    assert len(probe.choices) == n_before, 'a choice was published for bad input'
     out = g.output(proc)
-    for needle in (
-        "5 joint positions",
-        "non-finite values",
-        "outside the slope set",
-        "must be finite",
-        "joint names",
-    ):
+    for needle in ('non-finite values', 'outside the slope set', 'must be finite'):
         assert needle in out, needle
     assert all(d.status[0].level == DiagnosticStatus.ERROR for d in probe.diag)
     probe.send(105, 5005, x[:5], x[5:], slope_rad=0.0)
-    g.spin_until(lambda: len(probe.choices) == n_before + 1, 20, "a choice after the bad input")
+    g.spin_until(lambda: len(probe.choices) == n_before + 1, 20, 'a choice after the bad input')
     assert proc.poll() is None
     assert g.stop(proc, signal.SIGINT) == 0
 

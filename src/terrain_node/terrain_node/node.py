@@ -15,12 +15,11 @@
 """
 terrain_node: the slope of every step, for the simulator (true) and the policy (lookahead).
 
-A thin adapter over :class:`metastable.online.TerrainStream`. For every step announced on
-``biped/step_info`` (metastable_msgs/StepInfo: the global step index of the coming pre-impact
-state and its stamp) it publishes, with the step's stamp and frame_id ``world``, the lookahead on
-``terrain/lookahead`` and the true slope on ``terrain/slope`` (geometry_msgs/Vector3Stamped,
-``vector.x`` = slope [rad], positive uphill). The slope depends only on the seed and the global
-step index.
+A thin adapter over :class:`metastable.online.TerrainStream`. For every pre-impact state on
+``biped/pre_impact_state`` (metastable_msgs/StepState: the state's global step index and its
+stamp) it publishes ``terrain/slope`` (metastable_msgs/StepSlope: ``slope`` = true slope,
+``lookahead`` = the slope the policy is told [rad], positive uphill) with the state's stamp, its
+global step and frame_id ``world``. The slope depends only on the seed and the global step index.
 
 With ``ahead_steps > 0`` it also publishes the slopes of coming steps on ``terrain/slopes_ahead``
 (metastable_msgs/SlopesAhead, keyed by global step index): steps [0, ahead_steps) at start, then
@@ -34,7 +33,6 @@ from __future__ import annotations
 import array
 import sys
 
-from geometry_msgs.msg import Vector3Stamped
 from metastable import online
 from metastable.online import names
 from metastable_node_common.loop import step_qos
@@ -87,11 +85,12 @@ class TerrainNode(LoopNode):
                 f"seed {p['seed']}"
             )
         qos = step_qos(p['qos_depth'])
-        self.pub_lookahead = self.create_publisher(Vector3Stamped, names.LOOKAHEAD, qos)
-        self.pub_slope = self.create_publisher(Vector3Stamped, names.SLOPE, qos)
-        from metastable_msgs.msg import StepInfo  # generated at set-up (build_interfaces.sh)
+        # generated at set-up (scripts/build_interfaces.sh)
+        from metastable_msgs.msg import StepSlope, StepState
 
-        self.sub_state = self.create_subscription(StepInfo, names.STEP_INFO, self.on_step, qos)
+        self._slope_cls = StepSlope
+        self.pub_slope = self.create_publisher(StepSlope, names.SLOPE, qos)
+        self.sub_state = self.create_subscription(StepState, names.STATE, self.on_step, qos)
         self.published = 0
         self.max_jump = int(p['max_jump'])
         self.guard = online.StepIndexGuard(self.max_jump)
@@ -200,7 +199,7 @@ class TerrainNode(LoopNode):
             self.ahead_end = first + len(sl)
 
     def on_step(self, msg) -> None:
-        """Answer a step info with the step's stamped slope and lookahead [rad]."""
+        """Answer a pre-impact state with its step's stamped slope and lookahead [rad]."""
         g = int(msg.global_step)
         step_id = online.format_step_id(g, msg.walk, msg.walk_step)
         try:
@@ -209,15 +208,10 @@ class TerrainNode(LoopNode):
         except (ValueError, online.TerrainExhausted) as exc:
             self._error(f'no slope for {step_id}: {exc}', msg.header)
             return
-        msg.header.frame_id = names.GROUND_FRAME
-        sl = Vector3Stamped()
-        sl.header = msg.header
-        sl.vector.x = smp.slope_rad
-        self.pub_slope.publish(sl)  # first: the simulator starts computing the step with it
-        la = Vector3Stamped()
-        la.header = msg.header
-        la.vector.x = smp.lookahead_rad
-        self.pub_lookahead.publish(la)
+        sl = self._slope_cls(global_step=g, slope=smp.slope_rad, lookahead=smp.lookahead_rad)
+        sl.header.stamp = msg.header.stamp
+        sl.header.frame_id = names.GROUND_FRAME
+        self.pub_slope.publish(sl)
         self.published += 1
         self.guard.served(g)
         if self.pub_ahead is not None and self.ahead_steps > 0:

@@ -22,7 +22,6 @@ import signal
 import pytest
 from builtin_interfaces.msg import Time
 from diagnostic_msgs.msg import DiagnosticArray
-from geometry_msgs.msg import Vector3Stamped
 
 from metastable import online
 from metastable.online import names
@@ -32,24 +31,23 @@ pytestmark = pytest.mark.ros
 
 
 def _state(g: int, t_ns: int):
-    """Return the step info biped_sim_node publishes before the pre-impact state of step g."""
-    from metastable_msgs.msg import StepInfo
+    """Return a pre-impact state of step g as biped_sim_node publishes it."""
+    from metastable_msgs.msg import StepState
 
-    m = StepInfo(global_step=g, walk=0, walk_step=g)
+    m = StepState(global_step=g, walk=0, walk_step=g)
     sec, ns = online.split_ns(t_ns)
     m.header.stamp = Time(sec=sec, nanosec=ns)
-    m.header.frame_id = "odom"
+    m.header.frame_id = 'base_link'
     return m
 
 
 def _probe(g):
-    from metastable_msgs.msg import StepInfo
+    from metastable_msgs.msg import StepSlope, StepState
 
     qos = step_qos(1000)
-    got = {"slope": [], "lookahead": [], "diag": []}
-    pub = g.node.create_publisher(StepInfo, names.STEP_INFO, qos)
-    g.node.create_subscription(Vector3Stamped, names.SLOPE, got["slope"].append, qos)
-    g.node.create_subscription(Vector3Stamped, names.LOOKAHEAD, got["lookahead"].append, qos)
+    got = {"slope": [], "diag": []}
+    pub = g.node.create_publisher(StepState, names.STATE, qos)
+    g.node.create_subscription(StepSlope, names.SLOPE, got["slope"].append, qos)
     g.node.create_subscription(DiagnosticArray, "/diagnostics", got["diag"].append, 100)
     return pub, got
 
@@ -77,21 +75,17 @@ def test_terrain_node_serves_the_seeded_stream(ros_graph):
     )  # out of order on purpose: slopes follow the index
     for i, gi in enumerate(order):
         pub.publish(_state(gi, 1000 + 7 * gi))
-    g.spin_until(lambda: len(got["slope"]) >= n and len(got["lookahead"]) >= n, 30, "slopes")
+    g.spin_until(lambda: len(got["slope"]) >= n, 30, "slopes")
     ref = online.TerrainStream(1.5, 1.0, 42, lookahead_noise_deg=0.5)
     by_stamp = {
         online.join_ns(m.header.stamp.sec, m.header.stamp.nanosec): m for m in got["slope"]
     }
-    la_by_stamp = {
-        online.join_ns(m.header.stamp.sec, m.header.stamp.nanosec): m for m in got["lookahead"]
-    }
     for gi in range(n):
         s = by_stamp[1000 + 7 * gi]
-        assert s.header.frame_id == "world"
-        assert s.vector.x == ref.sample(gi).slope_rad
-        assert la_by_stamp[1000 + 7 * gi].vector.x == ref.sample(gi).lookahead_rad
-        assert s.vector.y == 0.0 and s.vector.z == 0.0
-    assert any(la_by_stamp[k].vector.x != by_stamp[k].vector.x for k in by_stamp)
+        assert s.header.frame_id == 'world' and s.global_step == gi
+        assert s.slope == ref.sample(gi).slope_rad
+        assert s.lookahead == ref.sample(gi).lookahead_rad
+    assert any(m.lookahead != m.slope for m in by_stamp.values())
 
     # bad input: a step far beyond anything served gets a logged error and no slope (not millions
     # of draws); the node stays up
@@ -122,7 +116,7 @@ def test_terrain_node_replays_a_file_and_rejects_bad_files(ros_graph, tmp_path):
         pub.publish(_state(gi, 100 + gi))
     g.spin_until(lambda: len(got["slope"]) >= 3 and len(got["diag"]) >= 1, 20, "replayed slopes")
     g.spin_for(0.3)
-    assert [m.vector.x for m in sorted(got["slope"], key=lambda m: m.header.stamp.nanosec)] == [
+    assert [m.slope for m in sorted(got["slope"], key=lambda m: m.header.stamp.nanosec)] == [
         math.radians(v) for v in (0.25, -1.0, 2.5)
     ]
     assert "has none" in got["diag"][0].status[0].message
@@ -220,5 +214,5 @@ def test_terrain_node_publishes_the_slopes_ahead_of_the_walk(ros_graph):
         for i, (s, la) in enumerate(zip(m.slope, m.lookahead)):
             assert s == ref.sample(m.first_step + i).slope_rad
             assert la == ref.sample(m.first_step + i).lookahead_rad
-    assert got["slope"][0].vector.x == ahead[0].slope[30]
+    assert got["slope"][0].slope == ahead[0].slope[30]
     assert g.stop(proc, signal.SIGINT) == 0

@@ -1,12 +1,12 @@
 # Default parameters of walk.launch.yaml: what metastable-walk gives the nodes with its default
 # arguments on N(0, 1) deg terrain and the default model (runner.launch_default_params; a test
-# keeps the two equal). policy_path '' = $METASTABLE_POLICY or ./policies/default.npz.
-# model_config_json '' = the default model: give the one the table was built for
-# (metastable-walk --model-config table does) or use a run's params.yaml.
+# keeps the two equal: regenerate with runner.write_launch_defaults()). policy_path '' =
+# $METASTABLE_POLICY or ./policies/default.npz. model_config_json '' = the default model: give
+# the one the table was built for (metastable-walk --model-config table does) or use a run's
+# params.yaml.
 /**/biped_sim_node:
   ros__parameters:
-    expected_state_subscribers: 2
-    expected_step_info_subscribers: 3
+    expected_state_subscribers: 3
     gait_controller: 1
     gait_slope_deg: 0.0
     live_viewer: false
