@@ -6,9 +6,11 @@ processes plus the recorder), with the same seeds and limits, and prints
 
 - decisions per second of each (the ROS rate from the recorder's receive times of the first and
   last pre-impact state, so start-up and discovery are excluded; the in-process rate from the
-  loop's wall time), and their ratio;
-- the policy decision latency p50/p99 (state and lookahead received -> choice published, measured
-  inside the policy node and recorded per step on /policy/mesh_distance.z);
+  loop's wall time), and their ratio. The in-process walk runs before and after the ROS walk and
+  the ratio is taken to their mean, so that a change of the machine's load during the run (2
+  cores shared with other jobs here) shows as the spread of the two baselines;
+- the policy decision latency p50/p99 (state and lookahead received -> choice ready to publish,
+  measured inside the policy node and recorded per step in PolicyChoice.decision_latency);
 - optionally (``--single-process``) the rate with all nodes in one process.
 
 No assertions: numbers depend on the machine and its load (2 shared cores here).
@@ -95,13 +97,17 @@ def main(argv=None) -> int:
           f"{os.cpu_count()} CPUs, load {os.getloadavg()[0]:.2f}")
     ip = in_process(a, policy)
     ros = through_ros(a, policy, single=False)
+    ip2 = in_process(a, policy)
     print(f"in-process   : {ip['decisions']} decisions ({ip['steps']} steps, {ip['falls']} falls) "
-          f"in {ip['wall_s']:.2f} s = {ip['rate']:.1f} /s  (policy lookup p50 {ip['decide_us_p50']:.0f} us)")
+          f"in {ip['wall_s']:.2f} s = {ip['rate']:.1f} /s before, {ip2['rate']:.1f} /s after the ROS "
+          f"walk  (policy lookup p50 {ip['decide_us_p50']:.0f} us)")
+    ip = dict(ip, rate=0.5 * (ip["rate"] + ip2["rate"]))
     print(f"3 processes  : {ros['decisions']} decisions ({ros['steps']} steps, {ros['falls']} falls) "
           f"in {ros['wall_time_s']:.2f} s = {ros['steps_per_s']:.1f} /s  (whole run incl. start-up "
           f"{ros['total_wall_s']:.1f} s)")
-    print(f"ratio        : {ros['steps_per_s'] / ip['rate']:.3f} of the in-process rate")
-    print(f"decision latency (state received -> choice published): p50 {ros['decision_latency_p50_ms']:.3f} ms, "
+    print(f"ratio        : {ros['steps_per_s'] / ip['rate']:.3f} of the in-process rate "
+          f"({ip['rate']:.1f} /s, mean of the two)")
+    print(f"decision latency (state received -> choice ready to publish): p50 {ros['decision_latency_p50_ms']:.3f} ms, "
           f"p99 {ros['decision_latency_p99_ms']:.3f} ms, mean {ros['decision_latency_mean_ms']:.3f} ms")
     same = ros["decisions"] == ip["decisions"] and ros["falls"] == ip["falls"]
     print(f"same walk    : {'yes' if same else 'NO'} (decisions and falls of both runs)")
