@@ -158,8 +158,10 @@ def run_node(
         print(f'{prog}: {exc}', file=sys.stderr)
         rc = 2
     finally:
+        # the context first, as rclpy's own handler would, but here no callback is running:
+        # nothing can publish into it any more (the executor is not spun again)
+        rclpy.try_shutdown()
         if node is not None:
             node.destroy_node()
-        rclpy.try_shutdown()
         install_signal_handlers()
     return rc
