@@ -44,6 +44,7 @@ def in_process(a, policy: Path) -> dict:
     state0 = online.gait_initial_state(a.gait_controller, a.gait_slope_deg, config)  # also compiles numba
     terrain = online.TerrainStream(mean, sigma, a.seed)
     sess = online.SimulatorSession(state0, config, max_steps=a.steps, max_falls=a.max_falls)
+    sess.warm_up()  # the step map's kernels loaded before the clock starts (as the node does)
     log = online.closed_loop_walk(agent, terrain, sess)
     return {"decisions": len(log), "steps": log.steps, "falls": log.falls, "wall_s": log.wall_time_s,
             "rate": len(log) / log.wall_time_s, "decide_us_p50": float(np.median(log.decision_time_s) * 1e6),

@@ -188,6 +188,24 @@ class SimulatorSession:
         n1, n2 = row.get(1, 0) + 1, row.get(2, 0) + 1
         return (1, n1 / (n1 + n2)) if n1 >= n2 else (2, n2 / (n1 + n2))
 
+    def warm_up(self) -> float:
+        """Take one step from the initial state and discard it: load the step map's kernels.
+
+        The first call of the step map in a process loads (or compiles) its numba kernels,
+        ~0.4 s with a warm cache. A node calls this while discovery runs, so that the first
+        step of the walk costs what every other step costs; nothing of the session changes.
+
+        Returns
+        -------
+        float
+            Wall time the warm-up took [s].
+        """
+        import time
+
+        t0 = time.perf_counter()
+        self._step_fn(self.initial_state, 0.0, 1, self.config, **self._step_kw)
+        return time.perf_counter() - t0
+
     def prefetch(self, controller, slope_rad) -> None:
         """Compute the step from the current state for a *guessed* controller ahead of the decision.
 
@@ -273,8 +291,56 @@ def gait_initial_state(controller: int = 1, slope_deg: float = 0.0, config=None,
 
 @functools.lru_cache(maxsize=16)
 def _default_gait_state(c: int, slope_rad: float, config) -> np.ndarray:
-    from ..gait import default_start_state
-    state = validate_state(default_start_state(c, config, math.degrees(slope_rad)),
-                           f"start state of controller {c} on {math.degrees(slope_rad):g} deg").copy()
+    path = _start_state_file(c, slope_rad, config)
+    state = _read_start_state(path)
+    if state is None:
+        from ..gait import default_start_state
+        state = validate_state(default_start_state(c, config, math.degrees(slope_rad)),
+                               f"start state of controller {c} on {math.degrees(slope_rad):g} deg").copy()
+        _write_start_state(path, state)
     state.setflags(write=False)
     return state
+
+
+def _start_state_file(c: int, slope_rad: float, config):
+    """Where the start state of (controller, slope, model) is kept between processes, or None.
+
+    Beside numba's kernels, in the cache folder ``metastable`` keys on the hash of its own
+    sources: a change of the gait code or of the step map cannot serve a stale state. Finding the
+    gait costs ~0.7 s of the simulator node's start-up; reading it back, a millisecond.
+    """
+    import sys
+    from pathlib import Path
+
+    numba = sys.modules.get("numba")
+    root = getattr(getattr(numba, "config", None), "CACHE_DIR", "") if numba else ""
+    if not root:
+        return None
+    return Path(root) / "start-states" / f"{config.model_hash()}-c{c}-{float(slope_rad).hex()}.json"
+
+
+def _read_start_state(path):
+    import json
+
+    if path is None:
+        return None
+    try:
+        values = json.loads(path.read_text())
+        return validate_state(values, f"cached start state {path}").copy()
+    except (OSError, ValueError, TypeError):
+        return None  # absent, unreadable or damaged: computed again
+
+
+def _write_start_state(path, state: np.ndarray) -> None:
+    import json
+    import os
+
+    if path is None:
+        return
+    try:  # atomically: a concurrent reader sees the whole file or none (repr keeps every bit)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+        tmp.write_text(json.dumps([float(v) for v in state]))
+        os.replace(tmp, path)
+    except OSError:
+        pass  # a read-only cache folder only costs the next process the search again

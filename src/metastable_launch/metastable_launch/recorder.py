@@ -34,6 +34,7 @@ from __future__ import annotations
 
 import argparse
 import io
+import os
 import signal
 import sys
 import time
@@ -578,6 +579,10 @@ def parse_args(argv):
     ap = argparse.ArgumentParser(prog="metastable-record",
                                  description=__doc__.strip().splitlines()[0])
     ap.add_argument("out", help="bag directory to create (must not exist)")
+    ap.add_argument("--nice", type=int, default=0,
+                    help="lower the CPU priority by this much once the recorder is subscribed (a "
+                    "recorder only has to keep up on average; starting at full priority keeps "
+                    "it off the walk's start-up path)")
     ap.add_argument(
         "--namespace", default="", help="namespace of the run whose loop topics are recorded"
     )
@@ -642,6 +647,8 @@ def main(args=None) -> int:
             provenance.write_trust_file(
                 node, opts.trust_dir
             )  # the runner trusts the recorder's status
+        if opts.nice > 0:  # subscribed and discoverable: from now on it only has to keep up
+            os.nice(opts.nice)
         ex.add_node(node)
         while stop["sig"] is None and rclpy.ok():
             ex.spin_once(timeout_sec=0.1)

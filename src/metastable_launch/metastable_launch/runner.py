@@ -706,7 +706,8 @@ def _start_processes(params_file, bag, env, logs, a, ns, trust_dir, custom=None)
     Each runs ``python -m <module of its executable>`` with the launch file's arguments and
     ROS arguments (namespace, ``params_file``, remappings), output to ``logs/<key>.log``,
     PR_SET_PDEATHSIG and its own process group. The recorder also gets the run's trust folder
-    and the recording's custom data, and runs at nice ``RECORDER_NICE``.
+    and the recording's custom data, and lowers its priority by ``RECORDER_NICE`` once it is
+    subscribed.
     """
     procs = {}
     values = {"namespace": ns, "bag": str(bag), "executor": a.executor,
@@ -716,7 +717,7 @@ def _start_processes(params_file, bag, env, logs, a, ns, trust_dir, custom=None)
         args = [sys.executable, "-m", node.module, *node.argv(values)]
         if key == "recorder":
             args += ["--qos-depth", str(T.STEP_QOS_DEPTH), "--trust-dir", str(trust_dir),
-                     "--expect", ",".join(LOOP_NODES)]
+                     "--expect", ",".join(LOOP_NODES), "--nice", str(RECORDER_NICE)]
             for k, v in (custom or {}).items():
                 args += ["--custom", f"{k}={v}"]
         args += ["--ros-args", *node.ros_args(values, params_file)]
@@ -727,9 +728,7 @@ def _start_processes(params_file, bag, env, logs, a, ns, trust_dir, custom=None)
             stdin=subprocess.DEVNULL,
             stdout=fh,
             stderr=subprocess.STDOUT,
-            preexec_fn=pdeathsig_preexec(
-                signal.SIGTERM, nice=RECORDER_NICE if key == "recorder" else 0
-            ),
+            preexec_fn=pdeathsig_preexec(signal.SIGTERM),
             process_group=0,
         )
         fh.close()
