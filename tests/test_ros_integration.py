@@ -162,10 +162,6 @@ def test_single_process_matches_too(table, tmp_path, _session_shm_janitor):
     _assert_same_walk(tab, _reference(table, 120, 20))
 
 
-@pytest.mark.xfail(strict=False, reason="known defect (after merging issues 11 and 12): a walk stopped by SIGINT "
-                   "within its first seconds, when this test runs alone, can lose every terrain message from the "
-                   "recording (the recorder holds messages of publishers not yet in the trust list). Passes when the "
-                   "file runs whole. Open, see the closing note.")
 def test_sigint_stops_every_node_with_exit_code_0(table, tmp_path, _session_shm_janitor):
     out = tmp_path / "run"
     proc = _start_runner(_cmd(table, out, 10**6, 10**6), _env(tmp_path), tmp_path / "runner.log")

@@ -535,6 +535,7 @@ def make_recorder_node(
 
         def close(self):
             if not self.bag.closed:
+                self.trust.refresh(force=True)  # a node's file written since the last scan
                 self.poll()
                 for (
                     _,

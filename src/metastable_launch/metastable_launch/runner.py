@@ -454,6 +454,7 @@ class Monitor:
         self.done = None
         self.walks = 0
         self.recorder_counts = {}
+        self.recorder_seen = False  # a status of the run's own recorder has arrived
         self.recorder_closed = False
         self.state_topic = T.resolve(names.STATE, self.ns)
         self.stats_topic = T.resolve(names.STATS, self.ns)
@@ -512,6 +513,7 @@ class Monitor:
                 self.done = kv
 
     def _on_recorder(self, msg):
+        self.recorder_seen = True
         for st in msg.status:
             kv = {v.key: v.value for v in st.values}
             self.recorder_counts = {
@@ -536,9 +538,15 @@ class Monitor:
         """
         Return whether the recorder lacks inputs of states it holds.
 
-        The recorder holds states whose inputs (slopes, choice, mesh distance) it lacks, beyond
-        the step in flight: it has not (yet) matched the terrain's or the policy's publishers.
+        The recorder holds states whose inputs (slopes, choice) it lacks, beyond the step in
+        flight: it has not (yet) matched the terrain's or the policy's publishers, or it still
+        holds their messages until it knows who published them. Before any status of the run's
+        own recorder has arrived nothing is known, and that counts as lagging too: a walk stopped
+        in its first seconds must not stop the terrain and the policy on the strength of counts
+        the runner has not seen.
         """
+        if not self.recorder_seen:
+            return True
         c = self.recorder_counts
         n = c.get(self.state_topic, 0)
         inputs = [T.resolve(t, self.ns) for t in STEP_INPUTS]
