@@ -77,6 +77,7 @@ class RawRecording:
         return self.messages.get(self.topic(name), [])
 
     def count(self, name: str) -> int:
+        """Return how many messages a loop topic has (root-namespace name)."""
         return len(self.get(name))
 
     def foreign(self) -> dict:
@@ -562,6 +563,7 @@ class StepTable:
 
     @property
     def falls(self) -> int:
+        """Rows whose step fell."""
         return int(np.count_nonzero(self.fell))
 
     def missing(self) -> dict:
@@ -720,6 +722,26 @@ def step_table(rec: RawRecording) -> StepTable:
 
 
 def load_step_table(path) -> StepTable:
+    """
+    Read a recording's step-loop topics and join them into the per-step table.
+
+    Parameters
+    ----------
+    path : path
+        A bag directory or its .mcap file (complete, cut by a killed recorder, or damaged).
+
+    Returns
+    -------
+    StepTable
+        One row per pre-impact state: step indices, sim time [ns], state [rad, rad/s], slope and
+        lookahead [rad], choice, mesh index and distance, decision latency [s], fall and reason.
+
+    Raises
+    ------
+    RecordingError
+        The path is not a readable recording.
+
+    """
     return step_table(read_recording(path, STEP_TABLE_TOPICS))
 
 

@@ -51,6 +51,7 @@ class Scene:
         return out
 
     def static(self) -> dict:
+        """Return the static transforms of /tf_static: ``{child frame: (parent, translation [m], rotation quaternion)}``."""
         d = {}
         for _, m in self.messages.get(TF_STATIC_TOPIC, []):
             for t in m.transforms:

@@ -13,6 +13,25 @@ from .common import validate_controller, validate_slope_rad, validate_state
 
 @dataclasses.dataclass(frozen=True)
 class Decision:
+    """
+    The policy's choice for one pre-impact state (:meth:`PolicyAgent.decide`).
+
+    Attributes
+    ----------
+    controller : int
+        Controller zeta to apply, 1 or 2.
+    distance : float
+        Squared weighted distance to the nearest mesh state (paper eq. 15; units of the table's
+        d_max, dimensionless).
+    mesh_index : int
+        Index of the nearest mesh state of the table.
+    far : bool
+        ``distance`` above the agent's far threshold (outside the mesh's resolution).
+    slope_index : int
+        Index into the slope set S of the lookahead used for the lookup (Table II's columns).
+
+    """
+
     controller: int
     distance: float      # squared weighted distance to the nearest mesh state (eq. 15)
     mesh_index: int

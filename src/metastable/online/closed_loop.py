@@ -36,10 +36,12 @@ class WalkLog:
 
     @property
     def steps(self) -> int:
+        """Successful steps (decisions that did not fall)."""
         return int(np.count_nonzero(~self.failed))
 
     @property
     def falls(self) -> int:
+        """Decisions whose step fell."""
         return int(np.count_nonzero(self.failed))
 
     def __len__(self) -> int:
@@ -48,11 +50,39 @@ class WalkLog:
 
 def closed_loop_walk(agent: PolicyAgent, terrain: TerrainStream, session: SimulatorSession,
                      *, max_decisions: int | None = None, clock=time.perf_counter) -> WalkLog:
-    """Run terrain -> policy -> simulator in one process until the session is finished.
+    """
+    Run terrain -> policy -> simulator in one process until the session is finished.
 
     The same objects built with the same parameters as the nodes' give the same per-step states,
-    slopes and choices as the three-process ROS loop. ``max_decisions`` is a safety cap for
-    sessions without limits.
+    slopes and choices as the three-process ROS loop (bit for bit: the integration test's reference).
+    Per step: the terrain's slope and lookahead of the state's global index, the policy's choice
+    from the state and the lookahead (paper eq. 37's policy, read from the table), the step map
+    ``h(x, gamma, zeta)`` (paper eq. 5) on the true slope.
+
+    Parameters
+    ----------
+    agent : PolicyAgent
+        The policy.
+    terrain : TerrainStream
+        Slopes by global step index.
+    session : SimulatorSession
+        The simulator, not finished; its limits (``max_steps``, ``max_falls``, ``reset_on_fall``)
+        end the run.
+    max_decisions : int, optional
+        Safety cap for sessions without limits.
+    clock : callable
+        Wall clock [s] for the timings.
+
+    Returns
+    -------
+    WalkLog
+        One row per decision, the walks' statistics and the wall times [s].
+
+    Raises
+    ------
+    ValueError
+        The session is finished already, or has no limit and no ``max_decisions`` is given.
+
     """
     if session.finished:
         raise ValueError("the session is already finished")

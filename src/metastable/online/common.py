@@ -91,6 +91,7 @@ def split_ns(t_ns: int) -> tuple[int, int]:
 
 
 def join_ns(sec: int, nanosec: int) -> int:
+    """Return ``builtin_interfaces/Time`` (sec, nanosec) as integer nanoseconds [ns]."""
     return int(sec) * 1_000_000_000 + int(nanosec)
 
 

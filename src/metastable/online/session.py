@@ -37,6 +37,7 @@ class WalkStats:
     first_global_step: int = 0
 
     def as_dict(self) -> dict:
+        """Return the statistics as a JSON-ready dict (controller counts keyed by strings)."""
         d = dataclasses.asdict(self)
         d["controller_counts"] = {str(k): int(v) for k, v in self.controller_counts.items()}
         return d
@@ -134,10 +135,12 @@ class SimulatorSession:
 
     @property
     def finished(self) -> bool:
+        """Whether the run is over (no state awaits a decision)."""
         return self._current is None
 
     @property
     def sim_time_ns(self) -> int:
+        """Sim time of the run so far [ns] (the stamp of the next state)."""
         return self._sim_time_ns
 
     def _limits_reached(self) -> bool:

@@ -44,6 +44,7 @@ class StepIndexGuard:
                              f"{self.skipped} of the run's max_jump={self.max_jump} are used already")
 
     def served(self, index: int) -> None:
+        """Record that step ``index`` was served (its skipped-over gap is spent)."""
         gap = index - self.highest - 1
         if gap > 0:
             self.skipped += gap
@@ -181,6 +182,7 @@ class TerrainStream:
 
     @property
     def replaying(self) -> bool:
+        """Whether the slopes are replayed from a sequence (else drawn)."""
         return self._replay is not None
 
     def _check_index(self, index) -> int:
@@ -221,6 +223,26 @@ class TerrainStream:
         return float(min(max(noisy, _terrain.SLOPE_MIN_DEG), _terrain.SLOPE_MAX_DEG))
 
     def sample(self, index: int) -> TerrainSample:
+        """
+        Return the slopes of step ``index``: true slope and lookahead, in degrees and radians.
+
+        Parameters
+        ----------
+        index : int
+            Global step index, 0 .. :data:`MAX_STEP_INDEX`.
+
+        Returns
+        -------
+        TerrainSample
+
+        Raises
+        ------
+        ValueError
+            For an index that is not a non-negative integer in range.
+        TerrainExhausted
+            A replayed sequence without looping has no slope for ``index``.
+
+        """
         s = self.slope_deg(index)
         la = self.lookahead_deg(index)
         return TerrainSample(int(index), s, slope_deg_to_rad(s), la, slope_deg_to_rad(la))

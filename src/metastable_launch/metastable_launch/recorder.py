@@ -83,7 +83,20 @@ def _qos_for_metadata(kind: str, depth: int):
 
 
 def stamp_ns(data: bytes) -> int:
-    """Header stamp (or the Clock's time) of a CDR message that starts with one [ns]."""
+    """
+    Return the header stamp (or the Clock's time) of a CDR message that starts with one.
+
+    Parameters
+    ----------
+    data : bytes
+        CDR bytes (4-byte encapsulation header, then ``builtin_interfaces/Time``).
+
+    Returns
+    -------
+    int
+        Sim time [ns], at least 0.
+
+    """
     sec = int.from_bytes(data[4:8], "little", signed=True)
     nsec = int.from_bytes(data[8:12], "little")
     return max(0, sec * 1_000_000_000 + nsec)
@@ -132,7 +145,29 @@ ROS_DISTRO = "jazzy"
 
 
 class BagWriter:
-    """rosbags' rosbag2 Writer (v9, MCAP, zstd chunks) plus chunk flushing and early metadata."""
+    """
+    rosbags' rosbag2 Writer (v9, MCAP, zstd chunks) plus chunk flushing and early metadata.
+
+    Parameters
+    ----------
+    path : path
+        Bag directory to create (must not exist).
+    topic_table : sequence of (topic, type, QoS kind)
+        The topics (recorded names) and their types; QoS kinds of
+        :data:`metastable.online.names.QOS`.
+    depth : int
+        Keep-last depth of the step QoS [messages], for the metadata.
+    custom_data : dict, optional
+        ``custom_data`` entries of metadata.yaml.
+
+    Attributes
+    ----------
+    counts : dict
+        Messages written per topic.
+    foreign_publishers : dict
+        Messages written per foreign publisher GID.
+
+    """
 
     def __init__(
         self,
@@ -172,6 +207,19 @@ class BagWriter:
         self.write_metadata()
 
     def write(self, topic: str, log_time_ns: int, data: bytes) -> None:
+        """
+        Write one message of the run's own publishers.
+
+        Parameters
+        ----------
+        topic : str
+            Recorded (root-namespace) name.
+        log_time_ns : int
+            Log time [ns] (sim time).
+        data : bytes
+            The CDR wire bytes.
+
+        """
         self.writer.write(self.connections[topic], int(log_time_ns), data)
         self.counts[topic] += 1
         self.unflushed += 1
@@ -271,6 +319,7 @@ class BagWriter:
         return s.getvalue()
 
     def write_metadata(self) -> None:
+        """Rewrite metadata.yaml for the bag as written so far (atomically)."""
         if self.closed:
             return
         tmp = self.path / "metadata.yaml.tmp"
@@ -278,9 +327,11 @@ class BagWriter:
         tmp.replace(self.path / "metadata.yaml")
 
     def set_custom(self, key: str, value) -> None:
+        """Set one ``custom_data`` entry of metadata.yaml (a string)."""
         self.writer.custom_data[str(key)] = str(value)
 
     def close(self) -> None:
+        """Close the bag: last chunk, summary, footer and the final metadata.yaml."""
         if not self.closed:
             if self.writer.storage is None:  # never opened
                 self.closed = True
@@ -309,9 +360,6 @@ def make_recorder_node(
     """
     Create the recorder node of a run.
 
-    A node that records the loop topics of ``namespace`` (or ``topic_table``) into ``out_dir``
-    (which must not exist yet).
-
     Messages are taken with their publisher GID (:class:`metastable_node_common.provenance.GidTap`,
     every ``poll_period_s``). ``trust`` (a :class:`~metastable_node_common.provenance.TrustList`)
     says which publishers are the run's own: their messages go to the loop topics, every other
@@ -325,6 +373,35 @@ def make_recorder_node(
     Each ``biped/motion`` message of the run's own simulator is also written as the viewer topics
     /joint_states, /tf and /terrain/markers (:mod:`metastable_launch.viewer`), and /tf_static once
     its robot description is known.
+
+    Parameters
+    ----------
+    out_dir : path
+        Bag directory to create (must not exist).
+    namespace : str
+        The run's namespace ('' = root).
+    topic_table : sequence of (topic, type, QoS kind), optional
+        Absolute topics to record instead of the run's loop topics.
+    depth : int
+        Keep-last depth of the step QoS [messages].
+    flush_period_s : float
+        Longest time between chunk flushes [s] (and the status period).
+    custom_data : dict, optional
+        ``custom_data`` of metadata.yaml (``namespace`` is added).
+    node_name : str
+        Name of the node.
+    context : rclpy.context.Context, optional
+        Context of the node (default: the global one).
+    trust : metastable_node_common.provenance.TrustList, optional
+        The run's own publishers.
+    poll_period_s : float
+        Period of taking messages from the subscriptions [s].
+
+    Returns
+    -------
+    rclpy.node.Node
+        The recorder; ``close()`` closes the bag, ``destroy_node()`` also its tap node.
+
     """
     import rclpy
     from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
@@ -349,6 +426,8 @@ def make_recorder_node(
         recorded += [(t.recorded, t.msgtype, t.qos) for t in names.VIEWER_TOPICS]
 
     class RecorderNode(Node):
+        """The recorder (see :func:`make_recorder_node`)."""
+
         def __init__(self):
             super().__init__(node_name, namespace=ns or None, context=context)
             self.bag = BagWriter(out_dir, recorded, depth, custom)
@@ -507,6 +586,7 @@ def make_recorder_node(
                 self.bag.set_custom("wall_states", n)
 
         def publish_status(self):
+            """Publish the messages written per topic (the run's names) and ``closed``."""
             arr = DiagnosticArray()
             arr.header.stamp = self.get_clock().now().to_msg()
             # counts under the names the run uses (the runner waits on them)
@@ -534,6 +614,7 @@ def make_recorder_node(
             return sum(1 for _, s in self.subs if s.get_publisher_count() > 0)
 
         def close(self):
+            """Take what waits, file unknown publishers' messages as foreign, close the bag."""
             if not self.bag.closed:
                 self.trust.refresh(force=True)  # a node's file written since the last scan
                 self.poll()
@@ -550,6 +631,7 @@ def make_recorder_node(
             self.bag.close()
 
         def destroy_node(self):
+            """Destroy the tap node, free the tap's buffer, then the node itself."""
             self._tap_node.destroy_node()
             self._tap.close()
             return super().destroy_node()
@@ -561,8 +643,20 @@ def drain(executor, node, quiet_s: float = 0.3, max_s: float = 5.0) -> None:
     """
     Keep spinning until no message arrived for ``quiet_s`` (at most ``max_s``).
 
-    A recorder that has received nothing yet while a publisher is matched waits up to ``max_s`` for
-    the first message (transient-local history still on its way after a late match).
+    A recorder that has received nothing yet while a publisher is matched waits up to ``max_s``
+    for the first message (transient-local history still on its way after a late match).
+
+    Parameters
+    ----------
+    executor : rclpy executor
+        The executor spinning ``node``.
+    node : rclpy.node.Node
+        A recorder of :func:`make_recorder_node`.
+    quiet_s : float
+        Quiet time that ends the drain [s].
+    max_s : float
+        Longest drain [s].
+
     """
     start = time.monotonic()
     end = start + max_s
@@ -577,6 +671,7 @@ def drain(executor, node, quiet_s: float = 0.3, max_s: float = 5.0) -> None:
 
 
 def parse_args(argv):
+    """Parse the arguments of ``metastable-record`` (without the ROS arguments)."""
     ap = argparse.ArgumentParser(prog="metastable-record",
                                  description=__doc__.strip().splitlines()[0])
     ap.add_argument("out", help="bag directory to create (must not exist)")
@@ -613,6 +708,15 @@ def parse_args(argv):
 
 
 def main(args=None) -> int:
+    """
+    Entry point of ``metastable-record``: record until SIGINT/SIGTERM, then close the bag.
+
+    Returns
+    -------
+    int
+        0 closed properly; 1 an error; 2 a full or read-only disk (what was flushed is kept).
+
+    """
     import rclpy
     from rclpy.utilities import remove_ros_args
 

@@ -73,6 +73,7 @@ def read_raw(path):
 
 
 def build_parser():
+    """Return the argument parser of ``metastable replay`` (one-line errors, exit status 2)."""
     from metastable.cli import OneLineParser  # a bad argument is one line and exit status 2
 
     ap = OneLineParser(prog="metastable replay", description=__doc__.strip().splitlines()[0])
@@ -104,6 +105,16 @@ def build_parser():
 
 
 def main(argv=None) -> int:
+    """
+    Entry point of ``metastable replay``: republish a recording live; returns the exit code.
+
+    Returns
+    -------
+    int
+        0 done or stopped by SIGINT/SIGTERM; 1 ``--wait-subscribers`` not matched within
+        ``--wait-timeout``; 2 bad arguments or an unreadable recording.
+
+    """
     a = build_parser().parse_args(sys.argv[1:] if argv is None else argv)
     if not (
         math.isfinite(a.rate)

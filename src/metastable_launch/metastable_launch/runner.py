@@ -71,6 +71,18 @@ RECORDER_GRACE_S = 60.0  # after the walk, how long the recorder may take to cat
 
 
 class RunError(Exception):
+    """
+    A run that cannot go on, with the exit code the runner ends with.
+
+    Parameters
+    ----------
+    msg : str
+        One line for stderr.
+    code : int
+        Exit code: 2 bad arguments or environment (default), 1 a failed run.
+
+    """
+
     def __init__(self, msg, code=2):
         super().__init__(msg)
         self.code = code
@@ -82,6 +94,15 @@ class RunError(Exception):
 
 
 def build_parser():
+    """
+    Return the argument parser of ``metastable-walk`` (one-line errors, exit status 2).
+
+    Returns
+    -------
+    metastable.cli.OneLineParser
+        Every option with its unit and default (``--help`` shows them).
+
+    """
     from metastable.cli import OneLineParser  # a bad argument is one line and exit status 2
 
     ap = OneLineParser(
@@ -217,7 +238,32 @@ def build_parser():
 
 
 def resolve_config(a) -> dict:
-    """Everything the nodes need, from the arguments and the policy table's metadata."""
+    """
+    Check the arguments and the policy table; return every node's parameters.
+
+    Everything is checked before any process starts: ranges of the arguments, the table (it must
+    load), the model configuration and a replayed slope file. Terrain mean and sigma default to the
+    table's ``mean_deg``/``sigma_deg``; ``--model-config table`` takes the model the table was
+    built for.
+
+    Parameters
+    ----------
+    a : argparse.Namespace
+        Parsed arguments of :func:`build_parser`.
+
+    Returns
+    -------
+    dict
+        ``{node name: {parameter: value}}`` for ``terrain_node``, ``switching_policy_node`` and
+        ``biped_sim_node`` (slopes in degrees, times in seconds, rates in Hz, as the nodes
+        declare them).
+
+    Raises
+    ------
+    RunError
+        Code 2, one line: an argument out of range, no or an unusable table, a bad model file.
+
+    """
     from metastable import online
 
     if a.steps < 0 or a.max_falls < 0:
@@ -365,8 +411,19 @@ def recording_custom_data(params: dict) -> dict:
     """
     Return the custom_data of the bag: the walk's model and every node's parameters.
 
-    custom_data of the bag: the model the walk used (every ModelConfig field, so the recording
-    alone can be re-simulated) and the parameters of every node.
+    The model the walk used (every ModelConfig field) and all node parameters, as JSON strings, so
+    that the recording alone can be re-simulated.
+
+    Parameters
+    ----------
+    params : dict
+        The node parameters of :func:`resolve_config`.
+
+    Returns
+    -------
+    dict
+        ``{"model_config": json, "params": json}``.
+
     """
     from metastable.config import DEFAULT_CONFIG, ModelConfig
 
@@ -421,8 +478,22 @@ def write_params_yaml(params: dict, path: Path, namespace: str = "") -> Path:
     """
     Write a ROS 2 parameters file of every node's parameters; return its path.
 
-    A ROS 2 parameters file keyed by fully qualified node names (JSON is valid YAML; strings stay
-    strings).
+    Keys are the fully qualified node names (``<namespace>/<node>``); JSON is valid YAML and keeps
+    strings strings (``model_config_json``).
+
+    Parameters
+    ----------
+    params : dict
+        ``{node: {parameter: value}}`` (:func:`resolve_config`).
+    path : pathlib.Path
+        File to write.
+    namespace : str
+        The run's namespace ('' for the root).
+
+    Returns
+    -------
+    pathlib.Path
+
     """
     doc = {f"{namespace}/{node}": {"ros__parameters": p} for node, p in params.items()}
     path.write_text(json.dumps(doc, indent=2) + "\n")
@@ -435,7 +506,25 @@ def write_params_yaml(params: dict, path: Path, namespace: str = "") -> Path:
 
 
 class Monitor:
-    """The runner's own node: watches walk statistics and the recorder's counts."""
+    """
+    The runner's own node: watches walk statistics and the recorder's counts.
+
+    Both are taken with their publisher GIDs (``provenance.GidTap``); only messages of the run's
+    own publishers count (a forged "done" must not end the run), the others are counted in
+    :attr:`foreign`.
+
+    Attributes
+    ----------
+    done : dict or None
+        Values of the walk statistics that said ``done`` (the run is over).
+    recorder_counts : dict
+        Messages the recorder holds per topic (absolute names of the run), from its status.
+    recorder_seen : bool
+        Whether a status of the run's own recorder has arrived.
+    foreign : int
+        Status messages of other publishers, ignored.
+
+    """
 
     def __init__(self, namespace: str = "", context=None, trust=None):
         """
@@ -502,6 +591,7 @@ class Monitor:
                 handler(msg)
 
     def close(self) -> None:
+        """Destroy the monitor's tap node and free its buffer."""
         self._tap_node.destroy_node()
         self._tap.close()
 
@@ -522,6 +612,7 @@ class Monitor:
             self.recorder_closed = kv.get("closed") == "true"
 
     def decisions_done(self) -> int | None:
+        """Return the run's decisions (steps + falls) once it is done, else None."""
         if self.done is None:
             return None
         try:
@@ -530,6 +621,15 @@ class Monitor:
             return None
 
     def recorder_has(self, n: int) -> bool:
+        """
+        Return whether the recorder holds ``n`` states with their inputs and the walk statistics.
+
+        Parameters
+        ----------
+        n : int
+            Decisions of the run (:meth:`decisions_done`).
+
+        """
         c = self.recorder_counts
         loop = [T.resolve(t, self.ns) for t in (names.STATE, *STEP_INPUTS)]
         return bool(c) and all(c.get(t, 0) >= n for t in loop) and c.get(self.stats_topic, 0) >= 1
@@ -559,6 +659,21 @@ def _say(a, text):
 
 
 def run(a) -> int:
+    """
+    Run one walk: start the nodes, supervise, stop them in order, report; return the exit code.
+
+    Parameters
+    ----------
+    a : argparse.Namespace
+        Parsed arguments of :func:`build_parser`.
+
+    Returns
+    -------
+    int
+        0 finished or stopped by SIGINT/SIGTERM; 1 a failed run (a node died, the recording is
+        incomplete, ``--timeout``); 2 bad arguments or environment (one line on stderr).
+
+    """
     try:
         params = resolve_config(a)
     except RunError as exc:
@@ -956,6 +1071,7 @@ def _report(a, out, bag, rc, stop, wall, exit_codes, foreign_status: int = 0) ->
 
 
 def main(argv=None) -> int:
+    """Entry point of ``metastable-walk``; returns the exit code of :func:`run`."""
     a = build_parser().parse_args(argv)
     return run(a)
 
