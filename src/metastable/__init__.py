@@ -23,11 +23,19 @@ def _configure_numba_cache() -> None:
     for path in sorted(here.glob("*.py")):
         digest.update(path.name.encode())
         digest.update(path.read_bytes())
-    root = os.environ.get("NUMBA_CACHE_DIR") or os.path.join(
-        os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache"), "metastable-numba")
-    import numba
+    import sys
 
-    numba.config.CACHE_DIR = os.path.join(root, digest.hexdigest()[:16])
+    # the root the first process of a run chose; its children (nodes, workers) inherit it, so that
+    # NUMBA_CACHE_DIR set below is not taken for a root once more
+    root = (os.environ.get("METASTABLE_NUMBA_CACHE_ROOT") or os.environ.get("NUMBA_CACHE_DIR")
+            or os.path.join(os.environ.get("XDG_CACHE_HOME")
+                            or os.path.join(os.path.expanduser("~"), ".cache"), "metastable-numba"))
+    path = os.path.join(root, digest.hexdigest()[:16])
+    os.environ["METASTABLE_NUMBA_CACHE_ROOT"] = root
+    if "numba" in sys.modules:
+        sys.modules["numba"].config.CACHE_DIR = path
+    else:  # numba reads it when (and only if) it is imported: no numba import here (~0.5 s)
+        os.environ["NUMBA_CACHE_DIR"] = path
 
 
 _configure_numba_cache()
