@@ -312,11 +312,13 @@ def _start_state_file(c: int, slope_rad: float, config):
     sources: a change of the gait code or of the step map cannot serve a stale state. Finding the
     gait costs ~0.7 s of the simulator node's start-up; reading it back, a millisecond.
     """
+    import os
     import sys
     from pathlib import Path
 
-    numba = sys.modules.get("numba")
-    root = getattr(getattr(numba, "config", None), "CACHE_DIR", "") if numba else ""
+    numba = sys.modules.get("numba")  # metastable/__init__ set its cache folder (or the env var)
+    root = (getattr(numba.config, "CACHE_DIR", "") if numba is not None
+            else os.environ.get("NUMBA_CACHE_DIR", ""))
     if not root:
         return None
     return Path(root) / "start-states" / f"{config.model_hash()}-c{c}-{float(slope_rad).hex()}.json"
