@@ -28,8 +28,8 @@ os.environ.setdefault("RAY_USAGE_STATS_ENABLED", "0")
 import numpy as np  # noqa: E402
 
 from metastable.engine import LocalEngine, RayEngine  # noqa: E402
-from metastable.gait import find_gait  # noqa: E402
-from metastable.mesh import CANDIDATES_PER_STATE, build_mesh  # noqa: E402
+from metastable.dynamics.gait import find_gait  # noqa: E402
+from metastable.analysis.mesh import CANDIDATES_PER_STATE, build_mesh  # noqa: E402
 
 PAPER_STATES = 139_241
 

@@ -28,10 +28,10 @@ CASES = (("1", 0.0, 2.0), ("2", 0.0, 1.5), ("random", -1.0, 2.0), ("optimal", 0.
 
 def main(argv=None) -> int:
     from metastable.config import DEFAULT_CONFIG
-    from metastable.mesh import load_mesh
+    from metastable.analysis.mesh import load_mesh
     from metastable.cli.pipeline import _transition_map
     from metastable.transitions import optimal_on_map
-    from metastable.validation import jsonable, validate_policy
+    from metastable.analysis.validation import jsonable, validate_policy
 
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--meshes", nargs="+", required=True, help="mesh folders (each with mesh.npz)")

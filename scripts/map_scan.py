@@ -24,12 +24,12 @@ CASES = (("1", 0.0, 2.0), ("2", 0.0, 1.5), ("random", -1.0, 2.0))
 def main(argv=None) -> int:
     from metastable.io.jsonio import jsonable
     from metastable.config import DEFAULT_CONFIG
-    from metastable.mesh import load_mesh
+    from metastable.analysis.mesh import load_mesh
     from metastable.online import gait_initial_state
     from metastable.cli.pipeline import _transition_map
-    from metastable.policy_table import PolicyTable
+    from metastable.io.policy_table import PolicyTable
     from metastable import terrain
-    from metastable.validation import censored_mean, chain_prediction, closed_loop_walks, nearest_mesh_state, verdict
+    from metastable.analysis.validation import censored_mean, chain_prediction, closed_loop_walks, nearest_mesh_state, verdict
 
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--meshes", nargs="+", required=True)

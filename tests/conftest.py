@@ -13,7 +13,7 @@ os.environ["RAY_USAGE_STATS_ENABLED"] = "0"
 @pytest.fixture(scope="session")
 def gait1():
     """Stable period-one gait of controller 1 on -2 deg."""
-    from metastable.gait import find_gait
+    from metastable.dynamics.gait import find_gait
 
     return find_gait(1, math.radians(-2.0))
 
@@ -21,7 +21,7 @@ def gait1():
 @pytest.fixture(scope="session")
 def gait2():
     """Stable period-one gait of controller 2 on +2 deg."""
-    from metastable.gait import find_gait
+    from metastable.dynamics.gait import find_gait
 
     return find_gait(2, math.radians(2.0))
 

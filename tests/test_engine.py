@@ -15,8 +15,8 @@ import pytest
 
 from metastable import cli
 from metastable.engine import EngineError, LocalEngine, RayEngine, make_engine, validate_ray_address
-from metastable.mesh import build_mesh
-from metastable.montecarlo import walk_monte_carlo
+from metastable.analysis.mesh import build_mesh
+from metastable.analysis.montecarlo import walk_monte_carlo
 
 R = np.array([0.05, 0.1, 0.02, 0.05, 0.05, 0.5, 0.8, 0.3, 0.5, 0.4])
 D_MAX = 100.0          # a few states: three waves of real step simulations

@@ -16,8 +16,8 @@ hypothesis = pytest.importorskip("hypothesis")
 from hypothesis import HealthCheck, given, settings, strategies as st  # noqa: E402
 
 from metastable import cli  # noqa: E402
-from metastable.mesh import MeshError, build_mesh, load_mesh, save_mesh  # noqa: E402
-from metastable.policy_table import PolicyTableError, load_policy_table, save_policy_table  # noqa: E402
+from metastable.analysis.mesh import MeshError, build_mesh, load_mesh, save_mesh  # noqa: E402
+from metastable.io.policy_table import PolicyTableError, load_policy_table, save_policy_table  # noqa: E402
 
 FAST = settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 

@@ -6,8 +6,8 @@ import numpy as np
 import pytest
 
 from metastable.config import ModelConfig
-from metastable.gait import GaitNotFound, find_gait
-from metastable.montecarlo import walk_monte_carlo
+from metastable.dynamics.gait import GaitNotFound, find_gait
+from metastable.analysis.montecarlo import walk_monte_carlo
 from metastable.step import step_batch
 
 
@@ -49,7 +49,7 @@ def test_flat_ground_facts_of_the_published_set():
 def test_default_model_walks_stably_on_flat_ground(controller):
     """The identified default (tibia COM read from the foot) reproduces the paper's Section III fact:
     both controllers have valid, stable period-one gaits on flat ground."""
-    from metastable.gait import find_gait_continued
+    from metastable.dynamics.gait import find_gait_continued
 
     g = find_gait_continued(controller, 0.0, perturbation_trials=4, perturbation_steps=60)
     assert g.valid and g.stable and g.max_friction_ratio < 0.45

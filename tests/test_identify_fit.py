@@ -5,7 +5,7 @@ import json
 import pytest
 
 from metastable.config import PARAMETER_SETS, ModelConfig
-from metastable.identify import (candidate_key, default_fit_candidates, fit, inertia_about_joint, load_fit_results,
+from metastable.analysis.identify import (candidate_key, default_fit_candidates, fit, inertia_about_joint, load_fit_results,
                                  objective, published_readings)
 
 

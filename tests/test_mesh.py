@@ -8,7 +8,7 @@ import pytest
 
 from metastable import terrain
 from metastable.config import DEFAULT_CONFIG
-from metastable.mesh import CANDIDATES_PER_STATE, MeshError, build_mesh, load_mesh, save_mesh, two_pass_mesh
+from metastable.analysis.mesh import CANDIDATES_PER_STATE, MeshError, build_mesh, load_mesh, save_mesh, two_pass_mesh
 
 RNG = np.random.default_rng(0)
 A = np.diag(RNG.uniform(0.3, 0.8, 10))
@@ -131,7 +131,7 @@ def test_two_pass_uses_std_of_first_mesh():
 @pytest.mark.slow
 def test_small_real_mesh_of_the_biped():
     """Algorithm 1 with the real step map from a few gait states, coarse d_max."""
-    from metastable.gait import find_gait
+    from metastable.dynamics.gait import find_gait
 
     P = np.array([find_gait(1, math.radians(-2), perturbation_trials=0).state,
                   find_gait(2, math.radians(2), perturbation_trials=0).state])
@@ -153,7 +153,7 @@ def test_small_real_mesh_of_the_biped():
 
 def test_in_wave_buffer_rebuild_path_matches_brute_force(monkeypatch):
     """Force the KD-tree rebuild after every few additions (tiny buffer): same mesh."""
-    import metastable.mesh as mesh_mod
+    import metastable.analysis.mesh as mesh_mod
 
     d_max = 0.2
     states, Td = brute_force_mesh(P0, R, d_max)

@@ -6,8 +6,8 @@ import numpy as np
 import pytest
 
 from metastable.cli import main
-from metastable.mesh import build_mesh, save_mesh
-from metastable.policy_table import load_policy_table
+from metastable.analysis.mesh import build_mesh, save_mesh
+from metastable.io.policy_table import load_policy_table
 
 
 def _step(X, slopes, ctrls, config):

@@ -7,7 +7,7 @@ import pytest
 
 from metastable import terrain
 from metastable.config import DEFAULT_CONFIG, ModelConfig
-from metastable.policy_table import PolicyTableError, load_policy_table, save_policy_table
+from metastable.io.policy_table import PolicyTableError, load_policy_table, save_policy_table
 
 RNG = np.random.default_rng(3)
 STATES = RNG.normal(0, 1, (50, 10))

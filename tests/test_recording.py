@@ -1,4 +1,4 @@
-"""metastable.recording without ROS: bags written with rosbags' Writer and CDR from its typestore."""
+"""metastable.io.recording without ROS: bags written with rosbags' Writer and CDR from its typestore."""
 
 from __future__ import annotations
 
@@ -9,7 +9,9 @@ import shutil
 import numpy as np
 import pytest
 
-from metastable import online, recording
+from metastable import online
+from metastable.cli.recordings import inspect_main
+from metastable.io import recording
 
 pytest.importorskip("rosbags")
 
@@ -128,21 +130,21 @@ def test_inspect_main_prints_and_plots(tmp_path, capsys):
     bag = tmp_path / "bag"
     _write_bag(bag)
     png = tmp_path / "walk.png"
-    assert recording.inspect_main([str(bag), "--plot", str(png), "--limit", "6"]) == 0
+    assert inspect_main([str(bag), "--plot", str(png), "--limit", "6"]) == 0
     out = capsys.readouterr().out
     assert "decisions=30" in out and "falls=1" in out and png.stat().st_size > 10_000
-    assert recording.inspect_main([str(bag), "--json"]) == 0
+    assert inspect_main([str(bag), "--json"]) == 0
     assert json.loads(capsys.readouterr().out)["steps"] == 29
-    assert recording.inspect_main([str(tmp_path / "missing")]) == 2
+    assert inspect_main([str(tmp_path / "missing")]) == 2
     assert "does not exist" in capsys.readouterr().err
     (tmp_path / "empty").mkdir()
-    assert recording.inspect_main([str(tmp_path / "empty")]) == 2
+    assert inspect_main([str(tmp_path / "empty")]) == 2
 
 
 def test_inspect_recover_option(tmp_path, capsys):
     bag = tmp_path / "bag"
     _write_bag(bag, n=300, truncate=True)
-    assert recording.inspect_main([str(bag), "--recover", str(tmp_path / "rec"), "--json"]) == 0
+    assert inspect_main([str(bag), "--recover", str(tmp_path / "rec"), "--json"]) == 0
     assert (tmp_path / "rec" / "metadata.yaml").is_file()
     shutil.rmtree(tmp_path / "rec")
 
@@ -150,7 +152,7 @@ def test_inspect_recover_option(tmp_path, capsys):
 def test_wall_clock_nanoseconds_of_19_digits_are_read():
     """The recorder notes wall receive times (19-digit ns) in custom_data; the summary's wall time
     and steps per second come from them, not from the sim-time log times."""
-    from metastable.recording import _stat_int
+    from metastable.io.recording import _stat_int
 
     cd = {"wall_first_state_ns": "1765843852123456789", "wall_states": "300"}
     assert _stat_int(cd, "wall_first_state_ns", max_digits=20) == 1765843852123456789

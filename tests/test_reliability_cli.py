@@ -12,9 +12,9 @@ import time
 import numpy as np
 import pytest
 
-from metastable import safeio
+from metastable.io import safeio
 from metastable.cli import main
-from metastable.mesh import build_mesh, save_mesh
+from metastable.analysis.mesh import build_mesh, save_mesh
 
 G1 = "2.8265,3.6657,-0.0071,-0.3684,-0.0705,-2.291,-0.7284,0.0705,0.0376,0.38"
 GOOD = {"state": [float(v) for v in G1.split(",")], "slope_deg": -2, "controller": 1}
@@ -201,7 +201,7 @@ def test_existing_file_as_a_folder(mesh_file, capsys, tmp_path):
 
 
 def test_full_disk_during_a_command_is_one_line(mesh_file, capsys, tmp_path, monkeypatch):
-    import metastable.report as report
+    import metastable.analysis.report as report
 
     def full(*a, **k):
         raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC), str(tmp_path / "rep" / "report.md"))
@@ -217,7 +217,7 @@ def test_full_disk_during_a_command_is_one_line(mesh_file, capsys, tmp_path, mon
 
 @pytest.mark.parametrize("code", [errno.EROFS, errno.ENOSPC, errno.EACCES])
 def test_unwritable_policy_out_is_one_line_and_leaves_nothing(mesh_file, capsys, tmp_path, monkeypatch, code):
-    import metastable.safeio as sio
+    import metastable.io.safeio as sio
 
     real_open = open
 
@@ -233,7 +233,7 @@ def test_unwritable_policy_out_is_one_line_and_leaves_nothing(mesh_file, capsys,
 
 
 def test_a_missing_parent_of_an_output_folder_is_announced(mesh_file, capsys, tmp_path, monkeypatch):
-    import metastable.report as report
+    import metastable.analysis.report as report
 
     def written(res, out, rows, meta):
         (out / "report.md").write_text("# report\n")

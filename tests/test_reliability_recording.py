@@ -9,7 +9,9 @@ import math
 import numpy as np
 import pytest
 
-from metastable import online, recording
+from metastable import online
+from metastable.cli.recordings import inspect_main
+from metastable.io import recording
 
 pytest.importorskip("rosbags")
 from test_recording import _write_bag  # noqa: E402
@@ -45,7 +47,7 @@ def test_nan_and_absurd_choices_are_invalid_values_not_a_crash(tmp_path, capsys)
     s = recording.summary(tab)
     assert s["decisions"] == 3 and s["invalid_values"] == {recording.CHOICE_TOPIC: 5}
     json.dumps(s)  # the summary stays serialisable
-    assert recording.inspect_main([str(bag), "--json"]) == 0
+    assert inspect_main([str(bag), "--json"]) == 0
     assert json.loads(capsys.readouterr().out)["invalid_values"] == {recording.CHOICE_TOPIC: 5}
 
 
@@ -85,7 +87,7 @@ def test_damage_in_the_middle_is_named_and_the_valid_chunks_after_it_are_kept(tm
     stamps = [m.header.stamp.sec for _, m in raw.get(recording.SLOPE_TOPIC)]
     assert stamps[-1] == 299 and not raw.complete
     assert len(raw.damage) == 1 and "damaged bytes at offsets" in raw.damage[0]
-    rc = recording.inspect_main([str(bag), "--json"])
+    rc = inspect_main([str(bag), "--json"])
     out, err = capsys.readouterr()
     assert rc == 1 and "damaged recording" in err and err.count("\n") == 1
     assert "recorder stopped" not in out + err
@@ -100,7 +102,7 @@ def test_a_killed_recorder_is_not_damage(tmp_path, capsys):
     _write_bag(bag, n=300, truncate=True)
     raw = recording.read_recording(bag)
     assert not raw.complete and raw.damage == []
-    assert recording.inspect_main([str(bag), "--limit", "4"]) == 0
+    assert inspect_main([str(bag), "--limit", "4"]) == 0
     assert "recorder stopped without closing it" in capsys.readouterr().out
 
 
@@ -108,18 +110,18 @@ def test_recover_never_overwrites_its_source(tmp_path, capsys):
     bag = tmp_path / "bag"
     _write_bag(bag, n=50, truncate=True)
     before = next(bag.glob("*.mcap")).read_bytes()
-    rc = recording.inspect_main([str(bag), "--recover", str(bag)])
+    rc = inspect_main([str(bag), "--recover", str(bag)])
     err = capsys.readouterr().err
     assert rc == 2 and "exists" in err and err.count("\n") == 1
     assert next(bag.glob("*.mcap")).read_bytes() == before
-    rc = recording.inspect_main([str(bag), "--recover", str(tmp_path / "no" / "where")])
+    rc = inspect_main([str(bag), "--recover", str(tmp_path / "no" / "where")])
     assert rc == 2 and "does not exist" in capsys.readouterr().err
 
 
 def test_plot_into_a_missing_folder_is_one_line(tmp_path, capsys):
     bag = tmp_path / "bag"
     _write_bag(bag)
-    rc = recording.inspect_main([str(bag), "--plot", str(tmp_path / "missing" / "walk.png")])
+    rc = inspect_main([str(bag), "--plot", str(tmp_path / "missing" / "walk.png")])
     err = capsys.readouterr().err
     assert rc == 2 and "does not exist" in err and err.count("\n") == 1
 
@@ -128,6 +130,6 @@ def test_garbage_files_are_one_error(tmp_path, capsys):
     for i, data in enumerate((b"", b"\x89MCAP0\r\n", b"\x89MCAP0\r\n" + b"\x06" * 100, bytes(range(256)) * 4)):
         f = tmp_path / f"g{i}.mcap"
         f.write_bytes(data)
-        rc = recording.inspect_main([str(f)])
+        rc = inspect_main([str(f)])
         err = capsys.readouterr().err
         assert rc == 2 and err.count("\n") == 1 and "Traceback" not in err, (i, err)

@@ -64,7 +64,7 @@ def test_summary_of_a_run_with_a_nan_choice(tmp_path, capsys):
 
 def test_full_disk_while_writing_the_summary_keeps_the_recording(tmp_path, capsys, monkeypatch):
     """Defect 6 at the runner: with the disk full it crashed and left summary.json empty."""
-    import metastable.safeio as safeio
+    import metastable.io.safeio as safeio
 
     out = tmp_path / "run"
     out.mkdir()

@@ -1,4 +1,4 @@
-"""metastable.robot: the URDF, the leg mapping, the planar floating base and the footholds."""
+"""metastable.viewer.robot: the URDF, the leg mapping, the planar floating base and the footholds."""
 
 from __future__ import annotations
 
@@ -8,7 +8,8 @@ import xml.etree.ElementTree as ET
 import numpy as np
 import pytest
 
-from metastable import online, robot
+from metastable import online
+from metastable.viewer import robot
 from metastable.config import DEFAULT_CONFIG, ModelConfig
 from metastable.step import step
 

@@ -23,7 +23,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from metastable import online, recording
+from metastable import online
+from metastable.io import recording
 from metastable_launch import dds
 from metastable_launch.testing import _session_shm_janitor, ros_graph  # noqa: F401 (fixtures)
 

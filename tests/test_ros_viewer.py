@@ -15,7 +15,11 @@ import sys
 import numpy as np
 import pytest
 
-from metastable import online, recording, robot, scene
+from metastable import online
+from metastable.cli.recordings import inspect_main
+from metastable.io import recording
+from metastable.viewer import robot
+from metastable.viewer import scene
 from metastable.config import ModelConfig
 from metastable_launch import dds, msgdefs
 from metastable_launch.testing import _session_shm_janitor, ros_graph  # noqa: F401 (fixtures)
@@ -132,7 +136,7 @@ def test_every_tf_sample_is_the_forward_kinematics_of_the_joint_states(run, _ses
 def test_csv_rows_equal_the_step_table(run, tmp_path, _session_shm_janitor):
     import csv
     f = tmp_path / "steps.csv"
-    assert recording.inspect_main([str(run), "--csv", str(f), "--json"]) == 0
+    assert inspect_main([str(run), "--csv", str(f), "--json"]) == 0
     tab = recording.load_step_table(run)
     with open(f, newline="") as fh:
         rows = list(csv.reader(fh))

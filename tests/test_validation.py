@@ -7,9 +7,9 @@ import numpy as np
 import pytest
 
 from metastable import terrain
-from metastable.mesh import Mesh, save_mesh
+from metastable.analysis.mesh import Mesh, save_mesh
 from metastable.transitions import TransitionMap
-from metastable.validation import (censored_mean, closed_loop_walks, poisson_interval, poisson_p_value,
+from metastable.analysis.validation import (censored_mean, closed_loop_walks, poisson_interval, poisson_p_value,
                                    validate_policy, verdict)
 
 X0 = np.array([2.8265, 3.6657, -0.0071, -0.3684, -0.0705, -2.291, -0.7284, 0.0705, 0.0376, 0.38])
@@ -76,7 +76,7 @@ def test_censored_walks_use_the_poisson_rule():
 
 def test_walks_depend_on_seed_and_walker_only():
     mesh = _one_state_mesh()
-    from metastable.policy_table import PolicyTable
+    from metastable.io.policy_table import PolicyTable
 
     table = PolicyTable(mesh.states, mesh.weights_r, np.ones((1, 81), np.int8), {"d_max": 1.0})
     a = closed_loop_walks(table, 0.0, 2.0, 50, 400, 9, X0, None, step_fn=_fail_on_steep_slopes)
@@ -164,7 +164,7 @@ def test_cli_rejects_a_start_state_far_from_the_mesh(tiny_mesh, capsys):
 
 def test_cli_rejects_a_table_of_another_model(tiny_mesh, tmp_path, capsys):
     from metastable.config import ModelConfig
-    from metastable.policy_table import save_policy_table
+    from metastable.io.policy_table import save_policy_table
 
     t = save_policy_table(tmp_path / "t.npz", X0[None], np.ones(10), np.ones((1, 81), np.int8),
                           {"mean_deg": 0.0, "sigma_deg": 1.0, "d_max": 1.0}, ModelConfig(mu=0.5))
@@ -210,7 +210,7 @@ def test_a_two_step_table_is_walked_with_the_next_slope_and_predicted_on_the_aug
 
 
 def test_slopes_drawn_a_block_ahead_are_the_slopes_of_each_block():
-    from metastable.validation import _Streams
+    from metastable.analysis.validation import _Streams
 
     probs = terrain.slope_probabilities(0.0, 2.0)
     st = _Streams(7, 2, probs)

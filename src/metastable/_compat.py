@@ -24,6 +24,9 @@ MOVED_MODULES = {
     "metastable.policy_table": "metastable.io.policy_table",
     "metastable.safeio": "metastable.io.safeio",
     "metastable.pipeline_cli": "metastable.cli.pipeline",
+    "metastable.recording": "metastable.io.recording",
+    "metastable.robot": "metastable.viewer.robot",
+    "metastable.scene": "metastable.viewer.scene",
 }
 """Old module path -> the module's path in the current layout."""
 

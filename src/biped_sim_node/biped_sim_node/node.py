@@ -48,7 +48,8 @@ import time
 from builtin_interfaces.msg import Time
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from geometry_msgs.msg import TransformStamped
-from metastable import online, robot
+from metastable import online
+from metastable.viewer import robot
 from metastable.online import names
 from metastable_node_common.loop import latched_qos, qos_profile, step_qos
 from metastable_node_common.node import descriptor, LoopNode, stamp_key as _key

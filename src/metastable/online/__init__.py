@@ -27,15 +27,15 @@ The slope of step ``g`` depends only on the seed and ``g`` (random access into a
 never on arrival order or timing.
 """
 
-from .agent import Decision, PolicyAgent, default_policy_candidates, default_policy_path
-from .closed_loop import WalkLog, closed_loop_walk
-from .common import (CONTROLLERS, format_step_id, join_ns, parse_step_id, slope_deg_to_rad,
+from metastable.online.agent import Decision, PolicyAgent, default_policy_candidates, default_policy_path
+from metastable.online.closed_loop import WalkLog, closed_loop_walk
+from metastable.online.common import (CONTROLLERS, format_step_id, join_ns, parse_step_id, slope_deg_to_rad,
                      split_ns, state_from_joint_arrays, validate_controller, validate_slope_rad,
                      validate_state)
-from .names import JOINT_NAMES, NUM_JOINTS, STATE_DIM
-from .session import (PreImpact, SimulatorSession, StepOutcome, WalkStats, gait_initial_state,
+from metastable.online.names import JOINT_NAMES, NUM_JOINTS, STATE_DIM
+from metastable.online.session import (PreImpact, SimulatorSession, StepOutcome, WalkStats, gait_initial_state,
                       sim_time_increment_ns)
-from .terrain_stream import (MAX_STEP_INDEX, StepIndexGuard, TerrainExhausted, TerrainSample,
+from metastable.online.terrain_stream import (MAX_STEP_INDEX, StepIndexGuard, TerrainExhausted, TerrainSample,
                              TerrainStream, load_slope_file)
 
 __all__ = [

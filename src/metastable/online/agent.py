@@ -7,8 +7,8 @@ import math
 import os
 from pathlib import Path
 
-from .. import terrain as _terrain
-from .common import validate_controller, validate_slope_rad, validate_state
+from metastable import terrain as _terrain
+from metastable.online.common import validate_controller, validate_slope_rad, validate_state
 
 
 @dataclasses.dataclass(frozen=True)
@@ -118,7 +118,7 @@ class PolicyAgent:
         p = default_policy_path() if path in (None, "") else Path(path)
         if not p.is_file():
             raise ValueError(f"policy table {p} does not exist")
-        from ..policy_table import load_policy_table
+        from metastable.io.policy_table import load_policy_table
         try:
             table = load_policy_table(p)
         except Exception as exc:  # noqa: BLE001 - a corrupt file must become a clear error

@@ -7,10 +7,10 @@ import time
 
 import numpy as np
 
-from .agent import PolicyAgent
-from .names import STATE_DIM
-from .session import SimulatorSession
-from .terrain_stream import TerrainStream
+from metastable.online.agent import PolicyAgent
+from metastable.online.names import STATE_DIM
+from metastable.online.session import SimulatorSession
+from metastable.online.terrain_stream import TerrainStream
 
 
 @dataclasses.dataclass

@@ -13,7 +13,7 @@ import numpy as np
 
 from metastable import _validate
 from metastable._validate import CONTROLLERS  # noqa: F401 - part of this module's interface
-from .names import JOINT_NAMES, NUM_JOINTS, STATE_DIM
+from metastable.online.names import JOINT_NAMES, NUM_JOINTS, STATE_DIM
 
 _SLOPE_TOL_DEG = _validate.SLOPE_TOL_DEG
 # one validator for the library, the command line and the nodes (metastable._validate)

@@ -2,7 +2,7 @@
 
 Everything that names a topic uses this module: the nodes (``metastable_node_common.loop`` turns
 the QoS specs below into rclpy profiles), the runner, the recorder, ``metastable replay`` and the
-reader of recordings (:mod:`metastable.recording`). No rclpy here: the library must import
+reader of recordings (:mod:`metastable.io.recording`). No rclpy here: the library must import
 without ROS.
 
 Topic names are relative to the run's namespace (a node started by hand resolves them in the
@@ -15,7 +15,7 @@ from __future__ import annotations
 
 import dataclasses
 
-from ..robot import BASE_FRAME, JOINTS as URDF_JOINTS, ODOM_FRAME, WORLD_FRAME  # noqa: F401
+from metastable.viewer.robot import BASE_FRAME, JOINTS as URDF_JOINTS, ODOM_FRAME, WORLD_FRAME  # noqa: F401
 
 STATE_DIM = 10
 """Length of a pre-impact state x = [q1..q5, dq1..dq5] (rad, rad/s)."""
@@ -23,7 +23,7 @@ NUM_JOINTS = 5
 JOINT_NAMES = ("q1_stance_hip", "q2_swing_hip", "q3_stance_knee", "q4_swing_knee", "q5_torso")
 """Names of the five generalised coordinates on ``biped/pre_impact_state`` (q5 is the torso's
 absolute angle). The URDF's joint names (on /joint_states) are :data:`URDF_JOINTS`, defined with the
-URDF in :mod:`metastable.robot`."""
+URDF in :mod:`metastable.viewer.robot`."""
 
 # -- the step loop ------------------------------------------------------------------------------
 STATE = "biped/pre_impact_state"      # metastable_msgs/StepState: the state and its step indices
@@ -51,7 +51,7 @@ MARKERS = "terrain/markers"
 GLOBAL = (CLOCK, DIAGNOSTICS, TF, TF_STATIC)
 """Absolute names in the nodes' code; the runner remaps them into the run's namespace."""
 
-# header.frame_id of the step-loop messages: real frames of the URDF (metastable.robot); a step is
+# header.frame_id of the step-loop messages: real frames of the URDF (metastable.viewer.robot); a step is
 # identified by its header stamp and named on STEP_INFO
 ROBOT_FRAME = BASE_FRAME
 GROUND_FRAME = WORLD_FRAME

@@ -9,7 +9,7 @@ from typing import Callable
 
 import numpy as np
 
-from .common import slope_deg_to_rad, validate_controller, validate_slope_rad, validate_state
+from metastable.online.common import slope_deg_to_rad, validate_controller, validate_slope_rad, validate_state
 
 
 @dataclasses.dataclass(frozen=True)
@@ -93,11 +93,11 @@ class SimulatorSession:
         self.initial_state = validate_state(initial_state, "initial state").copy()
         self.initial_state.setflags(write=False)
         if config is None:
-            from ..config import DEFAULT_CONFIG
+            from metastable.config import DEFAULT_CONFIG
             config = DEFAULT_CONFIG
         self.config = config
         if step_fn is None:
-            from ..step import step as step_fn
+            from metastable.step import step as step_fn
         self._step_fn = step_fn
         self._step_kw = {"trajectory": True} if trajectory else {}
         for name, val in (("max_steps", max_steps), ("max_falls", max_falls)):
@@ -283,7 +283,7 @@ def gait_initial_state(controller: int = 1, slope_deg: float = 0.0, config=None,
     c = validate_controller(controller)
     s = validate_slope_rad(slope_deg_to_rad(slope_deg), "gait slope")
     if config is None:
-        from ..config import DEFAULT_CONFIG
+        from metastable.config import DEFAULT_CONFIG
         config = DEFAULT_CONFIG
     if gait_fn is None:
         return _default_gait_state(c, s, config).copy()
@@ -297,7 +297,7 @@ def _default_gait_state(c: int, slope_rad: float, config) -> np.ndarray:
     path = _start_state_file(c, slope_rad, config)
     state = _read_start_state(path)
     if state is None:
-        from ..gait import default_start_state
+        from metastable.dynamics.gait import default_start_state
         state = validate_state(default_start_state(c, config, math.degrees(slope_rad)),
                                f"start state of controller {c} on {math.degrees(slope_rad):g} deg").copy()
         _write_start_state(path, state)

@@ -11,7 +11,7 @@ import numpy as np
 
 from metastable import _validate
 from metastable import terrain as _terrain
-from .common import _SLOPE_TOL_DEG, slope_deg_to_rad
+from metastable.online.common import _SLOPE_TOL_DEG, slope_deg_to_rad
 
 MAX_STEP_INDEX = 10**8
 """Largest global step index the terrain stream serves (guards against absurd requests)."""

@@ -759,7 +759,7 @@ def main(args=None) -> int:
             ex.spin_once(timeout_sec=0.1)
         drain(ex, node)
     except OSError as exc:  # a full or read-only disk: what is flushed so far stays readable
-        from metastable.safeio import os_error_line
+        from metastable.io.safeio import os_error_line
 
         print(
             f"metastable-record: error: {os_error_line(exc)}; the chunks written so far are kept "

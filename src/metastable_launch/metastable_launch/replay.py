@@ -61,7 +61,7 @@ def read_raw(path):
     """
     from rosbags.highlevel import AnyReader
 
-    from metastable.recording import FOREIGN_PREFIX, resolve_recording
+    from metastable.io.recording import FOREIGN_PREFIX, resolve_recording
 
     p = resolve_recording(path)
     with AnyReader([p]) as reader:
@@ -137,7 +137,7 @@ def main(argv=None) -> int:
     except ValueError as exc:
         print(f"metastable replay: error: {exc}", file=sys.stderr)
         return 2
-    from metastable.recording import RecordingError
+    from metastable.io.recording import RecordingError
 
     try:
         types, msgs = read_raw(a.recording)

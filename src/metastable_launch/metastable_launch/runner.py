@@ -343,7 +343,7 @@ def resolve_config(a) -> dict:
         model_json = ""
     else:
         from metastable.config import ModelConfig
-        from metastable.safeio import PathError, check_input_file
+        from metastable.io.safeio import PathError, check_input_file
 
         try:
             check_input_file(a.model_config, "--model-config file")
@@ -690,7 +690,7 @@ def run(a) -> int:
         return 2
     logs = out / "logs"
     trust_dir = out / "trust"
-    from metastable.safeio import PathError, check_output_dir, os_error_line
+    from metastable.io.safeio import PathError, check_output_dir, os_error_line
 
     try:
         check_output_dir(out, "--out folder")
@@ -1005,8 +1005,8 @@ def _stop_all(procs: dict, inproc: list, settle=None) -> dict:
 
 
 def _report(a, out, bag, rc, stop, wall, exit_codes, foreign_status: int = 0) -> int:
-    from metastable import recording
-    from metastable.safeio import atomic_write_text, os_error_line
+    from metastable.io import recording
+    from metastable.io.safeio import atomic_write_text, os_error_line
 
     if not bag.exists():
         return rc or 1

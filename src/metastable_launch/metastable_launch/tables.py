@@ -63,7 +63,7 @@ def make_threshold_table(
 ) -> Path:
     from metastable import terrain
     from metastable.config import DEFAULT_CONFIG
-    from metastable.policy_table import save_policy_table
+    from metastable.io.policy_table import save_policy_table
 
     config = config or DEFAULT_CONFIG
     states = np.vstack(

@@ -39,7 +39,7 @@ import struct
 
 import numpy as np
 
-from metastable import robot
+from metastable.viewer import robot
 from metastable.online import names
 
 JOINT_STATES_TOPIC = names.recorded(names.JOINT_STATES)

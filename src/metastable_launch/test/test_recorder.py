@@ -25,7 +25,7 @@ import pytest
 from builtin_interfaces.msg import Time
 from std_msgs.msg import Header
 
-from metastable import recording
+from metastable.io import recording
 from metastable_launch import msgdefs
 from metastable_launch import topics as T
 

@@ -14,8 +14,8 @@ from pathlib import Path
 
 import numpy as np
 
-from .online import join_ns, names
-from .recording import RecordingError, resolve_recording
+from metastable.online import join_ns, names
+from metastable.io.recording import RecordingError, resolve_recording
 
 DESCRIPTION_TOPIC = names.recorded(names.ROBOT_DESCRIPTION)
 TF_TOPIC = names.recorded(names.TF)

@@ -46,7 +46,7 @@ def _params(config):
     if isinstance(config, dict):
         return config
     if config is None:
-        from .config import DEFAULT_CONFIG
+        from metastable.config import DEFAULT_CONFIG
         config = DEFAULT_CONFIG
     lp = getattr(config, "link_parameters", None)  # ModelConfig with per-parameter overrides (issue F)
     return dict(lp) if lp is not None else config.params

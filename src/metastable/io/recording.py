@@ -12,20 +12,18 @@ pre-impact state), never by arrival order; the step indices come from ``/biped/s
 the same stamp (recordings made before it existed: from the state's frame_id
 ``step/<g>/walk/<w>/walk_step/<k>``, see :func:`metastable.online.format_step_id`).
 
-Command line: :func:`inspect_main` (``metastable inspect RECORDING [--plot out.png]``).
+Command line: ``metastable inspect RECORDING [--plot out.png]`` (:mod:`metastable.cli.recordings`).
 """
 
 from __future__ import annotations
 
 import dataclasses
-import json
 import math
-import sys
 from pathlib import Path
 
 import numpy as np
 
-from .online import STATE_DIM, join_ns, names, parse_step_id
+from metastable.online import STATE_DIM, join_ns, names, parse_step_id
 
 # the recorded (root-namespace) names of metastable.online.names
 STATE_TOPIC = names.recorded(names.STATE)
@@ -830,7 +828,7 @@ def write_csv(tab: StepTable, path) -> Path:
     import csv
     import io
 
-    from .safeio import atomic_write_text
+    from metastable.io.safeio import atomic_write_text
 
     buf = io.StringIO(newline="")
     w = csv.writer(buf)
@@ -880,62 +878,3 @@ def plot_table(tab: StepTable, out_png, title: str | None = None) -> Path:
     fig.savefig(out, dpi=110)
     plt.close(fig)
     return out
-
-
-def inspect_main(argv=None) -> int:
-    """``metastable inspect RECORDING [--plot out.png] [--limit N] [--all] [--json] [--recover]``."""
-    from metastable.cli._common import OneLineParser  # a bad argument is one line, exit status 2
-
-    ap = OneLineParser(prog="metastable inspect",
-                                 description="Print the per-step table of a walk recording (and plot it).")
-    ap.add_argument("recording", help="bag directory (metadata.yaml + .mcap), .mcap file, or a metastable-walk run folder")
-    ap.add_argument("--plot", metavar="PNG", help="render joint angles, slope and controller over steps")
-    ap.add_argument("--limit", type=int, default=40, help="rows shown (first and last half; default 40)")
-    ap.add_argument("--all", action="store_true", help="show every row")
-    ap.add_argument("--json", action="store_true", help="print the summary as JSON instead of the table")
-    ap.add_argument("--csv", metavar="FILE", help="write the per-step table as CSV (columns: recording.CSV_COLUMNS)")
-    ap.add_argument("--recover", metavar="OUT", nargs="?", const="",
-                    help="rewrite an incomplete recording as a complete bag (default <recording>-recovered)")
-    a = ap.parse_args(argv)
-    from .safeio import PathError, check_output_file
-
-    try:
-        if a.plot:
-            check_output_file(a.plot, "--plot")
-        if a.csv:
-            check_output_file(a.csv, "--csv")
-        if a.recover is not None:
-            dst = recover_recording(a.recording, a.recover or None)
-            print(f"recovered bag written to {dst}")
-        raw = read_recording(a.recording, STEP_TABLE_TOPICS)
-        tab = step_table(raw)
-    except (RecordingError, PathError) as exc:
-        print(f"metastable inspect: {exc}", file=sys.stderr)
-        return 2
-    s = summary(tab)
-    if a.json:
-        print(json.dumps(s, indent=2))
-    else:
-        print(format_table(tab, None if a.all else a.limit))
-        print()
-        if not tab.complete and not raw.damage:
-            print("note: the recording is incomplete (recorder stopped without closing it); "
-                  "every complete chunk was read. Use --recover to rewrite it.")
-        print(" ".join(f"{k}={v}" for k, v in s.items() if k not in ("missing",)))
-    if a.plot:
-        print(f"plot written to {plot_table(tab, a.plot)}")
-    if a.csv:
-        from .safeio import os_error_line
-        try:
-            print(f"{len(tab)} rows written to {write_csv(tab, a.csv)}")
-        except OSError as exc:
-            print(f"metastable inspect: cannot write --csv: {os_error_line(exc, a.csv)}", file=sys.stderr)
-            return 2
-    if raw.damage:  # data was lost: say where, and fail
-        print(f"metastable inspect: damaged recording: {'; '.join(raw.damage)}", file=sys.stderr)
-        return 1
-    return 0
-
-
-if __name__ == "__main__":  # pragma: no cover
-    sys.exit(inspect_main())
