@@ -393,3 +393,43 @@ def test_editable_install_is_strict_src_is_not_on_sys_path():
     assert out[1] == "None"
     import metastable.online
     assert "__editable__" in metastable.online.__file__  # the strict link tree, not src/
+
+
+OLD_ONLINE_NAMES = (
+    "STATE_DIM NUM_JOINTS JOINT_NAMES CONTROLLERS MAX_STEP_INDEX validate_state validate_slope_rad "
+    "validate_controller format_step_id parse_step_id split_ns join_ns state_from_joint_arrays "
+    "slope_deg_to_rad StepIndexGuard TerrainExhausted TerrainSample load_slope_file TerrainStream "
+    "PreImpact WalkStats StepOutcome sim_time_increment_ns SimulatorSession gait_initial_state "
+    "Decision default_policy_candidates default_policy_path PolicyAgent WalkLog closed_loop_walk"
+).split()
+
+
+def test_online_package_exports_every_public_name_of_the_old_module():
+    """Issue I: online.py became a package (one module per node's core); old imports still work."""
+    import metastable.online as o
+
+    missing = [n for n in OLD_ONLINE_NAMES if not hasattr(o, n)]
+    assert not missing
+    assert set(OLD_ONLINE_NAMES) <= set(o.__all__)
+    for mod in ("terrain_stream", "session", "agent", "closed_loop", "names", "common"):
+        __import__(f"metastable.online.{mod}")
+
+
+def test_the_library_side_of_the_stack_imports_without_rclpy():
+    """The names, QoS specs and cores are plain Python: no rclpy in a process that only reads."""
+    import subprocess
+    import sys
+
+    code = ("import sys, metastable.online, metastable.online.names, metastable.recording, "
+            "metastable.scene, metastable.robot; print('rclpy' in sys.modules)")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert out.stdout.strip() == "False", out.stderr
+
+
+def test_every_topic_is_named_once_with_a_known_qos_kind():
+    from metastable.online import names
+
+    topics = [t.name for t in (*names.LOOP_TOPICS, *names.VIEWER_TOPICS)]
+    assert len(topics) == len(set(topics))
+    assert {t.qos for t in (*names.LOOP_TOPICS, *names.VIEWER_TOPICS)} <= set(names.QOS)
+    assert names.recorded(names.STATE) == "/biped/pre_impact_state" == names.recorded("/" + names.STATE)
