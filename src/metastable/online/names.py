@@ -71,12 +71,17 @@ class QosSpec:
         ``"transient_local"`` (late subscribers get the history) or ``"volatile"``.
     depth : int or None
         Keep-last history depth; None = the run's step depth (``qos_depth`` parameter,
-        :data:`STEP_QOS_DEPTH` by default).
+        :data:`STEP_QOS_DEPTH` by default); 0 = keep all.
     """
 
     reliability: str
     durability: str
     depth: int | None
+
+    @property
+    def keep_all(self) -> bool:
+        """Whether the history keeps every message (depth 0) instead of the last ``depth``."""
+        return self.depth == 0
 
     def resolved_depth(self, step_depth: int) -> int:
         """The keep-last depth, with ``step_depth`` for the step profile."""
@@ -89,6 +94,7 @@ QOS = {
     "latched": QosSpec("reliable", "transient_local", 1),      # /robot_description, /tf_static
     "diagnostics": QosSpec("reliable", "volatile", 100),       # /diagnostics, recorder/status
     "volatile": QosSpec("reliable", "volatile", 1000),         # live /joint_states, /tf
+    "replay": QosSpec("reliable", "volatile", 0),              # metastable replay: keep all
 }
 """QoS kinds by name; every publisher and subscription of the stack uses one of these."""
 

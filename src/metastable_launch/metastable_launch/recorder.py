@@ -70,7 +70,7 @@ def _qos_for_metadata(kind: str, depth: int):
         else QosDurability.VOLATILE
     )
     return Qos(
-        QosHistory.KEEP_LAST,
+        QosHistory.KEEP_ALL if spec.keep_all else QosHistory.KEEP_LAST,
         spec.resolved_depth(depth),
         rel,
         dur,

@@ -170,14 +170,7 @@ def main(argv=None) -> int:
     node = rclpy.create_node(f"metastable_replay_{os.getpid()}")
     rc = 0
     try:
-        from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
-
-        keep_all = QoSProfile(
-            reliability=ReliabilityPolicy.RELIABLE,
-            durability=DurabilityPolicy.VOLATILE,
-            history=HistoryPolicy.KEEP_ALL,
-            depth=1,
-        )
+        keep_all = T.qos_profile("replay")
         pubs = {}
         for topic, msgtype in types.items():
             qos = T.qos_profile("latched") if topic in LATCHED else keep_all

@@ -42,14 +42,14 @@ def qos_profile(kind: str, depth: int = names.STEP_QOS_DEPTH) -> QoSProfile:
     Parameters
     ----------
     kind : str
-        ``"step"``, ``"latched"``, ``"diagnostics"`` or ``"volatile"``.
+        ``"step"``, ``"latched"``, ``"diagnostics"``, ``"volatile"`` or ``"replay"``.
     depth : int
         Keep-last depth of the ``"step"`` kind [messages] (the ``qos_depth`` parameter).
 
     Returns
     -------
     rclpy.qos.QoSProfile
-        Keep-last profile with the kind's reliability, durability and depth.
+        The kind's reliability, durability and history (keep last ``depth``, or keep all).
 
     Raises
     ------
@@ -66,8 +66,8 @@ def qos_profile(kind: str, depth: int = names.STEP_QOS_DEPTH) -> QoSProfile:
     return QoSProfile(
         reliability=_RELIABILITY[spec.reliability],
         durability=_DURABILITY[spec.durability],
-        history=HistoryPolicy.KEEP_LAST,
-        depth=spec.resolved_depth(depth),
+        history=HistoryPolicy.KEEP_ALL if spec.keep_all else HistoryPolicy.KEEP_LAST,
+        depth=max(1, spec.resolved_depth(depth)),
     )
 
 
