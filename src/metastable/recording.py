@@ -292,12 +292,24 @@ def _parse_chunk(c):
 
 
 def read_mcap_records(path) -> McapScan:
-    """Every readable record of an .mcap file, also past damage in the middle.
+    """Read every readable record of an .mcap file, also past damage in the middle.
 
     Records are walked from the start. At a record that does not parse the reader searches
     forward for the next chunk (or the end of the data section) that parses completely and
     continues there; the bytes between are reported in ``damage``. An incomplete record at the
     very end is the normal trace of a killed recorder (``truncated_at``), not damage.
+
+    Parameters
+    ----------
+    path : path
+        The .mcap file.
+
+    Returns
+    -------
+    McapScan
+        Schemas, channels and messages (log time [ns], wire bytes) read, the damaged byte ranges
+        and where an incomplete tail starts.
+
     """
     buf = Path(path).read_bytes()
     n = len(buf)
@@ -445,7 +457,14 @@ def _read_stream(path: Path, topics=None) -> RawRecording:
 
 
 def resolve_recording(path) -> Path:
-    """A bag directory, an .mcap file, or a run folder of metastable-walk (holding ``bag/``)."""
+    """Return the bag of a path: a bag directory, an .mcap file, or a run folder (``bag/``).
+
+    Raises
+    ------
+    RecordingError
+        When the path is none of these.
+
+    """
     p = Path(path)
     if not p.exists():
         raise RecordingError(f"recording {p} does not exist")
@@ -455,8 +474,31 @@ def resolve_recording(path) -> Path:
 
 
 def read_recording(path, topics=None) -> RawRecording:
-    """Read every message of a recording (complete bag, or one whose recorder was killed), or
-    only those of ``topics`` (names in the root namespace)."""
+    """Read every message of a recording, or only those of ``topics``.
+
+    Complete bags are read with rosbags' AnyReader (every schema checked against its RIHS01 hash);
+    a bag whose recorder was killed, record by record (:func:`read_mcap_records`).
+
+    Parameters
+    ----------
+    path : path
+        Bag directory, .mcap file or run folder (:func:`resolve_recording`).
+    topics : sequence of str, optional
+        Root-namespace names (e.g. ``/policy/choice``); messages of foreign publishers
+        (``/_foreign...``) are always read.
+
+    Returns
+    -------
+    RawRecording
+        ``messages[topic]`` = [(log time [ns], message)], the types, schemas, custom_data,
+        whether the bag was complete and any damaged regions.
+
+    Raises
+    ------
+    RecordingError
+        The path is not a readable recording.
+
+    """
     p = resolve_recording(path)
     _mcap_file(p)  # validates the layout
     try:
@@ -476,8 +518,21 @@ def read_recording(path, topics=None) -> RawRecording:
 def recover_recording(path, out=None) -> Path:
     """Rewrite a recording (e.g. one whose recorder was killed) as a complete rosbag2 bag.
 
-    ``out`` defaults to ``<path>-recovered`` and must not exist. Messages keep their log times
-    and wire bytes; valid chunks after a damaged region are kept (:func:`read_mcap_records`).
+    Messages keep their log times [ns] and wire bytes; valid chunks after a damaged region are kept
+    (:func:`read_mcap_records`).
+
+    Parameters
+    ----------
+    path : path
+        The recording to read.
+    out : path, optional
+        Bag directory to write, default ``<path>-recovered``; must not exist (never the source).
+
+    Returns
+    -------
+    pathlib.Path
+        The new bag directory.
+
     """
     from mcap.records import Channel, Message, Schema
     from rosbags.rosbag2 import StoragePlugin, Writer
@@ -612,11 +667,27 @@ def _stat_int(d: dict, key: str, default=None, max_digits: int = 18):
 
 
 def step_table(rec: RawRecording) -> StepTable:
-    """Join the messages of every step by header stamp.
+    """Join the messages of every step by header stamp into the per-step table.
 
-    Values outside their domain (a controller that is not 1 or 2, a NaN mesh index, a state of
-    the wrong size or with non-finite entries) leave the field missing and are counted per topic
-    in ``invalid``; they never raise.
+    The state names its step (metastable_msgs/StepState; older recordings: biped/step_info or the
+    frame_id); the slope, lookahead, choice, mesh distance, latency and fall of the same stamp fill
+    its row, and slopes a stamped echo lacks come from /terrain/slopes_ahead by step index. Values
+    outside their domain (a controller that is not 1 or 2, a negative mesh index, a state of the
+    wrong size or with non-finite entries) leave the field missing and are counted per topic in
+    ``invalid``; they never raise.
+
+    Parameters
+    ----------
+    rec : RawRecording
+        From :func:`read_recording`.
+
+    Returns
+    -------
+    StepTable
+        One row per pre-impact state, in sim-time order: indices, sim time [ns], state [rad, rad/s],
+        slope and lookahead [rad], controller, mesh index, distance (eq. 15), far, latency [s],
+        fall and reason; the walks' statistics, errors, invalid values, foreign messages.
+
     """
     states = rec.get(STATE_TOPIC)
     by = {}
@@ -722,8 +793,7 @@ def step_table(rec: RawRecording) -> StepTable:
 
 
 def load_step_table(path) -> StepTable:
-    """
-    Read a recording's step-loop topics and join them into the per-step table.
+    """Read a recording's step-loop topics and join them into the per-step table.
 
     Parameters
     ----------
@@ -746,7 +816,20 @@ def load_step_table(path) -> StepTable:
 
 
 def summary(tab: StepTable) -> dict:
-    """Totals of a walk recording (what the runner prints)."""
+    """Return the totals of a walk recording (what the runner prints and writes to summary.json).
+
+    Parameters
+    ----------
+    tab : StepTable
+
+    Returns
+    -------
+    dict
+        Decisions, steps, falls, walks, wall and sim time [s], steps per second (wall receive
+        times of the first and last decided state), controller usage, decision latency mean/p50/p99
+        [ms], far-from-mesh count, fall reasons, missing and invalid values, foreign messages.
+
+    """
     n = len(tab)
     decided = tab.controller > 0
     lat = tab.latency_s[~np.isnan(tab.latency_s)]
@@ -786,7 +869,15 @@ def summary(tab: StepTable) -> dict:
 
 
 def format_table(tab: StepTable, limit: int | None = None) -> str:
-    """The per-step table as text (angles in degrees for people; q in rad on the wire)."""
+    """Return the per-step table as text (angles in degrees for people; q in rad on the wire).
+
+    Parameters
+    ----------
+    tab : StepTable
+    limit : int, optional
+        At most this many rows (first and last halves), default all.
+
+    """
     head = (f"{'step':>6} {'walk':>4} {'k':>5} {'sim_t[s]':>10} {'slope':>6} {'look':>6} {'ctl':>3} "
             f"{'mesh':>6} {'dist':>9} " + " ".join(f"{n:>7}" for n in ("q1", "q2", "q3", "q4", "q5"))
             + "  fall")
@@ -826,7 +917,21 @@ def csv_rows(tab: StepTable) -> list:
 
 
 def write_csv(tab: StepTable, path) -> Path:
-    """Write the per-step table as CSV (header row, one row per pre-impact state)."""
+    """Write the per-step table as CSV (header row, one row per pre-impact state).
+
+    Floats are written exactly (``repr``); columns :data:`CSV_COLUMNS` with their units.
+
+    Parameters
+    ----------
+    tab : StepTable
+    path : path
+        File to write.
+
+    Returns
+    -------
+    pathlib.Path
+
+    """
     import csv
     import io
 
@@ -841,7 +946,20 @@ def write_csv(tab: StepTable, path) -> Path:
 
 
 def plot_table(tab: StepTable, out_png, title: str | None = None) -> Path:
-    """PNG of the walk: joint angles, slope (true and lookahead), controller, over steps."""
+    """Draw the walk to a PNG: joint angles, slope (true and lookahead), controller, over steps.
+
+    Parameters
+    ----------
+    tab : StepTable
+    out_png : path
+        File to write.
+    title : str, optional
+
+    Returns
+    -------
+    pathlib.Path
+
+    """
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
@@ -883,7 +1001,14 @@ def plot_table(tab: StepTable, out_png, title: str | None = None) -> Path:
 
 
 def inspect_main(argv=None) -> int:
-    """``metastable inspect RECORDING [--plot out.png] [--limit N] [--all] [--json] [--recover]``."""
+    """Run ``metastable inspect RECORDING [--plot PNG] [--csv FILE] [--limit N] [--json] [--recover]``.
+
+    Returns
+    -------
+    int
+        0 read completely; 1 data was lost (damaged regions); 2 bad arguments or not a recording.
+
+    """
     from .cli import OneLineParser  # a bad argument is one line, exit status 2
 
     ap = OneLineParser(prog="metastable inspect",

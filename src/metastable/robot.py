@@ -56,7 +56,7 @@ link_parameters = _params
 
 
 def stance_leg(walk_step: int) -> str:
-    """Leg on the ground during the swing phase of the step from walk step ``walk_step``."""
+    """Return the leg on the ground during the swing phase of walk step ``walk_step``: 'left' for even."""
     return LEGS[int(walk_step) % 2]
 
 
@@ -101,10 +101,24 @@ def _e(theta):
 
 
 def base_pose(q, stance_foot, config=None) -> np.ndarray:
-    """Planar pose of ``base_link`` in ``odom``: (x [m], z [m], theta [rad]) per sample.
+    """Return the planar pose of ``base_link`` in ``odom`` per sample: (x [m], z [m], theta [rad]).
 
     ``theta`` is the torso's model angle q5 (the rotation of base_link about -y); the origin is the
     hip, reached from the stance foot at ``stance_foot`` = (x, z) through the stance tibia and femur.
+
+    Parameters
+    ----------
+    q : array_like, shape (..., 5)
+        q1..q5 [rad].
+    stance_foot : array_like, shape (2,)
+        Stance foot (x, z) in odom [m].
+    config : metastable.config.ModelConfig, optional
+        Link lengths (default ``DEFAULT_CONFIG``).
+
+    Returns
+    -------
+    ndarray, shape (..., 3)
+
     """
     p = _params(config)
     q = np.asarray(q, dtype=float)
@@ -140,7 +154,18 @@ class Transform:
 
 
 def static_transforms(config=None) -> list[Transform]:
-    """Transforms that never change: world -> odom (identity) and shin -> sole (fixed joints)."""
+    """Return the transforms that never change: world -> odom (identity) and shin -> sole.
+
+    Parameters
+    ----------
+    config : metastable.config.ModelConfig, optional
+        The tibia length [m] places the soles.
+
+    Returns
+    -------
+    list of Transform
+
+    """
     p = _params(config)
     out = [Transform(WORLD_FRAME, ODOM_FRAME, (0.0, 0.0, 0.0), (0.0, 0.0, 0.0, 1.0))]
     for leg in LEGS:
@@ -198,10 +223,25 @@ def lengths_from_urdf(xml: str) -> dict:
 
 
 def frame_positions(base, joints, config=None) -> dict:
-    """Forward kinematics: (x, z) [m] in odom of every frame origin of the URDF for one sample.
+    """Return the forward kinematics of one sample: (x, z) [m] in odom of every URDF frame origin.
 
     Keys: base_link (= hip), {left,right}_thigh (= hip), {left,right}_shin (= knee),
     {left,right}_sole (= foot), torso_top.
+
+    Parameters
+    ----------
+    base : array_like, shape (3,)
+        Planar base pose (x [m], z [m], theta [rad]) from :func:`base_pose`.
+    joints : array_like, shape (4,)
+        Joint positions in the order of :data:`JOINTS` [rad].
+    config : metastable.config.ModelConfig, optional
+        Link lengths.
+
+    Returns
+    -------
+    dict
+        Frame name -> ndarray (2,) [m].
+
     """
     p = _params(config)
     x, z, th = (float(v) for v in base)
@@ -356,11 +396,24 @@ def _visual(length, sign, radius, material, rgba) -> str:
 
 
 def urdf_xml(config=None, name: str = ROBOT_NAME) -> str:
-    """URDF of the five-link biped generated from the model's parameters (:func:`link_parameters`).
+    """Return the URDF of the five-link biped generated from the model's parameters.
 
-    Lengths, masses, COM offsets and inertias are those the step map uses, so a changed or
-    identified parameter set is what a viewer shows. The out-of-plane inertias are nominal
-    (the model is planar; only iyy is physical).
+    Lengths, masses, COM offsets and inertias are those the step map uses (:func:`link_parameters`),
+    so a changed or identified parameter set is what a viewer shows. The out-of-plane inertias are
+    nominal (the model is planar; only iyy is physical).
+
+    Parameters
+    ----------
+    config : metastable.config.ModelConfig, optional
+        The model (default ``DEFAULT_CONFIG``); metres, kilograms, kg m^2.
+    name : str
+        The robot's name in the URDF.
+
+    Returns
+    -------
+    str
+        URDF XML: base_link (torso), {left,right}_{thigh,shin,sole}, revolute hips and knees.
+
     """
     p = _params(config)
     Lt, Lf, LT = float(p["L_tibia"]), float(p["L_femur"]), float(p["L_torso"])

@@ -67,7 +67,21 @@ class Scene:
 
 
 def read_scene(path, t_from_ns: int | None = None, t_to_ns: int | None = None) -> Scene:
-    """Read the viewer topics of a recording (optionally only log times in [t_from, t_to])."""
+    """Read the viewer topics of a recording (optionally only log times in [t_from, t_to]).
+
+    Parameters
+    ----------
+    path : path
+        Bag directory, .mcap or run folder.
+    t_from_ns, t_to_ns : int, optional
+        Log-time window [ns] (sim time).
+
+    Returns
+    -------
+    Scene
+        /robot_description, /tf, /tf_static, /joint_states and /terrain/markers messages.
+
+    """
     from rosbags.highlevel import AnyReader
 
     p = resolve_recording(path)
@@ -100,9 +114,15 @@ def quaternion_matrix(q) -> np.ndarray:
 
 
 def compose(edges: dict, root: str = "odom") -> dict:
-    """Poses in ``root`` of every frame reachable from it: frame -> (R (3, 3), p (3,)).
+    """Return the poses in ``root`` of every frame reachable from it: frame -> (R (3, 3), p (3,) [m]).
 
-    ``edges``: child -> (parent, translation, quaternion), as in :meth:`Scene.tf_samples`.
+    Parameters
+    ----------
+    edges : dict
+        child -> (parent, translation [m], quaternion (x, y, z, w)), as in :meth:`Scene.tf_samples`.
+    root : str
+        The fixed frame.
+
     """
     out = {root: (np.eye(3), np.zeros(3))}
     pending = dict(edges)
@@ -130,11 +150,27 @@ def torso_length(urdf: str) -> float:
 
 
 def render_frames(path, out_png, times_s=None, n: int = 6, title: str | None = None) -> Path:
-    """PNG of the biped drawn from the recorded /tf (+ /tf_static) and URDF over the terrain markers.
+    """Draw the biped from the recorded /tf (+ /tf_static) and URDF over the terrain markers.
 
-    ``times_s``: sim times [s] of the frames (the nearest /tf sample each); default ``n`` evenly
-    spaced over the first walk's first few steps. One panel, the frames overlaid left to right
-    (the biped walks in +x), world x-z plane.
+    One panel, the frames overlaid left to right (the biped walks in +x), world x-z plane.
+
+    Parameters
+    ----------
+    path : path
+        A recording with viewer topics.
+    out_png : path
+        File to write.
+    times_s : sequence of float, optional
+        Sim times [s] of the frames (the nearest /tf sample each); default ``n`` evenly spaced over
+        the first walk's first few steps.
+    n : int
+        Number of frames without ``times_s``.
+    title : str, optional
+
+    Returns
+    -------
+    pathlib.Path
+
     """
     import matplotlib
     matplotlib.use("Agg")

@@ -13,8 +13,7 @@ from .common import validate_controller, validate_slope_rad, validate_state
 
 @dataclasses.dataclass(frozen=True)
 class Decision:
-    """
-    The policy's choice for one pre-impact state (:meth:`PolicyAgent.decide`).
+    """The policy's choice for one pre-impact state (:meth:`PolicyAgent.decide`).
 
     Attributes
     ----------
@@ -111,9 +110,22 @@ class PolicyAgent:
 
     @classmethod
     def from_file(cls, path=None, **kwargs) -> "PolicyAgent":
-        """Load a table with ``metastable.policy_table.load_policy_table`` (default table if None).
+        """Load a policy table (``metastable.policy_table.load_policy_table``) into an agent.
 
-        Raises ValueError with a clear message for a missing or unreadable file.
+        Parameters
+        ----------
+        path : path, optional
+            The .npz table; None or '' = the default table (:func:`default_policy_path`).
+        **kwargs
+            ``far_factor`` or ``far_distance`` (see the class).
+
+        Raises
+        ------
+        ValueError
+            A missing or unreadable table, with a clear message.
+        FileNotFoundError
+            No default table (``path`` None).
+
         """
         p = default_policy_path() if path in (None, "") else Path(path)
         if not p.is_file():
@@ -131,7 +143,28 @@ class PolicyAgent:
         return agent
 
     def decide(self, state, slope_rad) -> Decision:
-        """Choose the controller for the step from ``state`` whose upcoming slope is ``slope_rad``."""
+        """Choose the controller for the step from ``state`` whose upcoming slope is ``slope_rad``.
+
+        The paper's switching policy read from the table: the nearest mesh state under the weighted
+        distance of eq. 15, then the table's controller for the lookahead's member of S.
+
+        Parameters
+        ----------
+        state : array_like, shape (10,)
+            Pre-impact state q1..q5 [rad], dq1..dq5 [rad/s].
+        slope_rad : float
+            The lookahead slope [rad].
+
+        Returns
+        -------
+        Decision
+
+        Raises
+        ------
+        ValueError
+            A state or slope out of their domain.
+
+        """
         x = validate_state(state)
         s = validate_slope_rad(slope_rad, "lookahead slope")
         slope_deg = math.degrees(s)

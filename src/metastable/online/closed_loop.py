@@ -50,8 +50,7 @@ class WalkLog:
 
 def closed_loop_walk(agent: PolicyAgent, terrain: TerrainStream, session: SimulatorSession,
                      *, max_decisions: int | None = None, clock=time.perf_counter) -> WalkLog:
-    """
-    Run terrain -> policy -> simulator in one process until the session is finished.
+    """Run terrain -> policy -> simulator in one process until the session is finished.
 
     The same objects built with the same parameters as the nodes' give the same per-step states,
     slopes and choices as the three-process ROS loop (bit for bit: the integration test's reference).

@@ -19,7 +19,16 @@ _SLOPE_TOL_DEG = 1e-9
 
 
 def validate_state(state, name: str = "pre-impact state") -> np.ndarray:
-    """Return ``state`` as a float64 array of shape (10,), or raise ValueError naming the problem."""
+    """Return ``state`` as a float64 array of shape (10,), or raise ValueError naming the problem.
+
+    Parameters
+    ----------
+    state : array_like
+        q1..q5 [rad], dq1..dq5 [rad/s]; every value finite.
+    name : str
+        What the state is, for the message.
+
+    """
     try:
         a = np.asarray(state, dtype=float)
     except (TypeError, ValueError):
@@ -33,7 +42,7 @@ def validate_state(state, name: str = "pre-impact state") -> np.ndarray:
 
 
 def validate_slope_rad(slope_rad, name: str = "slope") -> float:
-    """Return ``slope_rad`` as float, or raise ValueError if non-finite or outside S's range."""
+    """Return ``slope_rad`` as float [rad], or raise ValueError if non-finite or outside S's range."""
     try:
         s = float(slope_rad)
     except (TypeError, ValueError):
@@ -83,7 +92,7 @@ def parse_step_id(frame_id: str) -> tuple[int, int, int]:
 
 
 def split_ns(t_ns: int) -> tuple[int, int]:
-    """Nanoseconds -> (sec, nanosec) of builtin_interfaces/Time."""
+    """Return (sec, nanosec) of builtin_interfaces/Time for a sim time ``t_ns`` [ns] >= 0."""
     t = int(t_ns)
     if t < 0:
         raise ValueError(f"sim time must be >= 0, got {t} ns")

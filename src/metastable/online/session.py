@@ -123,7 +123,22 @@ class SimulatorSession:
     @classmethod
     def from_gait(cls, controller: int = 1, slope_deg: float = 0.0, config=None, *,
                   gait_fn: Callable | None = None, **kwargs) -> "SimulatorSession":
-        """Start from the period-one gait of ``controller`` on ``slope_deg`` (``metastable.gait``)."""
+        """Start from the period-one gait of ``controller`` on ``slope_deg`` (``metastable.gait``).
+
+        Parameters
+        ----------
+        controller : int
+            1 or 2.
+        slope_deg : float
+            Slope of the gait [deg] (the nearest valid gait towards the controller's home slope if it
+            is invalid there: :func:`metastable.gait.default_start_state`).
+        config : metastable.config.ModelConfig, optional
+        gait_fn : callable, optional
+            ``(controller, slope_rad, config)`` returning the gait (or its state) instead.
+        **kwargs
+            Passed to :class:`SimulatorSession` (limits, ``trajectory``).
+
+        """
         state = gait_initial_state(controller, slope_deg, config, gait_fn=gait_fn)
         return cls(state, config, **kwargs)
 
@@ -224,7 +239,32 @@ class SimulatorSession:
                             self._step_fn(self._current.state, s, c, self.config, **self._step_kw))
 
     def apply(self, controller, slope_rad) -> StepOutcome:
-        """Take the step from the current state with ``controller`` on the ground of ``slope_rad``."""
+        """Take the step from the current state with ``controller`` on the ground of ``slope_rad``.
+
+        The step map of the paper (eq. 5: impact, relabelling, single support until the next impact;
+        :func:`metastable.step.step`), or the result :meth:`prefetch` computed for the same inputs.
+
+        Parameters
+        ----------
+        controller : int
+            1 or 2.
+        slope_rad : float
+            Slope of the step's ground [rad], within S's range.
+
+        Returns
+        -------
+        StepOutcome
+            The state it started from, the fall (and reason) if any, duration [s], step length [m], the
+            next state (None once the run is over), the statistics of a walk that ended.
+
+        Raises
+        ------
+        RuntimeError
+            The run is finished.
+        ValueError
+            A controller or slope out of their domain.
+
+        """
         if self._current is None:
             raise RuntimeError("the run is finished; no state awaits a decision")
         c = validate_controller(controller)

@@ -223,8 +223,7 @@ class TerrainStream:
         return float(min(max(noisy, _terrain.SLOPE_MIN_DEG), _terrain.SLOPE_MAX_DEG))
 
     def sample(self, index: int) -> TerrainSample:
-        """
-        Return the slopes of step ``index``: true slope and lookahead, in degrees and radians.
+        """Return the slopes of step ``index``: true slope and lookahead, in degrees and radians.
 
         Parameters
         ----------
