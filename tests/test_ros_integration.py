@@ -294,14 +294,15 @@ def test_injected_messages_are_counted_apart_and_change_nothing(table, tmp_path,
     ahead.lookahead = [math.radians(15.0)]
     send("/terrain/slopes_ahead", ahead)
     # forged plausible messages: 32 states copied from the real walk under far-away stamps and
-    # step indices the terrain will serve, and decisions for them ("far from the mesh")
+    # step indices the walk has still to take (they must not take the real steps' lookaheads),
+    # and decisions for them ("far from the mesh")
     src = real[10]
     for i in range(32):
         h = header(10 + i)
-        send("/biped/pre_impact_state", StepState(header=h, global_step=2100 + i, walk=0,
+        send("/biped/pre_impact_state", StepState(header=h, global_step=900 + i, walk=0,
                                                   walk_step=0, position=src.position,
                                                   velocity=src.velocity))
-        send("/policy/choice", PolicyChoice(header=h, global_step=2100 + i, controller=2,
+        send("/policy/choice", PolicyChoice(header=h, global_step=900 + i, controller=2,
                                             mesh_distance=1e-3, far=True, decision_latency=1e-4))
     # a fall and a wrong choice for a step the walk really took, and a walk_stats saying "done"
     old = real[5].header

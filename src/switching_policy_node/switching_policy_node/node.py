@@ -94,8 +94,9 @@ class SwitchingPolicyNode(LoopNode):
         )
         self.slopes_ahead = bool(self.get_parameter('slopes_ahead').value)
         self._ahead: dict[int, float] = {}
-        # step index -> stamp of a state whose lookahead is not announced yet
-        self._waiting: dict[int, int] = {}
+        # step index -> stamps of states whose lookahead is not announced yet
+        self._waiting: dict[int, list] = {}
+        self._highest = -1  # largest step index decided: announced lookaheads far below it go
         self.far_factor = float(self.get_parameter('far_factor').value)
         self.far_warn_period = float(self.get_parameter('far_warn_period_s').value)
         qos = step_qos(int(self.get_parameter('qos_depth').value))
@@ -168,12 +169,23 @@ class SwitchingPolicyNode(LoopNode):
         g = int(msg.global_step)
         self._remember(self._states, key, (x, msg.header, g))
         if self.slopes_ahead:
-            s = self._ahead.pop(g, None)
+            # kept, not popped: a second state claiming the same step (a restarted simulator, a
+            # stranger) must not take the lookahead of the real one
+            s = self._ahead.get(g)
             if s is None:  # its slope has not been announced yet: wait for terrain/slopes_ahead
-                self._waiting[g] = key
+                self._waiting.setdefault(g, []).append(key)
                 return
             self._remember(self._lookaheads, key, s)
+            self._forget_ahead(g)
         self._try_decide(key, t_in)
+
+    def _forget_ahead(self, g: int) -> None:
+        """Drop announced lookaheads more than MAX_PENDING steps behind the latest state."""
+        if g > self._highest:
+            self._highest = g
+            if g % MAX_PENDING == 0:
+                for k in [k for k in self._ahead if k < g - MAX_PENDING]:
+                    del self._ahead[k]
 
     def on_slopes_ahead(self, msg) -> None:
         """Take the lookaheads [rad] of coming steps, keyed by step index."""
@@ -184,11 +196,12 @@ class SwitchingPolicyNode(LoopNode):
                 self._ahead[first + i] = online.validate_slope_rad(v, 'lookahead slope')
             except ValueError as exc:
                 self._error(f'rejected lookahead ahead for step {first + i}: {exc}')
-        for g, key in list(self._waiting.items()):
+        for g, keys in list(self._waiting.items()):
             if g in self._ahead:
                 del self._waiting[g]
-                self._remember(self._lookaheads, key, self._ahead.pop(g))
-                self._try_decide(key, t_in)
+                for key in keys:
+                    self._remember(self._lookaheads, key, self._ahead[g])
+                    self._try_decide(key, t_in)
 
     def on_slope(self, msg) -> None:
         """Take the stamped lookahead [rad] of one step (terrain round-trip protocol)."""
