@@ -313,12 +313,31 @@ class SimulatorSession:
 
 def gait_initial_state(controller: int = 1, slope_deg: float = 0.0, config=None, *,
                        gait_fn: Callable | None = None) -> np.ndarray:
-    """Pre-impact state walks start from: the period-one gait of ``controller`` on ``slope_deg``.
+    """Return the pre-impact state walks start from: the period-one gait of ``controller`` on ``slope_deg``.
 
     By default this is ``metastable.gait.default_start_state`` (the state meshing starts from too:
     if the gait on ``slope_deg`` is invalid, e.g. violates friction, the nearest valid gait towards
-    the controller's home slope), memoised per process. ``gait_fn(c, slope_rad, config)`` returning
-    an object with ``.state`` (or the state) replaces it.
+    the controller's home slope), memoised per process and kept on disk beside numba's kernels
+    (keyed by the package's source hash and the model, so a later process reads it back bit for bit
+    instead of searching the gait again). ``gait_fn(c, slope_rad, config)`` returning an object with
+    ``.state`` (or the state) replaces it.
+
+    Parameters
+    ----------
+    controller : int
+        1 or 2.
+    slope_deg : float
+        Slope of the gait [deg].
+    config : metastable.config.ModelConfig, optional
+        The model (default ``DEFAULT_CONFIG``).
+    gait_fn : callable, optional
+        Replaces the gait search (tests).
+
+    Returns
+    -------
+    ndarray, shape (10,)
+        q1..q5 [rad], dq1..dq5 [rad/s] (a copy).
+
     """
     c = validate_controller(controller)
     s = validate_slope_rad(slope_deg_to_rad(slope_deg), "gait slope")
