@@ -174,6 +174,10 @@ def test_sigint_stops_every_node_with_exit_code_0(table, tmp_path, _session_shm_
                                           "switching_policy_node": 0, "recorder": 0}
     assert _wait_gone([pids[k] for k in ("biped_sim_node", "terrain_node", "switching_policy_node",
                                          "recorder")], 5) == []
+    for log in sorted((out / "logs").glob("*.log")):  # a clean shutdown: nothing published late
+        text = log.read_text(errors="replace")
+        assert "FATAL" not in text and "Traceback" not in text and "context is invalid" not in text, \
+            f"{log.name}:\n{text[-2000:]}"
     raw = recording.read_recording(out / "bag")
     assert raw.complete
     tab = recording.step_table(raw)
