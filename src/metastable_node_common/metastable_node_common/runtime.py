@@ -25,7 +25,10 @@ Facts of rclpy 7.1 from pip on this machine that shape it (see docs/ros.md):
   process. So rclpy is initialised *without* its signal handlers; Python handlers that only
   take note are installed instead, the spin loop ends at the next ``spin_once`` (within 0.1 s),
   and only then is the node destroyed and the context shut down. Nothing is ever published
-  into a dead context.
+  into a dead context;
+- while the node is being made (``node_factory``: a gait search, numba kernels compiling on a
+  cold cache, tens of seconds) a signal stops the start-up at once instead of waiting for it:
+  the handler raises there, and only there (no executor exists yet).
 """
 
 from __future__ import annotations
@@ -40,11 +43,19 @@ from rclpy.signals import SignalHandlerOptions
 from rclpy.utilities import remove_ros_args
 
 _STOP: list = []
+_STARTING = [False]
 SPIN_TIMEOUT_S = 0.1
+
+
+class StopDuringStartup(Exception):
+    """SIGINT/SIGTERM arrived while the node was being made."""
 
 
 def _on_signal(signum, _frame):
     _STOP.append(signum)
+    if _STARTING[0]:
+        _STARTING[0] = False
+        raise StopDuringStartup(signum)
 
 
 def install_signal_handlers() -> None:
@@ -142,14 +153,20 @@ def run_node(
     node = None
     rc = 0
     try:
-        node = node_factory()
         from .provenance import write_trust_file
 
+        _STARTING[0] = not _STOP
+        if _STOP:
+            raise StopDuringStartup(_STOP[0])
+        node = node_factory()
         write_trust_file(node)  # $METASTABLE_TRUST_DIR: the runner learns the publisher GIDs
+        _STARTING[0] = False
         if not _STOP:
             ex = make_executor(opts.executor)
             ex.add_node(node)
             spin(ex)
+    except StopDuringStartup:
+        print(f'{prog}: stopped during start-up', file=sys.stderr)
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
     except SystemExit as exc:
@@ -158,6 +175,7 @@ def run_node(
         print(f'{prog}: {exc}', file=sys.stderr)
         rc = 2
     finally:
+        _STARTING[0] = False
         # the context first, as rclpy's own handler would, but here no callback is running:
         # nothing can publish into it any more (the executor is not spun again)
         rclpy.try_shutdown()

@@ -58,3 +58,30 @@ def test_make_executor_rejects_unknown_kind():
 
     with pytest.raises(ValueError, match="unknown executor"):
         make_executor("multi")
+
+
+SLOW = """
+import sys, time
+from metastable_node_common.runtime import run_node
+def factory():
+    print("starting", flush=True)
+    t = time.monotonic()
+    while time.monotonic() - t < 60:  # a long start-up (a cold numba cache): Python keeps running
+        sum(range(1000))
+    raise AssertionError("not interrupted")
+sys.exit(run_node("demo_node", "demo", factory, sys.argv))
+"""
+
+
+def test_a_signal_during_start_up_stops_the_node_at_once():
+    import signal
+    import time
+
+    p = subprocess.Popen([sys.executable, "-c", SLOW], stdout=subprocess.PIPE,
+                         stderr=subprocess.PIPE, text=True, env=_env())
+    assert p.stdout.readline().strip() == "starting"
+    t0 = time.monotonic()
+    p.send_signal(signal.SIGINT)
+    out, err = p.communicate(timeout=30)
+    assert p.returncode == 0 and "stopped during start-up" in err, err
+    assert time.monotonic() - t0 < 5
