@@ -19,7 +19,13 @@ def inspect_command(argv) -> int:
 
 
 def inspect_main(argv=None) -> int:
-    """``metastable inspect RECORDING [--plot out.png] [--limit N] [--all] [--json] [--recover]``."""
+    """Run ``metastable inspect RECORDING [--plot PNG] [--csv FILE] [--limit N] [--json] [--recover]``.
+
+    Returns
+    -------
+    int
+        0 read completely; 1 data was lost (damaged regions); 2 bad arguments or not a recording.
+    """
     ap = OneLineParser(prog="metastable inspect",
                                  description="Print the per-step table of a walk recording (and plot it).")
     ap.add_argument("recording", help="bag directory (metadata.yaml + .mcap), .mcap file, or a metastable-walk run folder")

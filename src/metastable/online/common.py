@@ -47,7 +47,7 @@ def parse_step_id(frame_id: str) -> tuple[int, int, int]:
 
 
 def split_ns(t_ns: int) -> tuple[int, int]:
-    """Nanoseconds -> (sec, nanosec) of builtin_interfaces/Time."""
+    """Return (sec, nanosec) of builtin_interfaces/Time for a sim time ``t_ns`` [ns] >= 0."""
     t = int(t_ns)
     if t < 0:
         raise ValueError(f"sim time must be >= 0, got {t} ns")
