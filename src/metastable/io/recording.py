@@ -170,6 +170,7 @@ class McapScan:
     size: int
 
     def damage_lines(self, name) -> list:
+        """One line per damaged region of file ``name``: its byte offsets and why it was unreadable."""
         return [f"{name}: {b - a} damaged bytes at offsets {a}..{b} ({why}); the valid records after them were read"
                 for a, b, why in self.damage]
 
