@@ -106,24 +106,34 @@ def test_rotor_inertia_adds_to_actuated_diagonal():
 
 def test_energy_conserved_over_passive_swing():
     """Zero torque, RK4 at 0.1 ms for 0.5 s: total energy constant to 1e-8 relative."""
-    from metastable.step import _rk4
+    import numba as nb
+
+    from metastable.model import accel_lanes, dynamics_lanes, trig_lanes
+    from metastable.step import _new_lanes, _rk4_stages
+
+    @nb.njit
+    def rk4_step(w, pv, hs):
+        # one integrator step of lane 0, torques held at zero, as the step map takes it
+        w.hs[0] = hs
+        trig_lanes(w.th, w.c, w.s, 0, 1)
+        dynamics_lanes(w.c, w.s, w.dth, pv, w.D, w.h, 0, 1)
+        accel_lanes(w.D, w.L, w.h, w.tau, w.a0, 0, 1)
+        _rk4_stages(w, pv, 0, 1)
+        w.th[:, 0] = w.new_th[:, 0]
+        w.dth[:, 0] = w.new_dth[:, 0]
 
     pv = model_arrays(DEFAULT_CONFIG)
     q0 = np.array([2.9, 3.5, -0.05, -0.4, 0.05])
     dq0 = np.array([-1.5, 1.0, 0.3, -0.5, 0.2])
     x0 = np.concatenate([q0, dq0])
-    th = T_Q_TO_ABS @ q0
-    dth = T_Q_TO_ABS @ dq0
-    tau = np.zeros(5)
-    D, L, hb, k = np.empty((5, 5)), np.zeros((5, 5)), np.empty(5), np.empty((4, 10))
-    t1, t2, tc, ts, o1, o2, oc, os_ = (np.empty(5) for _ in range(8))
-    c, s = np.cos(th), np.sin(th)
+    w = _new_lanes(1)
+    w.th[:, 0] = T_Q_TO_ABS @ q0
+    w.dth[:, 0] = T_Q_TO_ABS @ dq0
     E0 = model.total_energy(x0)
     worst = 0.0
     for _ in range(5000):
-        _rk4(th, dth, c, s, tau, 1e-4, pv, D, L, hb, k, t1, t2, tc, ts, o1, o2, oc, os_)
-        th, dth, c, s = o1.copy(), o2.copy(), oc.copy(), os_.copy()
-        x = np.concatenate([np.linalg.solve(T_Q_TO_ABS, th), np.linalg.solve(T_Q_TO_ABS, dth)])
+        rk4_step(w, pv, 1e-4)
+        x = np.concatenate([np.linalg.solve(T_Q_TO_ABS, w.th[:, 0]), np.linalg.solve(T_Q_TO_ABS, w.dth[:, 0])])
         worst = max(worst, abs(model.total_energy(x) - E0) / abs(E0))
     assert worst < 1e-8
 

@@ -20,11 +20,12 @@ Controllers are named 1 and 2 at every user-facing edge; ``z = controller - 1`` 
 from __future__ import annotations
 
 import math
+from collections import namedtuple
 
 import numba as nb
 import numpy as np
 
-from .model import B_INPUT, dynamics_trig
+from .model import B_INPUT, dynamics_lanes, trig_lanes
 
 CONTROLLERS = (1, 2)
 
@@ -57,135 +58,233 @@ def validate_controller(controller) -> int:
 
 
 @nb.njit(cache=True, inline="always")
-def outputs_abs(th, dth, yc, dyc):
-    """q_c and its rate from absolute angles: [theta_2, q3, q4, theta_5]."""
-    yc[0] = th[3]
-    yc[1] = th[0] - th[1]
-    yc[2] = th[4] - th[3]
-    yc[3] = th[2]
-    dyc[0] = dth[3]
-    dyc[1] = dth[0] - dth[1]
-    dyc[2] = dth[4] - dth[3]
-    dyc[3] = dth[2]
-
-
-@nb.njit(cache=True, inline="always")
 def in_phase_one(th1, phase_rule):
-    """True when reference set 1 applies (eq. 13). phase_rule 0 = 'walking', 1 = 'literal'."""
+    """True when reference set 1 applies (eq. 13). phase_rule 0 = 'walking', 1 = 'literal'.
+
+    th1 is the absolute stance-femur angle theta_1 [rad]; 'walking' uses ref1 while the stance
+    femur is in front of the vertical (theta_1 > pi), 'literal' while theta_1 <= pi."""
     if phase_rule == 0:
         return th1 > math.pi
     return th1 <= math.pi
 
 
-@nb.njit(cache=True)
-def sliding_law(e, de, tau, k, p, implicit_dt):
-    """v = -k |sigma|^p sign(sigma), sigma = de + e / tau (eqs. 10-11), p = 2 alpha - 1.
+SlidingWork = namedtuple("SlidingWork", ["e", "de", "tau", "k", "p", "a", "A", "c", "r", "done", "v"])
+"""Work arrays of :func:`sliding_laws`, one entry per sliding variable (float64, bool for done)."""
 
-    With ``implicit_dt = h > 0`` the law is evaluated at the sliding variable predicted at the end
-    of the hold period, sigma+ = a + beta v with a = sigma + h de / tau and
+
+@nb.njit(cache=True)
+def sliding_work(n):
+    """Work arrays for up to n sliding variables solved together by :func:`sliding_laws`."""
+    return SlidingWork(np.zeros(n), np.zeros(n), np.zeros(n), np.zeros(n), np.zeros(n), np.zeros(n), np.zeros(n),
+                       np.zeros(n), np.zeros(n), np.zeros(n, np.bool_), np.zeros(n))
+
+
+@nb.njit(cache=True, inline="always")
+def sliding_laws(w, n, implicit_dt):
+    """The sliding law of eqs. (10)-(11) for n independent sliding variables, solved together.
+
+    Parameters
+    ----------
+    w : SlidingWork
+        Inputs for each variable q < n: ``e[q]`` output error [rad], ``de[q]`` its rate [rad/s],
+        ``tau[q]`` [s], ``k[q]`` [rad/s^2] and ``p[q] = 2 alpha - 1`` of Table I; output ``v[q]``,
+        the commanded output acceleration [rad/s^2]. The other fields are scratch.
+    n : int
+        Number of variables.
+    implicit_dt : float
+        Hold period h [s] of the implicit discretisation, or <= 0 for the explicit law.
+
+    Notes
+    -----
+    Explicit: v = -k |sigma|^p sign(sigma), sigma = de + e / tau (eqs. 10-11).
+
+    Implicit (``implicit_dt = h > 0``): the law is evaluated at the sliding variable predicted at
+    the end of the hold period, sigma+ = a + beta v with a = sigma + h de / tau and
     beta = h (1 + h / (2 tau)) (double integrator e'' = v held for h), i.e. v solves
     v = -k |a + beta v|^p sign(a + beta v). This implicit discretisation (Acary & Brogliato 2010)
     removes the numerical chattering of a sampled |sigma|^p law and tends to eq. (11) as h -> 0.
     The scalar equation is solved exactly: with r = |sigma+|^p, r^(1/p) + beta k r = |a|, convex
     and increasing in r, by Newton's method from the right.
+
+    The Newton iterations of all variables run in lockstep, each variable stopping on its own
+    test: every variable goes through exactly the iterates it would alone (see
+    :func:`sliding_law`), while the CPU overlaps the independent square-root/division chains.
     """
-    sig = de + e / tau
     if implicit_dt <= 0.0:
-        mag = k * math.pow(abs(sig), p)
-        return -mag if sig > 0 else (mag if sig < 0 else 0.0)
+        for q in range(n):
+            sig = w.de[q] + w.e[q] / w.tau[q]
+            mag = w.k[q] * math.pow(abs(sig), w.p[q])
+            w.v[q] = -mag if sig > 0 else (mag if sig < 0 else 0.0)
+        return
     h = implicit_dt
-    a = sig + h * de / tau
-    A = abs(a)
-    if A == 0.0:
-        return 0.0
-    c = h * (1.0 + 0.5 * h / tau) * k
-    inv_p = 1.0 / p
-    special = abs(inv_p - 2.5) < 1e-15   # alpha = 0.7 (Table I): r^2.5 = r r sqrt(r), no pow()
-    r = min(A / c, math.pow(A, p))
+    for q in range(n):
+        tau = w.tau[q]
+        de = w.de[q]
+        sig = de + w.e[q] / tau
+        a = sig + h * de / tau
+        A = abs(a)
+        w.a[q] = a
+        w.A[q] = A
+        w.done[q] = A == 0.0
+        if A == 0.0:
+            w.r[q] = 0.0
+            continue
+        c = h * (1.0 + 0.5 * h / tau) * w.k[q]
+        w.c[q] = c
+        w.r[q] = min(A / c, math.pow(A, w.p[q]))
     for _ in range(100):
-        if special:
-            sr = math.sqrt(r)
-            rp = r * r * sr
-            drp = 2.5 * r * sr
-        else:
-            rp = math.pow(r, inv_p)
-            drp = inv_p * rp / r if r > 0 else 0.0
-        g = rp + c * r - A
-        r_new = r - g / (drp + c)
-        if r_new <= 0.0:
-            r_new = 0.5 * r
-        if abs(r_new - r) <= 4e-16 * r:
-            r = r_new
+        left = False
+        for q in range(n):
+            if w.done[q]:
+                continue
+            r = w.r[q]
+            c = w.c[q]
+            inv_p = 1.0 / w.p[q]
+            if abs(inv_p - 2.5) < 1e-15:   # alpha = 0.7 (Table I): r^2.5 = r r sqrt(r), no pow()
+                sr = math.sqrt(r)
+                rp = r * r * sr
+                drp = 2.5 * r * sr
+            else:
+                rp = math.pow(r, inv_p)
+                drp = inv_p * rp / r if r > 0 else 0.0
+            g = rp + c * r - w.A[q]
+            r_new = r - g / (drp + c)
+            if r_new <= 0.0:
+                r_new = 0.5 * r
+            if abs(r_new - r) <= 4e-16 * r:
+                w.done[q] = True
+            else:
+                left = True
+            w.r[q] = r_new
+        if not left:
             break
-        r = r_new
-    return -k * r if a > 0 else k * r
+    for q in range(n):
+        if w.A[q] == 0.0:
+            w.v[q] = 0.0
+        else:
+            k = w.k[q]
+            w.v[q] = -k * w.r[q] if w.a[q] > 0 else k * w.r[q]
 
 
 @nb.njit(cache=True)
-def control_law(th, dth, c_th, s_th, z, phase_one, refs, gains, torque_limit, saturate, implicit_dt, pv, D, L, h,
-                work, u):
-    """Joint torques u (4) of controller z (0 or 1) at state (th, dth) in absolute coordinates,
-    with c_th, s_th the cosines and sines of th. ``work`` is unused (kept for the kernel signature).
+def sliding_law(e, de, tau, k, p, implicit_dt):
+    """One sliding variable of :func:`sliding_laws`: v [rad/s^2] for error e [rad], its rate de
+    [rad/s], tau [s], k and p = 2 alpha - 1 (eqs. 10-11; implicit when implicit_dt > 0 [s])."""
+    w = SlidingWork(np.array([e]), np.array([de]), np.array([tau]), np.array([k]), np.array([p]), np.zeros(1),
+                    np.zeros(1), np.zeros(1), np.zeros(1), np.zeros(1, np.bool_), np.zeros(1))
+    sliding_laws(w, 1, implicit_dt)
+    return w.v[0]
 
-    Eq. (7) without any matrix inverse: with ddq_c = v imposed, the absolute accelerations are
-    ddth = ddth_v + a e with ddth_v = [v2, 0, v4, v1, v1 + v3] and e = [1, 1, 0, 0, 0] (a = stance
-    femur acceleration, the one free direction). The unactuated equation (generalised force on q5,
-    the sum of the absolute-coordinate equations, is zero) fixes
-    a = -(1^T D ddth_v + 1^T h) / (1^T D e); the torques then follow from tau_abs = D ddth + h and
-    tau_abs = T^-T B u. This equals (S D^-1 B)^-1 (v + S D^-1 (C dq + G)) exactly.
+
+@nb.njit(cache=True, inline="always")
+def _sym(D, i, j, l):
+    """D[i, j] of a symmetric matrix stored as its lower triangle (lane l)."""
+    return D[i, j, l] if j <= i else D[j, i, l]
+
+
+@nb.njit(cache=True, _nrt=False)
+def control_lanes(th, dth, D, h, lanes, m, z, phase_one, refs, gains, torque_limit, saturate, implicit_dt, work, u):
+    """Joint torques of the sliding-mode controllers (eqs. 6-13) for the lanes ``lanes[:m]``.
+
+    Parameters
+    ----------
+    th, dth : (5, W) absolute link angles [rad] and rates [rad/s] (model.py's internal order).
+    D, h : (5, 5, W) lower triangle of D_abs [kg m^2] and (5, W) h_abs [N m] at (th, dth)
+        (:func:`metastable.model.dynamics_lanes`).
+    lanes : int array, the lanes to update; m : how many of them.
+    z : (W,) int, controller index zeta - 1 (0 or 1) of each lane.
+    phase_one : (W,) bool, reference set 1 of eq. (13) in force.
+    refs, gains : Table II in radians (:data:`REFERENCES_RAD`) and Table I (:data:`GAINS`).
+    torque_limit : float [N m]; saturate : clip the torques to +-torque_limit.
+    implicit_dt : hold period [s] of the implicit sliding law, <= 0 for the explicit law.
+    work : SlidingWork for at least 4 m variables.
+    u : (4, W) out, joint torques u1..u4 [N m] acting on q1..q4.
+
+    Notes
+    -----
+    Outputs q_c = [theta_2, q3, q4, theta_5] (eq. 6), errors against Table II (eqs. 9, 13),
+    v from the sliding law (eqs. 10-11, :func:`sliding_laws`), then eq. (7) without any matrix
+    inverse: with ddq_c = v imposed, the absolute accelerations are ddth = ddth_v + a e with
+    ddth_v = [v2, 0, v4, v1, v1 + v3] and e = [1, 1, 0, 0, 0] (a = stance femur acceleration, the
+    one free direction). The unactuated equation (generalised force on q5, the sum of the
+    absolute-coordinate equations, is zero) fixes a = -(1^T D ddth_v + 1^T h) / (1^T D e); the
+    torques then follow from tau_abs = D ddth + h and tau_abs = T^-T B u. This equals
+    (S D^-1 B)^-1 (v + S D^-1 (C dq + G)) exactly. Torques are then clipped (SPEC.md section 6).
     """
-    dynamics_trig(c_th, s_th, dth, pv, D, h)
-    for i in range(5):
-        for j in range(i):
-            D[j, i] = D[i, j]
-    # outputs q_c = [theta_2, q3, q4, theta_5] and their rates
-    y0 = th[3]
-    y1 = th[0] - th[1]
-    y2 = th[4] - th[3]
-    y3 = th[2]
-    dy0 = dth[3]
-    dy1 = dth[0] - dth[1]
-    dy2 = dth[4] - dth[3]
-    dy3 = dth[2]
-    if phase_one:
-        r0 = refs[z, 0]
-        r2 = refs[z, 3]
-    else:
-        r0 = refs[z, 1]
-        r2 = refs[z, 4]
-    p0 = 2.0 * gains[0, 2] - 1.0
-    v0 = sliding_law(y0 - r0, dy0, gains[0, 0], gains[0, 1], p0, implicit_dt)
-    v1 = sliding_law(y1 - refs[z, 2], dy1, gains[1, 0], gains[1, 1], 2.0 * gains[1, 2] - 1.0, implicit_dt)
-    v2 = sliding_law(y2 - r2, dy2, gains[2, 0], gains[2, 1], 2.0 * gains[2, 2] - 1.0, implicit_dt)
-    v3 = sliding_law(y3 - refs[z, 5], dy3, gains[3, 0], gains[3, 1], 2.0 * gains[3, 2] - 1.0, implicit_dt)
-    # ddth_v (a = 0) and the free direction e = [1, 1, 0, 0, 0]
-    a0 = v1
-    a2 = v3
-    a3 = v0
-    a4 = v0 + v2
-    num = 0.0
-    den = 0.0
-    for i in range(5):
-        num += h[i] + D[i, 0] * a0 + D[i, 2] * a2 + D[i, 3] * a3 + D[i, 4] * a4
-        den += D[i, 0] + D[i, 1]
-    a = -num / den
-    a0 += a
-    a1 = a
-    # tau_abs = D ddth + h for rows 0, 1, 3, 4 (row 2 follows from the unactuated equation)
-    t0 = h[0] + D[0, 0] * a0 + D[0, 1] * a1 + D[0, 2] * a2 + D[0, 3] * a3 + D[0, 4] * a4
-    t1 = h[1] + D[1, 0] * a0 + D[1, 1] * a1 + D[1, 2] * a2 + D[1, 3] * a3 + D[1, 4] * a4
-    t3 = h[3] + D[3, 0] * a0 + D[3, 1] * a1 + D[3, 2] * a2 + D[3, 3] * a3 + D[3, 4] * a4
-    t4 = h[4] + D[4, 0] * a0 + D[4, 1] * a1 + D[4, 2] * a2 + D[4, 3] * a3 + D[4, 4] * a4
-    u[2] = t0
-    u[3] = t4
-    u[0] = t1 + t0
-    u[1] = t3 + t4
-    if saturate:
+    for t in range(m):
+        l = lanes[t]
+        zl = z[l]
+        if phase_one[l]:
+            r0 = refs[zl, 0]
+            r2 = refs[zl, 3]
+        else:
+            r0 = refs[zl, 1]
+            r2 = refs[zl, 4]
+        q = 4 * t
+        # outputs q_c = [theta_2, q3, q4, theta_5], their errors and rates
+        work.e[q] = th[3, l] - r0
+        work.de[q] = dth[3, l]
+        work.e[q + 1] = (th[0, l] - th[1, l]) - refs[zl, 2]
+        work.de[q + 1] = dth[0, l] - dth[1, l]
+        work.e[q + 2] = (th[4, l] - th[3, l]) - r2
+        work.de[q + 2] = dth[4, l] - dth[3, l]
+        work.e[q + 3] = th[2, l] - refs[zl, 5]
+        work.de[q + 3] = dth[2, l]
         for i in range(4):
-            if u[i] > torque_limit:
-                u[i] = torque_limit
-            elif u[i] < -torque_limit:
-                u[i] = -torque_limit
+            work.tau[q + i] = gains[i, 0]
+            work.k[q + i] = gains[i, 1]
+            work.p[q + i] = 2.0 * gains[i, 2] - 1.0
+    sliding_laws(work, 4 * m, implicit_dt)
+    for t in range(m):
+        l = lanes[t]
+        q = 4 * t
+        # ddth_v (a = 0) and the free direction e = [1, 1, 0, 0, 0]
+        a0 = work.v[q + 1]
+        a2 = work.v[q + 3]
+        a3 = work.v[q]
+        a4 = work.v[q] + work.v[q + 2]
+        num = 0.0
+        den = 0.0
+        for i in range(5):
+            num += h[i, l] + _sym(D, i, 0, l) * a0 + _sym(D, i, 2, l) * a2 + _sym(D, i, 3, l) * a3 \
+                + _sym(D, i, 4, l) * a4
+            den += _sym(D, i, 0, l) + _sym(D, i, 1, l)
+        a = -num / den
+        a0 += a
+        a1 = a
+        # tau_abs = D ddth + h for rows 0, 1, 3, 4 (row 2 follows from the unactuated equation)
+        t0 = h[0, l] + D[0, 0, l] * a0 + D[1, 0, l] * a1 + D[2, 0, l] * a2 + D[3, 0, l] * a3 + D[4, 0, l] * a4
+        t1 = h[1, l] + D[1, 0, l] * a0 + D[1, 1, l] * a1 + D[2, 1, l] * a2 + D[3, 1, l] * a3 + D[4, 1, l] * a4
+        t3 = h[3, l] + D[3, 0, l] * a0 + D[3, 1, l] * a1 + D[3, 2, l] * a2 + D[3, 3, l] * a3 + D[4, 3, l] * a4
+        t4 = h[4, l] + D[4, 0, l] * a0 + D[4, 1, l] * a1 + D[4, 2, l] * a2 + D[4, 3, l] * a3 + D[4, 4, l] * a4
+        u[2, l] = t0
+        u[3, l] = t4
+        u[0, l] = t1 + t0
+        u[1, l] = t3 + t4
+        if saturate:
+            for i in range(4):
+                if u[i, l] > torque_limit:
+                    u[i, l] = torque_limit
+                elif u[i, l] < -torque_limit:
+                    u[i, l] = -torque_limit
+
+
+@nb.njit(cache=True)
+def _control_one(th, dth, z, phase_one, refs, gains, torque_limit, saturate, implicit_dt, pv, u):
+    """:func:`control_lanes` for one state (1-D th, dth), writing u (4,)."""
+    th2 = th.copy().reshape((5, 1))
+    dth2 = dth.copy().reshape((5, 1))
+    c = np.empty((5, 1))
+    s = np.empty((5, 1))
+    trig_lanes(th2, c, s, 0, 1)
+    D = np.zeros((5, 5, 1))
+    h = np.empty((5, 1))
+    dynamics_lanes(c, s, dth2, pv, D, h, 0, 1)
+    u2 = np.zeros((4, 1))
+    control_lanes(th2, dth2, D, h, np.zeros(1, np.int64), 1, np.array([z]), np.array([phase_one]), refs, gains,
+                  torque_limit, saturate, implicit_dt, sliding_work(4), u2)
+    for i in range(4):
+        u[i] = u2[i, 0]
 
 
 def control_torques(x, controller, config=None, phase_one=None):
@@ -207,8 +306,8 @@ def control_torques(x, controller, config=None, phase_one=None):
     p1 = bool(in_phase_one(th[1], rule)) if phase_one is None else bool(phase_one)
     u = np.zeros(4)
     implicit_dt = cfg.control_dt if cfg.sliding_law == "implicit" else 0.0
-    control_law(th, dth, np.cos(th), np.sin(th), c - 1, p1, REFERENCES_RAD, GAINS, cfg.torque_limit, cfg.saturation == "clip",
-                implicit_dt, model_arrays(cfg), np.empty((5, 5)), np.zeros((5, 5)), np.empty(5), np.empty(64), u)
+    _control_one(th, dth, c - 1, p1, REFERENCES_RAD, GAINS, cfg.torque_limit, cfg.saturation == "clip", implicit_dt,
+                 model_arrays(cfg), u)
     return u
 
 

@@ -145,13 +145,20 @@ def abs_to_q(th, q):
 
 
 @nb.njit(cache=True, inline="always")
+def torque_to_abs_lane(u, tau, l):
+    """Generalised forces in absolute coordinates, tau_abs = T^-T B u (eq. 1's B u), lane l of
+    u (4, W) [N m] into tau (5, W) [N m]."""
+    tau[0, l] = u[2, l]
+    tau[1, l] = u[0, l] - u[2, l]
+    tau[2, l] = -u[0, l] - u[1, l]
+    tau[3, l] = u[1, l] - u[3, l]
+    tau[4, l] = u[3, l]
+
+
+@nb.njit(cache=True)
 def torque_to_abs(u, tau):
-    """Generalised forces in absolute coordinates, tau_abs = T^-T B u."""
-    tau[0] = u[2]
-    tau[1] = u[0] - u[2]
-    tau[2] = -u[0] - u[1]
-    tau[3] = u[1] - u[3]
-    tau[4] = u[3]
+    """Generalised forces in absolute coordinates, tau_abs = T^-T B u, for 1-D u (4) and tau (5)."""
+    torque_to_abs_lane(u.reshape((4, 1)), tau.reshape((5, 1)), 0)
 
 
 @nb.njit(cache=True, inline="always")
@@ -185,7 +192,7 @@ def cholsolve5(L, b, x):
         x[i] = s / L[i, i]
 
 
-@nb.njit(cache=True)
+@nb.njit(cache=True, _nrt=False)
 def gauss_solve(A, b, n):
     """Solve A x = b in place (x returned in b) for the leading n x n block of A, partial pivoting."""
     for col in range(n):
@@ -261,24 +268,6 @@ def accel_trig(c, s, dth, tau, pv, D, L, h, ddth):
     cholsolve5(L, ddth, ddth)
 
 
-@nb.njit(cache=True, inline="always")
-def accel_trig_row(c, s, dth, tau, pv, D, L, h, out, row, col):
-    """As :func:`accel_trig`, writing the accelerations into out[row, col:col+5] (no views)."""
-    dynamics_trig(c, s, dth, pv, D, h)
-    chol5(D, L)
-    # forward substitution L y = tau - h, then back substitution L^T x = y
-    for i in range(5):
-        acc = tau[i] - h[i]
-        for k in range(i):
-            acc -= L[i, k] * out[row, col + k]
-        out[row, col + i] = acc / L[i, i]
-    for i in range(4, -1, -1):
-        acc = out[row, col + i]
-        for k in range(i + 1, 5):
-            acc -= L[k, i] * out[row, col + k]
-        out[row, col + i] = acc / L[i, i]
-
-
 @nb.njit(cache=True)
 def accel_abs(th, dth, tau, pv, D, L, h, ddth):
     """Absolute angular accelerations for given generalised forces tau (absolute coordinates)."""
@@ -300,58 +289,43 @@ def point_position(th, pv, k):
     return x, y
 
 
-@nb.njit(cache=True, inline="always")
-def point_velocity(th, dth, pv, k):
-    vx = 0.0
-    vy = 0.0
-    for i in range(5):
-        a = pv[_OFF_PTS + 5 * k + i] * dth[i]
-        vx -= a * math.cos(th[i])
-        vy -= a * math.sin(th[i])
-    return vx, vy
-
-
-@nb.njit(cache=True, inline="always")
-def stance_force_trig(c, s, dth, acc, row, col, pv):
-    """Ground reaction force on the stance foot, world (Fx, Fy): M_tot (p_com'' + g y).
-
-    c, s: cos/sin of the absolute angles; dth: their rates; the angular accelerations are read
-    from acc[row, col:col + 5] (a 2-D array, so the integrator's stage table needs no view).
-    """
-    ax = 0.0
-    ay = 0.0
-    for i in range(5):
-        b = pv[_OFF_MB + i]
-        w = dth[i] * dth[i]
-        dd = acc[row, col + i]
-        # d2/dt2 e(th) = ddth e'(th) - dth^2 e(th),  e' = (-cos, -sin)
-        ax += b * (-dd * c[i] + w * s[i])
-        ay += b * (-dd * s[i] - w * c[i])
-    return ax, ay + pv[_OFF_MTOT] * pv[_OFF_G]
-
-
 @nb.njit(cache=True)
 def stance_force(th, dth, ddth, pv):
-    """:func:`stance_force_trig` from the angles and a 1-D array of accelerations."""
-    c = np.empty(5)
-    s = np.empty(5)
-    trig5(th, c, s)
-    return stance_force_trig(c, s, dth, ddth.reshape((1, 5)), 0, 0, pv)
+    """Ground reaction force on the stance foot [N], world (Fx, Fy), from 1-D angles, rates and
+    accelerations (absolute coordinates); see :func:`stance_force_lane`."""
+    c = np.empty((5, 1))
+    s = np.empty((5, 1))
+    for i in range(5):
+        c[i, 0] = math.cos(th[i])
+        s[i, 0] = math.sin(th[i])
+    return stance_force_lane(c, s, dth.reshape((5, 1)), ddth.reshape((5, 1)), 0, pv)
 
 
 @nb.njit(cache=True)
 def impact_abs(th, dth, pv, dth_plus, foot_vel, impulse):
-    """Rigid impact of the swing foot (Westervelt-Grizzle), before relabelling.
+    """Rigid impact of the swing foot (Westervelt-Grizzle), before relabelling (eq. 3).
 
-    Solves [D_e -E2^T; E2 0][dq_e+; F2] = [D_e dq_e-; 0] in absolute coordinates.
-    Outputs: dth_plus (5) joint rates after impact, foot_vel (2) velocity of the former stance
-    foot after impact, impulse (2) impulse on the swing foot (world x, y) [N s].
+    Solves [D_e -E2^T; E2 0][dq_e+; F2] = [D_e dq_e-; 0] in absolute coordinates (SPEC.md
+    section 4). Inputs th, dth (5): pre-impact absolute angles [rad] and rates [rad/s]. Outputs:
+    dth_plus (5) joint rates after impact [rad/s], foot_vel (2) velocity of the former stance foot
+    after impact [m/s], impulse (2) impulse on the swing foot (world x, y) [N s].
     """
-    A = np.zeros((9, 9))
-    rhs = np.zeros(9)
-    D = np.empty((5, 5))
-    h = np.empty(5)
-    dynamics_abs(th, dth, pv, D, h)
+    impact_abs_into(th, dth, pv, np.empty((9, 9)), np.empty(9), np.empty((5, 5)), np.empty(5), np.empty(5),
+                    np.empty(5), dth_plus, foot_vel, impulse)
+
+
+@nb.njit(cache=True, _nrt=False)
+def impact_abs_into(th, dth, pv, A, rhs, D, h, c, s, dth_plus, foot_vel, impulse):
+    """:func:`impact_abs` with caller-provided work arrays A (9, 9), rhs (9), D (5, 5), h, c, s (5)."""
+    for i in range(9):
+        rhs[i] = 0.0
+        for j in range(9):
+            A[i, j] = 0.0
+    trig5(th, c, s)
+    dynamics_trig(c, s, dth, pv, D, h)
+    for i in range(5):
+        for j in range(i):
+            D[j, i] = D[i, j]
     mtot = pv[_OFF_MTOT]
     for i in range(5):
         for j in range(5):
@@ -398,6 +372,132 @@ def relabel_abs(th, out):
     out[2] = a2
     out[3] = a1
     out[4] = a0
+
+
+# ----------------------------------------------------------------------------- lane kernels
+#
+# The step map integrates several walkers ("lanes") in lockstep. A lane kernel takes arrays whose
+# last axis is the lane, (5, W) for angles, rates and their cos/sin, (5, 5, W) for matrices, and
+# works on the lanes l0..l1-1 with the lane loop innermost: the lanes' arithmetic chains are
+# independent, so the CPU overlaps them (the Cholesky factorisation and the substitutions are
+# chains of square roots and divisions, latency-bound for a single walker). Every lane computes
+# exactly the scalar formulas above in the same order, so a lane's results do not depend on the
+# other lanes or on W, bit for bit.
+
+@nb.njit(cache=True, inline="always")
+def trig_lanes(th, c, s, l0, l1):
+    """c[i, l] = cos(th[i, l]), s[i, l] = sin(th[i, l]) for the five angles of lanes l0..l1-1."""
+    for i in range(5):
+        for l in range(l0, l1):
+            c[i, l] = math.cos(th[i, l])
+            s[i, l] = math.sin(th[i, l])
+
+
+@nb.njit(cache=True, inline="always")
+def dynamics_lanes(c, s, dth, pv, D, h, l0, l1):
+    """Lagrangian dynamics D_abs ddth + h_abs = tau_abs of eq. (1) in absolute coordinates.
+
+    Parameters
+    ----------
+    c, s : (5, W) cos and sin of the absolute link angles th.
+    dth : (5, W) absolute angular rates [rad/s].
+    pv : packed model parameters (:func:`model_arrays`).
+    D : (5, 5, W) out, lower triangle of D_abs(th) [kg m^2] (upper triangle not written).
+    h : (5, W) out, h_abs(th, dth) = Coriolis/centrifugal + gravity terms [N m].
+    l0, l1 : the lanes l0..l1-1 to compute.
+
+    D_abs_ij = M_ij cos(th_i - th_j) + Dc_ij and h_abs_i = sum_j M_ij sin(th_i - th_j) dth_j^2
+    - g mb_i sin th_i (module docstring), with the angle differences expanded in c and s so that
+    no trigonometric function is evaluated here.
+    """
+    for i in range(5):
+        g = -pv[_OFF_GC + i]
+        for l in range(l0, l1):
+            h[i, l] = g * s[i, l]
+        for j in range(5):
+            m = pv[_OFF_MM + 5 * i + j]
+            if j <= i:
+                dc = pv[_OFF_DC + 5 * i + j]
+                for l in range(l0, l1):
+                    D[i, j, l] = m * (c[i, l] * c[j, l] + s[i, l] * s[j, l]) + dc
+            for l in range(l0, l1):
+                h[i, l] += m * (s[i, l] * c[j, l] - c[i, l] * s[j, l]) * (dth[j, l] * dth[j, l])
+
+
+@nb.njit(cache=True, inline="always")
+def accel_lanes(D, L, h, tau, ddth, l0, l1):
+    """Solve eq. (1), D_abs ddth = tau_abs - h_abs, for the absolute angular accelerations.
+
+    Parameters
+    ----------
+    D : (5, 5, W) lower triangle of D_abs [kg m^2] (:func:`dynamics_lanes`).
+    L : (5, 5, W) out, its Cholesky factor (lower).
+    h : (5, W) h_abs [N m].
+    tau : (5, W) generalised forces tau_abs = T^-T B u [N m] (:func:`torque_to_abs`).
+    ddth : (5, W) out, absolute angular accelerations [rad/s^2].
+    l0, l1 : the lanes l0..l1-1 to compute.
+
+    The arithmetic is that of :func:`chol5` and :func:`cholsolve5`, lane by lane.
+    """
+    for j in range(5):
+        for l in range(l0, l1):
+            acc = D[j, j, l]
+            for k in range(j):
+                acc -= L[j, k, l] * L[j, k, l]
+            L[j, j, l] = math.sqrt(acc)
+        for i in range(j + 1, 5):
+            for l in range(l0, l1):
+                acc = D[i, j, l]
+                for k in range(j):
+                    acc -= L[i, k, l] * L[j, k, l]
+                L[i, j, l] = acc / L[j, j, l]
+    # forward substitution L y = tau - h, then back substitution L^T ddth = y
+    for i in range(5):
+        for l in range(l0, l1):
+            acc = tau[i, l] - h[i, l]
+            for k in range(i):
+                acc -= L[i, k, l] * ddth[k, l]
+            ddth[i, l] = acc / L[i, i, l]
+    for i in range(4, -1, -1):
+        for l in range(l0, l1):
+            acc = ddth[i, l]
+            for k in range(i + 1, 5):
+                acc -= L[k, i, l] * ddth[k, l]
+            ddth[i, l] = acc / L[i, i, l]
+
+
+@nb.njit(cache=True, inline="always")
+def point_position_lane(c, s, l, pv, k):
+    """Position (x, y) [m] of named point k (:data:`POINT_NAMES`) relative to the stance foot, for
+    lane l of the cos/sin arrays c, s (5, W): p = sum_i a_ki e(th_i), e(th) = (-sin th, cos th).
+    The same arithmetic as :func:`point_position`."""
+    x = 0.0
+    y = 0.0
+    for i in range(5):
+        a = pv[_OFF_PTS + 5 * k + i]
+        x -= a * s[i, l]
+        y += a * c[i, l]
+    return x, y
+
+
+@nb.njit(cache=True, inline="always")
+def stance_force_lane(c, s, dth, ddth, l, pv):
+    """Ground reaction force on the stance foot [N], world (Fx, Fy), of lane l in single support.
+
+    F = M_tot (p_com'' + g y) (SPEC.md section 5, validity condition 1), with
+    p_com'' = sum_i mb_i (ddth_i e'(th_i) - dth_i^2 e(th_i)) / M_tot, e' = (-cos, -sin).
+    c, s, dth, ddth: (5, W) cos/sin of the absolute angles, their rates [rad/s] and
+    accelerations [rad/s^2].
+    """
+    ax = 0.0
+    ay = 0.0
+    for i in range(5):
+        b = pv[_OFF_MB + i]
+        w = dth[i, l] * dth[i, l]
+        dd = ddth[i, l]
+        ax += b * (-dd * c[i, l] + w * s[i, l])
+        ay += b * (-dd * s[i, l] - w * c[i, l])
+    return ax, ay + pv[_OFF_MTOT] * pv[_OFF_G]
 
 
 # ----------------------------------------------------------------------------- Python API

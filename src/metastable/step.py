@@ -16,6 +16,23 @@ Illinois regula falsi on the RK4 step length from the last step, to ~1e-14 s, an
 re-evaluated at the switch instant. Stance-foot friction (validity condition 1) is checked at the
 start of every integrator step (1 ms by default; SPEC.md notes violations lasting 3-4 ms).
 
+Kernels, split the way the hybrid model is:
+
+- impact (eqs. 3-4, validity conditions 2-4 and the posture at the impact): :func:`_impact`;
+- swing integration (eqs. 1-2 under the controller of eqs. 6-13): :func:`_rk4_stages` after the
+  shared dynamics and the controller of :func:`_run_lanes`;
+- switch and guard location (eq. 13's theta_1 = pi, the swing-foot height): :func:`_locate`;
+- checks during the swing (validity conditions 1, 5, 6, posture, time limit):
+  :func:`_stance_friction`, :func:`_contacts`, :func:`_posture_code`, :func:`_take_step`, and the
+  end of the step at the impact, :func:`_end_at_impact`;
+- recording of the swing phase: :func:`_record_sample`, :func:`_record_impact`.
+
+:func:`_run_lanes` drives them for a range of steps, integrating up to :data:`LANES` walkers in
+lockstep (see the lane kernels of :mod:`metastable.model`): a lane whose step ends takes the next
+step of the range. Every walker goes through exactly the arithmetic it would alone, so the results
+do not depend on the lanes, the batch or the thread count, bit for bit
+(tests/test_step_kernels.py checks them against the kernel before this structure).
+
 Failure reasons (validity conditions of SPEC.md section 5), codes index :data:`FAILURE_REASONS`.
 """
 
@@ -23,14 +40,15 @@ from __future__ import annotations
 
 import dataclasses
 import math
+from collections import namedtuple
 
 import numba as nb
 import numpy as np
 
 from .config import DEFAULT_CONFIG, ModelConfig
-from .control import GAINS, REFERENCES_RAD, control_law, in_phase_one, validate_controller
-from .model import (P_FOOT2, P_HIP, abs_to_q, point_position, accel_abs, accel_trig_row, impact_abs, model_arrays, q_to_abs, relabel_abs,
-                    stance_force, stance_force_trig, torque_to_abs, trig5, _OFF_PTS)
+from .control import GAINS, REFERENCES_RAD, control_lanes, in_phase_one, sliding_work, validate_controller
+from .model import (P_FOOT2, P_HIP, abs_to_q, accel_lanes, dynamics_lanes, impact_abs_into, model_arrays, point_position,
+                    point_position_lane, q_to_abs, relabel_abs, stance_force_lane, torque_to_abs_lane, trig_lanes)
 
 FAILURE_REASONS = (
     "ok",
@@ -51,47 +69,87 @@ FAILURE_REASONS = (
 OK, STANCE_SLIP, STANCE_LIFTOFF, IMPACT_FRICTION, NO_LIFTOFF, SWING_FOOT_BEHIND, BODY_CONTACT, \
     SCUFFING, TIMEOUT, NON_FINITE, KNEE_HYPEREXTENSION, HIP_RANGE, TORSO_FALL, HIP_LOW = range(len(FAILURE_REASONS))
 POSTURE_REASONS = ("knee_hyperextension", "hip_range", "torso_fall", "hip_low")
-FAILURE_CODES = {name: code for code, name in enumerate(FAILURE_REASONS)}
 
-_N_OPTS = 15
-_SCUFF_TOL = 1e-12  # m: the lifting foot starts exactly on the ground line
+_SCUFF_TOL = 1e-12    # m: the lifting foot starts exactly on the ground line
+_SAMPLE_TOL = 1e-13   # s: a control sample is reached at t >= next_sample - _SAMPLE_TOL
+_SWITCH, _GUARD = 0, 1  # event functions of _locate
+_RUNNING = -1         # lane status while its step is under way (else the step's failure code)
+_IMPACT = -2          # the swing foot crossed the front ground in this integrator step
+
+LANES = 8
+"""Walkers integrated in lockstep by one thread of :func:`step_batch`."""
+
+StepOptions = namedtuple("StepOptions", [
+    "mu",                # friction coefficient (stance foot and impact impulse)
+    "torque_limit",      # N m
+    "control_dt",        # s, controller sampling period
+    "substeps",          # int, RK4 steps per control period
+    "max_step_time",     # s
+    "phase_rule",        # int, 0 = "walking", 1 = "literal" (eq. 13)
+    "saturate",          # bool, clip the torques
+    "impact_next",       # bool, impact checks on the next step's ground instead of the struck one
+    "check_friction",    # bool, validity condition 1 during the swing
+    "implicit_dt",       # s, hold period of the implicit sliding law (0 = explicit)
+    "knee_limit",        # rad, knee hyperextension limit
+    "hip_min",           # rad, relative hip angle range
+    "hip_max",           # rad
+    "torso_limit",       # rad, |q5| limit
+    "hip_min_height",    # m, 0 = unchecked
+])
+"""Options of the step kernels, typed (float, int and bool fields), from :func:`step_options`."""
 
 
-def _opts(config: ModelConfig) -> np.ndarray:
-    return np.array([
-        config.mu, config.torque_limit, config.control_dt, float(config.substeps),
-        config.max_step_time, 0.0 if config.phase_rule == "walking" else 1.0,
-        1.0 if config.saturation == "clip" else 0.0, 0.0 if config.impact_ground == "struck" else 1.0,
-        1.0 if config.friction_check == "dense" else 0.0,
-        config.control_dt if config.sliding_law == "implicit" else 0.0,
-        math.radians(config.knee_hyperextension_deg), math.radians(config.hip_range_deg[0]),
-        math.radians(config.hip_range_deg[1]), math.radians(config.torso_limit_deg), config.hip_min_height_m,
-    ])
+def step_options(config: ModelConfig) -> StepOptions:
+    """The :class:`StepOptions` of a model configuration (angles in radians)."""
+    return StepOptions(
+        mu=float(config.mu), torque_limit=float(config.torque_limit), control_dt=float(config.control_dt),
+        substeps=int(config.substeps), max_step_time=float(config.max_step_time),
+        phase_rule=0 if config.phase_rule == "walking" else 1, saturate=config.saturation == "clip",
+        impact_next=config.impact_ground != "struck", check_friction=config.friction_check == "dense",
+        implicit_dt=float(config.control_dt) if config.sliding_law == "implicit" else 0.0,
+        knee_limit=math.radians(config.knee_hyperextension_deg), hip_min=math.radians(config.hip_range_deg[0]),
+        hip_max=math.radians(config.hip_range_deg[1]), torso_limit=math.radians(config.torso_limit_deg),
+        hip_min_height=float(config.hip_min_height_m))
+
+
+Lanes = namedtuple("Lanes", [
+    # each lane's walker: absolute angles [rad] and rates [rad/s] (5, W), their cos/sin,
+    # the held torques u (4, W) [N m] and tau_abs (5, W) [N m]
+    "th", "dth", "c", "s", "u", "tau",
+    # RK4: stage states and their cos/sin (scratch), stage rates v1..v3 and accelerations a0..a3
+    # (a0 at the start of the step), the end state and its cos/sin
+    "tmp_th", "tmp_c", "tmp_s", "v1", "v2", "v3", "a0", "a1", "a2", "a3", "new_th", "new_dth", "new_c", "new_s",
+    # dynamics (5, 5, W) lower triangles of D_abs and its Cholesky factor, h_abs (5, W)
+    "D", "L", "h",
+    # per lane (W,): time in the swing [s], step length of the current integrator step [s], next
+    # control sample [s] and its index, reference set 1 in force, controller index, step index
+    # in the batch, ground (sin, cos) in front and behind, controller due, status
+    "t", "hs", "next_sample", "sample", "phase1", "z", "job", "sf", "cf", "sb", "cb", "need_control", "status",
+    # lanes due for a control update (W,), the sliding laws' work arrays; scratch for one walker:
+    # rows of five (12, 5), of two (2, 2), the impact's 9x9 system and right-hand side, a 5x5
+    # matrix, a post-impact state (10)
+    "due", "sliding", "w5", "w2", "A9", "r9", "D55", "post10",
+])
+"""Work arrays of :func:`_run_lanes` for W lanes (struct of arrays, lane index last)."""
 
 
 @nb.njit(cache=True)
-def _posture_code(th, opts, pv, sf, cf, sb, cb):
-    """Posture and joint-range validity (issue V) of the configuration with absolute angles th.
+def _new_lanes(W):
+    """Zeroed :class:`Lanes` for W lanes."""
+    f = np.zeros
+    return Lanes(f((5, W)), f((5, W)), f((5, W)), f((5, W)), f((4, W)), f((5, W)),
+                 f((5, W)), f((5, W)), f((5, W)), f((5, W)), f((5, W)), f((5, W)), f((5, W)), f((5, W)),
+                 f((5, W)), f((5, W)), f((5, W)), f((5, W)), f((5, W)), f((5, W)),
+                 f((5, 5, W)), f((5, 5, W)), f((5, W)),
+                 f(W), f(W), f(W), np.zeros(W, np.int64), np.zeros(W, np.bool_), np.zeros(W, np.int64),
+                 np.zeros(W, np.int64), f(W), f(W), f(W), f(W), np.zeros(W, np.bool_), np.zeros(W, np.int64),
+                 np.zeros(W, np.int64), sliding_work(4 * W), f((12, 5)), f((2, 2)), f((9, 9)), f(9), f((5, 5)),
+                 f(10))
 
-    Returns 0 when valid, else KNEE_HYPEREXTENSION, HIP_RANGE, TORSO_FALL or HIP_LOW. Thresholds
-    come from opts[10:15] (radians, metres): knee limit, hip range low/high, torso limit, minimum
-    hip height (0 = unchecked).
-    """
-    knee_lim = opts[10]
-    # q3 = theta_t1 - theta_1 (stance knee), q4 = theta_t2 - theta_2 (swing knee)
-    if th[0] - th[1] > knee_lim or th[4] - th[3] > knee_lim:
-        return KNEE_HYPEREXTENSION
-    q1 = th[1] - th[2]
-    q2 = th[3] - th[2]
-    if q1 < opts[11] or q1 > opts[12] or q2 < opts[11] or q2 > opts[12]:
-        return HIP_RANGE
-    if abs(th[2]) > opts[13]:
-        return TORSO_FALL
-    if opts[14] > 0.0:
-        px, py = point_position(th, pv, P_HIP)
-        if _ground_height(px, py, sf, cf, sb, cb) < opts[14]:
-            return HIP_LOW
-    return 0
+
+Recorder = namedtuple("Recorder", ["t", "x", "ddq", "u", "grf"])
+"""Swing-phase samples: t (n,) [s from the impact], x (n, 10) state, ddq (n, 5) [rad/s^2],
+u (n, 4) [N m], grf (n, 2) stance-foot force (world x, y) [N]; zero rows = not recorded."""
 
 
 def record_capacity(config: ModelConfig) -> int:
@@ -99,64 +157,214 @@ def record_capacity(config: ModelConfig) -> int:
     return int(config.max_step_time / (config.control_dt / config.substeps)) + 64
 
 
-@nb.njit(cache=True)
-def _rk4(th, dth, c0, s0, tau, hs, pv, D, L, hb, k, tmp_th, tmp_dth, tmp_c, tmp_s, out_th, out_dth, out_c, out_s):
-    """One classic RK4 step of length hs with generalised forces tau held.
-
-    c0, s0: cos/sin of th (reused from the previous step). k: (4, 10) stage rates; k[0] holds the
-    rates at the start. out_c, out_s receive cos/sin of the new angles.
-    """
-    accel_trig_row(c0, s0, dth, tau, pv, D, L, hb, k, 0, 5)
-    for i in range(5):
-        k[0, i] = dth[i]
-    for stage in range(1, 4):
-        c = 0.5 * hs if stage < 3 else hs
-        for i in range(5):
-            tmp_th[i] = th[i] + c * k[stage - 1, i]
-            tmp_dth[i] = dth[i] + c * k[stage - 1, 5 + i]
-        trig5(tmp_th, tmp_c, tmp_s)
-        accel_trig_row(tmp_c, tmp_s, tmp_dth, tau, pv, D, L, hb, k, stage, 5)
-        for i in range(5):
-            k[stage, i] = tmp_dth[i]
-    h6 = hs / 6.0
-    for i in range(5):
-        out_th[i] = th[i] + h6 * (k[0, i] + 2.0 * k[1, i] + 2.0 * k[2, i] + k[3, i])
-        out_dth[i] = dth[i] + h6 * (k[0, 5 + i] + 2.0 * k[1, 5 + i] + 2.0 * k[2, 5 + i] + k[3, 5 + i])
-    trig5(out_th, out_c, out_s)
-
+# ----------------------------------------------------------------------------- checks
 
 @nb.njit(cache=True, inline="always")
 def _ground_height(px, py, sf, cf, sb, cb):
-    """Height of point (px, py) above the piecewise ground (front slope sf/cf, behind sb/cb)."""
+    """Height [m] of point (px, py) above the piecewise ground: along the normal (-sin, cos) of the
+    line of slope (sf, cf) = (sin, cos) gamma in front of the stance foot (px >= 0), of the line
+    walked on before (sb, cb) behind it (SPEC.md section 3)."""
     if px >= 0.0:
         return -sf * px + cf * py
     return -sb * px + cb * py
 
 
-@nb.njit(cache=True)
-def _event_value(kind, th, pv, sf, cf):
-    """kind 0: theta_1 - pi (reference switch); kind 1: swing-foot height above the front ground."""
-    if kind == 0:
-        return th[1] - math.pi
-    x = 0.0
-    y = 0.0
+@nb.njit(cache=True, inline="always")
+def _posture_code(th, c, s, l, opts, pv, sf, cf, sb, cb):
+    """Posture and joint-range validity (issue V) of lane l's configuration.
+
+    Parameters
+    ----------
+    th, c, s : (5, W) absolute link angles [rad] and their cos/sin.
+    opts : StepOptions (knee_limit, hip_min, hip_max, torso_limit [rad], hip_min_height [m],
+        0 = unchecked).
+    sf, cf, sb, cb : the ground in front of and behind the stance foot (:func:`_ground_height`).
+
+    Returns 0 when valid, else KNEE_HYPEREXTENSION (q3 or q4 > knee_limit), HIP_RANGE (q1 or q2
+    outside [hip_min, hip_max]), TORSO_FALL (|q5| > torso_limit) or HIP_LOW.
+    """
+    knee_lim = opts.knee_limit
+    # q3 = theta_t1 - theta_1 (stance knee), q4 = theta_t2 - theta_2 (swing knee)
+    if th[0, l] - th[1, l] > knee_lim or th[4, l] - th[3, l] > knee_lim:
+        return KNEE_HYPEREXTENSION
+    q1 = th[1, l] - th[2, l]
+    q2 = th[3, l] - th[2, l]
+    if q1 < opts.hip_min or q1 > opts.hip_max or q2 < opts.hip_min or q2 > opts.hip_max:
+        return HIP_RANGE
+    if abs(th[2, l]) > opts.torso_limit:
+        return TORSO_FALL
+    if opts.hip_min_height > 0.0:
+        px, py = point_position_lane(c, s, l, pv, P_HIP)
+        if _ground_height(px, py, sf, cf, sb, cb) < opts.hip_min_height:
+            return HIP_LOW
+    return 0
+
+
+@nb.njit(cache=True, inline="always")
+def _stance_friction(w, l, pv, opts):
+    """Validity condition 1 at the start of lane l's integrator step (eq. 5, SPEC.md section 5).
+
+    The stance-foot force F = M_tot (p_com'' + g y) from the state and the accelerations a0 at the
+    start of the step, resolved on the front ground: F_n = n.F, F_t = t.F. Returns (code, F_x, F_y)
+    [N], code STANCE_LIFTOFF when F_n <= 0, STANCE_SLIP when |F_t| >= mu F_n, else OK (also when
+    the check is off).
+    """
+    grf_x, grf_y = stance_force_lane(w.c, w.s, w.dth, w.a0, l, pv)
+    sf = w.sf[l]
+    cf = w.cf[l]
+    f_n = -sf * grf_x + cf * grf_y
+    f_t = cf * grf_x + sf * grf_y
+    if opts.check_friction:
+        if not f_n > 0.0:
+            return STANCE_LIFTOFF, grf_x, grf_y
+        if not abs(f_t) < opts.mu * f_n:
+            return STANCE_SLIP, grf_x, grf_y
+    return OK, grf_x, grf_y
+
+
+# ----------------------------------------------------------------------------- impact
+
+@nb.njit(cache=True, _nrt=False)
+def _impact(x_pre, slope, pv, opts, w, l, post):
+    """Impact of the pre-impact state x_pre and relabelling (eqs. 3-4), into lane l.
+
+    Parameters
+    ----------
+    x_pre : (10,) pre-impact state [q1..q5 rad, dq1..dq5 rad/s].
+    slope : ground slope gamma of the coming step [rad].
+    w : Lanes; on success lane l holds the post-impact, relabelled state (angles, rates, cos/sin)
+        and the grounds: in front (sf, cf) = (sin, cos) gamma, behind the line through both feet of
+        x_pre.
+    post : (10,) out, the post-impact state in q coordinates (NaN unless the impact is valid).
+
+    Returns the failure code: NON_FINITE, SWING_FOOT_BEHIND (validity condition 4), a posture code
+    at the impact (both feet on the struck ground), IMPACT_FRICTION (condition 2: the impulse
+    outside the friction cone of the ground of ``impact_ground``), NO_LIFTOFF (condition 3), or OK.
+    The rigid impact itself is :func:`metastable.model.impact_abs` (SPEC.md section 4).
+    """
+    for i in range(10):
+        post[i] = np.nan
+    for i in range(10):
+        if not math.isfinite(x_pre[i]):
+            return NON_FINITE
+    th = w.w5[0]
+    dth = w.w5[1]
+    q_to_abs(x_pre[:5], th)
+    q_to_abs(x_pre[5:], dth)
+    fx, fy = point_position(th, pv, P_FOOT2)
+    if not fx > 0.0:
+        return SWING_FOOT_BEHIND
+    slope_struck = math.atan2(fy, fx)
+    # posture at the impact (both feet on the struck ground line)
     for i in range(5):
-        a = pv[_OFF_PTS + 5 * P_FOOT2 + i]
-        x -= a * math.sin(th[i])
-        y += a * math.cos(th[i])
+        w.th[i, l] = th[i]
+    trig_lanes(w.th, w.c, w.s, l, l + 1)
+    ss = math.sin(slope_struck)
+    cs = math.cos(slope_struck)
+    code = _posture_code(w.th, w.c, w.s, l, opts, pv, ss, cs, ss, cs)
+    if code != 0:
+        return code
+    g_imp = slope if opts.impact_next else slope_struck
+    dth_plus = w.w5[2]
+    fv = w.w2[0]
+    imp = w.w2[1]
+    impact_abs_into(th, dth, pv, w.A9, w.r9, w.D55, w.w5[3], w.w5[4], w.w5[5], dth_plus, fv, imp)
+    i_n = -math.sin(g_imp) * imp[0] + math.cos(g_imp) * imp[1]
+    i_t = math.cos(g_imp) * imp[0] + math.sin(g_imp) * imp[1]
+    if not (i_n > 0.0 and abs(i_t) < opts.mu * i_n):
+        return IMPACT_FRICTION
+    v_n = -math.sin(slope_struck) * fv[0] + math.cos(slope_struck) * fv[1]
+    if not v_n > 0.0:
+        return NO_LIFTOFF
+    # relabel (eq. 4)
+    th_m = w.w5[6]
+    for i in range(5):
+        th_m[i] = th[i]
+    relabel_abs(th_m, th)
+    relabel_abs(dth_plus, dth)
+    q = w.w5[7]
+    abs_to_q(th, q)
+    for i in range(5):
+        post[i] = q[i]
+    abs_to_q(dth, q)
+    for i in range(5):
+        post[5 + i] = q[i]
+    for i in range(10):
+        if not math.isfinite(post[i]):
+            return NON_FINITE
+    for i in range(5):
+        w.th[i, l] = th[i]
+        w.dth[i, l] = dth[i]
+    trig_lanes(w.th, w.c, w.s, l, l + 1)
+    w.sf[l] = math.sin(slope)
+    w.cf[l] = math.cos(slope)
+    w.sb[l] = ss
+    w.cb[l] = cs
+    return OK
+
+
+# ----------------------------------------------------------------------------- swing integration
+
+@nb.njit(cache=True, inline="always")
+def _rk4_stage(w, pv, v_prev, a_prev, half, v_out, a_out, l0, l1):
+    """One RK4 stage from the previous stage's rates (v_prev, a_prev): the stage state
+    (th + c v_prev, dth + c a_prev), c = hs/2 (``half``) or hs, and its accelerations (eq. 1)."""
+    for i in range(5):
+        for l in range(l0, l1):
+            c = 0.5 * w.hs[l] if half else w.hs[l]
+            w.tmp_th[i, l] = w.th[i, l] + c * v_prev[i, l]
+            v_out[i, l] = w.dth[i, l] + c * a_prev[i, l]
+    trig_lanes(w.tmp_th, w.tmp_c, w.tmp_s, l0, l1)
+    dynamics_lanes(w.tmp_c, w.tmp_s, v_out, pv, w.D, w.h, l0, l1)
+    accel_lanes(w.D, w.L, w.h, w.tau, a_out, l0, l1)
+
+
+@nb.njit(cache=True, _nrt=False)
+def _rk4_stages(w, pv, l0, l1):
+    """Classic RK4 step of the single-support dynamics x' = f(x) + g(x) u (eq. 2), torques held.
+
+    For lanes l0..l1-1, from (w.th, w.dth) over w.hs [s] with w.tau held and the accelerations at
+    the start already in w.a0: stages 2-4 and the end state (w.new_th, w.new_dth [rad, rad/s] and
+    its cos/sin). Stage 1 is not recomputed, so the event location reuses it.
+    """
+    _rk4_stage(w, pv, w.dth, w.a0, True, w.v1, w.a1, l0, l1)
+    _rk4_stage(w, pv, w.v1, w.a1, True, w.v2, w.a2, l0, l1)
+    _rk4_stage(w, pv, w.v2, w.a2, False, w.v3, w.a3, l0, l1)
+    for i in range(5):
+        for l in range(l0, l1):
+            h6 = w.hs[l] / 6.0
+            w.new_th[i, l] = w.th[i, l] + h6 * (w.dth[i, l] + 2.0 * w.v1[i, l] + 2.0 * w.v2[i, l] + w.v3[i, l])
+            w.new_dth[i, l] = w.dth[i, l] + h6 * (w.a0[i, l] + 2.0 * w.a1[i, l] + 2.0 * w.a2[i, l] + w.a3[i, l])
+    trig_lanes(w.new_th, w.new_c, w.new_s, l0, l1)
+
+
+# ----------------------------------------------------------------------------- event location
+
+@nb.njit(cache=True, inline="always")
+def _event_value(kind, th, c, s, l, pv, sf, cf):
+    """Event functions of lane l: _SWITCH, theta_1 - pi [rad] (the reference switch of eq. 13);
+    _GUARD, the swing-foot height above the front ground [m] (the impact guard)."""
+    if kind == _SWITCH:
+        return th[1, l] - math.pi
+    x, y = point_position_lane(c, s, l, pv, P_FOOT2)
     return -sf * x + cf * y
 
 
-@nb.njit(cache=True)
-def _locate(kind, th, dth, c0, s0, tau, hs, pv, sf, cf, D, L, hb, k, tmp_th, tmp_dth, tmp_c, tmp_s,
-            out_th, out_dth, out_c, out_s):
-    """Find s in (0, hs] where the event function crosses zero along the RK4 step from (th, dth);
-    leaves the state at the crossing (on the far side) in out_*. Returns s."""
+@nb.njit(cache=True, _nrt=False)
+def _locate(kind, w, l, pv):
+    """The instant s in (0, hs] of lane l's integrator step at which event ``kind`` crosses zero.
+
+    Illinois regula falsi on the RK4 step length, to 1e-14 s, from the step of full length hs
+    already in w.new_*; leaves in w.new_* the state at the crossing (on the far side) and in
+    w.hs[l] its step length s [s], which it returns.
+    """
+    sf = w.sf[l]
+    cf = w.cf[l]
     a = 0.0
-    fa = _event_value(kind, th, pv, sf, cf)
-    b = hs
-    _rk4(th, dth, c0, s0, tau, b, pv, D, L, hb, k, tmp_th, tmp_dth, tmp_c, tmp_s, out_th, out_dth, out_c, out_s)
-    fb = _event_value(kind, out_th, pv, sf, cf)
+    fa = _event_value(kind, w.th, w.c, w.s, l, pv, sf, cf)
+    b = w.hs[l]
+    fb = _event_value(kind, w.new_th, w.new_c, w.new_s, l, pv, sf, cf)
+    at = b      # the step length of the state held in w.new_*
     side = 0
     for _ in range(200):
         if fb == fa:
@@ -164,8 +372,10 @@ def _locate(kind, th, dth, c0, s0, tau, hs, pv, sf, cf, D, L, hb, k, tmp_th, tmp
         c = (a * fb - b * fa) / (fb - fa)
         if not (c > a and c < b):
             c = 0.5 * (a + b)
-        _rk4(th, dth, c0, s0, tau, c, pv, D, L, hb, k, tmp_th, tmp_dth, tmp_c, tmp_s, out_th, out_dth, out_c, out_s)
-        fc = _event_value(kind, out_th, pv, sf, cf)
+        w.hs[l] = c
+        _rk4_stages(w, pv, l, l + 1)
+        at = c
+        fc = _event_value(kind, w.new_th, w.new_c, w.new_s, l, pv, sf, cf)
         if fc == 0.0:
             a = c
             b = c
@@ -184,242 +394,337 @@ def _locate(kind, th, dth, c0, s0, tau, hs, pv, sf, cf, D, L, hb, k, tmp_th, tmp
             side = 1
         if b - a < 1e-14:
             break
-    _rk4(th, dth, c0, s0, tau, b, pv, D, L, hb, k, tmp_th, tmp_dth, tmp_c, tmp_s, out_th, out_dth, out_c, out_s)
+    w.hs[l] = b
+    if at != b:
+        _rk4_stages(w, pv, l, l + 1)
     return b
 
 
-@nb.njit(cache=True)
-def step_core(x_pre, slope, z, pv, opts, refs, gains, out_next, out_post,
-              rec_t, rec_x, rec_ddq, rec_u, rec_grf, record):
-    """Numba kernel of one step. Returns (code, duration_s, step_length_m, n_recorded).
+# ----------------------------------------------------------------------------- recording
 
-    x_pre: pre-impact state (10, q coordinates). slope: ground slope of the step [rad].
-    z: controller index 0 or 1. On success out_next holds the next pre-impact state and out_post
-    the post-impact (relabelled) state; both are NaN-filled on failure before the swing phase.
-    """
-    mu = opts[0]
-    torque_limit = opts[1]
-    control_dt = opts[2]
-    substeps = int(opts[3])
-    max_time = opts[4]
-    rule = int(opts[5])
-    saturate = opts[6] > 0.5
-    impact_next = opts[7] > 0.5
-    check_friction = opts[8] > 0.5
-    implicit_dt = opts[9]
-    hsub = control_dt / substeps
-    for i in range(10):
-        out_next[i] = np.nan
-        out_post[i] = np.nan
-    for i in range(10):
-        if not math.isfinite(x_pre[i]):
-            return NON_FINITE, 0.0, 0.0, 0
-
-    th = np.empty(5)
-    dth = np.empty(5)
-    q = np.empty(5)
-    q_to_abs(x_pre[:5], th)
-    q_to_abs(x_pre[5:], dth)
-
-    # ---- impact (validity conditions 2, 3, 4)
-    fx = 0.0
-    fy = 0.0
+@nb.njit(cache=True, _nrt=False)
+def _record_sample(rec, n, t, w, l, grf_x, grf_y):
+    """Row n of the recording: lane l's state, accelerations a0 and torques at time t [s] and the
+    stance-foot force (grf_x, grf_y) [N]. Returns the next row (rows beyond the capacity are
+    dropped)."""
+    if n >= rec.t.shape[0]:
+        return n
+    rec.t[n] = t
+    q = w.w5[8]
+    th = w.w5[9]
     for i in range(5):
-        a = pv[_OFF_PTS + 5 * P_FOOT2 + i]
-        fx -= a * math.sin(th[i])
-        fy += a * math.cos(th[i])
-    if not fx > 0.0:
-        return SWING_FOOT_BEHIND, 0.0, 0.0, 0
-    slope_struck = math.atan2(fy, fx)
-    # posture at the impact (both feet on the struck ground line)
-    code = _posture_code(th, opts, pv, math.sin(slope_struck), math.cos(slope_struck),
-                         math.sin(slope_struck), math.cos(slope_struck))
-    if code != 0:
-        return code, 0.0, 0.0, 0
-    g_imp = slope if impact_next else slope_struck
-    dth_plus = np.empty(5)
-    fv = np.empty(2)
-    imp = np.empty(2)
-    impact_abs(th, dth, pv, dth_plus, fv, imp)
-    i_n = -math.sin(g_imp) * imp[0] + math.cos(g_imp) * imp[1]
-    i_t = math.cos(g_imp) * imp[0] + math.sin(g_imp) * imp[1]
-    if not (i_n > 0.0 and abs(i_t) < mu * i_n):
-        return IMPACT_FRICTION, 0.0, 0.0, 0
-    v_n = -math.sin(slope_struck) * fv[0] + math.cos(slope_struck) * fv[1]
-    if not v_n > 0.0:
-        return NO_LIFTOFF, 0.0, 0.0, 0
-
-    # ---- relabel (eq. 4)
-    th_m = th.copy()
-    relabel_abs(th_m, th)
-    relabel_abs(dth_plus, dth)
+        th[i] = w.th[i, l]
     abs_to_q(th, q)
     for i in range(5):
-        out_post[i] = q[i]
-    abs_to_q(dth, q)
+        rec.x[n, i] = q[i]
+        th[i] = w.dth[i, l]
+    abs_to_q(th, q)
     for i in range(5):
-        out_post[5 + i] = q[i]
+        rec.x[n, 5 + i] = q[i]
+        th[i] = w.a0[i, l]
+    abs_to_q(th, q)
+    for i in range(5):
+        rec.ddq[n, i] = q[i]
+    for i in range(4):
+        rec.u[n, i] = w.u[i, l]
+    rec.grf[n, 0] = grf_x
+    rec.grf[n, 1] = grf_y
+    return n + 1
+
+
+@nb.njit(cache=True, _nrt=False)
+def _record_impact(rec, n, t_imp, x_next, w, l, pv):
+    """Last row of the recording: the pre-impact state x_next at t_imp [s], its accelerations
+    under the held torques and the stance-foot force there. Returns the next row."""
+    if n >= rec.t.shape[0]:
+        return n
+    rec.t[n] = t_imp
     for i in range(10):
-        if not math.isfinite(out_post[i]):
-            return NON_FINITE, 0.0, 0.0, 0
+        rec.x[n, i] = x_next[i]
+    # accelerations at the impact state under the held torques (lane l's RK4 scratch is free now;
+    # the same arithmetic as model.accel_abs and model.stance_force)
+    dynamics_lanes(w.new_c, w.new_s, w.new_dth, pv, w.D, w.h, l, l + 1)
+    accel_lanes(w.D, w.L, w.h, w.tau, w.a1, l, l + 1)
+    q = w.w5[8]
+    dd = w.w5[9]
+    for i in range(5):
+        dd[i] = w.a1[i, l]
+    abs_to_q(dd, q)
+    for i in range(5):
+        rec.ddq[n, i] = q[i]
+    for i in range(4):
+        rec.u[n, i] = w.u[i, l]
+    gx, gy = stance_force_lane(w.new_c, w.new_s, w.new_dth, w.a1, l, pv)
+    rec.grf[n, 0] = gx
+    rec.grf[n, 1] = gy
+    return n + 1
 
-    sf = math.sin(slope)
-    cf = math.cos(slope)
-    sb = math.sin(slope_struck)
-    cb = math.cos(slope_struck)
 
-    # ---- single support
-    D = np.empty((5, 5))
-    L = np.empty((5, 5))
-    hb = np.empty(5)
-    work = np.empty(64)
-    u = np.zeros(4)
-    tau = np.empty(5)
-    k = np.empty((4, 10))
-    tmp_th = np.empty(5)
-    tmp_dth = np.empty(5)
-    tmp_c = np.empty(5)
-    tmp_s = np.empty(5)
-    new_th = np.empty(5)
-    new_dth = np.empty(5)
-    cth = np.empty(5)
-    sth = np.empty(5)
-    new_c = np.empty(5)
-    new_s = np.empty(5)
-    trig5(th, cth, sth)
+# ----------------------------------------------------------------------------- one integrator step's checks
+#
+# The checks run for every lane after every integrator step. They call no compiled function that
+# takes arrays (numba would then count references to every array of the lanes at each call, which
+# costs more than the checks); the rare work (event location, the impact's end, recording) is
+# called from the driver, :func:`_run_lanes`.
+
+@nb.njit(cache=True, inline="always")
+def _contacts(w, l, pv):
+    """Ground contacts at the end of lane l's integrator step (validity conditions 5, 6, the guard).
+
+    Points in the order of POINT_NAMES. Returns (code, duration [s]): BODY_CONTACT when a knee,
+    the hip or the torso top is at or below the ground; SCUFFING when the swing foot is below the
+    ground behind the stance foot, or crosses the front ground while already on or below it at
+    the start of the step; _IMPACT when it crosses the front ground downwards (the step ends
+    there, :func:`_end_at_impact`); _RUNNING otherwise.
+    """
+    t = w.t[l]
+    hs = w.hs[l]
+    sf = w.sf[l]
+    cf = w.cf[l]
+    sb = w.sb[l]
+    cb = w.cb[l]
+    for pt in range(5):
+        px, py = point_position_lane(w.new_c, w.new_s, l, pv, pt)
+        hgt = _ground_height(px, py, sf, cf, sb, cb)
+        if pt == P_FOOT2:
+            if px > 0.0 and hgt <= 0.0:
+                if _event_value(_GUARD, w.th, w.c, w.s, l, pv, sf, cf) <= 0.0:
+                    return SCUFFING, t
+                return _IMPACT, t
+            if px <= 0.0 and hgt < -_SCUFF_TOL:
+                return SCUFFING, t + hs
+        elif hgt <= 0.0:
+            return BODY_CONTACT, t + hs
+    return _RUNNING, 0.0
+
+
+@nb.njit(cache=True, _nrt=False)
+def _end_at_impact(w, l, pv, opts, out_next, rec, n_rec):
+    """The end of lane l's step: the impact located in its integrator step (:func:`_locate`).
+
+    Writes the pre-impact state x[n+1] (q coordinates) to out_next (10,), checks it (NON_FINITE,
+    posture at the impact) and records it. Returns (code, duration [s], step length [m] between
+    the feet, n_rec); on a posture failure out_next is NaN again.
+    """
+    t_imp = w.t[l] + _locate(_GUARD, w, l, pv)
+    q = w.w5[8]
+    th = w.w5[9]
+    for i in range(5):
+        th[i] = w.new_th[i, l]
+    abs_to_q(th, q)
+    for i in range(5):
+        out_next[i] = q[i]
+        th[i] = w.new_dth[i, l]
+    abs_to_q(th, q)
+    for i in range(5):
+        out_next[5 + i] = q[i]
+    fx2, fy2 = point_position_lane(w.new_c, w.new_s, l, pv, P_FOOT2)
+    for i in range(10):
+        if not math.isfinite(out_next[i]):
+            return NON_FINITE, t_imp, 0.0, n_rec
+    code = _posture_code(w.new_th, w.new_c, w.new_s, l, opts, pv, w.sf[l], w.cf[l], w.sb[l], w.cb[l])
+    if code != 0:
+        for i in range(10):
+            out_next[i] = np.nan
+        return code, t_imp, 0.0, n_rec
+    if rec.t.shape[0] > 0:
+        n_rec = _record_impact(rec, n_rec, t_imp, out_next, w, l, pv)
+    return OK, t_imp, math.sqrt(fx2 * fx2 + fy2 * fy2), n_rec
+
+
+@nb.njit(cache=True, inline="always")
+def _take_step(w, l, pv, opts, switched):
+    """The end of lane l's integrator step when the swing goes on: the posture at its end, then the
+    step is taken (state, time), the time limit, and the next control update: at the reference
+    switch, or at the next control sample. Returns (code, duration [s]), code _RUNNING when the
+    swing goes on."""
+    t = w.t[l]
+    hs = w.hs[l]
+    code = _posture_code(w.new_th, w.new_c, w.new_s, l, opts, pv, w.sf[l], w.cf[l], w.sb[l], w.cb[l])
+    if code != 0:
+        return code, t + hs
+    for i in range(5):
+        w.th[i, l] = w.new_th[i, l]
+        w.dth[i, l] = w.new_dth[i, l]
+        w.c[i, l] = w.new_c[i, l]
+        w.s[i, l] = w.new_s[i, l]
+    t += hs
+    w.t[l] = t
+    if t > opts.max_step_time:
+        return TIMEOUT, t
+    if switched:
+        w.phase1[l] = not w.phase1[l]
+        w.need_control[l] = True
+    elif not t < w.next_sample[l] - _SAMPLE_TOL:
+        w.sample[l] += 1
+        w.next_sample[l] = (w.sample[l] + 1) * opts.control_dt
+        w.need_control[l] = True
+    return _RUNNING, 0.0
+
+
+# ----------------------------------------------------------------------------- the lockstep driver
+
+@nb.njit(cache=True, _nrt=False)
+def _start_lane(w, l, j, states, slopes, zs, pv, opts, out_next, post, codes, durations, lengths):
+    """Impact phase of step j into lane l. Returns True when its swing phase starts there; else
+    (the impact failed) the step's outputs are written."""
+    for i in range(10):
+        out_next[j, i] = np.nan
+    code = _impact(states[j], slopes[j], pv, opts, w, l, post[j] if post.shape[0] > 0 else w.post10)
+    if code != OK:
+        codes[j] = code
+        durations[j] = 0.0
+        lengths[j] = 0.0
+        return False
+    w.t[l] = 0.0
+    w.sample[l] = 0
+    w.next_sample[l] = opts.control_dt
+    w.phase1[l] = in_phase_one(w.th[1, l], opts.phase_rule)
+    w.z[l] = zs[j]
+    w.job[l] = j
+    w.need_control[l] = True
+    w.status[l] = _RUNNING
+    return True
+
+
+@nb.njit(cache=True, _nrt=False)
+def _move_lane(w, src, dst):
+    """Copy the walker of lane src into lane dst (the per-step scratch is not copied)."""
+    for i in range(5):
+        w.th[i, dst] = w.th[i, src]
+        w.dth[i, dst] = w.dth[i, src]
+        w.c[i, dst] = w.c[i, src]
+        w.s[i, dst] = w.s[i, src]
+        w.tau[i, dst] = w.tau[i, src]
+    for i in range(4):
+        w.u[i, dst] = w.u[i, src]
+    w.t[dst] = w.t[src]
+    w.next_sample[dst] = w.next_sample[src]
+    w.sample[dst] = w.sample[src]
+    w.phase1[dst] = w.phase1[src]
+    w.z[dst] = w.z[src]
+    w.job[dst] = w.job[src]
+    w.sf[dst] = w.sf[src]
+    w.cf[dst] = w.cf[src]
+    w.sb[dst] = w.sb[src]
+    w.cb[dst] = w.cb[src]
+    w.need_control[dst] = w.need_control[src]
+    w.status[dst] = w.status[src]
+
+
+@nb.njit(cache=True)
+def _run_lanes(states, slopes, zs, pv, opts, refs, gains, j0, j1, W, out_next, post, codes, durations, lengths,
+               rec):
+    """Steps j0..j1-1 of the batch, up to W walkers in lockstep. Returns the recorded rows.
+
+    Every iteration takes one integrator step in every lane: the dynamics at the lanes' states
+    (shared by the controller and RK4's first stage), the control updates due (eqs. 6-13, torques
+    held until the next sample or the reference switch), the RK4 step (:func:`_rk4_stages`), then
+    each lane's checks and events (:func:`_stance_friction`, :func:`_locate` at the reference
+    switch, :func:`_contacts`, :func:`_end_at_impact` or :func:`_take_step`). A lane whose step has ended takes the
+    next step of the range; when none is left, the last lane moves into it, so lanes 0..nl-1 are
+    always busy. ``rec`` records the swing phase when it has rows (then j1 = j0 + 1).
+    """
+    return _drive(_new_lanes(W), states, slopes, zs, pv, opts, refs, gains, j0, j1, W, out_next, post, codes,
+                  durations, lengths, rec)
+
+
+@nb.njit(cache=True, _nrt=False)
+def _drive(w, states, slopes, zs, pv, opts, refs, gains, j0, j1, W, out_next, post, codes, durations, lengths, rec):
+    """The loop of :func:`_run_lanes` on the lanes w (compiled without reference counting)."""
+    hsub = opts.control_dt / opts.substeps
     n_rec = 0
-    rec_cap = rec_t.shape[0]
-
-    t = 0.0
-    sample = 0
-    next_sample = control_dt
-    phase1 = in_phase_one(th[1], rule)
-    while True:
-        # control update (held until the next sample or the reference switch)
-        control_law(th, dth, cth, sth, z, phase1, refs, gains, torque_limit, saturate, implicit_dt, pv, D, L, hb,
-                    work, u)
-        torque_to_abs(u, tau)
-        switched = False
-        while t < next_sample - 1e-13:
+    nl = 0
+    nxt = j0
+    while nl < W and nxt < j1:
+        if _start_lane(w, nl, nxt, states, slopes, zs, pv, opts, out_next, post, codes, durations, lengths):
+            nl += 1
+        nxt += 1
+    while nl > 0:
+        # dynamics at the current states: for the controller and for RK4's first stage
+        dynamics_lanes(w.c, w.s, w.dth, pv, w.D, w.h, 0, nl)
+        m = 0
+        for l in range(nl):
+            if w.need_control[l]:
+                w.due[m] = l
+                m += 1
+        if m > 0:
+            control_lanes(w.th, w.dth, w.D, w.h, w.due, m, w.z, w.phase1, refs, gains, opts.torque_limit,
+                          opts.saturate, opts.implicit_dt, w.sliding, w.u)
+            for k in range(m):
+                l = w.due[k]
+                torque_to_abs_lane(w.u, w.tau, l)
+                w.need_control[l] = False
+                # a control sample already reached (a switch within _SAMPLE_TOL of it): the same
+                # torques again at that sample
+                while not w.t[l] < w.next_sample[l] - _SAMPLE_TOL:
+                    w.sample[l] += 1
+                    w.next_sample[l] = (w.sample[l] + 1) * opts.control_dt
+        for l in range(nl):
             for i in range(5):
-                if not (math.isfinite(th[i]) and math.isfinite(dth[i])):
-                    return NON_FINITE, t, 0.0, n_rec
-            hs = min(hsub, next_sample - t)
-            _rk4(th, dth, cth, sth, tau, hs, pv, D, L, hb, k, tmp_th, tmp_dth, tmp_c, tmp_s,
-                 new_th, new_dth, new_c, new_s)
-            # validity condition 1 at the start of the integrator step (k[0] holds the rates there)
-            grf_x, grf_y = stance_force_trig(cth, sth, dth, k, 0, 5, pv)
-            f_n = -sf * grf_x + cf * grf_y
-            f_t = cf * grf_x + sf * grf_y
-            if record and n_rec < rec_cap:
-                rec_t[n_rec] = t
-                abs_to_q(th, q)
-                for i in range(5):
-                    rec_x[n_rec, i] = q[i]
-                abs_to_q(dth, q)
-                for i in range(5):
-                    rec_x[n_rec, 5 + i] = q[i]
-                abs_to_q(k[0, 5:], q)
-                for i in range(5):
-                    rec_ddq[n_rec, i] = q[i]
-                for i in range(4):
-                    rec_u[n_rec, i] = u[i]
-                rec_grf[n_rec, 0] = grf_x
-                rec_grf[n_rec, 1] = grf_y
-                n_rec += 1
-            if check_friction:
-                if not f_n > 0.0:
-                    return STANCE_LIFTOFF, t, 0.0, n_rec
-                if not abs(f_t) < mu * f_n:
-                    return STANCE_SLIP, t, 0.0, n_rec
-            # reference switch inside this step: truncate the step at the switch instant
-            if in_phase_one(new_th[1], rule) != phase1:
-                hs = _locate(0, th, dth, cth, sth, tau, hs, pv, sf, cf, D, L, hb, k, tmp_th, tmp_dth, tmp_c, tmp_s,
-                             new_th, new_dth, new_c, new_s)
-                switched = True
-            # ground contact of the swing foot and of the body
-            for pt in range(5):
-                px = 0.0
-                py = 0.0
-                for i in range(5):
-                    a = pv[_OFF_PTS + 5 * pt + i]
-                    px -= a * new_s[i]
-                    py += a * new_c[i]
-                hgt = _ground_height(px, py, sf, cf, sb, cb)
-                if pt == P_FOOT2:
-                    if px > 0.0 and hgt <= 0.0:
-                        if _event_value(1, th, pv, sf, cf) <= 0.0:
-                            return SCUFFING, t, 0.0, n_rec
-                        s = _locate(1, th, dth, cth, sth, tau, hs, pv, sf, cf, D, L, hb, k, tmp_th, tmp_dth,
-                                    tmp_c, tmp_s, new_th, new_dth, new_c, new_s)
-                        t_imp = t + s
-                        abs_to_q(new_th, q)
-                        for i in range(5):
-                            out_next[i] = q[i]
-                        abs_to_q(new_dth, q)
-                        for i in range(5):
-                            out_next[5 + i] = q[i]
-                        fx2 = 0.0
-                        fy2 = 0.0
-                        for i in range(5):
-                            a = pv[_OFF_PTS + 5 * P_FOOT2 + i]
-                            fx2 -= a * math.sin(new_th[i])
-                            fy2 += a * math.cos(new_th[i])
-                        for i in range(10):
-                            if not math.isfinite(out_next[i]):
-                                return NON_FINITE, t_imp, 0.0, n_rec
-                        code = _posture_code(new_th, opts, pv, sf, cf, sb, cb)
-                        if code != 0:
-                            for i in range(10):
-                                out_next[i] = np.nan
-                            return code, t_imp, 0.0, n_rec
-                        if record and n_rec < rec_cap:
-                            rec_t[n_rec] = t_imp
-                            for i in range(10):
-                                rec_x[n_rec, i] = out_next[i]
-                            accel_abs(new_th, new_dth, tau, pv, D, L, hb, tmp_dth)
-                            abs_to_q(tmp_dth, q)
-                            for i in range(5):
-                                rec_ddq[n_rec, i] = q[i]
-                            for i in range(4):
-                                rec_u[n_rec, i] = u[i]
-                            gx, gy = stance_force(new_th, new_dth, tmp_dth, pv)
-                            rec_grf[n_rec, 0] = gx
-                            rec_grf[n_rec, 1] = gy
-                            n_rec += 1
-                        return OK, t_imp, math.sqrt(fx2 * fx2 + fy2 * fy2), n_rec
-                    if px <= 0.0 and hgt < -_SCUFF_TOL:
-                        return SCUFFING, t + hs, 0.0, n_rec
-                elif hgt <= 0.0:
-                    return BODY_CONTACT, t + hs, 0.0, n_rec
-            # posture and joint ranges, densely (at the end of every integrator step)
-            code = _posture_code(new_th, opts, pv, sf, cf, sb, cb)
-            if code != 0:
-                return code, t + hs, 0.0, n_rec
-            for i in range(5):
-                th[i] = new_th[i]
-                dth[i] = new_dth[i]
-                cth[i] = new_c[i]
-                sth[i] = new_s[i]
-            t += hs
-            if t > max_time:
-                return TIMEOUT, t, 0.0, n_rec
-            if switched:
-                phase1 = not phase1
-                break
-        if not switched:
-            sample += 1
-            next_sample = (sample + 1) * control_dt
+                if not (math.isfinite(w.th[i, l]) and math.isfinite(w.dth[i, l])):
+                    w.status[l] = NON_FINITE
+            w.hs[l] = min(hsub, w.next_sample[l] - w.t[l])
+        accel_lanes(w.D, w.L, w.h, w.tau, w.a0, 0, nl)
+        _rk4_stages(w, pv, 0, nl)
+        # each lane's checks and events, in the order of the hybrid model
+        for l in range(nl):
+            j = w.job[l]
+            code = w.status[l]                 # non-finite at the start of the step, or _RUNNING
+            dur = w.t[l]
+            length = 0.0
+            if code == _RUNNING:
+                # validity condition 1 at the start of the step (recorded there)
+                code, grf_x, grf_y = _stance_friction(w, l, pv, opts)
+                if rec.t.shape[0] > 0:
+                    n_rec = _record_sample(rec, n_rec, w.t[l], w, l, grf_x, grf_y)
+                if code == OK:
+                    # the reference switch inside the step: the step is truncated there
+                    switched = in_phase_one(w.new_th[1, l], opts.phase_rule) != w.phase1[l]
+                    if switched:
+                        _locate(_SWITCH, w, l, pv)
+                    code, dur = _contacts(w, l, pv)
+                    if code == _IMPACT:
+                        code, dur, length, n_rec = _end_at_impact(w, l, pv, opts, out_next[j], rec, n_rec)
+                    elif code == _RUNNING:
+                        code, dur = _take_step(w, l, pv, opts, switched)
+            if code != _RUNNING:
+                w.status[l] = code
+                codes[j] = code
+                durations[j] = dur
+                lengths[j] = length
+        # lanes whose step ended take the next step, or the last lane
+        l = 0
+        while l < nl:
+            if w.status[l] == _RUNNING:
+                l += 1
+                continue
+            started = False
+            while nxt < j1 and not started:
+                started = _start_lane(w, l, nxt, states, slopes, zs, pv, opts, out_next, post, codes, durations,
+                                      lengths)
+                nxt += 1
+            if not started:
+                nl -= 1
+                if l < nl:
+                    _move_lane(w, nl, l)
+    return n_rec
 
 
 @nb.njit(cache=True)
 def _posture_codes_kernel(states, opts, pv, out):
     th = np.empty(5)
+    w = np.empty((5, 1))
+    c = np.empty((5, 1))
+    s = np.empty((5, 1))
     for j in range(states.shape[0]):
         q_to_abs(states[j, :5], th)
         fx, fy = point_position(th, pv, P_FOOT2)
         g = math.atan2(fy, fx) if fx != 0.0 or fy != 0.0 else 0.0
-        out[j] = _posture_code(th, opts, pv, math.sin(g), math.cos(g), math.sin(g), math.cos(g))
+        for i in range(5):
+            w[i, 0] = th[i]
+        trig_lanes(w, c, s, 0, 1)
+        out[j] = _posture_code(w, c, s, 0, opts, pv, math.sin(g), math.cos(g), math.sin(g), math.cos(g))
 
 
 def posture_failures(states, config: ModelConfig = DEFAULT_CONFIG) -> np.ndarray:
@@ -430,25 +735,27 @@ def posture_failures(states, config: ModelConfig = DEFAULT_CONFIG) -> np.ndarray
     if X.ndim != 2 or X.shape[1] != 10:
         raise ValueError(f"states must have shape (K, 10), got {X.shape}")
     out = np.zeros(X.shape[0], np.int8)
-    _posture_codes_kernel(X, _opts(config), model_arrays(config), out)
+    _posture_codes_kernel(X, step_options(config), model_arrays(config), out)
     return out
 
 
+_NO_POST = np.empty((0, 10))
+_NO_RECORD = Recorder(np.empty(0), np.empty((0, 10)), np.empty((0, 5)), np.empty((0, 4)), np.empty((0, 2)))
+
+
 @nb.njit(cache=True, parallel=True)
-def _step_batch_kernel(states, slopes, zs, pv, opts, refs, gains, out_next, codes, durations, lengths):
+def _step_batch_kernel(states, slopes, zs, pv, opts, refs, gains, out_next, codes, durations, lengths, rec_none,
+                       post_none, threads):
+    """:func:`_run_lanes` over the batch, one contiguous range of steps per chunk, chunks over the threads."""
     n = states.shape[0]
-    for j in nb.prange(n):
-        post = np.empty(10)
-        dummy_t = np.empty(0)
-        dummy_x = np.empty((0, 10))
-        dummy_q = np.empty((0, 5))
-        dummy_u = np.empty((0, 4))
-        dummy_g = np.empty((0, 2))
-        code, dur, length, _ = step_core(states[j], slopes[j], zs[j], pv, opts, refs, gains, out_next[j], post,
-                                         dummy_t, dummy_x, dummy_q, dummy_u, dummy_g, False)
-        codes[j] = code
-        durations[j] = dur
-        lengths[j] = length
+    per_thread = (n + threads - 1) // threads
+    chunk = max(LANES, min(256, per_thread))
+    n_chunks = (n + chunk - 1) // chunk
+    for ci in nb.prange(n_chunks):
+        j0 = ci * chunk
+        j1 = min(n, j0 + chunk)
+        _run_lanes(states, slopes, zs, pv, opts, refs, gains, j0, j1, LANES, out_next, post_none, codes, durations,
+                   lengths, rec_none)
 
 
 @dataclasses.dataclass
@@ -523,23 +830,23 @@ def step(pre_impact_state, slope_rad, controller, config: ModelConfig = DEFAULT_
     s = validate_slope_rad(slope_rad)
     c = validate_controller(controller)
     pv = model_arrays(config)
-    nxt = np.empty(10)
-    post = np.empty(10)
+    nxt = np.empty((1, 10))
+    post = np.empty((1, 10))
+    codes = np.empty(1, np.int8)
+    durs = np.empty(1)
+    lengths = np.empty(1)
     cap = record_capacity(config) if trajectory else 0
-    rec_t = np.empty(cap)
-    rec_x = np.empty((cap, 10))
-    rec_ddq = np.empty((cap, 5))
-    rec_u = np.empty((cap, 4))
-    rec_grf = np.empty((cap, 2))
-    code, dur, length, n = step_core(x, s, c - 1, pv, _opts(config), REFERENCES_RAD, GAINS, nxt, post,
-                                     rec_t, rec_x, rec_ddq, rec_u, rec_grf, trajectory)
+    rec = Recorder(np.empty(cap), np.empty((cap, 10)), np.empty((cap, 5)), np.empty((cap, 4)), np.empty((cap, 2)))
+    n = _run_lanes(x[None], np.array([s]), np.array([c - 1], np.int64), pv, step_options(config), REFERENCES_RAD, GAINS,
+                   0, 1, 1, nxt, post, codes, durs, lengths, rec)
+    code, dur, length, nxt, post = int(codes[0]), float(durs[0]), float(lengths[0]), nxt[0], post[0]
     failed = code != OK
     res = StepResult(failed=failed, reason=None if not failed else FAILURE_REASONS[code],
                      next_state=None if failed else nxt, duration_s=dur,
                      step_length_m=length, post_impact_state=post if np.all(np.isfinite(post)) else None)
     if trajectory:
-        res.trajectory = {"t": rec_t[:n].copy(), "q": rec_x[:n, :5].copy(), "dq": rec_x[:n, 5:].copy(),
-                          "ddq": rec_ddq[:n].copy(), "u": rec_u[:n].copy(), "grf": rec_grf[:n].copy()}
+        res.trajectory = {"t": rec.t[:n].copy(), "q": rec.x[:n, :5].copy(), "dq": rec.x[:n, 5:].copy(),
+                          "ddq": rec.ddq[:n].copy(), "u": rec.u[:n].copy(), "grf": rec.grf[:n].copy()}
     return res
 
 
@@ -580,5 +887,6 @@ def step_batch(states, slopes_rad, controllers, config: ModelConfig = DEFAULT_CO
     codes = np.empty(K, dtype=np.int8)
     dur = np.empty(K)
     lengths = np.empty(K)
-    _step_batch_kernel(X, S, zs, model_arrays(config), _opts(config), REFERENCES_RAD, GAINS, nxt, codes, dur, lengths)
+    _step_batch_kernel(X, S, zs, model_arrays(config), step_options(config), REFERENCES_RAD, GAINS, nxt, codes, dur, lengths,
+                       _NO_RECORD, _NO_POST, nb.get_num_threads())
     return nxt, codes, dur, lengths
