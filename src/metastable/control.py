@@ -68,7 +68,7 @@ def in_phase_one(th1, phase_rule):
     return th1 <= math.pi
 
 
-SlidingWork = namedtuple("SlidingWork", ["e", "de", "tau", "k", "p", "a", "A", "c", "r", "done", "v"])
+SlidingWork = namedtuple("SlidingWork", ["e", "de", "tau", "k", "p", "a", "A", "c", "inv_p", "r", "special", "done", "v"])
 """Work arrays of :func:`sliding_laws`, one entry per sliding variable (float64, bool for done)."""
 
 
@@ -76,7 +76,7 @@ SlidingWork = namedtuple("SlidingWork", ["e", "de", "tau", "k", "p", "a", "A", "
 def sliding_work(n):
     """Work arrays for up to n sliding variables solved together by :func:`sliding_laws`."""
     return SlidingWork(np.zeros(n), np.zeros(n), np.zeros(n), np.zeros(n), np.zeros(n), np.zeros(n), np.zeros(n),
-                       np.zeros(n), np.zeros(n), np.zeros(n, np.bool_), np.zeros(n))
+                       np.zeros(n), np.zeros(n), np.zeros(n), np.zeros(n, np.bool_), np.zeros(n, np.bool_), np.zeros(n))
 
 
 @nb.njit(cache=True, inline="always")
@@ -131,7 +131,18 @@ def sliding_laws(w, n, implicit_dt):
             continue
         c = h * (1.0 + 0.5 * h / tau) * w.k[q]
         w.c[q] = c
-        w.r[q] = min(A / c, math.pow(A, w.p[q]))
+        inv_p = 1.0 / w.p[q]
+        special = abs(inv_p - 2.5) < 1e-15   # alpha = 0.7 (Table I): r^2.5 = r r sqrt(r), no pow()
+        w.inv_p[q] = inv_p
+        w.special[q] = special
+        # Newton starts from r = min(A / c, A^p). When r0 = A / c is below A^p by far more than
+        # the rounding of r0^2.5 and of pow (1e-12 relative; |p - 0.4| < 1e-16 moves A^p by
+        # < 3e-14 for 1e-100 < r0 < 1e100), the min is r0 and pow need not be evaluated.
+        r0 = A / c
+        if special and 1e-100 < r0 < 1e100 and r0 * r0 * math.sqrt(r0) < A * (1.0 - 1e-12):
+            w.r[q] = r0
+        else:
+            w.r[q] = min(r0, math.pow(A, w.p[q]))
     for _ in range(100):
         left = False
         for q in range(n):
@@ -139,8 +150,8 @@ def sliding_laws(w, n, implicit_dt):
                 continue
             r = w.r[q]
             c = w.c[q]
-            inv_p = 1.0 / w.p[q]
-            if abs(inv_p - 2.5) < 1e-15:   # alpha = 0.7 (Table I): r^2.5 = r r sqrt(r), no pow()
+            inv_p = w.inv_p[q]
+            if w.special[q]:
                 sr = math.sqrt(r)
                 rp = r * r * sr
                 drp = 2.5 * r * sr
@@ -170,8 +181,12 @@ def sliding_laws(w, n, implicit_dt):
 def sliding_law(e, de, tau, k, p, implicit_dt):
     """One sliding variable of :func:`sliding_laws`: v [rad/s^2] for error e [rad], its rate de
     [rad/s], tau [s], k and p = 2 alpha - 1 (eqs. 10-11; implicit when implicit_dt > 0 [s])."""
-    w = SlidingWork(np.array([e]), np.array([de]), np.array([tau]), np.array([k]), np.array([p]), np.zeros(1),
-                    np.zeros(1), np.zeros(1), np.zeros(1), np.zeros(1, np.bool_), np.zeros(1))
+    w = sliding_work(1)
+    w.e[0] = e
+    w.de[0] = de
+    w.tau[0] = tau
+    w.k[0] = k
+    w.p[0] = p
     sliding_laws(w, 1, implicit_dt)
     return w.v[0]
 

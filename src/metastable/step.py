@@ -76,7 +76,7 @@ _SWITCH, _GUARD = 0, 1  # event functions of _locate
 _RUNNING = -1         # lane status while its step is under way (else the step's failure code)
 _IMPACT = -2          # the swing foot crossed the front ground in this integrator step
 
-LANES = 8
+LANES = 16
 """Walkers integrated in lockstep by one thread of :func:`step_batch`."""
 
 StepOptions = namedtuple("StepOptions", [
@@ -749,7 +749,7 @@ def _step_batch_kernel(states, slopes, zs, pv, opts, refs, gains, out_next, code
     """:func:`_run_lanes` over the batch, one contiguous range of steps per chunk, chunks over the threads."""
     n = states.shape[0]
     per_thread = (n + threads - 1) // threads
-    chunk = max(LANES, min(256, per_thread))
+    chunk = max(LANES, min(1024, per_thread))
     n_chunks = (n + chunk - 1) // chunk
     for ci in nb.prange(n_chunks):
         j0 = ci * chunk
