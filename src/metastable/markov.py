@@ -58,7 +58,6 @@ from typing import Callable, Sequence
 import numba as nb
 import numpy as np
 import scipy.sparse as sp
-import scipy.sparse.csgraph as csgraph
 
 from . import terrain
 
@@ -323,8 +322,9 @@ def _fail_probs(fptr, fslope, fwt, weighted, p, out):
 
 
 @nb.njit(cache=True)
-def _reach_back(indptr, src, slope, wt, weighted, p, seeds_mask):
-    """Backward BFS from the seed states over edges with positive probability."""
+def _reach_back(indptr, src, edge_ok, seeds_mask):
+    """Backward BFS from the seed states over the predecessor lists ``src[indptr[k]:indptr[k + 1]]``
+    of every state k, using only the edges with ``edge_ok``; returns the states that reach a seed."""
     n = indptr.size - 1
     reach = seeds_mask.copy()
     queue = np.empty(n, np.int64)
@@ -339,7 +339,7 @@ def _reach_back(indptr, src, slope, wt, weighted, p, seeds_mask):
         head += 1
         for e in range(indptr[k], indptr[k + 1]):
             i = src[e]
-            if not reach[i] and p[slope[e]] > 0.0 and (not weighted or wt[e] > 0.0):
+            if not reach[i] and edge_ok[e]:
                 reach[i] = True
                 queue[tail] = i
                 tail += 1
@@ -386,8 +386,10 @@ class _Pattern:
         support = p > 0
         if self._support is None or not np.array_equal(support, self._support):
             self._support = support
-            self._reach = _reach_back(self.indptr, self.src, self.slope, self.wt, self.stochastic,
-                                      p, p_fail > 0)
+            edge_ok = p[self.slope] > 0.0
+            if self.stochastic:
+                edge_ok &= self.wt > 0.0
+            self._reach = _reaches((self.indptr, self.src, edge_ok), p_fail > 0)
         return self._reach
 
     def chain(self, p: np.ndarray) -> TransientChain:
@@ -452,26 +454,26 @@ def _full_matrix(ch: TransientChain) -> sp.csr_matrix:
 def can_reach_failure(Q, p_fail) -> np.ndarray:
     """Boolean (N,): whether the failure state can be reached (with positive probability) from each state.
 
-    Backward breadth-first search from the failure state over the edges of ``Q`` with positive
-    probability. If any state cannot reach failure, ``Q`` has a closed stochastic sub-block, its
-    spectral radius is exactly 1 and the system-wide MFPT is infinite.
+    Backward breadth-first search from the states with ``p_fail > 0`` over the edges of ``Q`` with
+    positive probability. If any state cannot reach failure, ``Q`` has a closed stochastic
+    sub-block, its spectral radius is exactly 1 and the system-wide MFPT is infinite.
     """
-    Q = sp.csr_matrix(Q)
-    n = Q.shape[0]
-    p_fail = np.asarray(p_fail, dtype=np.float64)
-    # reversed graph: edge k -> i whenever Q[i, k] > 0, plus failure (node n) -> i whenever p_i > 0
-    Qp = Q.copy()
-    Qp.data = (Qp.data > 0).astype(np.int8)
-    Qp.eliminate_zeros()
-    R = Qp.T.tocsr()
-    seeds = np.flatnonzero(p_fail > 0)
-    extra = sp.csr_matrix((np.ones(seeds.size, np.int8), seeds, [0, seeds.size]), shape=(1, n))
-    G = sp.vstack([sp.hstack([R, sp.csr_matrix((n, 1), dtype=np.int8)]),
-                   sp.hstack([extra, sp.csr_matrix((1, 1), dtype=np.int8)])], format="csr")
-    order = csgraph.breadth_first_order(G, n, directed=True, return_predecessors=False)
-    reach = np.zeros(n + 1, dtype=bool)
-    reach[order] = True
-    return reach[:n]
+    return _reaches(_predecessor_graph(Q), np.asarray(p_fail, dtype=np.float64) > 0)
+
+
+def _predecessor_graph(Q) -> tuple:
+    """The reversed transition graph of ``Q``: (indptr, src, positive) with, for every state k, the
+    states ``src[indptr[k]:indptr[k + 1]]`` that have an entry ``Q[i, k]``, and whether it is > 0
+    (explicitly stored zeros are no transitions)."""
+    R = sp.csr_matrix(Q).T.tocsr()
+    return R.indptr, R.indices, R.data > 0
+
+
+def _reaches(graph: tuple, seeds: np.ndarray) -> np.ndarray:
+    """Boolean (N,): the states from which one of ``seeds`` (bool (N,)) can be reached over the
+    positive edges of ``graph`` (:func:`_predecessor_graph`); the seeds included."""
+    indptr, src, positive = graph
+    return _reach_back(indptr, src, positive, np.ascontiguousarray(seeds, dtype=np.bool_))
 
 
 # --------------------------------------------------------------------------------------------
@@ -1104,27 +1106,15 @@ def passage_times(T_d, choice, slope_probs, *, rtol: float = 1e-11, max_sweeps: 
 
 
 def _passage_times_chain(ch: TransientChain, *, rtol: float, max_sweeps: int) -> PassageTimes:
+    """Per-state mean passage times (eq. 22) of a transient chain; see :func:`passage_times`."""
     n = ch.n_states
     Q = ch.Q
-    reach = can_reach_failure(Q, ch.p_fail)
+    graph = _predecessor_graph(Q)
+    reach = _reaches(graph, ch.p_fail > 0)
     psi = np.full(n, math.inf)
-    # states that can reach a failure-free closed set have infinite passage time
-    if reach.all():
-        finite = np.ones(n, dtype=bool)
-    else:
-        bad = ~reach
-        A = sp.csr_matrix(Q)
-        A.data = (A.data > 0).astype(np.int8)
-        Rg = A.T.tocsr()
-        # forward-reach into `bad` == backward BFS from bad over reversed edges
-        seeds = np.flatnonzero(bad)
-        extra = sp.csr_matrix((np.ones(seeds.size, np.int8), seeds, [0, seeds.size]), shape=(1, n))
-        G = sp.vstack([sp.hstack([Rg, sp.csr_matrix((n, 1), dtype=np.int8)]),
-                       sp.hstack([extra, sp.csr_matrix((1, 1), dtype=np.int8)])], format="csr")
-        order = csgraph.breadth_first_order(G, n, directed=True, return_predecessors=False)
-        infinite = np.zeros(n + 1, dtype=bool)
-        infinite[order] = True
-        finite = ~infinite[:n]
+    # states that can reach a failure-free closed set (the states that cannot reach failure) have
+    # infinite passage time
+    finite = ~_reaches(graph, ~reach) if not reach.all() else np.ones(n, dtype=bool)
     idx = np.flatnonzero(finite)
     if idx.size == 0:
         res = MFPTResult(math.inf, 0.0, 1.0, np.full(n, 1.0 / n), 0, True, 0.0, math.nan, "no_failure_reachable")
@@ -1132,67 +1122,87 @@ def _passage_times_chain(ch: TransientChain, *, rtol: float, max_sweeps: int) ->
     Qs = sp.csr_matrix(Q)[idx][:, idx] if idx.size < n else sp.csr_matrix(Q)
     ps = ch.p_fail[idx]
     qs = quasi_stationary(Qs, ps, check_reachability=False)
-    ones = np.ones(idx.size)
-    sweeps = 0
-    converged = False
     if qs.lam <= 0.5 or qs.reason == "nilpotent":
         method = "fixed_point"
-        x = ones.copy()
-        prev = math.nan
-        for it in range(1, max_sweeps + 1):
-            xn = 1.0 + Qs @ x
-            sweeps += 1
-            d = float(np.abs(xn - x).max())
-            x = xn
-            rate = min(d / prev, 0.99) if prev > 0 else 0.99
-            if d == 0.0 or (it >= 3 and d / (1.0 - rate) <= rtol * float(x.max())):
-                converged = True
-                break
-            prev = d
-        sol = x
+        sol, sweeps, converged = _psi_fixed_point(Qs, rtol, max_sweeps)
     else:
         method = "deflated"
-        phi = qs.phi
-        # right Perron vector by power iteration
-        r = np.ones(idx.size)
-        prev = math.nan
-        conv_r = False
-        for it in range(1, max_sweeps + 1):
-            rn = Qs @ r
-            sweeps += 1
-            rn /= rn.max()
-            d = float(np.abs(rn - r).max())
-            r = rn
-            rate = min(d / prev, 0.99) if prev > 0 else 0.99
-            if d == 0.0 or (it >= 3 and d / (1.0 - rate) <= rtol):
-                conv_r = True
-                break
-            prev = d
-        phr = float(phi @ r)
-        u = r / phr                                    # phi . u = 1
-        b = ones - u                                   # phi . b = 0
-        y = b.copy()
-        term = b.copy()
-        prev = math.nan
-        conv_y = False
-        scale = qs.mfpt * float(u.max())
-        for it in range(1, max_sweeps + 1):
-            term = Qs @ term
-            term -= u * float(phi @ term)
-            sweeps += 1
-            y += term
-            d = float(np.abs(term).max())
-            rate = min(d / prev, 0.99) if prev > 0 else 0.99
-            if d == 0.0 or (it >= 3 and d / (1.0 - rate) <= rtol * scale):
-                conv_y = True
-                break
-            prev = d
-        converged = conv_r and conv_y
-        sol = qs.mfpt * u + y
+        sol, sweeps, converged = _psi_deflated(Qs, qs, rtol, max_sweeps)
     if not converged:
         warnings.warn("passage_times did not converge; psi is approximate", RuntimeWarning, stacklevel=3)
     psi[idx] = sol
     return PassageTimes(psi, qs, sweeps, converged, method)
+
+
+def _geometric_tail_small(it: int, d: float, d_prev: float, tol: float) -> bool:
+    """The stopping rule of the passage-time iterations.
+
+    ``d`` is the largest change of sweep ``it`` (1-based) and ``d_prev`` that of the sweep before
+    (NaN for none). With the contraction rate ``r = min(d / d_prev, 0.99)`` (0.99 if unknown), the
+    remaining change of a geometric series is at most ``d / (1 - r)``: stop when that is
+    ``<= tol`` (from the third sweep on), or when ``d == 0``.
+    """
+    rate = min(d / d_prev, 0.99) if d_prev > 0 else 0.99
+    return d == 0.0 or (it >= 3 and d / (1.0 - rate) <= tol)
+
+
+def _iterate(sweep: Callable[[], float], tol: Callable[[], float], max_sweeps: int) -> tuple[int, bool]:
+    """Run ``sweep()`` (returns the sweep's largest change) until :func:`_geometric_tail_small`
+    with tolerance ``tol()`` holds; returns (sweeps, converged)."""
+    d_prev = math.nan
+    for it in range(1, max_sweeps + 1):
+        d = sweep()
+        if _geometric_tail_small(it, d, d_prev, tol()):
+            return it, True
+        d_prev = d
+    return max_sweeps, False
+
+
+def _psi_fixed_point(Qs, rtol: float, max_sweeps: int):
+    """psi <- 1 + Q psi from psi = 1 (chains with lambda <= 1/2); returns (psi, sweeps, converged)."""
+    x = np.ones(Qs.shape[0])
+
+    def sweep():
+        nonlocal x
+        xn = 1.0 + Qs @ x
+        d = float(np.abs(xn - x).max())
+        x = xn
+        return d
+
+    sweeps, converged = _iterate(sweep, lambda: rtol * float(x.max()), max_sweeps)
+    return x, sweeps, converged
+
+
+def _psi_deflated(Qs, qs: MFPTResult, rtol: float, max_sweeps: int):
+    """psi = Psi u + y with the dominant mode deflated (:func:`passage_times`); returns
+    (psi, sweeps, converged)."""
+    phi = qs.phi
+    r = np.ones(Qs.shape[0])               # right Perron vector by power iteration
+
+    def perron_sweep():
+        nonlocal r
+        rn = Qs @ r
+        rn /= rn.max()
+        d = float(np.abs(rn - r).max())
+        r = rn
+        return d
+
+    sweeps_r, conv_r = _iterate(perron_sweep, lambda: rtol, max_sweeps)
+    u = r / float(phi @ r)                 # phi . u = 1
+    b = np.ones(Qs.shape[0]) - u           # phi . b = 0
+    y = b.copy()
+    term = b.copy()
+    scale = qs.mfpt * float(u.max())
+
+    def correction_sweep():
+        nonlocal term
+        term = Qs @ term
+        term -= u * float(phi @ term)
+        y[:] += term
+        return float(np.abs(term).max())
+
+    sweeps_y, conv_y = _iterate(correction_sweep, lambda: rtol * scale, max_sweeps)
+    return qs.mfpt * u + y, sweeps_r + sweeps_y, conv_r and conv_y
 
 
 # --------------------------------------------------------------------------------------------

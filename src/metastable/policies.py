@@ -64,6 +64,7 @@ roughly 20 steps, not the MFPT itself.
 
 from __future__ import annotations
 
+import collections
 import dataclasses
 import math
 from typing import Callable, Sequence
@@ -256,159 +257,14 @@ def threshold_search(T_d, kind: str = "simple", means_deg=None, sigma_deg: float
 
 
 # --------------------------------------------------------------------------------------------
-# value iteration (optimal policies)
+# value iteration (optimal policies, eqs. 35-36)
 # --------------------------------------------------------------------------------------------
-
-MAX_BLOCK = 8  # means per pass over T_d: the greedy choices of a block fit in one uint8 per (i, j)
-
-
-# The two sweep kernels work on blocks of exactly 8 means (a shorter block is padded with frozen
-# columns) so that the 8 accumulators live in registers and LLVM vectorises across the means.
-# Both evaluate every value with the same operations in the same order (acc += P * max(x, y) over
-# j = 0..80, then 1 + alpha * acc), so a sweep with the greedy choices is bitwise identical to one
-# without them. V, Vnew: float64 (N + 1, 8), row N = failure state = 0. act: bool (8,), frozen
-# columns are copied unchanged.
-
-@nb.njit(parallel=True, cache=True)
-def _vi_sweep(T, P, V, Vnew, act, alpha):
-    n = T.shape[0]
-    ns = T.shape[1]
-    m0, m1, m2, m3, m4, m5, m6, m7 = act[0], act[1], act[2], act[3], act[4], act[5], act[6], act[7]
-    for i in nb.prange(n):
-        a0 = a1 = a2 = a3 = a4 = a5 = a6 = a7 = 0.0
-        for j in range(ns):
-            a = T[i, j, 0]
-            b = T[i, j, 1]
-            a0 += P[j, 0] * max(V[a, 0], V[b, 0])
-            a1 += P[j, 1] * max(V[a, 1], V[b, 1])
-            a2 += P[j, 2] * max(V[a, 2], V[b, 2])
-            a3 += P[j, 3] * max(V[a, 3], V[b, 3])
-            a4 += P[j, 4] * max(V[a, 4], V[b, 4])
-            a5 += P[j, 5] * max(V[a, 5], V[b, 5])
-            a6 += P[j, 6] * max(V[a, 6], V[b, 6])
-            a7 += P[j, 7] * max(V[a, 7], V[b, 7])
-        Vnew[i, 0] = 1.0 + alpha * a0 if m0 else V[i, 0]
-        Vnew[i, 1] = 1.0 + alpha * a1 if m1 else V[i, 1]
-        Vnew[i, 2] = 1.0 + alpha * a2 if m2 else V[i, 2]
-        Vnew[i, 3] = 1.0 + alpha * a3 if m3 else V[i, 3]
-        Vnew[i, 4] = 1.0 + alpha * a4 if m4 else V[i, 4]
-        Vnew[i, 5] = 1.0 + alpha * a5 if m5 else V[i, 5]
-        Vnew[i, 6] = 1.0 + alpha * a6 if m6 else V[i, 6]
-        Vnew[i, 7] = 1.0 + alpha * a7 if m7 else V[i, 7]
-    for c in range(8):
-        Vnew[n, c] = 0.0
-
-
-@nb.njit(parallel=True, cache=True)
-def _vi_sweep_greedy(T, P, V, Vnew, act, upd, alpha, bits, changed):
-    """:func:`_vi_sweep` that also records the greedy choices of V (the policy this sweep uses).
-
-    bits : uint8 (N, 81), bit c = controller 2 is strictly better for mean c (ties -> 1); only
-    the bits of the columns in ``upd`` (bool (8,)) are updated. changed : uint8 (N,), bit c set if
-    a choice of mean c in row i differs from the previous content of ``bits``.
-    """
-    n = T.shape[0]
-    ns = T.shape[1]
-    m0, m1, m2, m3, m4, m5, m6, m7 = act[0], act[1], act[2], act[3], act[4], act[5], act[6], act[7]
-    am = 0
-    for c in range(8):
-        if upd[c]:
-            am |= 1 << c
-    keep = 255 - am
-    for i in nb.prange(n):
-        a0 = a1 = a2 = a3 = a4 = a5 = a6 = a7 = 0.0
-        ch = 0
-        for j in range(ns):
-            a = T[i, j, 0]
-            b = T[i, j, 1]
-            x0, y0 = V[a, 0], V[b, 0]
-            x1, y1 = V[a, 1], V[b, 1]
-            x2, y2 = V[a, 2], V[b, 2]
-            x3, y3 = V[a, 3], V[b, 3]
-            x4, y4 = V[a, 4], V[b, 4]
-            x5, y5 = V[a, 5], V[b, 5]
-            x6, y6 = V[a, 6], V[b, 6]
-            x7, y7 = V[a, 7], V[b, 7]
-            g = (np.int64(y0 > x0) | (np.int64(y1 > x1) << 1) | (np.int64(y2 > x2) << 2)
-                 | (np.int64(y3 > x3) << 3) | (np.int64(y4 > x4) << 4) | (np.int64(y5 > x5) << 5)
-                 | (np.int64(y6 > x6) << 6) | (np.int64(y7 > x7) << 7))
-            old = np.int64(bits[i, j])
-            new = (g & am) | (old & keep)
-            ch |= new ^ old
-            bits[i, j] = np.uint8(new)
-            a0 += P[j, 0] * max(x0, y0)
-            a1 += P[j, 1] * max(x1, y1)
-            a2 += P[j, 2] * max(x2, y2)
-            a3 += P[j, 3] * max(x3, y3)
-            a4 += P[j, 4] * max(x4, y4)
-            a5 += P[j, 5] * max(x5, y5)
-            a6 += P[j, 6] * max(x6, y6)
-            a7 += P[j, 7] * max(x7, y7)
-        changed[i] = np.uint8(ch)
-        Vnew[i, 0] = 1.0 + alpha * a0 if m0 else V[i, 0]
-        Vnew[i, 1] = 1.0 + alpha * a1 if m1 else V[i, 1]
-        Vnew[i, 2] = 1.0 + alpha * a2 if m2 else V[i, 2]
-        Vnew[i, 3] = 1.0 + alpha * a3 if m3 else V[i, 3]
-        Vnew[i, 4] = 1.0 + alpha * a4 if m4 else V[i, 4]
-        Vnew[i, 5] = 1.0 + alpha * a5 if m5 else V[i, 5]
-        Vnew[i, 6] = 1.0 + alpha * a6 if m6 else V[i, 6]
-        Vnew[i, 7] = 1.0 + alpha * a7 if m7 else V[i, 7]
-    for c in range(8):
-        Vnew[n, c] = 0.0
-
-
-@nb.njit(parallel=True, cache=True)
-def _max_abs_diff_cols(A, B, out):
-    """out[c] = max_i |A[i, c] - B[i, c]| (no allocation per row)."""
-    n, K = A.shape
-    nchunk = 64
-    part = np.zeros((nchunk, K))
-    step = (n + nchunk - 1) // nchunk
-    for t in nb.prange(nchunk):
-        lo = t * step
-        hi = min(n, lo + step)
-        for i in range(lo, hi):
-            for c in range(K):
-                d = abs(A[i, c] - B[i, c])
-                if d > part[t, c]:
-                    part[t, c] = d
-    for c in range(K):
-        out[c] = 0.0
-        for t in range(nchunk):
-            if part[t, c] > out[c]:
-                out[c] = part[t, c]
-
-
-def _locality_order(T: np.ndarray) -> np.ndarray:
-    """Reverse Cuthill-McKee order of the (symmetrised) transition graph, for cache locality."""
-    import scipy.sparse as sp
-    from scipy.sparse.csgraph import reverse_cuthill_mckee
-
-    n = T.shape[0]
-    dst = T.reshape(n, -1)
-    ok = dst < n
-    rows = np.broadcast_to(np.arange(n, dtype=np.int32)[:, None], dst.shape)[ok]
-    A = sp.csr_matrix((np.ones(rows.size, np.int8), (rows, dst[ok])), shape=(n, n))
-    A = (A + A.T).tocsr()
-    return reverse_cuthill_mckee(A, symmetric_mode=True).astype(np.int64)
-
-
-def _relabel(T: np.ndarray, order: np.ndarray) -> np.ndarray:
-    """T_d in the labels of ``order`` (new position -> old state); failure stays N."""
-    n = T.shape[0]
-    inv = np.empty(n, np.int64)
-    inv[order] = np.arange(n)
-    Tw = T[order]
-    return np.where(Tw < n, inv[np.minimum(Tw, n - 1)], n).astype(np.int32)
-
-
-def _spread(T: np.ndarray, rows: int = 20000) -> float:
-    """Mean |target index - source index| over (a sample of) the non-failing transitions."""
-    n = T.shape[0]
-    sel = np.linspace(0, n - 1, min(n, rows)).astype(np.int64)
-    t = T[sel].reshape(sel.size, -1).astype(np.int64)
-    ok = t < n
-    return float(np.abs(t - sel[:, None])[ok].mean()) if ok.any() else 0.0
+#
+# Layout: the validated problem (:class:`_VIProblem`), the stopping rule as pure functions
+# (:func:`_check_sweeps`, :func:`_stopping_rule`), the per-mean outputs (:class:`_VIOutputs`), then
+# the implementation (numba kernels over a compacted T_d and :class:`_Columns`, the means that
+# iterate side by side) and :func:`value_iteration` on top. At the end the previous implementation,
+# kept as the test oracle (:func:`_value_iteration_slots`).
 
 
 @dataclasses.dataclass
@@ -456,14 +312,98 @@ class ValueIterationResult:
         return (bits.reshape(self.n_states, N_SLOPES) + 1).astype(np.int8)
 
     def choice_for_mean(self, mean_deg: float) -> np.ndarray:
+        """Greedy policy of the mean ``mean_deg`` [deg] (one of ``means_deg``), int8 (N, 81)."""
         if self.means_deg is None:
             raise ValueError("this result was computed for explicit slope distributions")
         return self.choice(_mean_index(self.means_deg, mean_deg))
 
 
+def _locality_order(T: np.ndarray) -> np.ndarray:
+    """Reverse Cuthill-McKee order of the (symmetrised) transition graph, for cache locality.
+
+    Returns int64 (N,): new position -> old state.
+    """
+    import scipy.sparse as sp
+    from scipy.sparse.csgraph import reverse_cuthill_mckee
+
+    n = T.shape[0]
+    dst = T.reshape(n, -1)
+    ok = dst < n
+    rows = np.broadcast_to(np.arange(n, dtype=np.int32)[:, None], dst.shape)[ok]
+    A = sp.csr_matrix((np.ones(rows.size, np.int8), (rows, dst[ok])), shape=(n, n))
+    A = (A + A.T).tocsr()
+    return reverse_cuthill_mckee(A, symmetric_mode=True).astype(np.int64)
+
+
+def _relabel(T: np.ndarray, order: np.ndarray) -> np.ndarray:
+    """T_d in the labels of ``order`` (new position -> old state); failure stays N."""
+    n = T.shape[0]
+    inv = np.empty(n, np.int64)
+    inv[order] = np.arange(n)
+    Tw = T[order]
+    return np.where(Tw < n, inv[np.minimum(Tw, n - 1)], n).astype(np.int32)
+
+
+def _spread(T: np.ndarray, rows: int = 20000) -> float:
+    """Mean |target index - source index| over (a sample of) the non-failing transitions."""
+    n = T.shape[0]
+    sel = np.linspace(0, n - 1, min(n, rows)).astype(np.int64)
+    t = T[sel].reshape(sel.size, -1).astype(np.int64)
+    ok = t < n
+    return float(np.abs(t - sel[:, None])[ok].mean()) if ok.any() else 0.0
+
+
+@dataclasses.dataclass(frozen=True)
+class _VIProblem:
+    """Validated inputs of value iteration.
+
+    Attributes
+    ----------
+    T : int32 (N, 81, 2)
+        Transition map as given (failure index N).
+    P : float64 (M, 81)
+        Slope distribution of every mean (or explicit distribution).
+    means : float64 (M,) or None
+        Terrain means [deg], None for explicit distributions.
+    order : int64 (N,) or None
+        Internal relabelling (new position -> old state), None if the labels are kept.
+    Tw : int32 (N, 81, 2)
+        ``T`` in the internal labels.
+    alpha : float
+        Discount factor of eq. 36.
+    max_sweeps, patience, check_every : int
+    value_tol : float
+        Tolerance of the contraction bound [steps].
+    """
+
+    T: np.ndarray
+    P: np.ndarray
+    means: np.ndarray | None
+    order: np.ndarray | None
+    Tw: np.ndarray
+    alpha: float
+    max_sweeps: int
+    value_tol: float
+    patience: int
+    check_every: int
+
+    @property
+    def n(self) -> int:
+        return self.T.shape[0]
+
+    @property
+    def m(self) -> int:
+        return self.P.shape[0]
+
+    @property
+    def factor(self) -> float:
+        """alpha / (1 - alpha): the contraction bound's factor on max|v[n] - v[n-1]|."""
+        return self.alpha / (1.0 - self.alpha)
+
+
 def _vi_setup(T_d, slope_probs, means_deg, sigma_deg, method, alpha, max_sweeps, value_tol, patience,
-              check_every, reorder):
-    """Validated arguments of value iteration: (T, N, P (M, 81), means or None, order or None, T relabelled)."""
+              check_every, reorder) -> _VIProblem:
+    """Validate the arguments of :func:`value_iteration` (same names) into a :class:`_VIProblem`."""
     T = markov.validate_transition_map(T_d)
     n = T.shape[0]
     if not (0.0 < alpha < 1.0):
@@ -477,7 +417,6 @@ def _vi_setup(T_d, slope_probs, means_deg, sigma_deg, method, alpha, max_sweeps,
     else:
         means = np.asarray(terrain.MEANS_DEG if means_deg is None else means_deg, dtype=np.float64).reshape(-1)
         P = np.stack([terrain.slope_probabilities(float(mu), sigma_deg, method) for mu in means])
-    m = P.shape[0]
     order = None
     Tw = T
     if reorder not in (True, False, "auto"):
@@ -487,159 +426,89 @@ def _vi_setup(T_d, slope_probs, means_deg, sigma_deg, method, alpha, max_sweeps,
         Tw = _relabel(T, order)
         if reorder == "auto" and _spread(Tw) >= _spread(T):
             order, Tw = None, T
-    return T, n, P, means, order, Tw
+    return _VIProblem(T, P, means, order, Tw, float(alpha), int(max_sweeps), float(value_tol), int(patience),
+                      int(check_every))
 
 
-def _value_iteration_slots(T_d, slope_probs=None, *, means_deg=None, sigma_deg: float = 1.0,
-                           method: str = "pdf", alpha: float = 0.95, max_sweeps: int = 1000,
-                           value_tol: float = 1e-10, patience: int = 50, check_every: int = 10,
-                           reorder="auto", progress: bool = False) -> ValueIterationResult:
-    """The previous implementation of :func:`value_iteration`: 8 means per pass over the full T_d.
+def _check_sweeps(local: np.ndarray, check_every: int, max_sweeps: int) -> np.ndarray:
+    """Which columns record the greedy policy at their sweep ``local`` (bool, like ``local``).
 
-    Kept as the reference that the tests and ``benchmarks/bench_markov.py`` compare
-    :func:`value_iteration` with (same arguments, bitwise the same result).
+    The check sweeps of the stopping rule are n = check_every, 2 check_every, ... and max_sweeps.
+    """
+    return (local % check_every == 0) | (local == max_sweeps)
 
-    ``v_i[0] = 1``, ``v_failure = 0``, ``v_i[n+1] = 1 + alpha sum_j Pr(gamma_j) max_k v[T_d[i, j, k]]``.
 
-    Stopping rule (exact, per mean): the greedy policy ``pi_n`` (the argmax used by sweep n, i.e.
-    greedy for ``v[n-1]``, ties -> controller 1) is recorded at the check sweeps n = ``check_every``,
-    ``2 check_every``, ... and ``max_sweeps``; ``pi_0`` is "controller 1 everywhere". Iteration stops
-    at a check sweep n when ``pi`` last changed (relative to the previous check) at a check sweep
-    ``<= n - patience`` and ``alpha / (1 - alpha) * max_i |v_i[n] - v_i[n-1]| <= value_tol``;
-    otherwise after ``max_sweeps`` sweeps. With ``check_every = 1`` the policy is compared at every
-    sweep. Returned: ``v[n]`` and ``pi_n``. Eight means iterate side by side in one pass over
-    ``T_d``; a mean that stops hands its slot to the next one, and since every mean's arithmetic
-    is independent of the others the results do not depend on this scheduling.
+def _stopping_rule(local, last_change, diff, prob: _VIProblem) -> tuple[np.ndarray, np.ndarray]:
+    """The stopping rule of eq. 36 (module docstring) at a check sweep, per column.
 
     Parameters
     ----------
-    T_d : array_like of int, shape (N, 81, 2)
-        Deterministic transition map, failure index N.
-    slope_probs : array_like (81,) or (M, 81), optional
-        Explicit slope distributions; otherwise built from ``means_deg`` and ``sigma_deg``.
-    means_deg : array_like (M,), optional
-        Terrain means [deg] (default ``terrain.MEANS_DEG`` when ``slope_probs`` is None).
-    sigma_deg : float
-        Terrain standard deviation [deg].
-    method : {"pdf", "cdf"}
-        Discretisation of the normal onto S.
-    alpha : float
-        Discount factor, 0 < alpha < 1.
-    max_sweeps : int
-        Sweep limit (the paper: 1000).
-    value_tol : float
-        Tolerance of the contraction bound [steps]; 0 disables early stopping.
-    patience : int
-        Sweeps over which the greedy policy must not have changed.
-    check_every : int
-        Sweeps between two recordings of the greedy policy (a recording sweep costs ~1.7 plain
-        sweeps).
-    reorder : bool or "auto"
-        Relabel the states internally in reverse Cuthill-McKee order of the transition graph for
-        memory locality; ``"auto"`` does so only if that shortens the mean index distance of the
-        transitions (a good proxy of the gather cost). Results are bitwise identical either way.
-    progress : bool
-        Show a tqdm bar (stderr) over the means.
+    local : int (K,)
+        Sweep n of each column.
+    last_change : int (K,)
+        Check sweep at which the column's greedy policy last changed (0 = never).
+    diff : float (K,)
+        max_i |v_i[n] - v_i[n-1]| of each column [steps].
+    prob : _VIProblem
 
     Returns
     -------
-    ValueIterationResult
-        ``result.choice(k)`` is the policy of the k-th mean.
+    stop : bool (K,)
+        The rule fired: policy unchanged for ``patience`` sweeps and
+        ``alpha / (1 - alpha) * diff <= value_tol``.
+    done : bool (K,)
+        ``stop`` or the sweep limit reached.
     """
-    T, n, P, means, order, Tw = _vi_setup(T_d, slope_probs, means_deg, sigma_deg, method, alpha, max_sweeps,
-                                          value_tol, patience, check_every, reorder)
-    m = P.shape[0]
-    values = np.empty((m, n))
-    sweeps = np.zeros(m, dtype=np.int64)
-    early = np.zeros(m, dtype=bool)
-    stable = np.zeros(m, dtype=np.int64)
-    bound = np.zeros(m)
-    packed: list = [None] * m
-    bar = None
-    if progress:
-        from tqdm import tqdm
+    stop = ((prob.value_tol > 0) & (local - last_change >= prob.patience)
+            & (prob.factor * diff <= prob.value_tol))
+    return stop, stop | (local >= prob.max_sweeps)
 
-        bar = tqdm(total=m, desc="value iteration", unit="mean")
-    factor = alpha / (1.0 - alpha)
-    # 8 slots, each iterating one mean; a slot whose mean stops takes the next pending mean.
-    bits = np.zeros((n, N_SLOPES), dtype=np.uint8)
-    changed = np.zeros(n, dtype=np.uint8)
-    diff = np.empty(MAX_BLOCK)
-    V = np.ones((n + 1, MAX_BLOCK))
-    V[n] = 0.0
-    Vn = np.empty_like(V)
-    Pb = np.repeat(P[:1].T, MAX_BLOCK, axis=1).copy()   # (81, 8)
-    act = np.zeros(MAX_BLOCK, dtype=np.bool_)
-    slot_mean = np.full(MAX_BLOCK, -1, dtype=np.int64)
-    local = np.zeros(MAX_BLOCK, dtype=np.int64)
-    last_change = np.zeros(MAX_BLOCK, dtype=np.int64)
-    pending = list(range(m))[::-1]
 
-    def fill(c):
-        if not pending:
-            act[c] = False
-            slot_mean[c] = -1
-            return
-        k = pending.pop()
-        slot_mean[c] = k
-        V[:n, c] = 1.0
-        V[n, c] = 0.0
-        Pb[:, c] = P[k]
-        np.bitwise_and(bits, np.uint8(255 - (1 << c)), out=bits)   # pi_0 := controller 1 everywhere
-        local[c] = 0
-        last_change[c] = 0
-        act[c] = True
+class _VIOutputs:
+    """Per-mean results of value iteration as the means finish, in the caller's state labels."""
 
-    def finish(c, stopped):
-        k = int(slot_mean[c])
-        v = V[:n, c]
-        bc = ((bits >> c) & 1).astype(np.uint8)
+    def __init__(self, prob: _VIProblem, progress: bool):
+        m, n = prob.m, prob.n
+        self.prob = prob
+        self.values = np.empty((m, n))
+        self.sweeps = np.zeros(m, dtype=np.int64)
+        self.early = np.zeros(m, dtype=bool)
+        self.stable = np.zeros(m, dtype=np.int64)
+        self.bound = np.zeros(m)
+        self.packed: list = [None] * m
+        self.bar = None
+        if progress:
+            from tqdm import tqdm
+
+            self.bar = tqdm(total=m, desc="value iteration", unit="mean")
+
+    def store(self, k: int, v: np.ndarray, greedy2: np.ndarray, sweeps: int, early: bool, stable: int):
+        """Record mean k: values v (N,) and greedy bits (uint8 (N, 81), 1 = controller 2), in the
+        internal labels; sweeps done, whether the rule fired early, sweeps since the last change."""
+        order = self.prob.order
         if order is not None:
-            v_out = np.empty(n)
+            v_out = np.empty(self.prob.n)
             v_out[order] = v
-            b_out = np.empty_like(bc)
-            b_out[order] = bc
+            b_out = np.empty_like(greedy2)
+            b_out[order] = greedy2
         else:
-            v_out, b_out = v.copy(), bc
-        values[k] = v_out
-        sweeps[k] = local[c]
-        early[k] = stopped
-        stable[k] = local[c] - last_change[c]
-        packed[k] = np.packbits(b_out.reshape(-1))
-        if bar is not None:
-            bar.update(1)
+            v_out, b_out = v.copy(), greedy2
+        self.values[k] = v_out
+        self.sweeps[k] = sweeps
+        self.early[k] = early
+        self.stable[k] = stable
+        self.packed[k] = np.packbits(b_out.reshape(-1))
+        if self.bar is not None:
+            self.bar.update(1)
 
-    for c in range(MAX_BLOCK):
-        fill(c)
-    upd = np.zeros(MAX_BLOCK, dtype=np.bool_)
-    while act.any():
-        local[act] += 1
-        upd[:] = act & ((local % check_every == 0) | (local == max_sweeps))
-        if upd.any():
-            _vi_sweep_greedy(Tw, Pb, V, Vn, act, upd, alpha, bits, changed)
-            anych = int(np.bitwise_or.reduce(changed))
-        else:
-            _vi_sweep(Tw, Pb, V, Vn, act, alpha)
-        _max_abs_diff_cols(Vn, V, diff)
-        V, Vn = Vn, V
-        for c in range(MAX_BLOCK):
-            if not act[c]:
-                continue
-            bound[slot_mean[c]] = factor * diff[c]
-            if not upd[c]:
-                continue
-            if (anych >> c) & 1:
-                last_change[c] = local[c]
-            stop = (value_tol > 0 and local[c] - last_change[c] >= patience
-                    and factor * diff[c] <= value_tol)
-            if stop or local[c] >= max_sweeps:
-                finish(c, stop and local[c] < max_sweeps)
-                fill(c)
-    if bar is not None:
-        bar.close()
-    return ValueIterationResult(means, values, sweeps, early, stable, bound, float(alpha),
-                                float(value_tol), int(patience), int(check_every), int(max_sweeps),
-                                n, packed)
+    def result(self) -> ValueIterationResult:
+        """The :class:`ValueIterationResult` of every mean (closes the progress bar)."""
+        if self.bar is not None:
+            self.bar.close()
+        p = self.prob
+        return ValueIterationResult(p.means, self.values, self.sweeps, self.early, self.stable, self.bound,
+                                    p.alpha, p.value_tol, p.patience, p.check_every, p.max_sweeps, p.n,
+                                    self.packed)
 
 
 # All means in one pass over a compacted T_d (the default since issue 9). Per state i the list of
@@ -658,7 +527,10 @@ _VI_CHUNKS = 256   # row chunks of the parallel sweeps (each has its own scratch
 
 @nb.njit(cache=True)
 def _vi_entries(T):
-    """Compacted T_d: (ptr int64 (N + 1), slope uint8 (E,), a int32 (E,), b int32 (E,), force2 bool (E,))."""
+    """Compacted T_d: (ptr int64 (N + 1), slope uint8 (E,), a int32 (E,), b int32 (E,), force2 bool (E,)).
+
+    Entries of state i are ``ptr[i]:ptr[i + 1]``, one per slope where a controller survives.
+    """
     n = T.shape[0]
     ns = T.shape[1]
     ptr = np.zeros(n + 1, np.int64)
@@ -696,7 +568,7 @@ def _vi_sweep_all(ptr, slope, ea, eb, P, V, Vnew, alpha, dpart):
     """One sweep of eq. 36 for every column of V (float64 (N + 1, K), row N = failure = 0).
 
     P : (81, K) slope probabilities of the columns. dpart : (chunks, K) <- per chunk of rows the
-    largest |Vnew - V| of each column.
+    largest |Vnew - V| of each column [steps].
     """
     n = ptr.size - 1
     K = V.shape[1]
@@ -783,6 +655,81 @@ def _vi_sweep_all_greedy(ptr, slope, ea, eb, force2, P, V, Vnew, alpha, dpart, c
         Vnew[n, c] = 0.0
 
 
+class _Columns:
+    """The means that iterate side by side in :func:`value_iteration`, one column each.
+
+    Column c holds the values ``V[:, c]`` (float64 (N + 1, K), row N = failure = 0) of the mean
+    ``mean[c]`` after ``local[c]`` sweeps, its slope distribution ``P[:, c]`` and the bit position
+    ``pos[c]`` of its greedy choices in ``bits`` (uint8 (N, 81, W); bit set = controller 2).
+    A column whose mean finishes takes the next pending mean (:meth:`load`) or leaves (:meth:`keep`).
+    """
+
+    def __init__(self, prob: _VIProblem, width: int):
+        n = prob.n
+        self.prob = prob
+        self.entries = _vi_entries(prob.Tw)
+        self.nchunk = max(1, min(_VI_CHUNKS, n))
+        self.V = np.ones((n + 1, width))
+        self.V[n] = 0.0
+        self.Vn = np.empty_like(self.V)
+        self.P = np.empty((N_SLOPES, width))
+        self.bits = np.zeros((n, N_SLOPES, (width + 7) // 8), dtype=np.uint8)     # pi_0 = controller 1
+        self.pos = np.arange(width, dtype=np.int64)
+        self.mean = np.full(width, -1, dtype=np.int64)
+        self.local = np.zeros(width, dtype=np.int64)
+        self.last_change = np.zeros(width, dtype=np.int64)
+        self.dpart = np.empty((self.nchunk, width))
+        self.cpart = np.zeros((self.nchunk, self.bits.shape[2]), dtype=np.int64)
+
+    @property
+    def width(self) -> int:
+        return self.pos.size
+
+    def load(self, c: int, k: int):
+        """Start mean k in column c: v[0] = 1 (eq. 35), pi_0 = controller 1, no sweeps yet."""
+        n = self.prob.n
+        self.mean[c] = k
+        self.V[:n, c] = 1.0
+        self.V[n, c] = 0.0
+        self.P[:, c] = self.prob.P[k]
+        p = int(self.pos[c])
+        self.bits[:, :, p >> 3] &= np.uint8(255 - (1 << (p & 7)))
+        self.local[c] = 0
+        self.last_change[c] = 0
+
+    def sweep(self, rec: np.ndarray) -> np.ndarray:
+        """One sweep of eq. 36 for every column, recording the greedy choices of the columns in
+        ``rec``; returns max_i |v_i[n] - v_i[n-1]| per column [steps]."""
+        ptr, slope, ea, eb, force2 = self.entries
+        alpha = self.prob.alpha
+        if rec.any():
+            _vi_sweep_all_greedy(ptr, slope, ea, eb, force2, self.P, self.V, self.Vn, alpha, self.dpart,
+                                 self.pos, rec, self.bits, self.cpart)
+        else:
+            _vi_sweep_all(ptr, slope, ea, eb, self.P, self.V, self.Vn, alpha, self.dpart)
+        self.V, self.Vn = self.Vn, self.V
+        return self.dpart.max(axis=0)
+
+    def changed(self) -> np.ndarray:
+        """bool (K,): whether a column's greedy choices changed in the last recording sweep."""
+        orbits = np.bitwise_or.reduce(self.cpart, axis=0)
+        return ((orbits[self.pos >> 3] >> (self.pos & 7)) & 1).astype(bool)
+
+    def column(self, c: int) -> tuple[np.ndarray, np.ndarray]:
+        """Values (N,) and greedy bits (uint8 (N, 81)) of column c, internal labels."""
+        p = int(self.pos[c])
+        return self.V[:self.prob.n, c], ((self.bits[:, :, p >> 3] >> (p & 7)) & 1).astype(np.uint8)
+
+    def keep(self, live: np.ndarray):
+        """Drop the columns not in ``live`` (bool (K,)) from the pass."""
+        self.pos, self.mean = self.pos[live], self.mean[live]
+        self.local, self.last_change = self.local[live], self.last_change[live]
+        self.V = np.ascontiguousarray(self.V[:, live])
+        self.Vn = np.empty_like(self.V)
+        self.P = np.ascontiguousarray(self.P[:, live])
+        self.dpart = np.empty((self.nchunk, self.width))
+
+
 def value_iteration(T_d, slope_probs=None, *, means_deg=None, sigma_deg: float = 1.0,
                     method: str = "pdf", alpha: float = 0.95, max_sweeps: int = 1000,
                     value_tol: float = 1e-10, patience: int = 50, check_every: int = 10,
@@ -801,10 +748,10 @@ def value_iteration(T_d, slope_probs=None, *, means_deg=None, sigma_deg: float =
 
     Implementation: :data:`VI_SLOTS` means iterate side by side in one pass over a compacted T_d
     that leaves out the (state, slope) pairs where both controllers fail (exactly: they add +0.0
-    to the sum); a mean that stops hands its slot to the next pending one. Every mean's arithmetic is the
-    same as in the previous implementation (:func:`_value_iteration_slots`, 8 means per pass over
-    the full T_d) in the same order, so values and policies are bitwise the same as its, and do not
-    depend on which means run together.
+    to the sum); a mean that stops hands its slot to the next pending one. Every mean's arithmetic
+    is the same as in the previous implementation (:func:`_value_iteration_slots`, 8 means per pass
+    over the full T_d) in the same order, so values and policies are bitwise the same as its, and do
+    not depend on which means run together.
 
     Parameters
     ----------
@@ -839,111 +786,198 @@ def value_iteration(T_d, slope_probs=None, *, means_deg=None, sigma_deg: float =
     Returns
     -------
     ValueIterationResult
-        ``result.choice(k)`` is the policy of the k-th mean.
+        ``result.choice(k)`` is the policy of the k-th mean; values in discounted steps.
 
     Notes
     -----
     Memory per slot: 16 bytes per state (two value arrays) plus 81 bits per state for the greedy
     choices, about 0.1 GB for 16 slots on 139k states.
     """
-    T, n, P, means, order, Tw = _vi_setup(T_d, slope_probs, means_deg, sigma_deg, method, alpha, max_sweeps,
-                                          value_tol, patience, check_every, reorder)
-    m = P.shape[0]
-    values = np.empty((m, n))
-    sweeps = np.zeros(m, dtype=np.int64)
-    early = np.zeros(m, dtype=bool)
-    stable = np.zeros(m, dtype=np.int64)
-    bound = np.zeros(m)
-    packed: list = [None] * m
-    bar = None
-    if progress:
-        from tqdm import tqdm
-
-        bar = tqdm(total=m, desc="value iteration", unit="mean")
-    factor = alpha / (1.0 - alpha)
-    ptr, slope, ea, eb, force2 = _vi_entries(Tw)
-    nchunk = max(1, min(_VI_CHUNKS, n))
-    # VI_SLOTS columns, each iterating one mean; a column whose mean stops takes the next pending
-    # mean (values reset to 1, greedy bits to controller 1); once none is pending, stopped columns
-    # leave the pass. cols[c] = bit position of column c in ``bits``.
-    W = max(1, min(m, VI_SLOTS))
-    pending = list(range(m))[::-1]
-    slot_mean = np.full(W, -1, dtype=np.int64)
-    V = np.ones((n + 1, W))
-    V[n] = 0.0
-    Vn = np.empty_like(V)
-    Pc = np.empty((N_SLOPES, W))
-    bits = np.zeros((n, N_SLOPES, (W + 7) // 8), dtype=np.uint8)      # pi_0 = controller 1
-    cols = np.arange(W, dtype=np.int64)
-    local = np.zeros(W, dtype=np.int64)
-    last_change = np.zeros(W, dtype=np.int64)
-    dpart = np.empty((nchunk, W))
-    cpart = np.zeros((nchunk, bits.shape[2]), dtype=np.int64)
-
-    def fill(c):
-        k = pending.pop()
-        slot_mean[c] = k
-        V[:n, c] = 1.0
-        V[n, c] = 0.0
-        Pc[:, c] = P[k]
-        pos = int(cols[c])
-        bits[:, :, pos >> 3] &= np.uint8(255 - (1 << (pos & 7)))
-        local[c] = 0
-        last_change[c] = 0
-
-    for c in range(W):
-        fill(c)
-    while cols.size:
-        local += 1
-        rec = (local % check_every == 0) | (local == max_sweeps)
-        if rec.any():
-            _vi_sweep_all_greedy(ptr, slope, ea, eb, force2, Pc, V, Vn, alpha, dpart, cols, rec, bits, cpart)
-        else:
-            _vi_sweep_all(ptr, slope, ea, eb, Pc, V, Vn, alpha, dpart)
-        diff = dpart.max(axis=0)
-        V, Vn = Vn, V
-        bound[slot_mean] = factor * diff
+    prob = _vi_setup(T_d, slope_probs, means_deg, sigma_deg, method, alpha, max_sweeps, value_tol, patience,
+                     check_every, reorder)
+    out = _VIOutputs(prob, progress)
+    pending = collections.deque(range(prob.m))
+    cols = _Columns(prob, max(1, min(prob.m, VI_SLOTS)))
+    for c in range(cols.width):
+        cols.load(c, pending.popleft())
+    while cols.width:
+        cols.local += 1
+        rec = _check_sweeps(cols.local, prob.check_every, prob.max_sweeps)
+        diff = cols.sweep(rec)
+        out.bound[cols.mean] = prob.factor * diff
         if not rec.any():
             continue
-        orbits = np.bitwise_or.reduce(cpart, axis=0)
-        changed = rec & ((orbits[cols >> 3] >> (cols & 7)) & 1).astype(bool)
-        last_change[changed] = local[changed]
-        stop = rec & (value_tol > 0) & (local - last_change >= patience) & (factor * diff <= value_tol)
-        done = stop | (rec & (local >= max_sweeps))
+        changed = rec & cols.changed()
+        cols.last_change[changed] = cols.local[changed]
+        stop, done = _stopping_rule(cols.local, cols.last_change, diff, prob)
+        stop &= rec
+        done &= rec
         for c in np.flatnonzero(done):
-            pos = int(cols[c])
-            k = int(slot_mean[c])
-            v = V[:n, c]
-            bc = ((bits[:, :, pos >> 3] >> (pos & 7)) & 1).astype(np.uint8)
-            if order is not None:
-                v_out = np.empty(n)
-                v_out[order] = v
-                b_out = np.empty_like(bc)
-                b_out[order] = bc
-            else:
-                v_out, b_out = v.copy(), bc
-            values[k] = v_out
-            sweeps[k] = local[c]
-            early[k] = bool(stop[c]) and local[c] < max_sweeps
-            stable[k] = local[c] - last_change[c]
-            packed[k] = np.packbits(b_out.reshape(-1))
-            if bar is not None:
-                bar.update(1)
+            local = int(cols.local[c])
+            out.store(int(cols.mean[c]), *cols.column(c), local, bool(stop[c]) and local < prob.max_sweeps,
+                      local - int(cols.last_change[c]))
             if pending:
-                fill(c)
+                cols.load(c, pending.popleft())
                 done[c] = False
         if done.any():
-            live = ~done
-            cols, slot_mean, local, last_change = cols[live], slot_mean[live], local[live], last_change[live]
-            V = np.ascontiguousarray(V[:, live])
-            Vn = np.empty_like(V)
-            Pc = np.ascontiguousarray(Pc[:, live])
-            dpart = np.empty((nchunk, cols.size))
-    if bar is not None:
-        bar.close()
-    return ValueIterationResult(means, values, sweeps, early, stable, bound, float(alpha),
-                                float(value_tol), int(patience), int(check_every), int(max_sweeps),
-                                n, packed)
+            cols.keep(~done)
+    return out.result()
+
+
+# The previous implementation, kept as the test oracle of :func:`value_iteration`
+# (tests/test_policies.py compares the two bit for bit) and as the baseline of
+# benchmarks/bench_markov.py. Its kernels work on blocks of exactly 8 means (a shorter block is
+# padded with frozen columns, which are copied unchanged) over the full T_d. Both evaluate every
+# value with the same operations in the same order (acc += P * max(x, y) over j = 0..80, then
+# 1 + alpha * acc), so a sweep with the greedy choices is bitwise identical to one without them.
+# V, Vnew: float64 (N + 1, 8), row N = failure state = 0; act: bool (8,).
+
+MAX_BLOCK = 8  # means per pass over T_d: the greedy choices of a block fit in one uint8 per (i, j)
+
+
+@nb.njit(parallel=True, cache=True)
+def _vi_sweep(T, P, V, Vnew, act, alpha):
+    """One sweep of eq. 36 for the active columns of a block of 8 (frozen columns copied)."""
+    n = T.shape[0]
+    ns = T.shape[1]
+    for i in nb.prange(n):
+        acc = np.zeros(MAX_BLOCK)
+        for j in range(ns):
+            a = T[i, j, 0]
+            b = T[i, j, 1]
+            for c in range(MAX_BLOCK):
+                acc[c] += P[j, c] * max(V[a, c], V[b, c])
+        for c in range(MAX_BLOCK):
+            Vnew[i, c] = 1.0 + alpha * acc[c] if act[c] else V[i, c]
+    for c in range(MAX_BLOCK):
+        Vnew[n, c] = 0.0
+
+
+@nb.njit(parallel=True, cache=True)
+def _vi_sweep_greedy(T, P, V, Vnew, act, upd, alpha, bits, changed):
+    """:func:`_vi_sweep` that also records the greedy choices of V (the policy this sweep uses).
+
+    bits : uint8 (N, 81), bit c = controller 2 is strictly better for mean c (ties -> 1); only
+    the bits of the columns in ``upd`` (bool (8,)) are updated. changed : uint8 (N,), bit c set if
+    a choice of mean c in row i differs from the previous content of ``bits``.
+    """
+    n = T.shape[0]
+    ns = T.shape[1]
+    am = 0
+    for c in range(MAX_BLOCK):
+        if upd[c]:
+            am |= 1 << c
+    keep = 255 - am
+    for i in nb.prange(n):
+        acc = np.zeros(MAX_BLOCK)
+        ch = 0
+        for j in range(ns):
+            a = T[i, j, 0]
+            b = T[i, j, 1]
+            g = 0
+            for c in range(MAX_BLOCK):
+                x = V[a, c]
+                y = V[b, c]
+                g |= np.int64(y > x) << c
+                acc[c] += P[j, c] * max(x, y)
+            old = np.int64(bits[i, j])
+            new = (g & am) | (old & keep)
+            ch |= new ^ old
+            bits[i, j] = np.uint8(new)
+        changed[i] = np.uint8(ch)
+        for c in range(MAX_BLOCK):
+            Vnew[i, c] = 1.0 + alpha * acc[c] if act[c] else V[i, c]
+    for c in range(MAX_BLOCK):
+        Vnew[n, c] = 0.0
+
+
+@nb.njit(parallel=True, cache=True)
+def _max_abs_diff_cols(A, B, out):
+    """out[c] = max_i |A[i, c] - B[i, c]| (no allocation per row)."""
+    n, K = A.shape
+    nchunk = 64
+    part = np.zeros((nchunk, K))
+    step = (n + nchunk - 1) // nchunk
+    for t in nb.prange(nchunk):
+        lo = t * step
+        hi = min(n, lo + step)
+        for i in range(lo, hi):
+            for c in range(K):
+                d = abs(A[i, c] - B[i, c])
+                if d > part[t, c]:
+                    part[t, c] = d
+    for c in range(K):
+        out[c] = 0.0
+        for t in range(nchunk):
+            if part[t, c] > out[c]:
+                out[c] = part[t, c]
+
+
+def _value_iteration_slots(T_d, slope_probs=None, *, means_deg=None, sigma_deg: float = 1.0,
+                           method: str = "pdf", alpha: float = 0.95, max_sweeps: int = 1000,
+                           value_tol: float = 1e-10, patience: int = 50, check_every: int = 10,
+                           reorder="auto", progress: bool = False) -> ValueIterationResult:
+    """Test oracle: the previous implementation of :func:`value_iteration`, 8 means per pass over T_d.
+
+    Not used by the library. ``tests/test_policies.py`` compares :func:`value_iteration` with it
+    (same arguments, bitwise the same result) and ``benchmarks/bench_markov.py`` times it as the
+    baseline. Same equations, stopping rule, arguments and result as :func:`value_iteration`
+    (eqs. 35-36): eight means iterate side by side in one pass over the full ``T_d``; a mean that
+    stops hands its slot to the next one (a slot left without a mean is frozen); every mean's
+    arithmetic is independent of the others, so the results do not depend on this scheduling.
+    """
+    prob = _vi_setup(T_d, slope_probs, means_deg, sigma_deg, method, alpha, max_sweeps, value_tol, patience,
+                     check_every, reorder)
+    n = prob.n
+    out = _VIOutputs(prob, progress)
+    pending = collections.deque(range(prob.m))
+    bits = np.zeros((n, N_SLOPES), dtype=np.uint8)
+    changed = np.zeros(n, dtype=np.uint8)
+    diff = np.empty(MAX_BLOCK)
+    V = np.ones((n + 1, MAX_BLOCK))
+    V[n] = 0.0
+    Vn = np.empty_like(V)
+    Pb = np.repeat(prob.P[:1].T, MAX_BLOCK, axis=1).copy()   # (81, 8)
+    act = np.zeros(MAX_BLOCK, dtype=np.bool_)
+    slot_mean = np.full(MAX_BLOCK, -1, dtype=np.int64)
+    local = np.zeros(MAX_BLOCK, dtype=np.int64)
+    last_change = np.zeros(MAX_BLOCK, dtype=np.int64)
+    for c in range(MAX_BLOCK):
+        act[c] = bool(pending)
+        if pending:
+            k = slot_mean[c] = pending.popleft()
+            Pb[:, c] = prob.P[k]
+    while act.any():
+        local[act] += 1
+        upd = act & _check_sweeps(local, prob.check_every, prob.max_sweeps)
+        if upd.any():
+            _vi_sweep_greedy(prob.Tw, Pb, V, Vn, act, upd, prob.alpha, bits, changed)
+            anych = int(np.bitwise_or.reduce(changed))
+        else:
+            _vi_sweep(prob.Tw, Pb, V, Vn, act, prob.alpha)
+        _max_abs_diff_cols(Vn, V, diff)
+        V, Vn = Vn, V
+        out.bound[slot_mean[act]] = prob.factor * diff[act]
+        if not upd.any():
+            continue
+        for c in np.flatnonzero(upd & ((anych >> np.arange(MAX_BLOCK)) & 1).astype(bool)):
+            last_change[c] = local[c]
+        stop, done = _stopping_rule(local, last_change, diff, prob)
+        for c in np.flatnonzero(upd & done):
+            out.store(int(slot_mean[c]), V[:n, c], ((bits >> c) & 1).astype(np.uint8), int(local[c]),
+                      bool(stop[c]) and local[c] < prob.max_sweeps, int(local[c] - last_change[c]))
+            # the slot takes the next mean (v = 1, pi_0 = controller 1) or is frozen
+            act[c] = bool(pending)
+            slot_mean[c] = -1
+            if pending:
+                k = slot_mean[c] = pending.popleft()
+                V[:n, c] = 1.0
+                V[n, c] = 0.0
+                Pb[:, c] = prob.P[k]
+                np.bitwise_and(bits, np.uint8(255 - (1 << c)), out=bits)
+                local[c] = 0
+                last_change[c] = 0
+    return out.result()
 
 
 def optimal_policy(T_d, mean_deg: float = 0.0, sigma_deg: float = 1.0, method: str = "pdf",
