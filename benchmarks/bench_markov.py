@@ -72,7 +72,9 @@ def main(argv=None):
     import numba
     import numpy as np
 
-    from metastable import markov, policies, terrain
+    from metastable import terrain
+    from metastable.analysis import markov
+    from metastable.analysis import policies
 
     print(f"threads {numba.config.NUMBA_NUM_THREADS}, load average {os.getloadavg()[0]:.2f} "
           f"on {os.cpu_count()} cores", flush=True)

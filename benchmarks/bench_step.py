@@ -32,9 +32,9 @@ import numba
 import numpy as np
 
 from metastable.config import DEFAULT_CONFIG
-from metastable.gait import find_gait
-from metastable.reference import reference_step
-from metastable.step import LANES, step, step_batch
+from metastable.dynamics.gait import find_gait
+from metastable.dynamics.reference import reference_step
+from metastable.dynamics.step import LANES, step, step_batch
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from pinned_kernel import PINNED_REVISION, load_pinned, pinned_config  # noqa: E402

@@ -30,7 +30,7 @@ def main(argv=None) -> int:
     from metastable.config import DEFAULT_CONFIG
     from metastable.analysis.mesh import load_mesh
     from metastable.cli.pipeline import _transition_map
-    from metastable.transitions import optimal_on_map
+    from metastable.analysis.transitions import optimal_on_map
     from metastable.analysis.validation import jsonable, validate_policy
 
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])

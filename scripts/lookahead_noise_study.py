@@ -88,7 +88,7 @@ def chain_curves(tables, noises) -> dict:
     from metastable.config import ModelConfig
     from metastable.io.policy_table import load_policy_table
     from metastable.online import gait_initial_state
-    from metastable.transitions import passage_time_from
+    from metastable.analysis.transitions import passage_time_from
 
     out = {}
     for path in tables:

@@ -64,7 +64,7 @@ def _mean_preserving_weights(P, X, idx, iters):
 
 def mean_preserving_map(mesh, raw, k: int, iters: int = 300):
     """The ``mean:K`` map of the module docstring."""
-    from metastable.transitions import N_SLOPES, TransitionMap, _nearest
+    from metastable.analysis.transitions import N_SLOPES, TransitionMap, _nearest
 
     n = mesh.n_states
     ok, _, idx = _nearest(mesh, raw, k)
@@ -86,7 +86,7 @@ def main(argv=None) -> int:
     from metastable.cli.pipeline import _raw_successors, _transition_map
     from metastable.config import DEFAULT_CONFIG
     from metastable.io.policy_table import load_policy_table
-    from metastable.transitions import passage_time_from
+    from metastable.analysis.transitions import passage_time_from
 
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--mesh", required=True)

@@ -28,7 +28,7 @@ def main(argv=None) -> int:
     from metastable.config import DEFAULT_CONFIG
     from metastable.io.safeio import append_jsonl
     from metastable.online import gait_initial_state
-    from metastable.transitions import passage_time_from, value_iteration_map
+    from metastable.analysis.transitions import passage_time_from, value_iteration_map
 
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--mesh", required=True)

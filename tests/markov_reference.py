@@ -58,7 +58,7 @@ def _vi_record(res) -> dict:
 
 
 def load_mesh():
-    from metastable.mesh import load_mesh as _load
+    from metastable.analysis.mesh import load_mesh as _load
 
     return _load(MESH)
 
@@ -67,7 +67,7 @@ def kernel_map(mesh):
     """The ``kernel:0.5`` map of the default mesh, from the CLI's cache beside the mesh when it is
     there (it is gitignored; building it re-simulates 128k steps, ~2 min)."""
     from metastable.config import ModelConfig
-    from metastable.transitions import build_transition_map, load_transition_map
+    from metastable.analysis.transitions import build_transition_map, load_transition_map
 
     cfg = ModelConfig()
     cache = MESH.with_name("mesh.transitions-kernel0.5.npz")
@@ -80,7 +80,9 @@ def kernel_map(mesh):
 
 
 def paper_reference(mesh) -> dict:
-    from metastable import markov, policies, terrain
+    from metastable import terrain
+    from metastable.analysis import markov
+    from metastable.analysis import policies
 
     T = mesh.T_d
     n = T.shape[0]
@@ -110,7 +112,7 @@ def paper_reference(mesh) -> dict:
 
 
 def _policies(T, opt0):
-    from metastable import policies
+    from metastable.analysis import policies
 
     n = T.shape[0]
     return (("zeta1", policies.fixed_policy(n, 1)), ("zeta2", policies.fixed_policy(n, 2)),
@@ -124,7 +126,9 @@ def _curve(c) -> dict:
 def paper_slow_reference(mesh) -> dict:
     """The slowly mixing chains of the fixed controllers (thousands of power-iteration sweeps) and
     the mean-by-mean iteration; minutes."""
-    from metastable import markov, policies, terrain
+    from metastable import terrain
+    from metastable.analysis import markov
+    from metastable.analysis import policies
 
     T = mesh.T_d
     means = terrain.MEANS_DEG
@@ -139,8 +143,9 @@ def paper_slow_reference(mesh) -> dict:
 
 
 def kernel_reference(mesh) -> dict:
-    from metastable import terrain, transitions
-    from metastable.policy_table import load_policy_table
+    from metastable import terrain
+    from metastable.analysis import transitions
+    from metastable.io.policy_table import load_policy_table
 
     tm = kernel_map(mesh)
     out: dict = {"map": {"succ": digest(tm.succ), "weight": digest(tm.weight)}}

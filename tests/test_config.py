@@ -7,8 +7,8 @@ import numpy as np
 import pytest
 
 from metastable.config import DEFAULT_CONFIG, PARAMETER_SETS, ModelConfig
-from metastable.model import model_arrays
-from metastable.step import step_batch
+from metastable.dynamics.model import model_arrays
+from metastable.dynamics.step import step_batch
 
 RABBIT = ModelConfig(parameter_set="rabbit")
 G1 = np.array([2.8265, 3.6657, -0.0071, -0.3684, -0.0705, -2.291, -0.7284, 0.0705, 0.0376, 0.38])

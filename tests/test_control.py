@@ -5,9 +5,9 @@ import math
 import numpy as np
 import pytest
 
-from metastable import model
+from metastable.dynamics import model
 from metastable.config import ModelConfig
-from metastable.control import GAINS, REFERENCES_RAD, S_OUTPUT, control_torques, sliding_law, validate_controller
+from metastable.dynamics.control import GAINS, REFERENCES_RAD, S_OUTPUT, control_torques, sliding_law, validate_controller
 
 NOSAT = ModelConfig(saturation="none", sliding_law="explicit")
 

@@ -121,7 +121,7 @@ def test_ray_worker_killed_mid_mesh_is_retried(P, local_mesh, cluster_engine):
 
 
 def test_local_engine_is_step_batch(P):
-    from metastable.step import step_batch
+    from metastable.dynamics.step import step_batch
 
     eng = make_engine("local")
     assert isinstance(eng, LocalEngine) and eng.workers >= 1

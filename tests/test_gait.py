@@ -8,7 +8,7 @@ import pytest
 from metastable.config import ModelConfig
 from metastable.dynamics.gait import GaitNotFound, find_gait
 from metastable.analysis.montecarlo import walk_monte_carlo
-from metastable.step import step_batch
+from metastable.dynamics.step import step_batch
 
 
 def _walk_constant(state, slope_deg, controller, steps):

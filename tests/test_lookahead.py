@@ -10,7 +10,7 @@ import pytest
 from metastable import terrain
 from metastable.analysis.lookahead import (noisy_choice, observation_matrix, robust_value_iteration,
                                            suggested_robust_policy)
-from metastable.transitions import TransitionMap, mfpt_on_map, value_iteration_map
+from metastable.analysis.transitions import TransitionMap, mfpt_on_map, value_iteration_map
 
 NS = terrain.N_SLOPES
 

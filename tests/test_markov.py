@@ -7,7 +7,8 @@ import numpy as np
 import pytest
 import scipy.sparse as sp
 
-from metastable import markov, terrain
+from metastable import terrain
+from metastable.analysis import markov
 
 S = terrain.SLOPES_DEG
 P0 = terrain.slope_probabilities(0.0, 1.0)

@@ -4,7 +4,7 @@ import math
 
 import numpy as np
 
-from metastable import markov
+from metastable.analysis import markov
 
 
 def test_zero_probability_edges_are_no_transitions():

@@ -144,7 +144,7 @@ def test_small_real_mesh_of_the_biped():
     assert np.all(m.reasons[ok] == 0) and np.all(m.reasons[fail] > 0)
     assert np.all(m.durations[ok] > 0.2)
     # no mesh state is a fallen robot (issue V), and the metadata has the candidates' outcome shares
-    from metastable.step import posture_failures
+    from metastable.dynamics.step import posture_failures
 
     assert not posture_failures(m.states).any()
     shares = m.metadata["candidate_outcomes"]

@@ -5,9 +5,9 @@ import math
 import numpy as np
 import pytest
 
-from metastable import model
+from metastable.dynamics import model
 from metastable.config import DEFAULT_CONFIG, REFLECTED_ROTOR_INERTIA, ModelConfig
-from metastable.model import T_Q_TO_ABS, accel_abs, model_arrays, torque_to_abs
+from metastable.dynamics.model import T_Q_TO_ABS, accel_abs, model_arrays, torque_to_abs
 
 pin = pytest.importorskip("pinocchio")
 
@@ -108,8 +108,8 @@ def test_energy_conserved_over_passive_swing():
     """Zero torque, RK4 at 0.1 ms for 0.5 s: total energy constant to 1e-8 relative."""
     import numba as nb
 
-    from metastable.model import accel_lanes, dynamics_lanes, trig_lanes
-    from metastable.step import _new_lanes, _rk4_stages
+    from metastable.dynamics.model import accel_lanes, dynamics_lanes, trig_lanes
+    from metastable.dynamics.step import _new_lanes, _rk4_stages
 
     @nb.njit
     def rk4_step(w, pv, hs):

@@ -5,7 +5,9 @@ import itertools
 import numpy as np
 import pytest
 
-from metastable import markov, policies, terrain
+from metastable import terrain
+from metastable.analysis import markov
+from metastable.analysis import policies
 
 S = terrain.SLOPES_DEG
 

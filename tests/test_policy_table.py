@@ -100,7 +100,7 @@ def test_committed_default_policy_holds_only_walking_postures():
     conditions of the model the table was built for."""
     from metastable.config import ModelConfig
     from metastable.online import default_policy_path
-    from metastable.step import FAILURE_REASONS, posture_failures
+    from metastable.dynamics.step import FAILURE_REASONS, posture_failures
 
     t = load_policy_table(default_policy_path())
     cfg = ModelConfig.from_dict(t.metadata["model_config"])

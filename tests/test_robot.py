@@ -11,7 +11,7 @@ import pytest
 from metastable import online
 from metastable.viewer import robot
 from metastable.config import DEFAULT_CONFIG, ModelConfig
-from metastable.step import step
+from metastable.dynamics.step import step
 
 SLOPE = math.radians(-1.5)
 

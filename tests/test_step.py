@@ -5,9 +5,9 @@ import math
 import numpy as np
 import pytest
 
-from metastable import model
+from metastable.dynamics import model
 from metastable.config import DEFAULT_CONFIG, ModelConfig
-from metastable.step import FAILURE_REASONS, step, step_batch
+from metastable.dynamics.step import FAILURE_REASONS, step, step_batch
 
 # The crafted states below were found on the literal published set (parameter_set "rabbit").
 RABBIT = ModelConfig(parameter_set="rabbit")
@@ -109,7 +109,7 @@ def test_all_reasons_are_covered():
 
 @pytest.mark.parametrize("controller,slope_deg", [(1, -2.0), (2, 2.0), (1, -4.0), (2, 4.0)])
 def test_halving_the_integrator_step_changes_next_state_below_1e_6(controller, slope_deg, request):
-    from metastable.gait import find_gait
+    from metastable.dynamics.gait import find_gait
 
     g = find_gait(controller, DEG(slope_deg), perturbation_trials=0)
     rng = np.random.default_rng(controller)

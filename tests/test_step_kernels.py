@@ -20,7 +20,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from metastable.step import posture_failures, step, step_batch
+from metastable.dynamics.step import posture_failures, step, step_batch
 
 DATA = Path(__file__).resolve().parent / "data"
 

@@ -11,7 +11,7 @@ import scipy.sparse as sp
 from metastable import terrain
 from metastable.analysis.two_step import (augmented_chain, one_step_as_two_step, two_step_passage_time_from,
                                           two_step_value_iteration)
-from metastable.transitions import TransitionMap, passage_time_from, value_iteration_map
+from metastable.analysis.transitions import TransitionMap, passage_time_from, value_iteration_map
 
 NS = terrain.N_SLOPES
 

@@ -8,7 +8,7 @@ import pytest
 
 from metastable import terrain
 from metastable.analysis.mesh import Mesh, save_mesh
-from metastable.transitions import TransitionMap
+from metastable.analysis.transitions import TransitionMap
 from metastable.analysis.validation import (censored_mean, closed_loop_walks, poisson_interval, poisson_p_value,
                                    validate_policy, verdict)
 
@@ -119,7 +119,7 @@ def test_stochastic_map_chain_matches_its_expectation():
     tm = TransitionMap(succ, w, "cell:4")
     ch = tm.chain(np.ones((1, 81), np.int8), terrain.slope_probabilities(0.0, 1.0))
     assert ch.p_fail[0] == pytest.approx(0.25) and ch.Q[0, 0] == pytest.approx(0.75)
-    from metastable.transitions import passage_time_from
+    from metastable.analysis.transitions import passage_time_from
 
     assert passage_time_from(tm, np.ones((1, 81), np.int8), terrain.slope_probabilities(0.0, 1.0), 0) == \
         pytest.approx(4.0)

@@ -27,6 +27,12 @@ MOVED_MODULES = {
     "metastable.recording": "metastable.io.recording",
     "metastable.robot": "metastable.viewer.robot",
     "metastable.scene": "metastable.viewer.scene",
+    "metastable.model": "metastable.dynamics.model",
+    "metastable.control": "metastable.dynamics.control",
+    "metastable.step": "metastable.dynamics.step",
+    "metastable.markov": "metastable.analysis.markov",
+    "metastable.policies": "metastable.analysis.policies",
+    "metastable.transitions": "metastable.analysis.transitions",
 }
 """Old module path -> the module's path in the current layout."""
 

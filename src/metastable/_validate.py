@@ -16,7 +16,7 @@ import numbers
 
 import numpy as np
 
-from .terrain import SLOPE_MAX_DEG, SLOPE_MIN_DEG
+from metastable.terrain import SLOPE_MAX_DEG, SLOPE_MIN_DEG
 
 STATE_DIM = 10
 """Length of a state x = [q1..q5, dq1..dq5] (SPEC.md section 2)."""

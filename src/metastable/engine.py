@@ -58,7 +58,7 @@ class LocalEngine:
     name = "local"
 
     def __call__(self, states, slopes_rad, controllers, config: ModelConfig = DEFAULT_CONFIG):
-        from metastable.step import step_batch
+        from metastable.dynamics.step import step_batch
 
         return step_batch(states, slopes_rad, controllers, config)
 
@@ -93,7 +93,7 @@ class _StepWorker:
         import numba
 
         numba.set_num_threads(1)
-        from metastable.step import step_batch
+        from metastable.dynamics.step import step_batch
 
         # compile (or load from numba's cache) and run the kernel once: the first real chunk
         # then costs only its own simulations
@@ -253,7 +253,7 @@ class RayEngine:
 
     def __call__(self, states, slopes_rad, controllers, config: ModelConfig = DEFAULT_CONFIG):
         ray = self._ray
-        from metastable.step import validate_batch
+        from metastable.dynamics.step import validate_batch
 
         X, S, C = validate_batch(states, slopes_rad, controllers)
         K = X.shape[0]

@@ -403,7 +403,7 @@ def switch_hazard(config=None, *, mean_deg: float = -1.0, sigma_deg: float = 2.0
     (previous -> current controller), each with steps, falls, hazard and the failure reasons.
     """
     from metastable.dynamics.gait import default_start_state
-    from metastable.step import FAILURE_REASONS, step_batch
+    from metastable.dynamics.step import FAILURE_REASONS, step_batch
     from metastable.terrain import snap_slope_deg
 
     cfg = config or DEFAULT_CONFIG

@@ -28,7 +28,7 @@ import numpy as np
 from scipy.special import ndtr
 
 from metastable import terrain
-from metastable.markov import validate_choice, validate_slope_probs
+from metastable.analysis.markov import validate_choice, validate_slope_probs
 
 N_SLOPES = terrain.N_SLOPES
 
@@ -181,7 +181,7 @@ def suggested_robust_policy(tmap, sigma_deg: float, sigma_n_deg: float, means_de
     Each candidate's MFPT is that of its chain *under the noise* (:func:`noisy_choice`).
     Returns (choice int8 (N, 81), gamma_peak_deg, {mean: MFPT}).
     """
-    from metastable.transitions import mfpt_on_map
+    from metastable.analysis.transitions import mfpt_on_map
 
     means = terrain.MEANS_DEG if means_deg is None else np.asarray(means_deg, dtype=float)
     L = observation_matrix(sigma_n_deg)

@@ -295,7 +295,7 @@ def build_mesh(initial_states, weights_r, d_max: float, config: ModelConfig = DE
     a :class:`metastable.engine.RayEngine`; the mesh does not depend on it, and a checkpoint made
     with one engine resumes with another.
     """
-    from metastable.step import step_batch
+    from metastable.dynamics.step import step_batch
 
     step_fn = step_fn or step_batch
     R = np.asarray(weights_r, dtype=np.float64)
@@ -396,7 +396,7 @@ def outcome_shares(reasons) -> dict:
     {reason name: fraction} for every reason that occurs ("ok" for the candidates that walked),
     in code order; the fractions sum to 1.
     """
-    from metastable.step import FAILURE_REASONS
+    from metastable.dynamics.step import FAILURE_REASONS
 
     r = np.asarray(reasons).ravel()
     counts = np.bincount(r.astype(np.int64), minlength=len(FAILURE_REASONS))

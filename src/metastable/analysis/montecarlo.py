@@ -21,7 +21,7 @@ import sys
 import numpy as np
 
 from metastable.config import DEFAULT_CONFIG, ModelConfig
-from metastable.step import FAILURE_REASONS, step_batch, validate_state
+from metastable.dynamics.step import FAILURE_REASONS, step_batch, validate_state
 from metastable.terrain import snap_slope_deg
 
 CONTROLLER_CHOICES = ("1", "2", "random")

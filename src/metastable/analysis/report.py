@@ -20,7 +20,9 @@ from pathlib import Path
 
 import numpy as np
 
-from metastable import markov, paper, policies, terrain
+from metastable import paper, terrain
+from metastable.analysis import markov
+from metastable.analysis import policies
 
 SMR_LEVEL = 1e6
 
@@ -255,7 +257,7 @@ def extended_curves(tmap, means_deg, sigma_deg: float = 1.0, noise_deg: float = 
     """
     from metastable.analysis.lookahead import noisy_choice, robust_value_iteration
     from metastable.analysis.two_step import augmented_chain, two_step_value_iteration
-    from metastable.transitions import value_iteration_map
+    from metastable.analysis.transitions import value_iteration_map
 
     means = np.asarray(means_deg, dtype=float)
     p0 = terrain.slope_probabilities(design_mean_deg, sigma_deg)

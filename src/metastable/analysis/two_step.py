@@ -23,7 +23,7 @@ import numpy as np
 import scipy.sparse as sp
 
 from metastable import terrain
-from metastable.markov import TransientChain, validate_slope_probs
+from metastable.analysis.markov import TransientChain, validate_slope_probs
 
 N_SLOPES = terrain.N_SLOPES
 
@@ -154,7 +154,7 @@ def augmented_chain(tmap, choice, slope_probs) -> TransientChain:
 
 def two_step_passage_times(tmap, choice, slope_probs) -> np.ndarray:
     """Mean steps to failure (the failing step counted) psi(i, s) from every augmented state, (N, 81)."""
-    from metastable.markov import _passage_times_chain
+    from metastable.analysis.markov import _passage_times_chain
 
     ch = augmented_chain(tmap, choice, slope_probs)
     pt = _passage_times_chain(ch, rtol=1e-11, max_sweeps=20000)
@@ -172,7 +172,7 @@ def two_step_passage_time_from(tmap, choice, slope_probs, start_index: int) -> f
 def two_step_prediction(tmap, choice, slope_probs, start_index: int, n_steps: int) -> tuple[float, np.ndarray]:
     """(mean steps to failure, survival curve Pr(walking after n steps), n = 0..n_steps) from
     mesh state ``start_index`` before its first slope is drawn, under a two-step table."""
-    from metastable.markov import _passage_times_chain
+    from metastable.analysis.markov import _passage_times_chain
 
     p = validate_slope_probs(slope_probs)
     ch = augmented_chain(tmap, choice, p)

@@ -198,7 +198,7 @@ def closed_loop_walks(table, mean_deg: float, sigma_deg: float, walkers: int, ma
     lookup). ``random_choice``: ignore the table's choices and pick each controller with
     probability 1/2 (Table III's "Random" row).
     """
-    from metastable.step import FAILURE_REASONS, step_batch, validate_state
+    from metastable.dynamics.step import FAILURE_REASONS, step_batch, validate_state
 
     step_fn = step_fn or step_batch
     if isinstance(walkers, bool) or int(walkers) != walkers or walkers < 1:
@@ -286,7 +286,7 @@ def nearest_mesh_state(mesh_states, weights_r, state) -> tuple[int, float]:
 
 def chain_prediction(tmap, choice, slope_probs, start_index: int, max_steps: int) -> dict:
     """psi of the start's mesh state (eq. 22) and the chain's survival curve up to ``max_steps``."""
-    from metastable.transitions import passage_time_from, survival_curve
+    from metastable.analysis.transitions import passage_time_from, survival_curve
 
     psi = passage_time_from(tmap, choice, slope_probs, start_index)
     surv = survival_curve(tmap, choice, slope_probs, start_index, max_steps)
@@ -310,7 +310,7 @@ def validate_policy(mesh, tmap, choice, config, *, mean_deg: float, sigma_deg: f
     """
     from metastable.analysis.lookahead import noisy_choice
     from metastable.io.policy_table import PolicyTable
-    from metastable.markov import validate_choice
+    from metastable.analysis.markov import validate_choice
 
     two_step = np.ndim(choice) == 3
     if two_step:

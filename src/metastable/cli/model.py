@@ -110,7 +110,7 @@ def _jsonl_lines(fd: int):
 def _step_jsonl(a, cfg) -> int:
     """``step --jsonl``: one answer line per request line, in order, streamed as lines arrive."""
     from metastable.io.safeio import PathError, check_input_file
-    from metastable.step import FAILURE_REASONS, step, step_batch
+    from metastable.dynamics.step import FAILURE_REASONS, step, step_batch
 
     if a.jsonl == "-":
         fd, close = sys.stdin.buffer.fileno(), False
@@ -167,7 +167,7 @@ def _step_jsonl(a, cfg) -> int:
 
 def cmd_step(a) -> int:
     """``metastable step``: one step of the map h (--state/--slope-deg/--controller) or many (--jsonl)."""
-    from metastable.step import step
+    from metastable.dynamics.step import step
 
     cfg = load_config(a.config)
     if a.jsonl is None:

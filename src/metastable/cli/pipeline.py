@@ -110,7 +110,7 @@ def cmd_mesh(a) -> int:
 
 def _policy_from_spec(spec: str, mesh, mean_deg: float, sigma_deg: float):
     """Build a choice table from a short spec; returns (choice, description)."""
-    from metastable import policies
+    from metastable.analysis import policies
 
     n = mesh.n_states
     if spec in ("1", "2"):
@@ -151,7 +151,7 @@ def _policy_from_spec(spec: str, mesh, mean_deg: float, sigma_deg: float):
 
 def cmd_mfpt(a) -> int:
     """``metastable mfpt``: a policy's MFPT from the chain (eq. 22 exact, eq. 24 by eigenvalue)."""
-    from metastable import markov
+    from metastable.analysis import markov
     _check_terrain_args(a)
     cfg = cli.load_config(a.config)
     mesh = _load_mesh(a.mesh, cfg)
@@ -179,7 +179,7 @@ def cmd_mfpt(a) -> int:
 
 def _mfpt_on_map(a, mesh, method, cfg) -> int:
     """``mfpt --transitions knn:K|kernel:H|cell:K``: the exact MFPT on a stochastic map."""
-    from metastable.transitions import mfpt_on_map
+    from metastable.analysis.transitions import mfpt_on_map
     tmap = _transition_map(mesh, a.mesh, method, cfg, True)
     choice, desc = _policy_on_map(a.policy, mesh, tmap, a.mean_deg, a.sigma_deg, True)
     probs = terrain.slope_probabilities(a.mean_deg, a.sigma_deg, a.discretisation)
@@ -344,7 +344,7 @@ def _read_simulation(path) -> list:
 
 def _transition_map(mesh, mesh_path, method: str, cfg, progress: bool):
     """The mesh's transition map by ``method``; non-paper maps are cached beside the mesh file."""
-    from metastable.transitions import build_transition_map, load_transition_map, parse_method, save_transition_map
+    from metastable.analysis.transitions import build_transition_map, load_transition_map, parse_method, save_transition_map
 
     try:
         name, k = parse_method(method)
@@ -370,7 +370,7 @@ def _raw_successors(mesh, mesh_path, cfg, progress: bool):
     """The mesh's raw (unsnapped) successors, cached beside the mesh file (one pass of N x 162
     step simulations, reused by every knn/kernel/cell map)."""
     from metastable.analysis.mesh import MeshError, _atomic_savez, _load_npz
-    from metastable.transitions import raw_successors
+    from metastable.analysis.transitions import raw_successors
 
     cache = Path(mesh_path).with_name(Path(mesh_path).stem + ".raw-successors.npz")
     if cache.exists():
@@ -392,7 +392,7 @@ def _raw_successors(mesh, mesh_path, cfg, progress: bool):
 
 def _policy_on_map(spec: str, mesh, tmap, mean_deg: float, sigma_deg: float, progress: bool):
     """Like :func:`_policy_from_spec`, with optimal/suggested computed on a stochastic map."""
-    from metastable.transitions import optimal_on_map, suggested_on_map
+    from metastable.analysis.transitions import optimal_on_map, suggested_on_map
 
     if tmap.method == "paper" or spec not in ("optimal", "suggested"):
         if tmap.method != "paper" and spec.split(":")[0] in ("avoid", "simple_mu", "avoid_mu"):

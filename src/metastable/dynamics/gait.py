@@ -21,9 +21,9 @@ import math
 import numpy as np
 
 from metastable.config import DEFAULT_CONFIG, ModelConfig
-from metastable.control import validate_controller
-from metastable.model import points
-from metastable.step import FAILURE_REASONS, step, step_batch, validate_slope_rad
+from metastable.dynamics.control import validate_controller
+from metastable.dynamics.model import points
+from metastable.dynamics.step import FAILURE_REASONS, step, step_batch, validate_slope_rad
 
 
 class GaitNotFound(RuntimeError):
@@ -81,7 +81,7 @@ def seed_state(controller: int) -> np.ndarray:
     second reference set with both feet on flat ground, moving forward."""
     from scipy.optimize import brentq
 
-    from metastable.control import REFERENCES_RAD
+    from metastable.dynamics.control import REFERENCES_RAD
 
     ref = REFERENCES_RAD[controller - 1]
     th2, q4, q5 = ref[1], ref[4], ref[5]

@@ -15,8 +15,8 @@ import numpy as np
 from scipy.integrate import solve_ivp
 
 from metastable.config import DEFAULT_CONFIG, ModelConfig
-from metastable.control import control_torques, validate_controller
-from metastable.model import forward_dynamics, impact, points, relabel
+from metastable.dynamics.control import control_torques, validate_controller
+from metastable.dynamics.model import forward_dynamics, impact, points, relabel
 
 
 def reference_step(pre_impact_state, slope_rad, controller, config: ModelConfig = DEFAULT_CONFIG,

@@ -97,7 +97,7 @@ class SimulatorSession:
             config = DEFAULT_CONFIG
         self.config = config
         if step_fn is None:
-            from metastable.step import step as step_fn
+            from metastable.dynamics.step import step as step_fn
         self._step_fn = step_fn
         self._step_kw = {"trajectory": True} if trajectory else {}
         for name, val in (("max_steps", max_steps), ("max_falls", max_falls)):

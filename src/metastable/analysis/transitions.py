@@ -45,10 +45,10 @@ import numba as nb
 import numpy as np
 import scipy.sparse as sp
 
-from . import terrain
-from .markov import TransientChain, validate_choice, validate_slope_probs, validate_transition_map
+from metastable import terrain
+from metastable.analysis.markov import TransientChain, validate_choice, validate_slope_probs, validate_transition_map
 
-N_SLOPES = len(terrain.SLOPES_DEG)
+N_SLOPES = terrain.N_SLOPES
 METHODS = ("paper", "knn", "kernel", "cell")
 
 
@@ -115,10 +115,12 @@ class TransitionMap:
 
     @property
     def n_states(self) -> int:
+        """N, the number of mesh states (index N is the failure state)."""
         return self.succ.shape[0]
 
     @property
     def k(self) -> int:
+        """K, the number of successors per (state, slope, controller) entry."""
         return self.succ.shape[3]
 
     @classmethod
@@ -175,7 +177,7 @@ def raw_successors(mesh, config, *, step_fn=None, batch: int = 20_000, progress:
     Returns (next_states (N, 81, 2, 10) with NaN for falls, codes int8 (N, 81, 2)). The codes are
     checked against the mesh's stored failure reasons (a mismatch means another model).
     """
-    from .step import step_batch
+    from metastable.dynamics.step import step_batch
 
     step_fn = step_fn or step_batch
     n = mesh.n_states
@@ -283,7 +285,7 @@ def cell_map(mesh, config, raw_next, samples: int, *, seed: int = 0, step_fn=Non
     """``cell:K``: the transition of each mesh cell, estimated from K of its states (see module)."""
     from scipy.spatial import cKDTree
 
-    from .step import step_batch
+    from metastable.dynamics.step import step_batch
 
     step_fn = step_fn or step_batch
     n = mesh.n_states
@@ -357,7 +359,7 @@ def save_transition_map(path, tmap: TransitionMap, model_hash: str, mesh_size: i
     import json
     from pathlib import Path
 
-    from .mesh import _atomic_savez
+    from metastable.analysis.mesh import _atomic_savez
 
     meta = {"format": "metastable-transitions", "version": 1, "method": tmap.method, "model_hash": model_hash,
             "mesh_size": int(mesh_size)}
@@ -370,7 +372,7 @@ def load_transition_map(path, expected_model_hash: str | None = None, mesh_size:
     import json
     from pathlib import Path
 
-    from .mesh import _load_npz
+    from metastable.analysis.mesh import _load_npz
 
     p = Path(path)
     a = _load_npz(p, "transition map")
@@ -450,7 +452,7 @@ def value_iteration_map(tmap: TransitionMap, slope_probs, *, alpha: float = 0.95
 
 def passage_time_from(tmap: TransitionMap, choice, slope_probs, start_index: int) -> float:
     """Mean number of steps to failure (eq. 22, the failing step counted) from one mesh state."""
-    from .markov import _passage_times_chain
+    from metastable.analysis.markov import _passage_times_chain
 
     ch = tmap.chain(choice, slope_probs)
     pt = _passage_times_chain(ch, rtol=1e-11, max_sweeps=20000)
@@ -473,7 +475,7 @@ def survival_curve(tmap: TransitionMap, choice, slope_probs, start_index: int, n
 
 def mfpt_on_map(tmap: TransitionMap, choice, slope_probs, phi0=None):
     """System-wide MFPT Psi (eq. 23, exact quasi-stationary form of SPEC.md section 8) of a policy."""
-    from .markov import quasi_stationary
+    from metastable.analysis.markov import quasi_stationary
 
     ch = tmap.chain(choice, slope_probs)
     return quasi_stationary(ch.Q, ch.p_fail, phi0=phi0)

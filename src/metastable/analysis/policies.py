@@ -68,13 +68,13 @@ import collections
 import dataclasses
 import math
 
-
 import numba as nb
 import numpy as np
 
-from . import markov, terrain
+from metastable import terrain
+from metastable.analysis import markov
 
-N_SLOPES = len(terrain.SLOPES_DEG)
+N_SLOPES = terrain.N_SLOPES
 DEFAULT_THRESHOLDS_DEG = np.round(np.append(terrain.SLOPES_DEG, terrain.SLOPE_MAX_DEG + terrain.SLOPE_STEP_DEG), 10)
 """Default candidate thresholds gamma* [deg]: every slope of S and one above it, so that the
 search includes zeta_2 (gamma* = -10) and zeta_1 (gamma* = 10.25) themselves."""
@@ -1010,6 +1010,7 @@ class OptimalCurve:
 
     @property
     def means_deg(self) -> np.ndarray:
+        """The terrain means [deg] of the curve (those value iteration ran for)."""
         return self.vi.means_deg
 
     @property

@@ -59,9 +59,9 @@ import numba as nb
 import numpy as np
 import scipy.sparse as sp
 
-from . import terrain
+from metastable import terrain
 
-N_SLOPES = len(terrain.SLOPES_DEG)
+N_SLOPES = terrain.N_SLOPES
 N_CONTROLLERS = 2
 
 __all__ = [
@@ -168,6 +168,7 @@ class TransientChain:
 
     @property
     def n_states(self) -> int:
+        """N, the number of transient (mesh) states."""
         return self.Q.shape[0]
 
 

@@ -45,9 +45,10 @@ from collections import namedtuple
 import numba as nb
 import numpy as np
 
-from .config import DEFAULT_CONFIG, ModelConfig
-from .control import GAINS, REFERENCES_RAD, control_lanes, in_phase_one, sliding_work, validate_controller
-from .model import (P_FOOT2, P_HIP, abs_to_q, accel_lanes, dynamics_lanes, impact_abs_into, model_arrays, point_position,
+from metastable import _validate
+from metastable.config import DEFAULT_CONFIG, ModelConfig
+from metastable.dynamics.control import GAINS, REFERENCES_RAD, control_lanes, in_phase_one, sliding_work, validate_controller
+from metastable.dynamics.model import (P_FOOT2, P_HIP, abs_to_q, accel_lanes, dynamics_lanes, impact_abs_into, model_arrays, point_position,
                     point_position_lane, q_to_abs, relabel_abs, stance_force_lane, torque_to_abs_lane, trig_lanes)
 
 FAILURE_REASONS = (
@@ -777,6 +778,7 @@ class StepResult:
     trajectory: dict | None = None
 
     def to_dict(self) -> dict:
+        """The result as plain JSON types (what ``metastable step`` prints)."""
         d = {
             "failed": self.failed,
             "reason": self.reason,
@@ -788,26 +790,13 @@ class StepResult:
 
 
 def validate_state(state, name="pre_impact_state") -> np.ndarray:
-    """Return the state as float64 (10,) or raise ValueError naming the problem."""
-    try:
-        a = np.asarray(state, dtype=float)
-    except (TypeError, ValueError):
-        raise ValueError(f"{name} must be 10 numbers (q1..q5, dq1..dq5)") from None
-    if a.shape != (10,):
-        raise ValueError(f"{name} must have 10 values (q1..q5, dq1..dq5), got {a.size}")
-    if not np.all(np.isfinite(a)):
-        bad = [i for i in range(10) if not math.isfinite(a[i])]
-        raise ValueError(f"{name} has non-finite values at positions {bad}")
-    return a
+    """A pre-impact state [rad, rad/s] as float64 (10,), or ValueError (:func:`metastable._validate.state`)."""
+    return _validate.state(state, name)
 
 
 def validate_slope_rad(slope_rad) -> float:
-    s = float(slope_rad)
-    if not math.isfinite(s):
-        raise ValueError(f"slope must be finite, got {slope_rad!r}")
-    if abs(s) > math.radians(10.0) + 1e-12:
-        raise ValueError(f"slope {math.degrees(s):g} deg is outside the slope set's range [-10, 10] deg")
-    return s
+    """A slope [rad] within the slope set's range, or ValueError (:func:`metastable._validate.slope_rad`)."""
+    return _validate.slope_rad(slope_rad)
 
 
 def step(pre_impact_state, slope_rad, controller, config: ModelConfig = DEFAULT_CONFIG,
@@ -852,18 +841,9 @@ def step(pre_impact_state, slope_rad, controller, config: ModelConfig = DEFAULT_
 
 def validate_batch(states, slopes_rad, controllers):
     """The arguments of :func:`step_batch` as contiguous arrays (X (K, 10), slopes (K,) [rad],
-    controllers (K,)), or ValueError naming the problem; scalars broadcast to K."""
-    X = np.ascontiguousarray(states, dtype=float)
-    if X.ndim != 2 or X.shape[1] != 10:
-        raise ValueError(f"states must have shape (K, 10), got {X.shape}")
-    K = X.shape[0]
-    S = np.ascontiguousarray(np.broadcast_to(np.asarray(slopes_rad, dtype=float), (K,)))
-    C = np.ascontiguousarray(np.broadcast_to(np.asarray(controllers), (K,)))
-    if not np.all(np.isfinite(S)) or np.any(np.abs(S) > math.radians(10.0) + 1e-12):
-        raise ValueError("slopes_rad must be finite and within [-10, 10] deg")
-    if not np.all(np.isin(C, (1, 2))):
-        raise ValueError(f"controllers must be 1 or 2, got {sorted(set(np.unique(C).tolist()) - {1, 2})}")
-    return X, S, C
+    controllers (K,)), or ValueError naming the problem; scalars broadcast to K
+    (:func:`metastable._validate.step_batch_arguments`)."""
+    return _validate.step_batch_arguments(states, slopes_rad, controllers)
 
 
 def step_batch(states, slopes_rad, controllers, config: ModelConfig = DEFAULT_CONFIG):

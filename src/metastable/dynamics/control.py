@@ -25,9 +25,9 @@ from collections import namedtuple
 import numba as nb
 import numpy as np
 
-from ._validate import CONTROLLERS
-from ._validate import controller as validate_controller
-from .model import B_INPUT, dynamics_lanes, trig_lanes
+from metastable._validate import CONTROLLERS
+from metastable._validate import controller as validate_controller
+from metastable.dynamics.model import B_INPUT, dynamics_lanes, trig_lanes
 
 # Table I: tau [s], k, alpha for i = 1..4
 GAINS = np.array([
@@ -296,8 +296,8 @@ def control_torques(x, controller, config=None, phase_one=None):
 
     ``phase_one`` overrides the reference-set choice (default: the configured phase rule).
     """
-    from .config import DEFAULT_CONFIG
-    from .model import T_Q_TO_ABS, model_arrays
+    from metastable.config import DEFAULT_CONFIG
+    from metastable.dynamics.model import T_Q_TO_ABS, model_arrays
 
     cfg = config or DEFAULT_CONFIG
     c = validate_controller(controller)

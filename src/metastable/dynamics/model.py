@@ -47,7 +47,7 @@ import math
 import numba as nb
 import numpy as np
 
-from .config import DEFAULT_CONFIG, ModelConfig
+from metastable.config import DEFAULT_CONFIG, ModelConfig
 
 # theta = T q  (absolute link angles from the paper's coordinates)
 T_Q_TO_ABS = np.array(
