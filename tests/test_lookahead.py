@@ -10,18 +10,9 @@ import pytest
 from metastable import terrain
 from metastable.analysis.lookahead import (noisy_choice, observation_matrix, robust_value_iteration,
                                            suggested_robust_policy)
-from metastable.analysis.transitions import TransitionMap, mfpt_on_map, value_iteration_map
+from metastable.analysis.transitions import value_iteration_map
 
-NS = terrain.N_SLOPES
-
-
-def random_map(n: int, k: int, seed: int, fail: float = 0.05) -> TransitionMap:
-    """A stochastic map of n states with k successors per entry, some of them the failure state."""
-    rng = np.random.default_rng(seed)
-    succ = rng.integers(0, n, size=(n, NS, 2, k)).astype(np.int32)
-    succ[rng.random(succ.shape) < fail] = n
-    w = rng.random((n, NS, 2, k)) + 0.05
-    return TransitionMap(succ, w / w.sum(axis=3, keepdims=True), "test")
+from synthetic_chains import NS, random_map  # noqa: E402 - tests/ helper
 
 
 def test_observation_matrix_is_the_nodes_noise_then_snap():

@@ -11,17 +11,9 @@ import scipy.sparse as sp
 from metastable import terrain
 from metastable.analysis.two_step import (augmented_chain, one_step_as_two_step, two_step_passage_time_from,
                                           two_step_value_iteration)
-from metastable.analysis.transitions import TransitionMap, passage_time_from, value_iteration_map
+from metastable.analysis.transitions import passage_time_from, value_iteration_map
 
-NS = terrain.N_SLOPES
-
-
-def random_map(n: int, k: int, seed: int, fail: float = 0.05) -> TransitionMap:
-    rng = np.random.default_rng(seed)
-    succ = rng.integers(0, n, size=(n, NS, 2, k)).astype(np.int32)
-    succ[rng.random(succ.shape) < fail] = n
-    w = rng.random((n, NS, 2, k)) + 0.05
-    return TransitionMap(succ, w / w.sum(axis=3, keepdims=True), "test")
+from synthetic_chains import NS, random_map  # noqa: E402 - tests/ helper
 
 
 def test_a_one_step_policy_has_the_same_passage_time_on_the_augmented_chain():
