@@ -99,3 +99,34 @@ def test_posture_failures_bit_identical():
 def test_full_default_mesh_bit_identical():
     mesh = dict(np.load(GEN.MESH))
     assert GEN.full_mesh_digest(step_batch, GEN.config_of(0), mesh) == str(REF["full_mesh_digest"])
+
+
+def test_results_do_not_depend_on_lanes_order_or_threads():
+    """A step's outputs are the same bits whatever the lanes, the batch order and the threads."""
+    import numba
+
+    from metastable.control import GAINS, REFERENCES_RAD
+    from metastable.model import model_arrays
+    from metastable.step import _NO_POST, _NO_RECORD, _run_lanes, step_options
+
+    X, S, C, K = _inputs()
+    idx = np.flatnonzero(K == 0)[::9][:240]          # default model, mixed outcomes
+    X, S, C = X[idx], S[idx], C[idx]
+    ref = tuple(REF[k][idx] for k in ("next_states", "codes", "durations", "step_lengths"))
+    cfg = GEN.config_of(0)
+    pv, opts = model_arrays(cfg), step_options(cfg)
+    n = len(X)
+    for W in (1, 3, 16, 64):
+        out = (np.empty((n, 10)), np.empty(n, np.int8), np.empty(n), np.empty(n))
+        _run_lanes(X, S, C - 1, pv, opts, REFERENCES_RAD, GAINS, 0, n, W, out[0], _NO_POST, out[1], out[2], out[3],
+                   _NO_RECORD)
+        assert all(_same(a, b) for a, b in zip(out, ref)), f"W={W}"
+    perm = np.random.default_rng(3).permutation(n)
+    saved = numba.get_num_threads()
+    try:
+        for threads in (1, 2):
+            numba.set_num_threads(threads)
+            out = step_batch(X[perm], S[perm], C[perm], cfg)
+            assert all(_same(a, b[perm]) for a, b in zip(out, ref)), f"threads={threads}"
+    finally:
+        numba.set_num_threads(saved)

@@ -41,6 +41,7 @@ from __future__ import annotations
 import dataclasses
 import math
 from collections import namedtuple
+from concurrent.futures import ThreadPoolExecutor
 
 import numba as nb
 import numpy as np
@@ -72,7 +73,9 @@ POSTURE_REASONS = ("knee_hyperextension", "hip_range", "torso_fall", "hip_low")
 
 _SCUFF_TOL = 1e-12    # m: the lifting foot starts exactly on the ground line
 _SAMPLE_TOL = 1e-13   # s: a control sample is reached at t >= next_sample - _SAMPLE_TOL
-_SWITCH, _GUARD = 0, 1  # event functions of _locate
+# numpy integers, not Python ints: numba would compile a function once per literal int argument
+_SWITCH, _GUARD = np.int64(0), np.int64(1)  # event functions of _locate
+_ZERO = np.int64(0)   # counters and the first lane start from it, for the same reason
 _RUNNING = -1         # lane status while its step is under way (else the step's failure code)
 _IMPACT = -2          # the swing foot crossed the front ground in this integrator step
 
@@ -305,18 +308,23 @@ def _impact(x_pre, slope, pv, opts, w, l, post):
 
 # ----------------------------------------------------------------------------- swing integration
 
-@nb.njit(cache=True, inline="always")
-def _rk4_stage(w, pv, v_prev, a_prev, half, v_out, a_out, l0, l1):
-    """One RK4 stage from the previous stage's rates (v_prev, a_prev): the stage state
-    (th + c v_prev, dth + c a_prev), c = hs/2 (``half``) or hs, and its accelerations (eq. 1)."""
+@nb.njit(cache=True, _nrt=False)
+def _rk4_stage(th, dth, hs, tau, v_prev, a_prev, half, tmp_th, tmp_c, tmp_s, D, L, h, pv, v_out, a_out, l0, l1):
+    """One RK4 stage of eq. (2) for lanes l0..l1-1.
+
+    From the previous stage's rates (v_prev [rad/s], a_prev [rad/s^2]), the stage state
+    (th + c v_prev, dth + c a_prev) with c = hs/2 (``half``) or hs [s]; writes its rates
+    v_out = dth + c a_prev and a_out, the accelerations of eq. (1) there under the held tau.
+    tmp_th, tmp_c, tmp_s, D, L, h: scratch.
+    """
     for i in range(5):
         for l in range(l0, l1):
-            c = 0.5 * w.hs[l] if half else w.hs[l]
-            w.tmp_th[i, l] = w.th[i, l] + c * v_prev[i, l]
-            v_out[i, l] = w.dth[i, l] + c * a_prev[i, l]
-    trig_lanes(w.tmp_th, w.tmp_c, w.tmp_s, l0, l1)
-    dynamics_lanes(w.tmp_c, w.tmp_s, v_out, pv, w.D, w.h, l0, l1)
-    accel_lanes(w.D, w.L, w.h, w.tau, a_out, l0, l1)
+            c = 0.5 * hs[l] if half else hs[l]
+            tmp_th[i, l] = th[i, l] + c * v_prev[i, l]
+            v_out[i, l] = dth[i, l] + c * a_prev[i, l]
+    trig_lanes(tmp_th, tmp_c, tmp_s, l0, l1)
+    dynamics_lanes(tmp_c, tmp_s, v_out, pv, D, h, l0, l1)
+    accel_lanes(D, L, h, tau, a_out, l0, l1)
 
 
 @nb.njit(cache=True, _nrt=False)
@@ -327,9 +335,15 @@ def _rk4_stages(w, pv, l0, l1):
     the start already in w.a0: stages 2-4 and the end state (w.new_th, w.new_dth [rad, rad/s] and
     its cos/sin). Stage 1 is not recomputed, so the event location reuses it.
     """
-    _rk4_stage(w, pv, w.dth, w.a0, True, w.v1, w.a1, l0, l1)
-    _rk4_stage(w, pv, w.v1, w.a1, True, w.v2, w.a2, l0, l1)
-    _rk4_stage(w, pv, w.v2, w.a2, False, w.v3, w.a3, l0, l1)
+    for stage in range(3):
+        if stage == 0:
+            v_prev, a_prev, v_out, a_out = w.dth, w.a0, w.v1, w.a1
+        elif stage == 1:
+            v_prev, a_prev, v_out, a_out = w.v1, w.a1, w.v2, w.a2
+        else:
+            v_prev, a_prev, v_out, a_out = w.v2, w.a2, w.v3, w.a3
+        _rk4_stage(w.th, w.dth, w.hs, w.tau, v_prev, a_prev, stage < 2, w.tmp_th, w.tmp_c, w.tmp_s, w.D, w.L, w.h,
+                   pv, v_out, a_out, l0, l1)
     for i in range(5):
         for l in range(l0, l1):
             h6 = w.hs[l] / 6.0
@@ -612,7 +626,7 @@ def _move_lane(w, src, dst):
     w.status[dst] = w.status[src]
 
 
-@nb.njit(cache=True)
+@nb.njit(cache=True, nogil=True)
 def _run_lanes(states, slopes, zs, pv, opts, refs, gains, j0, j1, W, out_next, post, codes, durations, lengths,
                rec):
     """Steps j0..j1-1 of the batch, up to W walkers in lockstep. Returns the recorded rows.
@@ -633,8 +647,8 @@ def _run_lanes(states, slopes, zs, pv, opts, refs, gains, j0, j1, W, out_next, p
 def _drive(w, states, slopes, zs, pv, opts, refs, gains, j0, j1, W, out_next, post, codes, durations, lengths, rec):
     """The loop of :func:`_run_lanes` on the lanes w (compiled without reference counting)."""
     hsub = opts.control_dt / opts.substeps
-    n_rec = 0
-    nl = 0
+    n_rec = _ZERO
+    nl = _ZERO
     nxt = j0
     while nl < W and nxt < j1:
         if _start_lane(w, nl, nxt, states, slopes, zs, pv, opts, out_next, post, codes, durations, lengths):
@@ -643,7 +657,7 @@ def _drive(w, states, slopes, zs, pv, opts, refs, gains, j0, j1, W, out_next, po
     while nl > 0:
         # dynamics at the current states: for the controller and for RK4's first stage
         dynamics_lanes(w.c, w.s, w.dth, pv, w.D, w.h, 0, nl)
-        m = 0
+        m = _ZERO
         for l in range(nl):
             if w.need_control[l]:
                 w.due[m] = l
@@ -666,7 +680,7 @@ def _drive(w, states, slopes, zs, pv, opts, refs, gains, j0, j1, W, out_next, po
                     w.status[l] = NON_FINITE
             w.hs[l] = min(hsub, w.next_sample[l] - w.t[l])
         accel_lanes(w.D, w.L, w.h, w.tau, w.a0, 0, nl)
-        _rk4_stages(w, pv, 0, nl)
+        _rk4_stages(w, pv, 0, nl)  # literal 0: compiled apart, lane loops from 0 vectorise better
         # each lane's checks and events, in the order of the hybrid model
         for l in range(nl):
             j = w.job[l]
@@ -694,7 +708,7 @@ def _drive(w, states, slopes, zs, pv, opts, refs, gains, j0, j1, W, out_next, po
                 durations[j] = dur
                 lengths[j] = length
         # lanes whose step ended take the next step, or the last lane
-        l = 0
+        l = _ZERO
         while l < nl:
             if w.status[l] == _RUNNING:
                 l += 1
@@ -743,19 +757,31 @@ _NO_POST = np.empty((0, 10))
 _NO_RECORD = Recorder(np.empty(0), np.empty((0, 10)), np.empty((0, 5)), np.empty((0, 4)), np.empty((0, 2)))
 
 
-@nb.njit(cache=True, parallel=True)
-def _step_batch_kernel(states, slopes, zs, pv, opts, refs, gains, out_next, codes, durations, lengths, rec_none,
-                       post_none, threads):
-    """:func:`_run_lanes` over the batch, one contiguous range of steps per chunk, chunks over the threads."""
-    n = states.shape[0]
-    per_thread = (n + threads - 1) // threads
-    chunk = max(LANES, min(1024, per_thread))
-    n_chunks = (n + chunk - 1) // chunk
-    for ci in nb.prange(n_chunks):
-        j0 = ci * chunk
-        j1 = min(n, j0 + chunk)
-        _run_lanes(states, slopes, zs, pv, opts, refs, gains, j0, j1, LANES, out_next, post_none, codes, durations,
-                   lengths, rec_none)
+_CHUNK = 512
+"""Steps per task of :func:`_run_batch` (at least LANES; fewer when the batch is small)."""
+
+
+def _run_batch(X, S, zs, pv, opts, out_next, codes, durations, lengths):
+    """:func:`_run_lanes` over a batch on numba's thread count (``numba.get_num_threads()``).
+
+    The batch is cut into contiguous ranges of at most _CHUNK steps, handed to the threads as
+    they become free (the kernel releases the GIL). A step's outputs do not depend on its range.
+    """
+    K = X.shape[0]
+    threads = max(1, min(nb.get_num_threads(), -(-K // LANES)))
+    chunk = max(LANES, min(_CHUNK, -(-K // threads)))
+
+    def run(j0):
+        _run_lanes(X, S, zs, pv, opts, REFERENCES_RAD, GAINS, j0, min(K, j0 + chunk), LANES, out_next, _NO_POST,
+                   codes, durations, lengths, _NO_RECORD)
+
+    if threads == 1:
+        for j0 in range(0, K, chunk):
+            run(j0)
+        return
+    with ThreadPoolExecutor(threads) as pool:
+        for _ in pool.map(run, range(0, K, chunk)):
+            pass
 
 
 @dataclasses.dataclass
@@ -837,8 +863,9 @@ def step(pre_impact_state, slope_rad, controller, config: ModelConfig = DEFAULT_
     lengths = np.empty(1)
     cap = record_capacity(config) if trajectory else 0
     rec = Recorder(np.empty(cap), np.empty((cap, 10)), np.empty((cap, 5)), np.empty((cap, 4)), np.empty((cap, 2)))
-    n = _run_lanes(x[None], np.array([s]), np.array([c - 1], np.int64), pv, step_options(config), REFERENCES_RAD, GAINS,
-                   0, 1, 1, nxt, post, codes, durs, lengths, rec)
+    X, S = _writable(x[None], np.array([s]))
+    n = _run_lanes(X, S, np.array([c - 1], np.int64), pv, step_options(config), REFERENCES_RAD, GAINS, 0, 1, LANES, nxt,
+                   post, codes, durs, lengths, rec)
     code, dur, length, nxt, post = int(codes[0]), float(durs[0]), float(lengths[0]), nxt[0], post[0]
     failed = code != OK
     res = StepResult(failed=failed, reason=None if not failed else FAILURE_REASONS[code],
@@ -848,6 +875,12 @@ def step(pre_impact_state, slope_rad, controller, config: ModelConfig = DEFAULT_
         res.trajectory = {"t": rec.t[:n].copy(), "q": rec.x[:n, :5].copy(), "dq": rec.x[:n, 5:].copy(),
                           "ddq": rec.ddq[:n].copy(), "u": rec.u[:n].copy(), "grf": rec.grf[:n].copy()}
     return res
+
+
+def _writable(*arrays):
+    """The arrays, copied where read-only: numba types read-only arrays apart, and one type for
+    every call lets step() and step_batch() share one compiled kernel (pv is always read-only)."""
+    return tuple(a if a.flags.writeable else a.copy() for a in arrays)
 
 
 def validate_batch(states, slopes_rad, controllers):
@@ -867,7 +900,7 @@ def validate_batch(states, slopes_rad, controllers):
 
 
 def step_batch(states, slopes_rad, controllers, config: ModelConfig = DEFAULT_CONFIG):
-    """Many steps in parallel over all cores.
+    """Many steps in parallel over numba's threads (``numba.get_num_threads()``, all cores by default).
 
     Parameters
     ----------
@@ -881,12 +914,12 @@ def step_batch(states, slopes_rad, controllers, config: ModelConfig = DEFAULT_CO
     step_lengths_m : (K,) float64 (0 on failure)
     """
     X, S, C = validate_batch(states, slopes_rad, controllers)
+    X, S = _writable(X, S)
     K = X.shape[0]
     zs = (C.astype(np.int64) - 1)
     nxt = np.empty((K, 10))
     codes = np.empty(K, dtype=np.int8)
     dur = np.empty(K)
     lengths = np.empty(K)
-    _step_batch_kernel(X, S, zs, model_arrays(config), step_options(config), REFERENCES_RAD, GAINS, nxt, codes, dur, lengths,
-                       _NO_RECORD, _NO_POST, nb.get_num_threads())
+    _run_batch(X, S, zs, model_arrays(config), step_options(config), nxt, codes, dur, lengths)
     return nxt, codes, dur, lengths
