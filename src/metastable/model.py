@@ -382,9 +382,10 @@ def relabel_abs(th, out):
 # independent, so the CPU overlaps them (the Cholesky factorisation and the substitutions are
 # chains of square roots and divisions, latency-bound for a single walker). Every lane computes
 # exactly the scalar formulas above in the same order, so a lane's results do not depend on the
-# other lanes or on W, bit for bit.
+# other lanes or on W, bit for bit. They allocate nothing and are compiled without reference
+# counting (``_nrt=False``), so a call costs no more than its arguments.
 
-@nb.njit(cache=True, inline="always")
+@nb.njit(cache=True, _nrt=False)
 def trig_lanes(th, c, s, l0, l1):
     """c[i, l] = cos(th[i, l]), s[i, l] = sin(th[i, l]) for the five angles of lanes l0..l1-1."""
     for i in range(5):
@@ -393,7 +394,7 @@ def trig_lanes(th, c, s, l0, l1):
             s[i, l] = math.sin(th[i, l])
 
 
-@nb.njit(cache=True, inline="always")
+@nb.njit(cache=True, _nrt=False)
 def dynamics_lanes(c, s, dth, pv, D, h, l0, l1):
     """Lagrangian dynamics D_abs ddth + h_abs = tau_abs of eq. (1) in absolute coordinates.
 
@@ -424,7 +425,7 @@ def dynamics_lanes(c, s, dth, pv, D, h, l0, l1):
                 h[i, l] += m * (s[i, l] * c[j, l] - c[i, l] * s[j, l]) * (dth[j, l] * dth[j, l])
 
 
-@nb.njit(cache=True, inline="always")
+@nb.njit(cache=True, _nrt=False)
 def accel_lanes(D, L, h, tau, ddth, l0, l1):
     """Solve eq. (1), D_abs ddth = tau_abs - h_abs, for the absolute angular accelerations.
 
