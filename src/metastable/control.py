@@ -59,22 +59,42 @@ def validate_controller(controller) -> int:
 
 @nb.njit(cache=True, inline="always")
 def in_phase_one(th1, phase_rule):
-    """True when reference set 1 applies (eq. 13). phase_rule 0 = 'walking', 1 = 'literal'.
+    """Whether reference set 1 of eq. (13) applies.
 
-    th1 is the absolute stance-femur angle theta_1 [rad]; 'walking' uses ref1 while the stance
-    femur is in front of the vertical (theta_1 > pi), 'literal' while theta_1 <= pi."""
+    Parameters
+    ----------
+    th1 : float
+        Absolute stance-femur angle theta_1 [rad].
+    phase_rule : int
+        0 = 'walking' (ref1 while the stance femur is in front of the vertical, theta_1 > pi),
+        1 = 'literal' (ref1 while theta_1 <= pi).
+
+    Returns
+    -------
+    bool
+    """
     if phase_rule == 0:
         return th1 > math.pi
     return th1 <= math.pi
 
 
-SlidingWork = namedtuple("SlidingWork", ["e", "de", "tau", "k", "p", "a", "A", "c", "inv_p", "r", "special", "done", "v"])
-"""Work arrays of :func:`sliding_laws`, one entry per sliding variable (float64, bool for done)."""
+SlidingWork = namedtuple("SlidingWork",
+                         ["e", "de", "tau", "k", "p", "a", "A", "c", "inv_p", "r", "special", "done", "v"])
+"""Work arrays of :func:`sliding_laws`, one entry per sliding variable (float64; bool for special and done)."""
 
 
 @nb.njit(cache=True)
 def sliding_work(n):
-    """Work arrays for up to n sliding variables solved together by :func:`sliding_laws`."""
+    """Work arrays for up to n sliding variables solved together by :func:`sliding_laws`.
+
+    Parameters
+    ----------
+    n : int
+
+    Returns
+    -------
+    SlidingWork
+    """
     return SlidingWork(np.zeros(n), np.zeros(n), np.zeros(n), np.zeros(n), np.zeros(n), np.zeros(n), np.zeros(n),
                        np.zeros(n), np.zeros(n), np.zeros(n), np.zeros(n, np.bool_), np.zeros(n, np.bool_), np.zeros(n))
 
@@ -179,8 +199,28 @@ def sliding_laws(w, n, implicit_dt):
 
 @nb.njit(cache=True)
 def sliding_law(e, de, tau, k, p, implicit_dt):
-    """One sliding variable of :func:`sliding_laws`: v [rad/s^2] for error e [rad], its rate de
-    [rad/s], tau [s], k and p = 2 alpha - 1 (eqs. 10-11; implicit when implicit_dt > 0 [s])."""
+    """One sliding variable of :func:`sliding_laws` (eqs. 10-11).
+
+    Parameters
+    ----------
+    e : float
+        Output error [rad].
+    de : float
+        Its rate [rad/s].
+    tau : float
+        [s], Table I.
+    k : float
+        Gain [rad/s^2], Table I.
+    p : float
+        2 alpha - 1, Table I.
+    implicit_dt : float
+        Hold period [s] of the implicit law; <= 0 for the explicit law.
+
+    Returns
+    -------
+    float
+        v [rad/s^2].
+    """
     w = sliding_work(1)
     w.e[0] = e
     w.de[0] = de
@@ -286,7 +326,7 @@ def control_lanes(th, dth, D, h, lanes, m, z, phase_one, refs, gains, torque_lim
 
 @nb.njit(cache=True)
 def _control_one(th, dth, z, phase_one, refs, gains, torque_limit, saturate, implicit_dt, pv, u):
-    """:func:`control_lanes` for one state (1-D th, dth), writing u (4,)."""
+    """:func:`control_lanes` for one state (1-D th [rad], dth [rad/s]), writing u (4,) [N m]."""
     th2 = th.copy().reshape((5, 1))
     dth2 = dth.copy().reshape((5, 1))
     c = np.empty((5, 1))

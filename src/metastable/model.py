@@ -126,7 +126,15 @@ def model_arrays(config: ModelConfig = DEFAULT_CONFIG) -> np.ndarray:
 
 @nb.njit(cache=True, inline="always")
 def q_to_abs(q, th):
-    """Absolute link angles th (internal order) from the paper's coordinates q."""
+    """Absolute link angles from the paper's coordinates, th = T q (module docstring).
+
+    Parameters
+    ----------
+    q : (5,) array
+        q1..q5 [rad] (or rates [rad/s]: the map is linear).
+    th : (5,) array
+        Out: [theta_t1, theta_1, theta_5, theta_2, theta_t2].
+    """
     th[0] = q[0] + q[2] + q[4]
     th[1] = q[0] + q[4]
     th[2] = q[4]
@@ -136,7 +144,15 @@ def q_to_abs(q, th):
 
 @nb.njit(cache=True, inline="always")
 def abs_to_q(th, q):
-    """Inverse of :func:`q_to_abs`."""
+    """The paper's coordinates from the absolute link angles, q = T^-1 th (inverse of :func:`q_to_abs`).
+
+    Parameters
+    ----------
+    th : (5,) array
+        Absolute angles [rad] (or rates).
+    q : (5,) array
+        Out: q1..q5.
+    """
     q[4] = th[2]
     q[0] = th[1] - th[2]
     q[1] = th[3] - th[2]
@@ -157,13 +173,29 @@ def torque_to_abs_lane(u, tau, l):
 
 @nb.njit(cache=True)
 def torque_to_abs(u, tau):
-    """Generalised forces in absolute coordinates, tau_abs = T^-T B u, for 1-D u (4) and tau (5)."""
+    """Generalised forces in absolute coordinates, tau_abs = T^-T B u (eq. 1's B u).
+
+    Parameters
+    ----------
+    u : (4,) array
+        Joint torques u1..u4 [N m].
+    tau : (5,) array
+        Out [N m].
+    """
     torque_to_abs_lane(u.reshape((4, 1)), tau.reshape((5, 1)), 0)
 
 
 @nb.njit(cache=True, inline="always")
 def chol5(A, L):
-    """Cholesky factor L (lower) of the symmetric positive definite 5x5 A (lower part read)."""
+    """Cholesky factor of a symmetric positive definite 5x5 matrix.
+
+    Parameters
+    ----------
+    A : (5, 5) array
+        Lower triangle read.
+    L : (5, 5) array
+        Out: lower-triangular L with L L^T = A (upper part not written).
+    """
     for j in range(5):
         s = A[j, j]
         for k in range(j):
@@ -179,7 +211,16 @@ def chol5(A, L):
 
 @nb.njit(cache=True, inline="always")
 def cholsolve5(L, b, x):
-    """Solve L L^T x = b (x may alias b)."""
+    """Solve L L^T x = b.
+
+    Parameters
+    ----------
+    L : (5, 5) array
+        Cholesky factor (:func:`chol5`).
+    b : (5,) array
+    x : (5,) array
+        Out; may alias b.
+    """
     for i in range(5):
         s = b[i]
         for k in range(i):
@@ -194,7 +235,16 @@ def cholsolve5(L, b, x):
 
 @nb.njit(cache=True, _nrt=False)
 def gauss_solve(A, b, n):
-    """Solve A x = b in place (x returned in b) for the leading n x n block of A, partial pivoting."""
+    """Solve A x = b in place for the leading n x n block, Gaussian elimination with partial pivoting.
+
+    Parameters
+    ----------
+    A : (m, m) array, m >= n
+        Overwritten.
+    b : (m,) array
+        Right-hand side; overwritten with x.
+    n : int
+    """
     for col in range(n):
         piv = col
         best = abs(A[col, col])
@@ -225,7 +275,7 @@ def gauss_solve(A, b, n):
 
 @nb.njit(cache=True, inline="always")
 def trig5(th, c, s):
-    """c[i] = cos(th[i]), s[i] = sin(th[i])."""
+    """c[i] = cos(th[i]), s[i] = sin(th[i]) for five angles [rad]."""
     for i in range(5):
         c[i] = math.cos(th[i])
         s[i] = math.sin(th[i])
@@ -233,7 +283,20 @@ def trig5(th, c, s):
 
 @nb.njit(cache=True, inline="always")
 def dynamics_trig(c, s, dth, pv, D, h):
-    """D_abs (lower triangle only) and h_abs from precomputed cos/sin of the absolute angles."""
+    """D_abs and h_abs of eq. (1) in absolute coordinates from precomputed cos/sin.
+
+    Parameters
+    ----------
+    c, s : (5,) arrays
+        cos and sin of the absolute angles.
+    dth : (5,) array
+        Absolute rates [rad/s].
+    pv : packed model parameters (:func:`model_arrays`).
+    D : (5, 5) array
+        Out: lower triangle of D_abs [kg m^2].
+    h : (5,) array
+        Out: h_abs [N m] (Coriolis/centrifugal + gravity).
+    """
     for i in range(5):
         acc = -pv[_OFF_GC + i] * s[i]
         ci = c[i]
@@ -248,7 +311,16 @@ def dynamics_trig(c, s, dth, pv, D, h):
 
 @nb.njit(cache=True)
 def dynamics_abs(th, dth, pv, D, h):
-    """Fill D_abs(th) (full symmetric) and h_abs(th, dth) (Coriolis + gravity)."""
+    """D_abs(th) (full, symmetric) [kg m^2] and h_abs(th, dth) [N m] of eq. (1) in absolute coordinates.
+
+    Parameters
+    ----------
+    th, dth : (5,) arrays
+        Absolute angles [rad] and rates [rad/s].
+    pv : packed model parameters.
+    D : (5, 5) array, out
+    h : (5,) array, out
+    """
     c = np.empty(5)
     s = np.empty(5)
     trig5(th, c, s)
@@ -260,7 +332,20 @@ def dynamics_abs(th, dth, pv, D, h):
 
 @nb.njit(cache=True)
 def accel_trig(c, s, dth, tau, pv, D, L, h, ddth):
-    """Absolute angular accelerations from precomputed cos/sin, for generalised forces tau."""
+    """Absolute angular accelerations [rad/s^2] of eq. (1) from precomputed cos/sin.
+
+    Parameters
+    ----------
+    c, s : (5,) arrays
+        cos and sin of the absolute angles.
+    dth : (5,) array
+        Rates [rad/s].
+    tau : (5,) array
+        Generalised forces tau_abs [N m].
+    pv : packed model parameters.
+    D, L, h : scratch (5, 5), (5, 5), (5,)
+    ddth : (5,) array, out
+    """
     dynamics_trig(c, s, dth, pv, D, h)
     chol5(D, L)
     for i in range(5):
@@ -270,7 +355,17 @@ def accel_trig(c, s, dth, tau, pv, D, L, h, ddth):
 
 @nb.njit(cache=True)
 def accel_abs(th, dth, tau, pv, D, L, h, ddth):
-    """Absolute angular accelerations for given generalised forces tau (absolute coordinates)."""
+    """Absolute angular accelerations [rad/s^2] of eq. (1) for generalised forces tau_abs [N m].
+
+    Parameters
+    ----------
+    th, dth : (5,) arrays
+        Absolute angles [rad] and rates [rad/s].
+    tau : (5,) array
+    pv : packed model parameters.
+    D, L, h : scratch (5, 5), (5, 5), (5,)
+    ddth : (5,) array, out
+    """
     c = np.empty(5)
     s = np.empty(5)
     trig5(th, c, s)
@@ -279,7 +374,21 @@ def accel_abs(th, dth, tau, pv, D, L, h, ddth):
 
 @nb.njit(cache=True, inline="always")
 def point_position(th, pv, k):
-    """Position (x, y) of named point k (see POINT_NAMES) relative to the stance foot."""
+    """Position of a named point relative to the stance foot.
+
+    Parameters
+    ----------
+    th : (5,) array
+        Absolute angles [rad].
+    pv : packed model parameters.
+    k : int
+        Point index of :data:`POINT_NAMES`.
+
+    Returns
+    -------
+    x, y : float
+        [m], p = sum_i a_ki e(th_i) with e(th) = (-sin th, cos th).
+    """
     x = 0.0
     y = 0.0
     for i in range(5):
@@ -291,8 +400,19 @@ def point_position(th, pv, k):
 
 @nb.njit(cache=True)
 def stance_force(th, dth, ddth, pv):
-    """Ground reaction force on the stance foot [N], world (Fx, Fy), from 1-D angles, rates and
-    accelerations (absolute coordinates); see :func:`stance_force_lane`."""
+    """Ground reaction force on the stance foot (:func:`stance_force_lane`) from 1-D arrays.
+
+    Parameters
+    ----------
+    th, dth, ddth : (5,) arrays
+        Absolute angles [rad], rates [rad/s] and accelerations [rad/s^2].
+    pv : packed model parameters.
+
+    Returns
+    -------
+    Fx, Fy : float
+        [N], world axes.
+    """
     c = np.empty((5, 1))
     s = np.empty((5, 1))
     for i in range(5):
@@ -305,10 +425,22 @@ def stance_force(th, dth, ddth, pv):
 def impact_abs(th, dth, pv, dth_plus, foot_vel, impulse):
     """Rigid impact of the swing foot (Westervelt-Grizzle), before relabelling (eq. 3).
 
+    Parameters
+    ----------
+    th, dth : (5,) arrays
+        Pre-impact absolute angles [rad] and rates [rad/s].
+    pv : packed model parameters.
+    dth_plus : (5,) array
+        Out: absolute rates just after the impact [rad/s].
+    foot_vel : (2,) array
+        Out: velocity of the former stance foot after the impact [m/s].
+    impulse : (2,) array
+        Out: impulse on the swing foot, world (x, y) [N s].
+
+    Notes
+    -----
     Solves [D_e -E2^T; E2 0][dq_e+; F2] = [D_e dq_e-; 0] in absolute coordinates (SPEC.md
-    section 4). Inputs th, dth (5): pre-impact absolute angles [rad] and rates [rad/s]. Outputs:
-    dth_plus (5) joint rates after impact [rad/s], foot_vel (2) velocity of the former stance foot
-    after impact [m/s], impulse (2) impulse on the swing foot (world x, y) [N s].
+    section 4); :func:`impact_abs_into` with work arrays of its own.
     """
     impact_abs_into(th, dth, pv, np.empty((9, 9)), np.empty(9), np.empty((5, 5)), np.empty(5), np.empty(5),
                     np.empty(5), dth_plus, foot_vel, impulse)
@@ -316,7 +448,18 @@ def impact_abs(th, dth, pv, dth_plus, foot_vel, impulse):
 
 @nb.njit(cache=True, _nrt=False)
 def impact_abs_into(th, dth, pv, A, rhs, D, h, c, s, dth_plus, foot_vel, impulse):
-    """:func:`impact_abs` with caller-provided work arrays A (9, 9), rhs (9), D (5, 5), h, c, s (5)."""
+    """:func:`impact_abs` with the caller's work arrays (nothing allocated).
+
+    Parameters
+    ----------
+    th, dth, pv, dth_plus, foot_vel, impulse
+        As :func:`impact_abs`.
+    A : (9, 9) array
+    rhs : (9,) array
+    D : (5, 5) array
+    h, c, s : (5,) arrays
+        Work arrays.
+    """
     for i in range(9):
         rhs[i] = 0.0
         for j in range(9):
@@ -365,7 +508,15 @@ def impact_abs_into(th, dth, pv, A, rhs, D, h, c, s, dth_plus, foot_vel, impulse
 
 @nb.njit(cache=True, inline="always")
 def relabel_abs(th, out):
-    """Relabelling (eq. 4) in absolute coordinates: swap the two tibias and the two femurs."""
+    """Relabelling (eq. 4) in absolute coordinates: the two tibias and the two femurs swap.
+
+    Parameters
+    ----------
+    th : (5,) array
+        Absolute angles (or rates).
+    out : (5,) array
+        Out: may alias th.
+    """
     a0 = th[0]; a1 = th[1]; a2 = th[2]; a3 = th[3]; a4 = th[4]
     out[0] = a4
     out[1] = a3
@@ -387,7 +538,15 @@ def relabel_abs(th, out):
 
 @nb.njit(cache=True, _nrt=False)
 def trig_lanes(th, c, s, l0, l1):
-    """c[i, l] = cos(th[i, l]), s[i, l] = sin(th[i, l]) for the five angles of lanes l0..l1-1."""
+    """cos and sin of the five absolute angles of lanes l0..l1-1.
+
+    Parameters
+    ----------
+    th : (5, W) array
+        [rad]
+    c, s : (5, W) arrays, out
+    l0, l1 : int
+    """
     for i in range(5):
         for l in range(l0, l1):
             c[i, l] = math.cos(th[i, l])
@@ -469,9 +628,23 @@ def accel_lanes(D, L, h, tau, ddth, l0, l1):
 
 @nb.njit(cache=True, inline="always")
 def point_position_lane(c, s, l, pv, k):
-    """Position (x, y) [m] of named point k (:data:`POINT_NAMES`) relative to the stance foot, for
-    lane l of the cos/sin arrays c, s (5, W): p = sum_i a_ki e(th_i), e(th) = (-sin th, cos th).
-    The same arithmetic as :func:`point_position`."""
+    """Position of a named point relative to the stance foot, for lane l of cos/sin arrays.
+
+    Parameters
+    ----------
+    c, s : (5, W) arrays
+        cos and sin of the absolute angles.
+    l : int
+        Lane.
+    pv : packed model parameters.
+    k : int
+        Point index of :data:`POINT_NAMES`.
+
+    Returns
+    -------
+    x, y : float
+        [m]; the arithmetic of :func:`point_position`.
+    """
     x = 0.0
     y = 0.0
     for i in range(5):
@@ -483,12 +656,23 @@ def point_position_lane(c, s, l, pv, k):
 
 @nb.njit(cache=True, inline="always")
 def stance_force_lane(c, s, dth, ddth, l, pv):
-    """Ground reaction force on the stance foot [N], world (Fx, Fy), of lane l in single support.
+    """Ground reaction force on the stance foot of lane l in single support.
 
-    F = M_tot (p_com'' + g y) (SPEC.md section 5, validity condition 1), with
-    p_com'' = sum_i mb_i (ddth_i e'(th_i) - dth_i^2 e(th_i)) / M_tot, e' = (-cos, -sin).
-    c, s, dth, ddth: (5, W) cos/sin of the absolute angles, their rates [rad/s] and
-    accelerations [rad/s^2].
+    Parameters
+    ----------
+    c, s : (5, W) arrays
+        cos and sin of the absolute angles.
+    dth, ddth : (5, W) arrays
+        Rates [rad/s] and accelerations [rad/s^2].
+    l : int
+        Lane.
+    pv : packed model parameters.
+
+    Returns
+    -------
+    Fx, Fy : float
+        F = M_tot (p_com'' + g y) [N], world axes (SPEC.md section 5, validity condition 1), with
+        p_com'' = sum_i mb_i (ddth_i e'(th_i) - dth_i^2 e(th_i)) / M_tot and e' = (-cos, -sin).
     """
     ax = 0.0
     ay = 0.0
@@ -504,6 +688,7 @@ def stance_force_lane(c, s, dth, ddth, l, pv):
 # ----------------------------------------------------------------------------- Python API
 
 def _check_q(q, name="q"):
+    """q as float64 (5,), or ValueError when it has another shape or non-finite values."""
     a = np.asarray(q, dtype=float)
     if a.shape != (5,):
         raise ValueError(f"{name} must have 5 values (q1..q5), got shape {a.shape}")

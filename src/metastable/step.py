@@ -48,8 +48,9 @@ import numpy as np
 
 from .config import DEFAULT_CONFIG, ModelConfig
 from .control import GAINS, REFERENCES_RAD, control_lanes, in_phase_one, sliding_work, validate_controller
-from .model import (P_FOOT2, P_HIP, abs_to_q, accel_lanes, dynamics_lanes, impact_abs_into, model_arrays, point_position,
-                    point_position_lane, q_to_abs, relabel_abs, stance_force_lane, torque_to_abs_lane, trig_lanes)
+from .model import (P_FOOT2, P_HIP, abs_to_q, accel_lanes, dynamics_lanes, impact_abs_into, model_arrays,
+                    point_position, point_position_lane, q_to_abs, relabel_abs, stance_force_lane, torque_to_abs_lane,
+                    trig_lanes)
 
 FAILURE_REASONS = (
     "ok",
@@ -103,7 +104,18 @@ StepOptions = namedtuple("StepOptions", [
 
 
 def step_options(config: ModelConfig) -> StepOptions:
-    """The :class:`StepOptions` of a model configuration (angles in radians)."""
+    """The :class:`StepOptions` of a model configuration.
+
+    Parameters
+    ----------
+    config : ModelConfig
+
+    Returns
+    -------
+    StepOptions
+        Angles in radians, times in seconds, the torque limit in N m, the hip height in m; the
+        choices of SPEC.md sections 5-7 as ints and bools.
+    """
     return StepOptions(
         mu=float(config.mu), torque_limit=float(config.torque_limit), control_dt=float(config.control_dt),
         substeps=int(config.substeps), max_step_time=float(config.max_step_time),
@@ -138,7 +150,17 @@ Lanes = namedtuple("Lanes", [
 
 @nb.njit(cache=True)
 def _new_lanes(W):
-    """Zeroed :class:`Lanes` for W lanes."""
+    """Zeroed :class:`Lanes` for W walkers.
+
+    Parameters
+    ----------
+    W : int
+        Number of lanes.
+
+    Returns
+    -------
+    Lanes
+    """
     f = np.zeros
     return Lanes(f((5, W)), f((5, W)), f((5, W)), f((5, W)), f((4, W)), f((5, W)),
                  f((5, W)), f((5, W)), f((5, W)), f((5, W)), f((5, W)), f((5, W)), f((5, W)), f((5, W)),
@@ -156,7 +178,17 @@ u (n, 4) [N m], grf (n, 2) stance-foot force (world x, y) [N]; zero rows = not r
 
 
 def record_capacity(config: ModelConfig) -> int:
-    """Rows needed to record one swing phase sample by sample."""
+    """Rows needed to record one swing phase sample by sample.
+
+    Parameters
+    ----------
+    config : ModelConfig
+
+    Returns
+    -------
+    int
+        max_step_time / integrator step, plus a margin for the located events and the impact row.
+    """
     return int(config.max_step_time / (config.control_dt / config.substeps)) + 64
 
 
@@ -164,9 +196,22 @@ def record_capacity(config: ModelConfig) -> int:
 
 @nb.njit(cache=True, inline="always")
 def _ground_height(px, py, sf, cf, sb, cb):
-    """Height [m] of point (px, py) above the piecewise ground: along the normal (-sin, cos) of the
-    line of slope (sf, cf) = (sin, cos) gamma in front of the stance foot (px >= 0), of the line
-    walked on before (sb, cb) behind it (SPEC.md section 3)."""
+    """Height of a point above the piecewise ground (SPEC.md section 3).
+
+    Parameters
+    ----------
+    px, py : float
+        Point relative to the stance foot [m].
+    sf, cf : float
+        sin and cos of the slope gamma of the ground in front of the stance foot (px >= 0).
+    sb, cb : float
+        sin and cos of the slope of the line walked on before, behind it.
+
+    Returns
+    -------
+    float
+        n . p [m] with n = (-sin, cos) the normal of the ground under the point.
+    """
     if px >= 0.0:
         return -sf * px + cf * py
     return -sb * px + cb * py
@@ -178,13 +223,21 @@ def _posture_code(th, c, s, l, opts, pv, sf, cf, sb, cb):
 
     Parameters
     ----------
-    th, c, s : (5, W) absolute link angles [rad] and their cos/sin.
-    opts : StepOptions (knee_limit, hip_min, hip_max, torso_limit [rad], hip_min_height [m],
-        0 = unchecked).
-    sf, cf, sb, cb : the ground in front of and behind the stance foot (:func:`_ground_height`).
+    th, c, s : (5, W) arrays
+        Absolute link angles [rad] (model.py's internal order) and their cos/sin.
+    l : int
+        Lane.
+    opts : StepOptions
+        knee_limit, hip_min, hip_max, torso_limit [rad]; hip_min_height [m] (0 = unchecked).
+    pv : packed model parameters (:func:`metastable.model.model_arrays`).
+    sf, cf, sb, cb : float
+        The ground in front of and behind the stance foot (:func:`_ground_height`).
 
-    Returns 0 when valid, else KNEE_HYPEREXTENSION (q3 or q4 > knee_limit), HIP_RANGE (q1 or q2
-    outside [hip_min, hip_max]), TORSO_FALL (|q5| > torso_limit) or HIP_LOW.
+    Returns
+    -------
+    int
+        0 when valid, else KNEE_HYPEREXTENSION (q3 or q4 > knee_limit), HIP_RANGE (q1 or q2 outside
+        [hip_min, hip_max]), TORSO_FALL (|q5| > torso_limit) or HIP_LOW (hip below hip_min_height).
     """
     knee_lim = opts.knee_limit
     # q3 = theta_t1 - theta_1 (stance knee), q4 = theta_t2 - theta_2 (swing knee)
@@ -207,10 +260,24 @@ def _posture_code(th, c, s, l, opts, pv, sf, cf, sb, cb):
 def _stance_friction(w, l, pv, opts):
     """Validity condition 1 at the start of lane l's integrator step (eq. 5, SPEC.md section 5).
 
-    The stance-foot force F = M_tot (p_com'' + g y) from the state and the accelerations a0 at the
-    start of the step, resolved on the front ground: F_n = n.F, F_t = t.F. Returns (code, F_x, F_y)
-    [N], code STANCE_LIFTOFF when F_n <= 0, STANCE_SLIP when |F_t| >= mu F_n, else OK (also when
-    the check is off).
+    Parameters
+    ----------
+    w : Lanes
+        The lane's state (c, s, dth) and its accelerations a0 at the start of the step.
+    l : int
+        Lane.
+    pv : packed model parameters.
+    opts : StepOptions
+        mu and check_friction.
+
+    Returns
+    -------
+    code : int
+        STANCE_LIFTOFF when F_n <= 0, STANCE_SLIP when |F_t| >= mu F_n, else OK (also when the check
+        is off).
+    grf_x, grf_y : float
+        The stance-foot force F = M_tot (p_com'' + g y) [N], world axes; F_n = n.F and F_t = t.F on
+        the front ground.
     """
     grf_x, grf_y = stance_force_lane(w.c, w.s, w.dth, w.a0, l, pv)
     sf = w.sf[l]
@@ -229,21 +296,31 @@ def _stance_friction(w, l, pv, opts):
 
 @nb.njit(cache=True, _nrt=False)
 def _impact(x_pre, slope, pv, opts, w, l, post):
-    """Impact of the pre-impact state x_pre and relabelling (eqs. 3-4), into lane l.
+    """Impact map and relabelling (eqs. 3-4) of a pre-impact state, into lane l.
 
     Parameters
     ----------
-    x_pre : (10,) pre-impact state [q1..q5 rad, dq1..dq5 rad/s].
-    slope : ground slope gamma of the coming step [rad].
-    w : Lanes; on success lane l holds the post-impact, relabelled state (angles, rates, cos/sin)
-        and the grounds: in front (sf, cf) = (sin, cos) gamma, behind the line through both feet of
-        x_pre.
-    post : (10,) out, the post-impact state in q coordinates (NaN unless the impact is valid).
+    x_pre : (10,) array
+        Pre-impact state x[n] = [q1..q5 rad, dq1..dq5 rad/s].
+    slope : float
+        Slope gamma[n] of the coming step's ground [rad].
+    pv : packed model parameters.
+    opts : StepOptions
+    w : Lanes
+        On success lane l holds the post-impact, relabelled state (angles, rates, their cos/sin) and
+        the grounds: in front (sf, cf) = (sin, cos) gamma, behind the line through both feet of x_pre.
+    l : int
+        Lane.
+    post : (10,) array
+        Out: the post-impact state x+ in q coordinates, NaN unless the impact is valid.
 
-    Returns the failure code: NON_FINITE, SWING_FOOT_BEHIND (validity condition 4), a posture code
-    at the impact (both feet on the struck ground), IMPACT_FRICTION (condition 2: the impulse
-    outside the friction cone of the ground of ``impact_ground``), NO_LIFTOFF (condition 3), or OK.
-    The rigid impact itself is :func:`metastable.model.impact_abs` (SPEC.md section 4).
+    Returns
+    -------
+    int
+        NON_FINITE; SWING_FOOT_BEHIND (validity condition 4); a posture code at the impact (both feet
+        on the struck ground); IMPACT_FRICTION (condition 2: the impulse outside the friction cone of
+        the ground of ``impact_ground``); NO_LIFTOFF (condition 3); or OK. The rigid impact itself is
+        :func:`metastable.model.impact_abs_into` (SPEC.md section 4).
     """
     for i in range(10):
         post[i] = np.nan
@@ -312,10 +389,25 @@ def _impact(x_pre, slope, pv, opts, w, l, post):
 def _rk4_stage(th, dth, hs, tau, v_prev, a_prev, half, tmp_th, tmp_c, tmp_s, D, L, h, pv, v_out, a_out, l0, l1):
     """One RK4 stage of eq. (2) for lanes l0..l1-1.
 
-    From the previous stage's rates (v_prev [rad/s], a_prev [rad/s^2]), the stage state
-    (th + c v_prev, dth + c a_prev) with c = hs/2 (``half``) or hs [s]; writes its rates
-    v_out = dth + c a_prev and a_out, the accelerations of eq. (1) there under the held tau.
-    tmp_th, tmp_c, tmp_s, D, L, h: scratch.
+    Parameters
+    ----------
+    th, dth : (5, W) arrays
+        State at the start of the step [rad, rad/s].
+    hs : (W,) array
+        Step length of each lane [s].
+    tau : (5, W) array
+        Generalised forces held over the step [N m].
+    v_prev, a_prev : (5, W) arrays
+        The previous stage's rates [rad/s] and accelerations [rad/s^2].
+    half : bool
+        Stage state at hs/2 (stages 2 and 3) or at hs (stage 4).
+    tmp_th, tmp_c, tmp_s, D, L, h : arrays
+        Scratch: the stage state's angles and their cos/sin, the dynamics.
+    pv : packed model parameters.
+    v_out, a_out : (5, W) arrays
+        Out: this stage's rates v = dth + c a_prev [rad/s] and accelerations of eq. (1) [rad/s^2].
+    l0, l1 : int
+        Lanes l0..l1-1.
     """
     for i in range(5):
         for l in range(l0, l1):
@@ -331,9 +423,21 @@ def _rk4_stage(th, dth, hs, tau, v_prev, a_prev, half, tmp_th, tmp_c, tmp_s, D, 
 def _rk4_stages(w, pv, l0, l1):
     """Classic RK4 step of the single-support dynamics x' = f(x) + g(x) u (eq. 2), torques held.
 
-    For lanes l0..l1-1, from (w.th, w.dth) over w.hs [s] with w.tau held and the accelerations at
-    the start already in w.a0: stages 2-4 and the end state (w.new_th, w.new_dth [rad, rad/s] and
-    its cos/sin). Stage 1 is not recomputed, so the event location reuses it.
+    Parameters
+    ----------
+    w : Lanes
+        From (th, dth) [rad, rad/s] over hs [s] with tau [N m] held, the accelerations at the start of
+        the step already in a0 [rad/s^2]; writes stages 2-4 (v1..v3, a1..a3) and the end state
+        new_th, new_dth with its cos/sin new_c, new_s.
+    pv : packed model parameters.
+    l0, l1 : int
+        Lanes l0..l1-1.
+
+    Notes
+    -----
+    Stage 1 is not recomputed: the driver evaluates it with the dynamics it shares with the
+    controller, and event location, which repeats the step with other lengths from the same state,
+    reuses it.
     """
     for stage in range(3):
         if stage == 0:
@@ -356,8 +460,25 @@ def _rk4_stages(w, pv, l0, l1):
 
 @nb.njit(cache=True, inline="always")
 def _event_value(kind, th, c, s, l, pv, sf, cf):
-    """Event functions of lane l: _SWITCH, theta_1 - pi [rad] (the reference switch of eq. 13);
-    _GUARD, the swing-foot height above the front ground [m] (the impact guard)."""
+    """Event functions of the hybrid model for lane l.
+
+    Parameters
+    ----------
+    kind : int
+        _SWITCH: theta_1 - pi [rad], the reference switch of eq. (13); _GUARD: the swing-foot height
+        above the front ground [m], the impact guard (SPEC.md section 3).
+    th, c, s : (5, W) arrays
+        Absolute angles [rad] and their cos/sin.
+    l : int
+        Lane.
+    pv : packed model parameters.
+    sf, cf : float
+        sin and cos of the front slope.
+
+    Returns
+    -------
+    float
+    """
     if kind == _SWITCH:
         return th[1, l] - math.pi
     x, y = point_position_lane(c, s, l, pv, P_FOOT2)
@@ -366,11 +487,29 @@ def _event_value(kind, th, c, s, l, pv, sf, cf):
 
 @nb.njit(cache=True, _nrt=False)
 def _locate(kind, w, l, pv):
-    """The instant s in (0, hs] of lane l's integrator step at which event ``kind`` crosses zero.
+    """The instant in lane l's integrator step at which an event function crosses zero.
 
-    Illinois regula falsi on the RK4 step length, to 1e-14 s, from the step of full length hs
-    already in w.new_*; leaves in w.new_* the state at the crossing (on the far side) and in
-    w.hs[l] its step length s [s], which it returns.
+    Parameters
+    ----------
+    kind : int
+        _SWITCH or _GUARD (:func:`_event_value`).
+    w : Lanes
+        Lane l holds the state at the start of the step, its stage-1 accelerations a0 and, in
+        new_*, the step of full length hs[l]. Out: new_* holds the state at the crossing (on the far
+        side) and hs[l] its step length.
+    l : int
+        Lane.
+    pv : packed model parameters.
+
+    Returns
+    -------
+    float
+        The step length s in (0, hs] to the crossing [s].
+
+    Notes
+    -----
+    Illinois regula falsi on the RK4 step length, to 1e-14 s. The full-length step and stage 1 are
+    reused, not recomputed, and the last step is not repeated when the bracket ends on it.
     """
     sf = w.sf[l]
     cf = w.cf[l]
@@ -418,9 +557,27 @@ def _locate(kind, w, l, pv):
 
 @nb.njit(cache=True, _nrt=False)
 def _record_sample(rec, n, t, w, l, grf_x, grf_y):
-    """Row n of the recording: lane l's state, accelerations a0 and torques at time t [s] and the
-    stance-foot force (grf_x, grf_y) [N]. Returns the next row (rows beyond the capacity are
-    dropped)."""
+    """Record one swing-phase sample of lane l.
+
+    Parameters
+    ----------
+    rec : Recorder
+    n : int
+        Row to write; rows beyond the capacity are dropped.
+    t : float
+        Time since the impact [s].
+    w : Lanes
+        Lane l's state at t, its accelerations a0 and its torques u.
+    l : int
+        Lane.
+    grf_x, grf_y : float
+        Stance-foot force [N].
+
+    Returns
+    -------
+    int
+        The next row.
+    """
     if n >= rec.t.shape[0]:
         return n
     rec.t[n] = t
@@ -448,8 +605,30 @@ def _record_sample(rec, n, t, w, l, grf_x, grf_y):
 
 @nb.njit(cache=True, _nrt=False)
 def _record_impact(rec, n, t_imp, x_next, w, l, pv):
-    """Last row of the recording: the pre-impact state x_next at t_imp [s], its accelerations
-    under the held torques and the stance-foot force there. Returns the next row."""
+    """Record the last row of the swing phase: the pre-impact state x[n+1].
+
+    Parameters
+    ----------
+    rec : Recorder
+    n : int
+        Row to write.
+    t_imp : float
+        Impact time since the last impact [s].
+    x_next : (10,) array
+        The pre-impact state in q coordinates.
+    w : Lanes
+        Lane l's state at the impact (new_*) and its held torques; lane l's RK4 scratch is used for
+        the accelerations there (eq. 1) and the stance-foot force, with the arithmetic of
+        :func:`metastable.model.accel_abs` and :func:`metastable.model.stance_force`.
+    l : int
+        Lane.
+    pv : packed model parameters.
+
+    Returns
+    -------
+    int
+        The next row.
+    """
     if n >= rec.t.shape[0]:
         return n
     rec.t[n] = t_imp
@@ -483,13 +662,26 @@ def _record_impact(rec, n, t_imp, x_next, w, l, pv):
 
 @nb.njit(cache=True, inline="always")
 def _contacts(w, l, pv):
-    """Ground contacts at the end of lane l's integrator step (validity conditions 5, 6, the guard).
+    """Ground contacts at the end of lane l's integrator step (validity conditions 5, 6 and the guard).
 
-    Points in the order of POINT_NAMES. Returns (code, duration [s]): BODY_CONTACT when a knee,
-    the hip or the torso top is at or below the ground; SCUFFING when the swing foot is below the
-    ground behind the stance foot, or crosses the front ground while already on or below it at
-    the start of the step; _IMPACT when it crosses the front ground downwards (the step ends
-    there, :func:`_end_at_impact`); _RUNNING otherwise.
+    Parameters
+    ----------
+    w : Lanes
+        Lane l's state at the start of the step (th, c, s) and at its end (new_c, new_s).
+    l : int
+        Lane.
+    pv : packed model parameters.
+
+    Returns
+    -------
+    code : int
+        BODY_CONTACT when a knee, the hip or the torso top is at or below the ground; SCUFFING when
+        the swing foot is below the ground behind the stance foot, or crosses the front ground while
+        already on or below it at the start of the step; _IMPACT when it crosses the front ground
+        downwards (the step ends there, :func:`_end_at_impact`); _RUNNING otherwise. Points are
+        checked in the order of POINT_NAMES.
+    duration : float
+        Time of the failure [s] (0 when _RUNNING).
     """
     t = w.t[l]
     hs = w.hs[l]
@@ -514,11 +706,31 @@ def _contacts(w, l, pv):
 
 @nb.njit(cache=True, _nrt=False)
 def _end_at_impact(w, l, pv, opts, out_next, rec, n_rec):
-    """The end of lane l's step: the impact located in its integrator step (:func:`_locate`).
+    """The end of lane l's step at the impact located in its integrator step (:func:`_locate`).
 
-    Writes the pre-impact state x[n+1] (q coordinates) to out_next (10,), checks it (NON_FINITE,
-    posture at the impact) and records it. Returns (code, duration [s], step length [m] between
-    the feet, n_rec); on a posture failure out_next is NaN again.
+    Parameters
+    ----------
+    w : Lanes
+    l : int
+        Lane.
+    pv : packed model parameters.
+    opts : StepOptions
+    out_next : (10,) array
+        Out: the pre-impact state x[n+1] (q coordinates); NaN again on a posture failure.
+    rec : Recorder
+        Records the impact row when it has rows.
+    n_rec : int
+        Rows recorded so far.
+
+    Returns
+    -------
+    code : int
+        NON_FINITE, a posture code at the impact, or OK.
+    duration : float
+        Impact time [s].
+    step_length : float
+        Distance between the feet at the impact [m] (0 on failure).
+    n_rec : int
     """
     t_imp = w.t[l] + _locate(_GUARD, w, l, pv)
     q = w.w5[8]
@@ -548,10 +760,27 @@ def _end_at_impact(w, l, pv, opts, out_next, rec, n_rec):
 
 @nb.njit(cache=True, inline="always")
 def _take_step(w, l, pv, opts, switched):
-    """The end of lane l's integrator step when the swing goes on: the posture at its end, then the
-    step is taken (state, time), the time limit, and the next control update: at the reference
-    switch, or at the next control sample. Returns (code, duration [s]), code _RUNNING when the
-    swing goes on."""
+    """Take lane l's integrator step when the swing goes on.
+
+    Parameters
+    ----------
+    w : Lanes
+    l : int
+        Lane.
+    pv : packed model parameters.
+    opts : StepOptions
+    switched : bool
+        The step was truncated at the reference switch.
+
+    Returns
+    -------
+    code : int
+        A posture code at the end of the step, TIMEOUT past max_step_time, else _RUNNING: the state
+        and time advance and the next control update is due at the switch or at the next control
+        sample.
+    duration : float
+        Time of the failure [s] (0 when _RUNNING).
+    """
     t = w.t[l]
     hs = w.hs[l]
     code = _posture_code(w.new_th, w.new_c, w.new_s, l, opts, pv, w.sf[l], w.cf[l], w.sb[l], w.cb[l])
@@ -580,8 +809,27 @@ def _take_step(w, l, pv, opts, switched):
 
 @nb.njit(cache=True, _nrt=False)
 def _start_lane(w, l, j, states, slopes, zs, pv, opts, out_next, post, codes, durations, lengths):
-    """Impact phase of step j into lane l. Returns True when its swing phase starts there; else
-    (the impact failed) the step's outputs are written."""
+    """Impact phase of step j into lane l (:func:`_impact`).
+
+    Parameters
+    ----------
+    w : Lanes
+    l, j : int
+        Lane and step index.
+    states, slopes, zs : arrays
+        The batch: pre-impact states (K, 10), slopes (K,) [rad], controller indices zeta - 1 (K,).
+    pv : packed model parameters.
+    opts : StepOptions
+    out_next, post, codes, durations, lengths : arrays
+        The batch's outputs; out_next[j] is set to NaN, post[j] (when post has rows) receives the
+        post-impact state.
+
+    Returns
+    -------
+    bool
+        True when step j's swing phase starts in lane l; False when its impact failed, its outputs
+        are then written.
+    """
     for i in range(10):
         out_next[j, i] = np.nan
     code = _impact(states[j], slopes[j], pv, opts, w, l, post[j] if post.shape[0] > 0 else w.post10)
@@ -603,7 +851,14 @@ def _start_lane(w, l, j, states, slopes, zs, pv, opts, out_next, post, codes, du
 
 @nb.njit(cache=True, _nrt=False)
 def _move_lane(w, src, dst):
-    """Copy the walker of lane src into lane dst (the per-step scratch is not copied)."""
+    """Copy the walker of lane src into lane dst (the per-step scratch is not copied).
+
+    Parameters
+    ----------
+    w : Lanes
+    src, dst : int
+        Lanes.
+    """
     for i in range(5):
         w.th[i, dst] = w.th[i, src]
         w.dth[i, dst] = w.dth[i, src]
@@ -629,15 +884,49 @@ def _move_lane(w, src, dst):
 @nb.njit(cache=True, nogil=True)
 def _run_lanes(states, slopes, zs, pv, opts, refs, gains, j0, j1, W, out_next, post, codes, durations, lengths,
                rec):
-    """Steps j0..j1-1 of the batch, up to W walkers in lockstep. Returns the recorded rows.
+    """Steps j0..j1-1 of a batch, up to W walkers in lockstep.
 
+    Parameters
+    ----------
+    states : (K, 10) array
+        Pre-impact states [rad, rad/s].
+    slopes : (K,) array
+        Slopes [rad].
+    zs : (K,) int array
+        Controller indices zeta - 1 (0 or 1).
+    pv : packed model parameters.
+    opts : StepOptions
+    refs, gains : arrays
+        Table II [rad] and Table I (:data:`metastable.control.REFERENCES_RAD`, ``GAINS``).
+    j0, j1 : int
+        The range of steps.
+    W : int
+        Lanes.
+    out_next : (K, 10) array
+        Out: next pre-impact states x[n+1] (NaN where the step failed).
+    post : (K, 10) or (0, 10) array
+        Out when it has rows: post-impact states.
+    codes : (K,) int8 array
+        Out: failure codes (:data:`FAILURE_REASONS`).
+    durations, lengths : (K,) arrays
+        Out: swing time to the impact or the failure [s], step length [m].
+    rec : Recorder
+        Records the swing phase when it has rows (then j1 = j0 + 1).
+
+    Returns
+    -------
+    int
+        Rows recorded.
+
+    Notes
+    -----
     Every iteration takes one integrator step in every lane: the dynamics at the lanes' states
     (shared by the controller and RK4's first stage), the control updates due (eqs. 6-13, torques
     held until the next sample or the reference switch), the RK4 step (:func:`_rk4_stages`), then
-    each lane's checks and events (:func:`_stance_friction`, :func:`_locate` at the reference
-    switch, :func:`_contacts`, :func:`_end_at_impact` or :func:`_take_step`). A lane whose step has ended takes the
-    next step of the range; when none is left, the last lane moves into it, so lanes 0..nl-1 are
-    always busy. ``rec`` records the swing phase when it has rows (then j1 = j0 + 1).
+    each lane's checks and events in the order of the hybrid model (:func:`_stance_friction`,
+    :func:`_locate` at the reference switch, :func:`_contacts`, then :func:`_end_at_impact` or
+    :func:`_take_step`). A lane whose step has ended takes the next step of the range; when none is
+    left the last lane moves into it, so lanes 0..nl-1 are always busy.
     """
     return _drive(_new_lanes(W), states, slopes, zs, pv, opts, refs, gains, j0, j1, W, out_next, post, codes,
                   durations, lengths, rec)
@@ -645,7 +934,10 @@ def _run_lanes(states, slopes, zs, pv, opts, refs, gains, j0, j1, W, out_next, p
 
 @nb.njit(cache=True, _nrt=False)
 def _drive(w, states, slopes, zs, pv, opts, refs, gains, j0, j1, W, out_next, post, codes, durations, lengths, rec):
-    """The loop of :func:`_run_lanes` on the lanes w (compiled without reference counting)."""
+    """The loop of :func:`_run_lanes` on the lanes w (same parameters).
+
+    Compiled without reference counting (``_nrt=False``): it allocates nothing.
+    """
     hsub = opts.control_dt / opts.substeps
     n_rec = _ZERO
     nl = _ZERO
@@ -727,6 +1019,9 @@ def _drive(w, states, slopes, zs, pv, opts, refs, gains, j0, j1, W, out_next, po
 
 @nb.njit(cache=True)
 def _posture_codes_kernel(states, opts, pv, out):
+    """:func:`_posture_code` of each pre-impact state (K, 10) into out (K,), both feet on the line
+    through them (as the step map checks it at the impact).
+    """
     th = np.empty(5)
     w = np.empty((5, 1))
     c = np.empty((5, 1))
@@ -764,14 +1059,26 @@ _CHUNK = 512
 def _run_batch(X, S, zs, pv, opts, out_next, codes, durations, lengths):
     """:func:`_run_lanes` over a batch on numba's thread count (``numba.get_num_threads()``).
 
-    The batch is cut into contiguous ranges of at most _CHUNK steps, handed to the threads as
-    they become free (the kernel releases the GIL). A step's outputs do not depend on its range.
+    Parameters
+    ----------
+    X, S, zs : arrays
+        Writable states (K, 10), slopes (K,) [rad], controller indices zeta - 1 (K,).
+    pv : packed model parameters.
+    opts : StepOptions
+    out_next, codes, durations, lengths : arrays
+        Outputs as in :func:`_run_lanes`.
+
+    Notes
+    -----
+    The batch is cut into contiguous ranges of at most _CHUNK steps handed to the threads as they
+    become free (the kernel releases the GIL). A step's outputs do not depend on its range.
     """
     K = X.shape[0]
     threads = max(1, min(nb.get_num_threads(), -(-K // LANES)))
     chunk = max(LANES, min(_CHUNK, -(-K // threads)))
 
     def run(j0):
+        """Steps j0..j0+chunk-1 (one task)."""
         _run_lanes(X, S, zs, pv, opts, REFERENCES_RAD, GAINS, j0, min(K, j0 + chunk), LANES, out_next, _NO_POST,
                    codes, durations, lengths, _NO_RECORD)
 
@@ -803,6 +1110,7 @@ class StepResult:
     trajectory: dict | None = None
 
     def to_dict(self) -> dict:
+        """JSON-ready dict of the step's outcome (without the trajectory)."""
         d = {
             "failed": self.failed,
             "reason": self.reason,
@@ -814,7 +1122,19 @@ class StepResult:
 
 
 def validate_state(state, name="pre_impact_state") -> np.ndarray:
-    """Return the state as float64 (10,) or raise ValueError naming the problem."""
+    """A state as float64 (10,), or ValueError naming the problem.
+
+    Parameters
+    ----------
+    state : array_like
+        [q1..q5 rad, dq1..dq5 rad/s].
+    name : str
+        Name used in the error message.
+
+    Returns
+    -------
+    ndarray (10,)
+    """
     try:
         a = np.asarray(state, dtype=float)
     except (TypeError, ValueError):
@@ -828,6 +1148,17 @@ def validate_state(state, name="pre_impact_state") -> np.ndarray:
 
 
 def validate_slope_rad(slope_rad) -> float:
+    """A slope as float, or ValueError when it is not finite or outside [-10, 10] deg.
+
+    Parameters
+    ----------
+    slope_rad : float
+        [rad]
+
+    Returns
+    -------
+    float
+    """
     s = float(slope_rad)
     if not math.isfinite(s):
         raise ValueError(f"slope must be finite, got {slope_rad!r}")
@@ -884,8 +1215,23 @@ def _writable(*arrays):
 
 
 def validate_batch(states, slopes_rad, controllers):
-    """The arguments of :func:`step_batch` as contiguous arrays (X (K, 10), slopes (K,) [rad],
-    controllers (K,)), or ValueError naming the problem; scalars broadcast to K."""
+    """The arguments of :func:`step_batch` as contiguous arrays, or ValueError naming the problem.
+
+    Parameters
+    ----------
+    states : array_like (K, 10)
+    slopes_rad : array_like (K,) or scalar
+        [rad], within [-10, 10] deg.
+    controllers : array_like (K,) or scalar
+        1 or 2.
+
+    Returns
+    -------
+    X : (K, 10) float64
+    S : (K,) float64
+    C : (K,)
+        Scalars broadcast to K.
+    """
     X = np.ascontiguousarray(states, dtype=float)
     if X.ndim != 2 or X.shape[1] != 10:
         raise ValueError(f"states must have shape (K, 10), got {X.shape}")
