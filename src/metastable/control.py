@@ -237,7 +237,7 @@ def _sym(D, i, j, l):
     return D[i, j, l] if j <= i else D[j, i, l]
 
 
-@nb.njit(cache=True, _nrt=False)
+@nb.njit(cache=True, _nrt=False, inline="always")
 def control_lanes(th, dth, D, h, lanes, m, z, phase_one, refs, gains, torque_limit, saturate, implicit_dt, work, u):
     """Joint torques of the sliding-mode controllers (eqs. 6-13) for the lanes ``lanes[:m]``.
 

@@ -536,7 +536,7 @@ def relabel_abs(th, out):
 # other lanes or on W, bit for bit. They allocate nothing and are compiled without reference
 # counting (``_nrt=False``), so a call costs no more than its arguments.
 
-@nb.njit(cache=True, _nrt=False)
+@nb.njit(cache=True, _nrt=False, inline="always")
 def trig_lanes(th, c, s, l0, l1):
     """cos and sin of the five absolute angles of lanes l0..l1-1.
 
@@ -553,7 +553,7 @@ def trig_lanes(th, c, s, l0, l1):
             s[i, l] = math.sin(th[i, l])
 
 
-@nb.njit(cache=True, _nrt=False)
+@nb.njit(cache=True, _nrt=False, inline="always")
 def dynamics_lanes(c, s, dth, pv, D, h, l0, l1):
     """Lagrangian dynamics D_abs ddth + h_abs = tau_abs of eq. (1) in absolute coordinates.
 
@@ -584,7 +584,7 @@ def dynamics_lanes(c, s, dth, pv, D, h, l0, l1):
                 h[i, l] += m * (s[i, l] * c[j, l] - c[i, l] * s[j, l]) * (dth[j, l] * dth[j, l])
 
 
-@nb.njit(cache=True, _nrt=False)
+@nb.njit(cache=True, _nrt=False, inline="always")
 def accel_lanes(D, L, h, tau, ddth, l0, l1):
     """Solve eq. (1), D_abs ddth = tau_abs - h_abs, for the absolute angular accelerations.
 

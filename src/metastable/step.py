@@ -385,7 +385,7 @@ def _impact(x_pre, slope, pv, opts, w, l, post):
 
 # ----------------------------------------------------------------------------- swing integration
 
-@nb.njit(cache=True, _nrt=False)
+@nb.njit(cache=True, _nrt=False, inline="always")
 def _rk4_stage(th, dth, hs, tau, v_prev, a_prev, half, tmp_th, tmp_c, tmp_s, D, L, h, pv, v_out, a_out, l0, l1):
     """One RK4 stage of eq. (2) for lanes l0..l1-1.
 
@@ -419,7 +419,7 @@ def _rk4_stage(th, dth, hs, tau, v_prev, a_prev, half, tmp_th, tmp_c, tmp_s, D, 
     accel_lanes(D, L, h, tau, a_out, l0, l1)
 
 
-@nb.njit(cache=True, _nrt=False)
+@nb.njit(cache=True, _nrt=False, inline="always")
 def _rk4_stages(w, pv, l0, l1):
     """Classic RK4 step of the single-support dynamics x' = f(x) + g(x) u (eq. 2), torques held.
 
