@@ -10,11 +10,13 @@ Prints (no assertions):
 * exact MFPT of one policy (zeta_1 at mean 0): pattern build, power-iteration sweeps, total;
 * MFPT over all 65 means for one policy: the block iteration against the previous mean-by-mean
   iteration in the same run (ratio and largest difference), unless --quick;
-* value iteration of 65 means x 1000 sweeps: the previous implementation (8 means per pass over
-  T_d) and the current one (16 means per pass over the compacted T_d), per-sweep costs timed
-  alternately in the same run and extrapolated, their ratio; with --vi-full also both
-  implementations' real runs with the default stopping rule, one after the other, and whether
-  their values and policies are bitwise equal.
+* value iteration of 65 means: the baseline, value iteration proper (``solver="sweeps"``, 16
+  means per pass over the compacted T_d), per-sweep cost measured in this run and extrapolated to
+  65 x 1000 sweeps (a real run would take ~20 minutes); the new default, policy iteration
+  (``solver="policy"``), a real run of all 65 means, and the ratio; then a real run of value
+  iteration's default stopping rule on every 16th mean, whether its policies are the same as
+  policy iteration's (and where not, how close to a tie the differing choices are) and its time
+  scaled to 65 means; with --vi-oracle also the test oracle (8 means per pass over T_d).
 
 Usage: ``python benchmarks/bench_markov.py [--n-states 139241] [--threads 2] [--quick]``.
 The machine has 2 cores shared with other work: numbers vary with its load (printed).
@@ -61,8 +63,10 @@ def main(argv=None):
     ap.add_argument("--quick", action="store_true", help="skip the 65-mean MFPT curve")
     ap.add_argument("--vi-sweeps", type=int, default=30, help="sweeps timed for the extrapolation")
     ap.add_argument("--repeats", type=int, default=2, help="alternating repetitions of each timing")
-    ap.add_argument("--vi-full", action="store_true", help="also run the default (early-stopped) value "
-                    "iteration of all 65 means")
+    ap.add_argument("--vi-oracle", action="store_true", help="also time the test oracle (the implementation "
+                    "before issue 9: 8 means per pass over the full T_d)")
+    ap.add_argument("--vi-check-every", type=int, default=16, help="check the policies of every k-th mean "
+                    "against value iteration proper (0: no check)")
     ap.add_argument("--eigs", action="store_true", help="also time the paper's 1/(1-lambda2) (ARPACK)")
     ap.add_argument("--no-vi", action="store_true", help="skip value iteration")
     args = ap.parse_args(argv)
@@ -86,7 +90,7 @@ def main(argv=None):
     small = T[:1000].copy()
     small[small >= 1000] = 1000
     markov.mfpt_exact(small, np.ones((1000, 81), np.int8), terrain.slope_probabilities(0.0, 1.0))
-    policies.value_iteration(small, means_deg=[0.0], max_sweeps=10)
+    policies.value_iteration(small, means_deg=[0.0], max_sweeps=10, solver="sweeps")
 
     c1 = policies.fixed_policy(n, 1)
     p = terrain.slope_probabilities(0.0, 1.0)
@@ -122,10 +126,13 @@ def main(argv=None):
               f"previous mean-by-mean {dt_prev:.2f} s ({prev.sweeps.mean():.0f} sweeps on average): "
               f"{dt_prev / dt:.1f}x faster; largest relative MFPT difference {rel:.1e}", flush=True)
 
-    # value iteration: the previous implementation (8 means per pass over the full T_d) against
-    # the current one (16 slots per pass over the compacted T_d), timed alternately so that
-    # both see the same load. A run of s sweeps with value_tol = 0 does exactly s sweeps (check
-    # sweeps included); the per-sweep cost is the difference of runs of 10 and 10 + k sweeps.
+    # value iteration. Baseline: value iteration proper (solver="sweeps", 16 slots per pass over the
+    # compacted T_d), whose 65 means x 1000 sweeps would take ~20 minutes here: its per-sweep cost
+    # is the difference of runs of 10 and 10 + k sweeps (value_tol = 0 does exactly that many),
+    # extrapolated to 1000 sweeps; with --vi-oracle also the previous implementation (8 means per
+    # pass over the full T_d, the test oracle), timed alternately with it. New: policy iteration
+    # (the default solver), a real run of all 65 means. Its policies are checked against value
+    # iteration's default stopping rule on every --vi-check-every-th mean (a real run).
     if args.no_vi:
         print(f"load average at the end {os.getloadavg()[0]:.2f}")
         return 0
@@ -138,37 +145,59 @@ def main(argv=None):
         r = fn(*a, **kw)
         return time.perf_counter() - t0, r
 
-    old_runs, new_runs = [], []
+    policies.value_iteration(small, means_deg=[0.0, 1.0])            # compile the policy-iteration kernels
+    old_runs, base_runs = [], []
     for _ in range(args.repeats):
-        old_runs.append((timed(policies._value_iteration_slots, T, means_deg=means8, max_sweeps=10, value_tol=0.0)[0],
-                         timed(policies._value_iteration_slots, T, means_deg=means8, max_sweeps=10 + k,
-                               value_tol=0.0)[0]))
-        new_runs.append((timed(policies.value_iteration, T, means_deg=means, max_sweeps=10, value_tol=0.0)[0],
-                         timed(policies.value_iteration, T, means_deg=means, max_sweeps=10 + k, value_tol=0.0)[0]))
+        if args.vi_oracle:
+            old_runs.append((timed(policies._value_iteration_slots, T, means_deg=means8, max_sweeps=10,
+                                   value_tol=0.0)[0],
+                             timed(policies._value_iteration_slots, T, means_deg=means8, max_sweeps=10 + k,
+                                   value_tol=0.0)[0]))
+        base_runs.append((timed(policies.value_iteration, T, means_deg=means, max_sweeps=10, value_tol=0.0,
+                                solver="sweeps")[0],
+                          timed(policies.value_iteration, T, means_deg=means, max_sweeps=10 + k, value_tol=0.0,
+                                solver="sweeps")[0]))
     blocks = -(-65 // 8)
 
     def per_sweep(runs):
         best = min(runs, key=lambda r: r[1] - r[0])
         return (best[1] - best[0]) / k, best[0] - 10 * (best[1] - best[0]) / k
 
-    old_sweep, old_setup = per_sweep(old_runs)
-    new_sweep, new_setup = per_sweep(new_runs)
-    old_total = blocks * 1000 * old_sweep + old_setup
-    new_total = 1000 * new_sweep + new_setup
-    print(f"value iteration, 65 means x 1000 sweeps (no early stop), best of {args.repeats} alternating runs:", flush=True)
-    print(f"  previous (8 means per pass over T_d): {old_sweep * 1e3:7.1f} ms per sweep of 8 means "
-          f"-> {blocks} x 1000 sweeps = {old_total:6.0f} s", flush=True)
-    print(f"  current (16 slots over the compacted T_d): {new_sweep * 1e3:7.1f} ms per sweep of 65 means "
-          f"-> 1000 sweeps = {new_total:6.0f} s   ({old_total / new_total:.2f}x faster)", flush=True)
-    if args.vi_full:
-        # the default stopping rule (what the pipeline runs), previous and current in turns
-        dt_new, vi = timed(policies.value_iteration, T, means_deg=means)
-        dt_old, vo = timed(policies._value_iteration_slots, T, means_deg=means)
-        same = np.array_equal(vi.values, vo.values) and all(np.array_equal(vi.choice(j), vo.choice(j))
-                                                              for j in range(len(vi)))
-        print(f"  default stopping rule (what the pipeline runs), 65 means, sweeps {vi.sweeps.min()}-"
-              f"{vi.sweeps.max()} (mean {vi.sweeps.mean():.0f}): current {dt_new:.1f} s, previous {dt_old:.1f} s "
-              f"({dt_old / dt_new:.2f}x); values and policies bitwise equal: {same}", flush=True)
+    base_sweep, base_setup = per_sweep(base_runs)
+    base_total = 1000 * base_sweep + base_setup
+    print(f"value iteration, 65 means on N = {n} (load average {os.getloadavg()[0]:.2f}):", flush=True)
+    if args.vi_oracle:
+        old_sweep, old_setup = per_sweep(old_runs)
+        old_total = blocks * 1000 * old_sweep + old_setup
+        print(f"  test oracle (8 means per pass over T_d): {old_sweep * 1e3:7.1f} ms per sweep of 8 means "
+              f"-> {blocks} x 1000 sweeps = {old_total:6.0f} s (extrapolated)", flush=True)
+    print(f"  baseline, value iteration proper (solver='sweeps'): {base_sweep * 1e3:7.1f} ms per sweep of 65 means "
+          f"-> 65 x 1000 sweeps = {base_total:6.0f} s (extrapolated from {k} sweeps, best of {args.repeats})",
+          flush=True)
+    dt_pi, pi = timed(policies.value_iteration, T, means_deg=means)
+    print(f"  new, policy iteration (solver='policy', the default), real run: {dt_pi:6.1f} s "
+          f"({pi.sweeps.mean():.0f} passes over T_d per mean, {pi.sweeps.min()}-{pi.sweeps.max()}; "
+          f"bound <= {pi.value_bound.max():.1e} steps for all: {bool(pi.stopped_early.all())}): "
+          f"{base_total / dt_pi:.1f}x faster than 65 x 1000 sweeps", flush=True)
+    check = means[::args.vi_check_every]
+    if check.size:
+        dt_vi, vi = timed(policies.value_iteration, T, means_deg=check, solver="sweeps")
+        est = dt_vi * means.size / check.size
+        idx = [int(np.flatnonzero(means == m)[0]) for m in check]
+        ndiff, gap = 0, 0.0
+        for j, kk in enumerate(idx):
+            d = vi.choice(j) != pi.choice(kk)
+            if d.any():
+                v = np.append(vi.values[j], 0.0)
+                ii, jj = np.nonzero(d)
+                gap = max(gap, float(np.abs(v[T[ii, jj, 1]] - v[T[ii, jj, 0]]).max()))
+                ndiff += int(d.sum())
+        dv = float(np.abs(vi.values - pi.values[idx]).max())
+        print(f"  check against value iteration's default stopping rule on {check.size} means ({vi.sweeps.mean():.0f} "
+              f"sweeps per mean, {dt_vi:.1f} s, i.e. ~{est:.0f} s for 65 means: {est / dt_pi:.1f}x slower than policy "
+              f"iteration): {ndiff} of {check.size * n * 81} choices differ"
+              + (f", all where the controllers' values differ by <= {gap:.1e} steps" if ndiff else "")
+              + f"; values differ by <= {dv:.1e} steps", flush=True)
     print(f"load average at the end {os.getloadavg()[0]:.2f}")
     return 0
 

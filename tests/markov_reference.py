@@ -33,6 +33,7 @@ ROOT = Path(__file__).resolve().parents[1]
 MESH = ROOT / "meshes" / "default" / "mesh.npz"
 REFERENCE = Path(__file__).resolve().parent / "data" / "markov_reference.json"
 VI_MEANS = (-4.0, -1.25, 0.0, 1.0, 3.0)          # a few means for the variants and the kernel map
+SWEEPS = {"solver": "sweeps"}   # value iteration proper, the only solver when this was recorded
 
 
 def digest(a) -> str:
@@ -86,14 +87,15 @@ def paper_reference(mesh) -> dict:
     n = T.shape[0]
     out: dict = {}
     means = terrain.MEANS_DEG
-    out["vi_default"] = _vi_record(policies.value_iteration(T, means_deg=means))
-    out["vi_check1"] = _vi_record(policies.value_iteration(T, means_deg=VI_MEANS, check_every=1))
-    out["vi_1000"] = _vi_record(policies.value_iteration(T, means_deg=VI_MEANS, max_sweeps=1000, value_tol=0.0))
+    out["vi_default"] = _vi_record(policies.value_iteration(T, means_deg=means, solver="sweeps"))
+    out["vi_check1"] = _vi_record(policies.value_iteration(T, means_deg=VI_MEANS, check_every=1, solver="sweeps"))
+    out["vi_1000"] = _vi_record(policies.value_iteration(T, means_deg=VI_MEANS, max_sweeps=1000, value_tol=0.0,
+                                                          solver="sweeps"))
     out["vi_patience"] = _vi_record(policies.value_iteration(T, means_deg=VI_MEANS, check_every=7, patience=20,
-                                                             reorder=True))
+                                                             reorder=True, solver="sweeps"))
     P = np.stack([terrain.slope_probabilities(mu, 0.5, "cdf") for mu in (-3.0, 0.0, 2.5)])
-    out["vi_probs"] = _vi_record(policies.value_iteration(T, P))
-    opt = policies.optimal_policies(T, means)
+    out["vi_probs"] = _vi_record(policies.value_iteration(T, P, solver="sweeps"))
+    opt = policies.optimal_policies(T, means, vi_kwargs=SWEEPS)
     out["optimal_mfpt"] = [fx(x) for x in opt.mfpt]
     out["optimal_peak"] = opt.peak_index
     p0 = terrain.slope_probabilities(0.0, 1.0)
@@ -128,7 +130,7 @@ def paper_slow_reference(mesh) -> dict:
 
     T = mesh.T_d
     means = terrain.MEANS_DEG
-    opt0 = policies.optimal_policy(T, 0.0)
+    opt0 = policies.optimal_policy(T, 0.0, **SWEEPS)
     out: dict = {}
     for name, c in _policies(T, opt0):
         if name in ("zeta1", "zeta2"):

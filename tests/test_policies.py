@@ -94,7 +94,8 @@ def brute_force_optimum(T, p, alpha, decision_points):
     return best_v, best
 
 
-def test_value_iteration_equals_brute_force_enumeration():
+@pytest.mark.parametrize("solver", policies.SOLVERS)
+def test_value_iteration_equals_brute_force_enumeration(solver):
     """3 states, slope distribution on 3 slopes: 9 decision points, 512 policies enumerated."""
     rng = np.random.default_rng(3)
     n = 3
@@ -105,23 +106,24 @@ def test_value_iteration_equals_brute_force_enumeration():
     T[:, js, :] = [[[0, 3], [1, 2], [3, 2]], [[2, 0], [3, 1], [1, 1]], [[0, 2], [2, 3], [3, 0]]]
     points = [(i, j) for i in range(n) for j in js]
     vstar, optimal = brute_force_optimum(T, p, 0.95, points)
-    res = policies.value_iteration(T, p, max_sweeps=1000, value_tol=0.0)   # the paper's 1000 sweeps
+    res = policies.value_iteration(T, p, max_sweeps=1000, value_tol=0.0, solver=solver)   # the paper's 1000 sweeps
     np.testing.assert_allclose(res.values[0], vstar, rtol=1e-12)
     c = res.choice(0)
     assert any(np.array_equal(c[:, js], o[:, js]) for o in optimal)
     # early stopping gives the same policy and values within the tolerance
-    res2 = policies.value_iteration(T, p)
+    res2 = policies.value_iteration(T, p, solver=solver)
     assert res2.stopped_early[0] and res2.sweeps[0] < 1000
     np.testing.assert_allclose(res2.values[0], vstar, atol=1e-9)
     np.testing.assert_array_equal(res2.choice(0), c)
 
 
-def test_value_iteration_ties_go_to_controller_1():
+@pytest.mark.parametrize("solver", policies.SOLVERS)
+def test_value_iteration_ties_go_to_controller_1(solver):
     n = 4
     T = random_map(n, 4)
     T[:, :40, 1] = T[:, :40, 0]          # identical next states
     T[:, 60:, :] = n                     # both fail
-    c = policies.value_iteration(T, means_deg=[0.0]).choice(0)
+    c = policies.value_iteration(T, means_deg=[0.0], solver=solver).choice(0)
     assert np.all(c[:, :40] == 1) and np.all(c[:, 60:] == 1)
 
 
@@ -129,25 +131,25 @@ def test_value_iteration_stopping_rule_and_scheduling_independence():
     n = 150
     T = random_map(n, 5, fail1_above=1.5, fail2_below=-1.0)
     means = terrain.MEANS_DEG[20:31]              # 11 means: two slot generations
-    full = policies.value_iteration(T, means_deg=means)
+    full = policies.value_iteration(T, means_deg=means, solver="sweeps")
     assert full.stopped_early.all()
     assert np.all(full.value_bound <= 1e-10)
     assert np.all(full.policy_stable_sweeps >= 50)
     assert np.all(full.sweeps % 10 == 0)
     for k in (0, 5, 10):
-        one = policies.value_iteration(T, means_deg=[means[k]])
+        one = policies.value_iteration(T, means_deg=[means[k]], solver="sweeps")
         np.testing.assert_array_equal(one.values[0], full.values[k])       # bitwise
         np.testing.assert_array_equal(one.choice(0), full.choice(k))
         assert one.sweeps[0] == full.sweeps[k]
-    noreorder = policies.value_iteration(T, means_deg=means[:3], reorder=False)
-    forced = policies.value_iteration(T, means_deg=means[:3], reorder=True)
+    noreorder = policies.value_iteration(T, means_deg=means[:3], reorder=False, solver="sweeps")
+    forced = policies.value_iteration(T, means_deg=means[:3], reorder=True, solver="sweeps")
     np.testing.assert_array_equal(forced.values, full.values[:3])
     np.testing.assert_array_equal(noreorder.values, full.values[:3])
     for k in range(3):
         np.testing.assert_array_equal(noreorder.choice(k), full.choice(k))
         np.testing.assert_array_equal(forced.choice(k), full.choice(k))
     # value_tol = 0 disables early stopping: exactly max_sweeps sweeps
-    capped = policies.value_iteration(T, means_deg=means[:2], max_sweeps=37, value_tol=0.0)
+    capped = policies.value_iteration(T, means_deg=means[:2], max_sweeps=37, value_tol=0.0, solver="sweeps")
     np.testing.assert_array_equal(capped.sweeps, 37)
     assert not capped.stopped_early.any()
 
@@ -163,7 +165,7 @@ def test_value_iteration_matches_reference_sweeps():
         vals = v[T]                                   # (n, 81, 2)
         greedy = np.where(vals[:, :, 1] > vals[:, :, 0], 2, 1)
         v = np.append(1.0 + 0.95 * (vals.max(axis=2) * p).sum(axis=1), 0.0)
-    res = policies.value_iteration(T, p, max_sweeps=25, value_tol=0.0, check_every=5)
+    res = policies.value_iteration(T, p, max_sweeps=25, value_tol=0.0, check_every=5, solver="sweeps")
     np.testing.assert_allclose(res.values[0], v[:n], rtol=1e-14)
     vals = None
     # the recorded policy is the argmax used by the last sweep (greedy for v[24])
@@ -216,10 +218,10 @@ def test_value_iteration_bitwise_equals_previous_implementation(n, seed):
     means = terrain.MEANS_DEG[::3]
     for kw in ({}, {"check_every": 1}, {"check_every": 7, "patience": 20}, {"max_sweeps": 37, "value_tol": 0.0},
                {"reorder": True}):
-        _vi_fields_equal(policies.value_iteration(T, means_deg=means, **kw),
+        _vi_fields_equal(policies.value_iteration(T, means_deg=means, solver="sweeps", **kw),
                          policies._value_iteration_slots(T, means_deg=means, **kw))
     P = np.stack([terrain.slope_probabilities(mu, 0.5, "cdf") for mu in (-3.0, 0.0, 2.5)])
-    _vi_fields_equal(policies.value_iteration(T, P), policies._value_iteration_slots(T, P))
+    _vi_fields_equal(policies.value_iteration(T, P, solver="sweeps"), policies._value_iteration_slots(T, P))
 
 
 def test_value_iteration_several_passes(monkeypatch):
@@ -227,6 +229,6 @@ def test_value_iteration_several_passes(monkeypatch):
     T = random_map(90, 8, fail1_above=1.0, fail2_below=-0.5)
     means = terrain.MEANS_DEG[10:30]
     monkeypatch.setattr(policies, "VI_SLOTS", 64)
-    one = policies.value_iteration(T, means_deg=means)
+    one = policies.value_iteration(T, means_deg=means, solver="sweeps")
     monkeypatch.setattr(policies, "VI_SLOTS", 3)
-    _vi_fields_equal(policies.value_iteration(T, means_deg=means), one)
+    _vi_fields_equal(policies.value_iteration(T, means_deg=means, solver="sweeps"), one)

@@ -33,11 +33,19 @@ Value iteration (eq. 36 as corrected in SPEC.md section 8)
 
     v_i[n+1] = 1 + alpha * sum_j Pr(gamma_j) * max_k v[T_d[i, j, k]],
 
-with ``alpha = 0.95``. The greedy policy of sweep n, ``pi_n[i, j] = argmax_k v[n-1][T_d[i, j, k]]``
-(ties -> controller 1), is recorded at the *check sweeps* n = ``check_every`` (default 10),
-``2 check_every``, ... and ``max_sweeps``, and compared with the previous record (``pi_0`` :=
-controller 1 everywhere). *Stopping rule* (per terrain mean): stop at a check
-sweep n if
+with ``alpha = 0.95``. :func:`value_iteration` finds its fixed point with one of two solvers:
+
+*Policy iteration* (``solver="policy"``, the default): evaluate a policy exactly (the linear
+system ``(I - alpha Q_pi) v = 1``, by GMRES), improve it greedily (ties -> controller 1), repeat
+until one Bellman sweep certifies ``alpha / (1 - alpha) * max_i |(T v)_i - v_i| <= value_tol`` (the
+same contraction bound as below). Every mean starts from the solution of the previous one.
+Returned: ``T v`` and the greedy policy of ``v``.
+
+*Value iteration proper* (``solver="sweeps"``). The greedy policy of sweep n,
+``pi_n[i, j] = argmax_k v[n-1][T_d[i, j, k]]`` (ties -> controller 1), is recorded at the *check
+sweeps* n = ``check_every`` (default 10), ``2 check_every``, ... and ``max_sweeps``, and compared
+with the previous record (``pi_0`` := controller 1 everywhere). *Stopping rule* (per terrain
+mean): stop at a check sweep n if
 
 * ``pi`` last changed at a check sweep ``<= n - patience`` (so it was identical at every check in
   ``[n - patience, n]``; default ``patience`` = 50 sweeps), **and**
@@ -52,11 +60,15 @@ tolerance a greedy choice can only differ from the fixed point's where the two c
 values differ by less than ~1e-10 steps. ``VI_SLOTS`` (16) means iterate side by side in one
 pass over a compacted ``T_d`` that leaves out the (state, slope) pairs where both controllers
 fail (numba ``prange`` over states, float64, vectorised over the means); a mean that stops hands
-its slot to the next pending mean. Each mean's arithmetic is independent of the others and is the same, in
-the same order, as in the previous implementation (8 means per pass over the full ``T_d``, kept
-as ``_value_iteration_slots``), so the results are bitwise the same as its and do not depend on
-this scheduling. States may be relabelled internally for memory locality (reverse Cuthill-McKee),
-which does not change a single bit of the result.
+its slot to the next pending mean. Each mean's arithmetic is independent of the others and is
+the same, in the same order, as in the previous implementation (8 means per pass over the full
+``T_d``, kept as the test oracle ``_value_iteration_slots``), so the results are bitwise the same
+as its and do not depend on this scheduling. States may be relabelled internally for memory
+locality (reverse Cuthill-McKee), which does not change a single bit of the result.
+
+Both solvers therefore return the same policy except at near ties (the two controllers' values
+within ~value_tol), and values within ~value_tol of each other; on the committed default mesh
+the 65 policies of M are identical (tests/test_policies_solvers.py).
 
 Note (SPEC.md section 8): with alpha = 0.95 value iteration maximises a discounted survival over
 roughly 20 steps, not the MFPT itself.
@@ -521,6 +533,8 @@ class _VIOutputs:
 # :func:`_vi_sweep` (acc += P[j] * max(x, y) over the surviving j ascending, then 1 + alpha * acc):
 # the result is bitwise that of :func:`_value_iteration_slots`.
 
+SOLVERS = ("sweeps", "policy")
+"""Solvers of :func:`value_iteration`: eq. 36's sweeps, or policy iteration (same optimum)."""
 VI_SLOTS = 16     # means iterated side by side in one pass (a stopped mean's slot takes the next)
 _VI_CHUNKS = 256   # row chunks of the parallel sweeps (each has its own scratch and partial maxima)
 
@@ -733,20 +747,35 @@ class _Columns:
 def value_iteration(T_d, slope_probs=None, *, means_deg=None, sigma_deg: float = 1.0,
                     method: str = "pdf", alpha: float = 0.95, max_sweeps: int = 1000,
                     value_tol: float = 1e-10, patience: int = 50, check_every: int = 10,
-                    reorder="auto", progress: bool = False) -> ValueIterationResult:
-    """Optimal switching zeta_o_mu by value iteration (eqs. 35-36 as corrected in SPEC.md section 8).
+                    reorder="auto", progress: bool = False, solver: str = "policy") -> ValueIterationResult:
+    """Optimal switching zeta_o_mu: the fixed point of eq. 36 (as corrected in SPEC.md section 8).
 
     ``v_i[0] = 1``, ``v_failure = 0``, ``v_i[n+1] = 1 + alpha sum_j Pr(gamma_j) max_k v[T_d[i, j, k]]``.
 
-    Stopping rule (exact, per mean): the greedy policy ``pi_n`` (the argmax used by sweep n, i.e.
-    greedy for ``v[n-1]``, ties -> controller 1) is recorded at the check sweeps n = ``check_every``,
+    Two solvers reach the same fixed point and certify it the same way (the contraction bound
+    ``alpha / (1 - alpha) max_i |v_i[n] - v_i[n-1]| <= value_tol``):
+
+    * ``solver="policy"`` (default): policy iteration (section comment above
+      :func:`_policy_iteration`), every mean started from the previous one's solution. Returns
+      ``v[n] = T v`` and the greedy policy of ``v`` once the bound holds; ``sweeps`` counts passes
+      over T_d (Bellman sweeps and GMRES products), ``policy_stable_sweeps`` the passes since the
+      policy last changed; ``patience`` and ``check_every`` do not apply. The policies are those
+      of ``"sweeps"`` except where the two controllers' values differ by less than ~value_tol
+      (near ties, where both are optimal to that accuracy); the values agree to ~value_tol. About
+      5-10x faster than ``"sweeps"`` on large meshes.
+    * ``solver="sweeps"``: value iteration proper, eq. 36 sweep after sweep, with the stopping
+      rule below; bitwise reproducible and independent of which means are computed together.
+
+    Stopping rule of ``"sweeps"``:
+the greedy policy ``pi_n`` (the argmax used by sweep n, i.e. greedy for
+    ``v[n-1]``, ties -> controller 1) is recorded at the check sweeps n = ``check_every``,
     ``2 check_every``, ... and ``max_sweeps``; ``pi_0`` is "controller 1 everywhere". Iteration stops
     at a check sweep n when ``pi`` last changed (relative to the previous check) at a check sweep
     ``<= n - patience`` and ``alpha / (1 - alpha) * max_i |v_i[n] - v_i[n-1]| <= value_tol``;
     otherwise after ``max_sweeps`` sweeps. With ``check_every = 1`` the policy is compared at every
     sweep. Returned: ``v[n]`` and ``pi_n``.
 
-    Implementation: :data:`VI_SLOTS` means iterate side by side in one pass over a compacted T_d
+    Implementation of ``"sweeps"``: :data:`VI_SLOTS` means iterate side by side in one pass over a compacted T_d
     that leaves out the (state, slope) pairs where both controllers fail (exactly: they add +0.0
     to the sum); a mean that stops hands its slot to the next pending one. Every mean's arithmetic
     is the same as in the previous implementation (:func:`_value_iteration_slots`, 8 means per pass
@@ -768,20 +797,22 @@ def value_iteration(T_d, slope_probs=None, *, means_deg=None, sigma_deg: float =
     alpha : float
         Discount factor, 0 < alpha < 1.
     max_sweeps : int
-        Sweep limit (the paper: 1000).
+        Sweep limit (the paper: 1000); for ``"policy"`` the limit of passes over T_d per mean.
     value_tol : float
         Tolerance of the contraction bound [steps]; 0 disables early stopping.
     patience : int
-        Sweeps over which the greedy policy must not have changed.
+        Sweeps over which the greedy policy must not have changed (``"sweeps"`` only).
     check_every : int
-        Sweeps between two recordings of the greedy policy (a recording sweep costs about 2.5
-        plain sweeps).
+        Sweeps between two recordings of the greedy policy (``"sweeps"`` only; a recording sweep
+        costs about 2.5 plain sweeps).
     reorder : bool or "auto"
         Relabel the states internally in reverse Cuthill-McKee order of the transition graph for
         memory locality; ``"auto"`` does so only if that shortens the mean index distance of the
-        transitions. Results are bitwise identical either way.
+        transitions. ``"sweeps"``: results are bitwise identical either way.
     progress : bool
         Show a tqdm bar (stderr) over the means.
+    solver : {"policy", "sweeps"}
+        See above.
 
     Returns
     -------
@@ -793,9 +824,14 @@ def value_iteration(T_d, slope_probs=None, *, means_deg=None, sigma_deg: float =
     Memory per slot: 16 bytes per state (two value arrays) plus 81 bits per state for the greedy
     choices, about 0.1 GB for 16 slots on 139k states.
     """
+    if solver not in SOLVERS:
+        raise ValueError(f"solver must be one of {SOLVERS}, got {solver!r}")
     prob = _vi_setup(T_d, slope_probs, means_deg, sigma_deg, method, alpha, max_sweeps, value_tol, patience,
                      check_every, reorder)
     out = _VIOutputs(prob, progress)
+    if solver == "policy":
+        _policy_iteration(prob, out)
+        return out.result()
     pending = collections.deque(range(prob.m))
     cols = _Columns(prob, max(1, min(prob.m, VI_SLOTS)))
     for c in range(cols.width):
@@ -822,6 +858,312 @@ def value_iteration(T_d, slope_probs=None, *, means_deg=None, sigma_deg: float =
         if done.any():
             cols.keep(~done)
     return out.result()
+
+
+# --------------------------------------------------------------------------------------------
+# policy iteration: the same optimum as value iteration, in a few exact policy evaluations
+# --------------------------------------------------------------------------------------------
+#
+# Value iteration from v = 1 needs ~500 sweeps for the contraction bound to reach 1e-10 steps
+# (it converges like alpha^n whatever the chain). Policy iteration (Howard) alternates
+#
+#   evaluation   v_pi = (I - alpha Q_pi)^-1 1       (GMRES with iterative refinement)
+#   improvement  pi <- greedy(v_pi)                  (one Bellman sweep, ties -> controller 1)
+#
+# until the Bellman sweep's contraction bound alpha / (1 - alpha) max|T v - v| is <= value_tol:
+# the same certificate as value iteration's stopping rule, so v is within value_tol of the fixed
+# point of eq. 36 and the greedy policy is value iteration's except where the two controllers'
+# values differ by less than ~value_tol. GMRES needs a few tens of products with Q_pi even on a
+# slowly mixing mesh (its slow modes are few), evaluations are inexact until the last ones
+# (:data:`_EVAL_REDUCTION`), and every mean starts from the previous mean's solution. Each product
+# and sweep is one pass over the compacted T_d of :func:`_vi_entries`, in the same internal labels
+# as value iteration. Greedy choices always take a surviving controller, so the compacted entries
+# (the survivor standing in for a failing controller) describe Q_pi exactly.
+
+
+def _kernel_pair(fn):
+    """(serial, parallel) numba compilations of ``fn`` (written with ``nb.prange``): the serial one
+    serves small chains, where waking a thread pool costs more than the work."""
+    return nb.njit(cache=True)(fn), nb.njit(parallel=True, cache=True)(fn)
+
+
+def _bellman_greedy(ptr, slope, ea, eb, force2, p, v, alpha, out, tgt, row_gap):
+    """One sweep of eq. 36 for one mean, with its greedy policy.
+
+    v, out : float64 (N + 1,), row N = failure = 0; out <- T v [discounted steps].
+    tgt : int32 (E,) <- per compacted entry, the next state under the greedy choice (controller 2
+    if strictly better, ties -> 1; always a surviving controller).
+    row_gap : float64 (N,) <- per state, the largest |v[b] - v[a]| [steps] among the entries whose
+    next state changed, -1 if none changed.
+    """
+    n = ptr.size - 1
+    for i in nb.prange(n):
+        acc = 0.0
+        g = -1.0
+        for e in range(ptr[i], ptr[i + 1]):
+            a = ea[e]
+            b = eb[e]
+            x = v[a]
+            y = v[b]
+            t = b if force2[e] or y > x else a
+            if t != tgt[e]:
+                g = max(g, abs(y - x))
+                tgt[e] = t
+            acc += p[slope[e]] * max(x, y)
+        row_gap[i] = g
+        out[i] = 1.0 + alpha * acc
+    out[n] = 0.0
+
+
+def _policy_residual(ptr, slope, tgt, p, v, alpha, out):
+    """out <- 1 - (v - alpha Q_pi v): the residual of the policy's evaluation, with ``tgt`` the next
+    state of every compacted entry under the policy (v of length N + 1, v[N] = 0)."""
+    n = ptr.size - 1
+    for i in nb.prange(n):
+        acc = 0.0
+        for e in range(ptr[i], ptr[i + 1]):
+            acc += p[slope[e]] * v[tgt[e]]
+        out[i] = 1.0 - (v[i] - alpha * acc)
+
+
+def _policy_apply(ptr, slope, tgt, p, x, alpha, out):
+    """out <- (I - alpha Q_pi) x for the policy given by ``tgt`` (x of length N + 1, x[N] = 0)."""
+    n = ptr.size - 1
+    for i in nb.prange(n):
+        acc = 0.0
+        for e in range(ptr[i], ptr[i + 1]):
+            acc += p[slope[e]] * x[tgt[e]]
+        out[i] = x[i] - alpha * acc
+
+
+_BELLMAN = _kernel_pair(_bellman_greedy)
+_RESIDUAL = _kernel_pair(_policy_residual)
+_APPLY = _kernel_pair(_policy_apply)
+_PARALLEL_FROM = 20000     # states from which the parallel kernels are used
+
+
+class _PolicyEvaluator:
+    """Solves (I - alpha Q_pi) v = 1 (the value of a policy, eq. 36 without the max) by GMRES with
+    iterative refinement, over the compacted T_d; counts its passes over T_d."""
+
+    def __init__(self, entries, alpha: float):
+        self.ptr, self.slope, self.ea, self.eb, self.force2 = entries
+        self.n = self.ptr.size - 1
+        self.alpha = alpha
+        par = self.n >= _PARALLEL_FROM
+        self.bellman, self.residual, self.apply = (k[par] for k in (_BELLMAN, _RESIDUAL, _APPLY))
+        self.passes = 0
+        self._x = np.zeros(self.n + 1)
+        self._y = np.empty(self.n)
+        self._gap = np.empty(self.n)
+
+    def sweep(self, p, v, out, tgt) -> tuple[bool, float]:
+        """Bellman sweep with greedy choices (:func:`_bellman_greedy`); returns (whether a choice
+        changed, the largest |v[b] - v[a]| [steps] among the changed ones)."""
+        self.passes += 1
+        self.bellman(self.ptr, self.slope, self.ea, self.eb, self.force2, p, v, self.alpha, out, tgt, self._gap)
+        g = float(self._gap.max()) if self.n else -1.0
+        return g >= 0.0, g
+
+    def solve(self, p, tgt, v, tol: float, max_passes: int, reduction: float = 0.0) -> float:
+        """Improve ``v`` (float64 (N + 1,), v[N] = 0) in place towards the value of the policy ``tgt`` until
+        max |residual| <= max(tol, reduction * its initial value) [steps] or ``max_passes`` passes;
+        returns the final max |residual|.
+
+        Iterative refinement: the residual r = 1 - (I - alpha Q_pi) v is computed directly and the
+        correction solved by :func:`_gmres` to a relative :data:`_GMRES_RTOL`.
+        """
+        n = self.n
+        r = np.empty(n)
+
+        def matvec(x):
+            self.passes += 1
+            self._x[:n] = x
+            self.apply(self.ptr, self.slope, tgt, p, self._x, self.alpha, self._y)
+            return self._y
+
+        start = self.passes
+        goal = None
+        while True:
+            self.passes += 1
+            self.residual(self.ptr, self.slope, tgt, p, v, self.alpha, r)
+            res = float(np.abs(r).max())
+            if goal is None:
+                goal = max(tol, reduction * res)
+            left = max_passes - (self.passes - start) - 1      # one pass kept for the next residual
+            if res <= goal or left <= 0:
+                return res
+            v[:n] += _gmres(matvec, r, min(_GMRES_RESTART, left), _GMRES_RTOL)
+
+
+def _gmres(matvec, b: np.ndarray, m: int, rtol: float) -> np.ndarray:
+    """x with ||b - A x||_2 <= rtol ||b||_2 (or the best of m steps): GMRES from x = 0, no restart.
+
+    ``matvec(x)`` returns A x (the result may be overwritten by the next call). Arnoldi with
+    classical Gram-Schmidt done twice (CGS2, :func:`_orthogonalise`), Givens rotations for the
+    least-squares problem. The inner products are summed over fixed chunks of rows in a fixed
+    order (no BLAS): the result does not depend on the number of threads.
+    """
+    n = b.size
+    par = n >= _PARALLEL_FROM
+    orth, combine = _ORTHOGONALISE[par], _COMBINE[par]
+    basis = np.empty((m + 1, n))
+    basis[0] = b
+    h = np.empty(m + 1)
+    beta = orth(basis, 0, basis[0], h)       # ||b|| (nothing to orthogonalise against)
+    if beta == 0.0 or m < 1:
+        return np.zeros(n)
+    basis[0] /= beta
+    H = np.zeros((m + 1, m))
+    g = np.zeros(m + 1)
+    g[0] = beta
+    cs = np.zeros(m)
+    sn = np.zeros(m)
+    k = 0
+    for j in range(m):
+        w = basis[j + 1]
+        w[:] = matvec(basis[j])
+        hn = orth(basis, j + 1, w, h)
+        H[:j + 1, j] = h[:j + 1]
+        H[j + 1, j] = hn
+        for i in range(j):                                   # the previous rotations
+            a, c = H[i, j], H[i + 1, j]
+            H[i, j] = cs[i] * a + sn[i] * c
+            H[i + 1, j] = -sn[i] * a + cs[i] * c
+        a, c = H[j, j], H[j + 1, j]
+        d = math.hypot(a, c)
+        cs[j], sn[j] = (a / d, c / d) if d > 0 else (1.0, 0.0)
+        H[j, j] = d
+        H[j + 1, j] = 0.0
+        g[j + 1] = -sn[j] * g[j]
+        g[j] = cs[j] * g[j]
+        k = j + 1
+        if abs(g[j + 1]) <= rtol * beta or hn <= 1e-14 * beta:
+            break
+        w /= hn
+    y = np.zeros(k)
+    for i in range(k - 1, -1, -1):                             # back substitution
+        if H[i, i] != 0.0:
+            y[i] = (g[i] - float(np.sum(H[i, i + 1:k] * y[i + 1:k]))) / H[i, i]
+    x = np.empty(n)
+    combine(basis, y, x)
+    return x
+
+
+_CHUNKS = 64   # row chunks of the inner products (fixed: the sums do not depend on the threads)
+
+
+def _orthogonalise(basis, j, w, h):
+    """CGS2: w <- w - V (V^T w), twice, V = basis[:j]; h[:j] <- the sum of both projections;
+    returns ||w||_2. Sums over :data:`_CHUNKS` fixed chunks of rows, added in order."""
+    n = w.size
+    step = (n + _CHUNKS - 1) // _CHUNKS
+    part = np.zeros((_CHUNKS, j + 1))
+    for i in range(j):
+        h[i] = 0.0
+    for rep in range(2 if j > 0 else 0):
+        for t in nb.prange(_CHUNKS):
+            for i in range(j):
+                part[t, i] = 0.0
+            for r in range(t * step, min(n, (t + 1) * step)):
+                wr = w[r]
+                for i in range(j):
+                    part[t, i] += basis[i, r] * wr
+        proj = np.zeros(j)
+        for t in range(_CHUNKS):
+            for i in range(j):
+                proj[i] += part[t, i]
+        for r in nb.prange(n):
+            acc = w[r]
+            for i in range(j):
+                acc -= proj[i] * basis[i, r]
+            w[r] = acc
+        for i in range(j):
+            h[i] += proj[i]
+    for t in nb.prange(_CHUNKS):
+        acc = 0.0
+        for r in range(t * step, min(n, (t + 1) * step)):
+            acc += w[r] * w[r]
+        part[t, j] = acc
+    tot = 0.0
+    for t in range(_CHUNKS):
+        tot += part[t, j]
+    return math.sqrt(tot)
+
+
+def _combine(basis, y, x):
+    """x <- sum_i y[i] basis[i] (the GMRES correction)."""
+    k = y.size
+    for r in nb.prange(x.size):
+        acc = 0.0
+        for i in range(k):
+            acc += y[i] * basis[i, r]
+        x[r] = acc
+
+
+_ORTHOGONALISE = _kernel_pair(_orthogonalise)
+_COMBINE = _kernel_pair(_combine)
+
+_GMRES_RTOL = 1e-6      # reduction of the residual per refinement step
+_GMRES_RESTART = 40     # Krylov dimension of one refinement step
+
+
+def _policy_iteration(prob: _VIProblem, out: _VIOutputs):
+    """:func:`value_iteration`'s ``solver="policy"``: policy iteration for every mean, each started
+    from the previous mean's values (from eq. 35's v = 1 for the first).
+
+    Per mean: greedy policy of v; then repeatedly evaluate it (inexactly: the residual reduced by
+    :data:`_EVAL_REDUCTION`, never below the final tolerance) and improve it by a Bellman sweep,
+    until the sweep's contraction bound ``alpha / (1 - alpha) max|T v - v|`` is <= value_tol (the
+    same certificate as value iteration's) or ``max_sweeps`` passes over T_d. Returned per mean:
+    ``T v`` (v[n]), greedy(v) (pi_n), passes, whether the bound was reached, passes since the
+    policy last changed, the bound.
+    """
+    n = prob.n
+    entries = _vi_entries(prob.Tw)
+    ptr, slope, ea, eb, force2 = entries
+    ev = _PolicyEvaluator(entries, prob.alpha)
+    # the final evaluations' residual tolerance: half of what the contraction bound allows
+    tol = 0.5 * prob.value_tol / prob.factor
+    v = np.ones(n + 1)
+    v[n] = 0.0
+    tv = np.empty(n + 1)
+    tgt = ea.copy()                     # pi_0 = controller 1 (the survivor where it fails)
+    for k in range(prob.m):
+        p = prob.P[k]
+        ev.passes = 0
+        changed, _ = ev.sweep(p, v, tv, tgt)
+        last_change = ev.passes if changed else 0
+        stop = False
+        while ev.passes + 2 <= prob.max_sweeps:             # an evaluation pass and a sweep at least
+            ev.solve(p, tgt, v, tol, prob.max_sweeps - ev.passes - 1, _EVAL_REDUCTION)
+            changed, _ = ev.sweep(p, v, tv, tgt)
+            if changed:
+                last_change = ev.passes
+            bound = prob.factor * float(np.abs(tv[:n] - v[:n]).max())
+            if prob.value_tol > 0 and bound <= prob.value_tol:
+                stop = True
+                break
+        out.bound[k] = prob.factor * float(np.abs(tv[:n] - v[:n]).max())
+        out.store(k, tv[:n], _entry_bits(ptr, slope, ea, eb, force2, tgt), ev.passes, stop,
+                  ev.passes - last_change)
+        v[:] = tv
+
+
+_EVAL_REDUCTION = 1e-3   # an evaluation reduces the residual of its policy by this factor
+
+
+@nb.njit(cache=True)
+def _entry_bits(ptr, slope, ea, eb, force2, tgt):
+    """The policy of next states ``tgt`` per compacted entry -> uint8 (N, 81), 1 = controller 2
+    (where both controllers fail, or both lead to the same state: 0, as value iteration records)."""
+    n = ptr.size - 1
+    bits = np.zeros((n, N_SLOPES), np.uint8)
+    for i in range(n):
+        for e in range(ptr[i], ptr[i + 1]):
+            if force2[e] or (tgt[e] == eb[e] and ea[e] != eb[e]):
+                bits[i, slope[e]] = 1
+    return bits
 
 
 # The previous implementation, kept as the test oracle of :func:`value_iteration`
