@@ -139,6 +139,11 @@ def _policy_from_spec(spec: str, mesh, mean_deg: float, sigma_deg: float):
     if spec == "suggested":
         choice, peak = policies.suggested_policy(mesh.T_d, sigma_deg=sigma_deg)
         return choice, f"suggested (eq. 37): optimal at gamma_peak = {peak:g}"
+    if spec == "mfpt-optimal":
+        from .terrain import slope_probabilities
+
+        res = policies.mfpt_optimal_policy(mesh.T_d, slope_probabilities(mean_deg, sigma_deg))
+        return res.choice, f"MFPT-optimal (undiscounted) for mean {mean_deg:g}"
     p = Path(spec)
     if p.suffix == ".npz":
         from .policy_table import PolicyTableError, load_policy_table
@@ -153,7 +158,7 @@ def _policy_from_spec(spec: str, mesh, mean_deg: float, sigma_deg: float):
             raise _cli().CliError(f"policy table {p} was made for another mesh")
         return t.choice, t.metadata.get("policy_kind", str(p))
     raise _cli().CliError(f"unknown policy {spec!r}; use 1, 2, random, simple:G, avoid:G, simple_mu, avoid_mu, "
-                          "optimal, suggested or a policy-table .npz")
+                          "optimal, suggested, mfpt-optimal or a policy-table .npz")
 
 
 def cmd_mfpt(a) -> int:
@@ -351,13 +356,19 @@ def _policy_on_map(spec: str, mesh, tmap, mean_deg: float, sigma_deg: float, pro
     """Like :func:`_policy_from_spec`, with optimal/suggested computed on a stochastic map."""
     from .transitions import optimal_on_map, suggested_on_map
 
-    if tmap.method == "paper" or spec not in ("optimal", "suggested"):
+    if tmap.method == "paper" or spec not in ("optimal", "suggested", "mfpt-optimal"):
         if tmap.method != "paper" and spec.split(":")[0] in ("avoid", "simple_mu", "avoid_mu"):
             raise _cli().CliError(f"policy {spec!r} is defined on the paper's deterministic map only; "
                                   "use --transitions paper")
         return _policy_from_spec(spec, mesh, mean_deg, sigma_deg)
     if spec == "optimal":
         return optimal_on_map(tmap, mean_deg, sigma_deg), f"optimal zeta_o(mean {mean_deg:g}) on {tmap.method}"
+    if spec == "mfpt-optimal":
+        from .policies import mfpt_optimal_policy
+        from .terrain import slope_probabilities
+
+        res = mfpt_optimal_policy(tmap, slope_probabilities(mean_deg, sigma_deg))
+        return res.choice, f"MFPT-optimal (undiscounted) for mean {mean_deg:g} on {tmap.method}"
     choice, peak, _ = suggested_on_map(tmap, sigma_deg, progress=progress)
     return choice, f"suggested (eq. 37) on {tmap.method}: optimal at gamma_peak = {peak:g}"
 
@@ -512,7 +523,8 @@ def register(sub) -> None:
     p = sub.add_parser("policy", help="compute a switching policy on a mesh and write it as a policy table",
                        description="Write a policy table (format of metastable.policy_table).")
     add_policy_args(p)
-    p.add_argument("--kind", required=True, help="1, 2, simple:G, avoid:G, simple_mu, avoid_mu, optimal, suggested")
+    p.add_argument("--kind", required=True, help="1, 2, simple:G, avoid:G, simple_mu, avoid_mu, optimal, suggested, "
+                   "mfpt-optimal")
     p.add_argument("--out", required=True, metavar="FILE")
     p.add_argument("--transitions", default="paper",
                    help="chain the policy is optimised on: paper (T_d of Algorithm 1), knn:K or cell:K "
@@ -533,7 +545,7 @@ def register(sub) -> None:
                        "pessimistic).")
     p.add_argument("table", nargs="?", help="policy table .npz (or use --mesh with --policy)")
     p.add_argument("--mesh", metavar="FILE", help="mesh.npz (default: the table's mesh_file)")
-    p.add_argument("--policy", help="1, 2, random, simple:G, avoid:G, optimal, suggested")
+    p.add_argument("--policy", help="1, 2, random, simple:G, avoid:G, optimal, suggested, mfpt-optimal")
     p.add_argument("--transitions", help="chain's transition map: paper (default), knn:K or cell:K")
     p.add_argument("--mean-deg", type=cli.number_arg, default=None, help="terrain mean (default: the table's, else 0)")
     p.add_argument("--sigma-deg", type=cli.number_arg, default=None, help="terrain std (default: the table's, else 1)")

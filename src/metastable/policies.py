@@ -16,6 +16,9 @@ zeta_a_mu              zeta_a(gamma*) with the best gamma* per mean (eq. 33)   :
 zeta_o_mu              value iteration for each mean (eqs. 35-36)              :func:`value_iteration`
 zeta_o(0)              zeta_o_mu of mean 0 used for every mean                 :func:`optimal_policy`
 suggested (eq. 37)     zeta_o_mu of the mean where its MFPT peaks              :func:`suggested_policy`
+MFPT-optimal           the undiscounted optimum (alpha -> 1 of eq. 36): most   :func:`mfpt_optimal_policy`
+                       expected steps to failure from every mesh state
+                       (beyond the paper, issue G part 3)
 =====================  ======================================================  =====================
 
 Thresholds gamma* are in degrees (like the paper and ``SLOPES_DEG``); the comparison
@@ -94,7 +97,7 @@ search includes zeta_2 (gamma* = -10) and zeta_1 (gamma* = 10.25) themselves."""
 __all__ = [
     "DEFAULT_THRESHOLDS_DEG", "fixed_policy", "simple_policy", "avoid_policy", "ThresholdSearch",
     "threshold_search", "ValueIterationResult", "value_iteration", "optimal_policy",
-    "OptimalCurve", "optimal_policies", "suggested_policy",
+    "OptimalCurve", "optimal_policies", "suggested_policy", "MFPTOptimal", "mfpt_optimal_policy",
 ]
 
 
@@ -1405,3 +1408,127 @@ def suggested_policy(T_d, optimal: OptimalCurve | None = None, sigma_deg: float 
     if optimal is None:
         optimal = optimal_policies(T_d, sigma_deg=sigma_deg, method=method, **kwargs)
     return optimal.vi.choice(optimal.peak_index), optimal.peak_mean_deg
+
+
+# --------------------------------------------------------------------------------------------
+# the undiscounted optimum: most expected steps to failure (beyond the paper, issue G part 3)
+# --------------------------------------------------------------------------------------------
+
+@dataclasses.dataclass
+class MFPTOptimal:
+    """Result of :func:`mfpt_optimal_policy`.
+
+    Attributes
+    ----------
+    choice : ndarray of int8 (N, 81)
+        The policy (controllers 1/2).
+    psi : ndarray (N,)
+        Its mean passage time to failure from every mesh state (eq. 22) [steps, failing step
+        included]; ``inf`` where failure can be avoided forever.
+    iterations : int
+        Policy evaluations performed.
+    changes : list of int
+        Choices changed by each improvement (the last one 0 if converged).
+    converged : bool
+        No improvement was left (at the resolution ``resolution``).
+    resolution : float
+        [steps] the smallest gain of passage time an improvement had to exceed.
+    """
+
+    choice: np.ndarray
+    psi: np.ndarray
+    iterations: int
+    changes: list
+    converged: bool
+    resolution: float
+
+
+def _next_passage_times(model, psi: np.ndarray) -> np.ndarray:
+    """(N, 81, 2): the mean passage time of the next state of every (state, slope, controller)
+    entry, expected over its successors; failure counts 0."""
+    ext = np.append(psi, 0.0)
+    if isinstance(model, np.ndarray):
+        return ext[model]
+    nxt = ext[model.succ]                                      # (N, 81, 2, K)
+    return np.where(model.weight > 0, nxt * model.weight, 0.0).sum(axis=3)
+
+
+def mfpt_optimal_policy(T_d, slope_probs, *, start=None, max_iterations: int = 100, rtol: float = 1e-11,
+                        gain_rtol: float = 1e-9) -> MFPTOptimal:
+    """The policy maximising the mean number of steps to failure from every mesh state.
+
+    The undiscounted limit (alpha -> 1) of eq. 36: psi_i = 1 + sum_j Pr(gamma_j) max_k
+    psi[T_d[i, j, k]], psi_failure = 0, solved by policy iteration on the absorbing chain
+    (Howard; eq. 22 for the evaluation). Discounting is not a stable route: Psi reaches 1e13
+    steps on good meshes, and no double-precision alpha resolves that. Each evaluation is
+    :func:`metastable.markov.passage_times`' deflated solve (the dominant mode split off, so
+    psi of 1e13 steps is accurate to ~``rtol`` of its largest value); each improvement switches an
+    entry to the other controller only where that gains more than the evaluation can resolve,
+    ``gain_rtol`` relative to the entry's value plus ``rtol`` times the largest finite psi
+    (otherwise it keeps its choice: near failure, where passage times of a few steps sit beside
+    1e13, the start policy's choice stands). Iteration stops when no entry improves.
+
+    Parameters
+    ----------
+    T_d : array_like (N, 81, 2) or metastable.transitions.TransitionMap
+        The paper's deterministic map, or a stochastic successor map (``kernel:H`` etc.), where
+        an entry's value is the expectation over its successors.
+    slope_probs : array_like (81,)
+        Pr(gamma = S[j]).
+    start : array_like (N, 81), optional
+        Start policy; default: the discounted optimum zeta_o (eq. 36, alpha = 0.95) of this
+        chain, so that the result is zeta_o improved where discounting left steps unclaimed.
+    max_iterations : int
+        Limit of policy evaluations.
+    rtol : float
+        Relative tolerance of each evaluation (:func:`metastable.markov.passage_times`).
+    gain_rtol : float
+        Relative gain an improvement must exceed.
+
+    Returns
+    -------
+    MFPTOptimal
+    """
+    from .transitions import TransitionMap, value_iteration_map
+
+    p = markov.validate_slope_probs(slope_probs)
+    if isinstance(T_d, TransitionMap):
+        model = T_d
+        n = model.n_states
+
+        def chain(c):
+            return model.chain(c, p)
+        if start is None:
+            start, _ = value_iteration_map(model, p)
+    else:
+        model = markov.validate_transition_map(T_d)
+        n = model.shape[0]
+
+        def chain(c):
+            return markov.transient_chain(model, c, p)
+        if start is None:
+            start = value_iteration(model, p).choice(0)
+    c, stochastic = markov.validate_choice(start, n)
+    if stochastic:
+        raise ValueError("the start policy must be deterministic (controllers 1 and 2)")
+    c = c.copy()
+    changes: list = []
+    psi = np.full(n, math.inf)
+    resolution = 0.0
+    converged = False
+    it = 0
+    for it in range(1, max_iterations + 1):
+        psi = markov._passage_times_chain(chain(c), rtol=rtol, max_sweeps=20000).psi
+        finite = psi[np.isfinite(psi)]
+        resolution = rtol * float(finite.max()) if finite.size else 0.0
+        q = _next_passage_times(model, psi)                      # (N, 81, 2)
+        cur = np.where(c == 2, q[:, :, 1], q[:, :, 0])
+        other = np.where(c == 2, q[:, :, 0], q[:, :, 1])
+        with np.errstate(invalid="ignore"):
+            better = (other > cur * (1.0 + gain_rtol) + resolution) | (np.isinf(other) & ~np.isinf(cur))
+        changes.append(int(better.sum()))
+        if not better.any():
+            converged = True
+            break
+        c[better] = 3 - c[better]
+    return MFPTOptimal(c, psi, it, changes, converged, resolution)
