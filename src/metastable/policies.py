@@ -832,9 +832,14 @@ the greedy policy ``pi_n`` (the argmax used by sweep n, i.e. greedy for
     prob = _vi_setup(T_d, slope_probs, means_deg, sigma_deg, method, alpha, max_sweeps, value_tol, patience,
                      check_every, reorder)
     out = _VIOutputs(prob, progress)
-    if solver == "policy":
-        _policy_iteration(prob, out)
-        return out.result()
+    (_policy_iteration if solver == "policy" else _value_iteration_sweeps)(prob, out)
+    return out.result()
+
+
+def _value_iteration_sweeps(prob: _VIProblem, out: _VIOutputs):
+    """:func:`value_iteration`'s ``solver="sweeps"``: eq. 36 sweep after sweep with its stopping
+    rule, :data:`VI_SLOTS` means side by side (:class:`_Columns`); a mean that stops hands its
+    column to the next pending one. Stores every mean's result in ``out``."""
     pending = collections.deque(range(prob.m))
     cols = _Columns(prob, max(1, min(prob.m, VI_SLOTS)))
     for c in range(cols.width):
@@ -860,7 +865,6 @@ the greedy policy ``pi_n`` (the argmax used by sweep n, i.e. greedy for
                 done[c] = False
         if done.any():
             cols.keep(~done)
-    return out.result()
 
 
 # --------------------------------------------------------------------------------------------
