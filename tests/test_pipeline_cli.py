@@ -88,6 +88,7 @@ def test_report_extended_ranks_the_lookahead_policies(mesh_file, capsys, tmp_pat
     # at the design mean, on this chain: seeing further helps, noise hurts, the robust table does best under noise
     # (expected, not theorems: value iteration maximises the discounted value, not the system MFPT of eq. 23)
     assert mfpt["zeta_o2(0)"] >= mfpt["zeta_o(0)"] * (1 - 1e-9)
+    assert mfpt["zeta_m(0)"] >= mfpt["zeta_o(0)"] * (1 - 1e-6)
     assert mfpt["zeta_o(0) told with noise"] <= mfpt["zeta_o(0)"] * (1 + 1e-9)
     assert mfpt["zeta_r(0) told with noise"] >= mfpt["zeta_o(0) told with noise"] * (1 - 1e-6)
     rows = (tmp_path / "ext" / "fig7_extended.csv").read_text().splitlines()

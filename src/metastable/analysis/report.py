@@ -243,9 +243,12 @@ def report_markdown(summary: dict) -> str:
 # beyond the paper: an extended Table IV and a Fig. 7-style plot (issue G)
 # --------------------------------------------------------------------------------------------
 
-EXTENDED_POLICIES = ("zeta_o(0)", "zeta_o(0) told with noise", "zeta_r(0) told with noise", "zeta_o2(0)")
-"""The extended rows: ζo(0) (one-step, exact lookahead), the same table and the robust ζr(0) when the
-policy is told the slope with noise σn, and the two-step ζo2(0) (exact lookahead of two slopes)."""
+EXTENDED_POLICIES = ("zeta_o(0)", "zeta_m(0)", "zeta_o(0) told with noise", "zeta_r(0) told with noise",
+                     "zeta_o2(0)")
+"""The extended rows: ζo(0) (one-step, exact lookahead, eq. 36 with α = 0.95), the undiscounted
+MFPT-optimal ζm(0) (most expected steps to failure from every mesh state), ζo(0) and the robust ζr(0)
+when the policy is told the slope with noise σn, and the two-step ζo2(0) (exact lookahead of two
+slopes)."""
 
 
 def extended_curves(tmap, means_deg, sigma_deg: float = 1.0, noise_deg: float = 1.0, *, design_mean_deg: float = 0.0,
@@ -256,6 +259,7 @@ def extended_curves(tmap, means_deg, sigma_deg: float = 1.0, noise_deg: float = 
     Slopes and noise in degrees. Returns {"means_deg", "sigma_deg", "noise_deg", "curves", "timings"}.
     """
     from metastable.analysis.lookahead import noisy_choice, robust_value_iteration
+    from metastable.analysis.policies import mfpt_optimal_policy
     from metastable.analysis.two_step import augmented_chain, two_step_value_iteration
     from metastable.analysis.transitions import value_iteration_map
 
@@ -266,12 +270,15 @@ def extended_curves(tmap, means_deg, sigma_deg: float = 1.0, noise_deg: float = 
     one, _ = value_iteration_map(tmap, p0, alpha=alpha)
     timings["one_step_vi_s"] = time.perf_counter() - t0
     t0 = time.perf_counter()
+    undiscounted = mfpt_optimal_policy(tmap, p0, start=one).choice
+    timings["mfpt_optimal_s"] = time.perf_counter() - t0
+    t0 = time.perf_counter()
     rob, _ = robust_value_iteration(tmap, p0, noise_deg, alpha=alpha, tol=1e-9)
     timings["robust_vi_s"] = time.perf_counter() - t0
     t0 = time.perf_counter()
     two, _ = two_step_value_iteration(tmap, p0, alpha=alpha, tol=1e-9)
     timings["two_step_vi_s"] = time.perf_counter() - t0
-    tables = {"zeta_o(0)": one, "zeta_o(0) told with noise": noisy_choice(one, noise_deg),
+    tables = {"zeta_o(0)": one, "zeta_m(0)": undiscounted, "zeta_o(0) told with noise": noisy_choice(one, noise_deg),
               "zeta_r(0) told with noise": noisy_choice(rob, noise_deg)}
     curves = {name: np.empty(means.size) for name in EXTENDED_POLICIES}
     it = enumerate(means)

@@ -645,7 +645,8 @@ def register(sub) -> None:
                    help="grid of candidate gamma* (default: every slope of S)")
     p.add_argument("--extended", action="store_true",
                    help="instead: the extended Table IV and a Fig. 7-style plot of the lookahead policies beyond "
-                   "the paper (zeta_o(0), it and the robust zeta_r(0) told with noise, the two-step zeta_o2(0))")
+                   "the paper (zeta_o(0), the undiscounted zeta_m(0), zeta_o(0) and the robust zeta_r(0) told with "
+                   "noise, the two-step zeta_o2(0))")
     p.add_argument("--transitions", default="paper", help="with --extended: the chain (paper, knn:K, kernel:H, cell:K)")
     p.add_argument("--lookahead-noise-deg", type=cli.number_arg, default=1.0, metavar="SN",
                    help="with --extended: the noise of the told-with-noise rows [deg]")
