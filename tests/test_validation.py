@@ -7,6 +7,7 @@ import numpy as np
 import pytest
 
 from metastable import terrain
+from metastable.io.jsonio import jsonable
 from metastable.analysis.mesh import Mesh, save_mesh
 from metastable.analysis.transitions import TransitionMap
 from metastable.analysis.validation import (censored_mean, closed_loop_walks, poisson_interval, poisson_p_value,
@@ -109,6 +110,16 @@ def test_verdict_modes():
     assert verdict(51.0, sim)["verdict"] == "consistent"
     assert verdict(500.0, sim)["verdict"] == "optimistic"
     assert verdict(5.0, sim)["verdict"] == "pessimistic"
+
+
+def test_verdict_reads_a_walk_without_falls_back_from_json():
+    """No fall: the rate estimate is infinite, which a JSON row (``validate --json``, a suite file) stores as null."""
+    sim = censored_mean(np.full(150, 2000.0), np.ones(150, bool))
+    row = json.loads(json.dumps(jsonable(sim)))
+    assert row["rate_mfpt"] is None
+    for pred in (2e5, 1e12):  # expected falls 1.5 and 3e-7: both fit a count of 0 at p >= 0.05
+        assert verdict(pred, row) == verdict(pred, sim) and verdict(pred, row)["verdict"] == "consistent"
+    assert verdict(100.0, row)["verdict"] == "pessimistic"    # 3,000 falls expected, none seen
 
 
 def test_stochastic_map_chain_matches_its_expectation():

@@ -117,6 +117,7 @@ def verdict(predicted_mfpt: float, simulated: dict, tolerance: float = TOLERANCE
     k = sim["falls"]
     p_value = poisson_p_value(k, lam)
     rate = sim["rate_mfpt"]
+    rate = math.inf if rate is None else float(rate)     # no fall: JSON rows store the infinite estimate as null
     ratio = pred / rate if math.isfinite(rate) else (0.0 if math.isfinite(pred) else math.nan)
     ok = p_value >= 0.05 or (math.isfinite(ratio) and abs(ratio - 1.0) <= tolerance)
     if ok:
