@@ -35,14 +35,14 @@ from metastable.online.common import (CONTROLLERS, format_step_id, join_ns, pars
 from metastable.online.names import JOINT_NAMES, NUM_JOINTS, STATE_DIM
 from metastable.online.session import (PreImpact, SimulatorSession, StepOutcome, WalkStats, gait_initial_state,
                       sim_time_increment_ns)
-from metastable.online.terrain_stream import (MAX_STEP_INDEX, StepIndexGuard, TerrainExhausted, TerrainSample,
-                             TerrainStream, load_slope_file)
+from metastable.online.terrain_stream import (LOOKAHEAD_STEPS, MAX_STEP_INDEX, StepIndexGuard, TerrainExhausted, TerrainSample,
+                             TerrainStream, check_lookahead_steps, load_slope_file)
 
 __all__ = [
-    "CONTROLLERS", "Decision", "JOINT_NAMES", "MAX_STEP_INDEX", "NUM_JOINTS", "PolicyAgent",
+    "CONTROLLERS", "Decision", "JOINT_NAMES", "LOOKAHEAD_STEPS", "MAX_STEP_INDEX", "NUM_JOINTS", "PolicyAgent",
     "PreImpact", "STATE_DIM", "SimulatorSession", "StepIndexGuard", "StepOutcome",
     "TerrainExhausted", "TerrainSample", "TerrainStream", "WalkLog", "WalkStats",
-    "closed_loop_walk", "default_policy_candidates", "default_policy_path", "format_step_id",
+    "check_lookahead_steps", "closed_loop_walk", "default_policy_candidates", "default_policy_path", "format_step_id",
     "gait_initial_state", "join_ns", "load_slope_file", "parse_step_id", "sim_time_increment_ns",
     "slope_deg_to_rad", "split_ns", "state_from_joint_arrays", "validate_controller",
     "validate_slope_rad", "validate_state",

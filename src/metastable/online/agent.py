@@ -28,6 +28,9 @@ class Decision:
         ``distance`` above the agent's far threshold (outside the mesh's resolution).
     slope_index : int
         Index into the slope set S of the lookahead used for the lookup (Table II's columns).
+    next_slope_index : int
+        Index into S of the next step's lookahead used (a two-step table); -1 for a one-step
+        table, which does not read it.
 
     """
 
@@ -36,6 +39,7 @@ class Decision:
     mesh_index: int
     far: bool            # distance > far threshold (state outside the mesh's resolution)
     slope_index: int     # index into S of the lookahead used for the lookup
+    next_slope_index: int = -1  # index into S of the next step's lookahead (two-step tables)
 
 
 POLICY_ENV = "METASTABLE_POLICY"
@@ -85,7 +89,9 @@ class PolicyAgent:
     Parameters
     ----------
     table : a ``metastable.policy_table.PolicyTable`` (anything with ``choose(state, slope_deg)
-        -> (controller, distance, mesh_index)`` and a ``metadata`` dict).
+        -> (controller, distance, mesh_index)`` and a ``metadata`` dict; a two-step table, format
+        version 2, also has ``lookahead_steps == 2`` and ``choose(state, slope_deg,
+        next_slope_deg)``).
     far_factor : float
         A state is *far* from the mesh when its squared weighted distance exceeds
         ``far_factor * d_max`` (``d_max`` from the table's metadata: below it Algorithm 1 snaps a
@@ -107,6 +113,10 @@ class PolicyAgent:
                 d_max = None
             far_distance = ff * d_max if d_max is not None and math.isfinite(d_max) and d_max > 0 else math.inf
         self.far_distance = float(far_distance)
+        steps = getattr(table, "lookahead_steps", 1)
+        if steps not in (1, 2):
+            raise ValueError(f"policy table with lookahead_steps {steps!r}: only 1 or 2 are known")
+        self.lookahead_steps = int(steps)  # coming slopes the table needs per state (2: two-step)
 
     @classmethod
     def from_file(cls, path=None, **kwargs) -> "PolicyAgent":
@@ -142,18 +152,23 @@ class PolicyAgent:
         agent.path = p
         return agent
 
-    def decide(self, state, slope_rad) -> Decision:
+    def decide(self, state, slope_rad, next_slope_rad=None) -> Decision:
         """Choose the controller for the step from ``state`` whose upcoming slope is ``slope_rad``.
 
         The paper's switching policy read from the table: the nearest mesh state under the weighted
-        distance of eq. 15, then the table's controller for the lookahead's member of S.
+        distance of eq. 15, then the table's controller for the lookahead's member of S (and, for a
+        two-step table, the next step's lookahead's member of S: ``PolicyTable.choose(state,
+        slope, next_slope)``).
 
         Parameters
         ----------
         state : array_like, shape (10,)
             Pre-impact state q1..q5 [rad], dq1..dq5 [rad/s].
         slope_rad : float
-            The lookahead slope [rad].
+            The lookahead slope gamma[n] [rad].
+        next_slope_rad : float, optional
+            The lookahead of the step after it, gamma[n+1] [rad]: needed by a two-step table,
+            ignored (not even validated) by a one-step table.
 
         Returns
         -------
@@ -162,14 +177,25 @@ class PolicyAgent:
         Raises
         ------
         ValueError
-            A state or slope out of their domain.
+            A state or slope out of their domain, or a two-step table without ``next_slope_rad``.
 
         """
         x = validate_state(state)
         s = validate_slope_rad(slope_rad, "lookahead slope")
         slope_deg = math.degrees(s)
-        controller, distance, mesh_index = self.table.choose(x, slope_deg)
+        if self.lookahead_steps == 2:
+            if next_slope_rad is None:
+                raise ValueError("a two-step policy table (lookahead_steps 2) needs the next step's "
+                                 "lookahead too; the terrain tells only one slope (terrain_node "
+                                 "lookahead_steps:=2)")
+            n = validate_slope_rad(next_slope_rad, "next lookahead slope")
+            next_deg = math.degrees(n)
+            controller, distance, mesh_index = self.table.choose(x, slope_deg, next_deg)
+            k = int(_terrain.slope_index(next_deg))
+        else:
+            controller, distance, mesh_index = self.table.choose(x, slope_deg)
+            k = -1
         c = validate_controller(controller)
         d = float(distance)
         return Decision(c, d, int(mesh_index), bool(d > self.far_distance),
-                        int(_terrain.slope_index(slope_deg)))
+                        int(_terrain.slope_index(slope_deg)), k)

@@ -18,6 +18,21 @@ MAX_STEP_INDEX = 10**8
 
 _BLOCK = 1024  # slopes drawn per refill of a stream; fixed so the sequence depends on the seed only
 
+LOOKAHEAD_STEPS = (1, 2)
+"""How many coming slopes the policy may be told at each state: gamma[n], or gamma[n] and gamma[n+1]."""
+
+
+def check_lookahead_steps(value, name: str = "lookahead_steps") -> int:
+    """Return ``value`` as 1 or 2 (the slopes the policy is told per state); else ValueError naming ``name``.
+
+    One: the coming step's slope gamma[n] (the paper's lookahead). Two: also the slope of the
+    step after it, gamma[n+1] (a two-step table, format version 2).
+    """
+    if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or int(value) not in LOOKAHEAD_STEPS:
+        raise ValueError(f"{name} must be 1 (the coming step's slope) or 2 (also the next step's), "
+                         f"got {value!r}")
+    return int(value)
+
 
 class StepIndexGuard:
     """Which step indices a terrain serves: it must not be made to draw millions of slopes.
@@ -246,3 +261,30 @@ class TerrainStream:
         s = self.slope_deg(index)
         la = self.lookahead_deg(index)
         return TerrainSample(int(index), s, slope_deg_to_rad(s), la, slope_deg_to_rad(la))
+
+    def lookaheads_rad(self, index: int, steps: int = 1) -> tuple[float, ...]:
+        """What the policy is told at the state of step ``index``: the lookaheads [rad] of steps
+        ``index`` .. ``index + steps - 1``.
+
+        Each is :meth:`lookahead_deg` of its own step (true slope + that step's noise draw), so the
+        next step's slope told one state early is the value its own state is told later, and the
+        ``terrain/slopes_ahead`` values, bit for bit.
+
+        Parameters
+        ----------
+        index : int
+            Global step index of the state.
+        steps : int
+            1 or 2 (:func:`check_lookahead_steps`).
+
+        Raises
+        ------
+        ValueError
+            A bad index or ``steps``.
+        TerrainExhausted
+            A replayed sequence without looping has no slope for one of the steps.
+
+        """
+        n = check_lookahead_steps(steps, "steps")
+        i = self._check_index(index)
+        return tuple(slope_deg_to_rad(self.lookahead_deg(i + k)) for k in range(n))
