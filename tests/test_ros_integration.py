@@ -26,7 +26,7 @@ import pytest
 from metastable import online
 from metastable.io import recording
 from metastable_launch import dds
-from metastable_launch.testing import _session_shm_janitor, ros_graph  # noqa: F401 (fixtures)
+from metastable_launch.testing import _session_shm_janitor, ros_graph, graph_domain_id  # noqa: F401 (fixtures)
 
 pytestmark = pytest.mark.ros
 
@@ -50,7 +50,7 @@ def _cmd(table, out, steps, falls, *extra, noise=0.0):
             "--sigma-deg", str(WALK["sigma_deg"]), "--seed", str(WALK["seed"]),
             "--gait-controller", str(WALK["gait_controller"]), "--gait-slope-deg", str(WALK["gait_slope_deg"]),
             "--lookahead-noise-deg", str(noise),
-            "--domain-id", str(dds.domain_id_for(os.getpid(), offset=50 + next(_domains))), *extra]
+            "--domain-id", str(graph_domain_id(50 + next(_domains))), *extra]
 
 
 def _env(tmp_path):

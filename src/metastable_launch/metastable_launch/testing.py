@@ -15,7 +15,9 @@
 """
 Helpers for tests that start real nodes: a private ROS graph per test, child processes, waits.
 
-Every graph gets its own ROS_DOMAIN_ID (derived from the pid and a counter), host-only DDS
+Every graph gets its own ROS_DOMAIN_ID (derived from the pid and a counter; or
+``$METASTABLE_TEST_DOMAIN_ID`` for every graph and run of the session, on a machine where one
+domain is set aside for it: the tests run one after another), host-only DDS
 (metastable_launch.dds) and a temporary ROS_LOG_DIR; /dev/shm files its processes leave are
 removed at the end. Import the fixture in a conftest.py:
 ``from metastable_launch.testing import ros_graph``.
@@ -38,6 +40,15 @@ from . import dds
 from .procs import pdeathsig_preexec, script_path
 
 _counter = itertools.count()
+TEST_DOMAIN_ENV = 'METASTABLE_TEST_DOMAIN_ID'
+
+
+def graph_domain_id(offset: int) -> int:
+    """Return a test graph's or run's domain: $METASTABLE_TEST_DOMAIN_ID, else from the pid."""
+    pinned = os.environ.get(TEST_DOMAIN_ENV)
+    if pinned:
+        return dds.validate_domain_id(pinned)
+    return dds.domain_id_for(os.getpid(), offset=offset)
 
 
 class RosGraph:
@@ -146,7 +157,7 @@ def _session_shm_janitor():
 def ros_graph(_session_shm_janitor):
     """Give one test a private ROS graph (own domain id, host-only DDS, temporary log dir)."""
     janitor = dds.ShmJanitor()
-    domain = dds.domain_id_for(os.getpid(), offset=7 * next(_counter))
+    domain = graph_domain_id(7 * next(_counter))
     with tempfile.TemporaryDirectory(prefix="metastable-rostest-") as log_dir:
         g = RosGraph(domain, log_dir)
         try:

@@ -20,6 +20,10 @@ A thin adapter over :class:`metastable.online.TerrainStream`. For every pre-impa
 stamp) it publishes ``terrain/slope`` (metastable_msgs/StepSlope: ``slope`` = true slope,
 ``lookahead`` = the slope the policy is told [rad], positive uphill) with the state's stamp, its
 global step and frame_id ``world``. The slope depends only on the seed and the global step index.
+With ``lookahead_steps`` 2 the policy is told two slopes per state, gamma[n] and gamma[n+1] (for
+a two-step table): ``next_lookahead`` holds the lookahead of the next step
+(``TerrainStream.lookaheads_rad``: that step's own noise draw), and ``terrain/slopes_ahead`` says
+``lookahead_steps`` 2.
 
 With ``ahead_steps > 0`` it also publishes the slopes of coming steps on ``terrain/slopes_ahead``
 (metastable_msgs/SlopesAhead, keyed by global step index): steps [0, ahead_steps) at start, then
@@ -38,6 +42,7 @@ from metastable.online import names
 from metastable_node_common.loop import step_qos
 from metastable_node_common.node import LoopNode
 from metastable_node_common.runtime import run_node
+from rclpy.exceptions import ParameterException
 
 PROG = 'terrain_node'
 
@@ -62,8 +67,10 @@ class TerrainNode(LoopNode):
                 'max_jump',
                 'ahead_steps',
                 'ahead_block',
+                'lookahead_steps',
             )
         }
+        self.lookahead_steps = online.check_lookahead_steps(p['lookahead_steps'])
         if p['slope_file']:
             self.stream = online.TerrainStream.from_file(
                 p['slope_file'],
@@ -104,7 +111,10 @@ class TerrainNode(LoopNode):
             self._ahead_cls = SlopesAhead
             self.pub_ahead = self.create_publisher(SlopesAhead, names.SLOPES_AHEAD, qos)
             self._publish_ahead(0)
-        self.get_logger().info(f"terrain: {src}; lookahead noise {p['lookahead_noise_deg']:g} deg")
+        self.get_logger().info(
+            f"terrain: {src}; lookahead noise {p['lookahead_noise_deg']:g} deg; "
+            f'{self.lookahead_steps} slope(s) told per state'
+        )
 
     def _declare(self):
         d = self.declare
@@ -168,6 +178,15 @@ class TerrainNode(LoopNode):
             int_range=(0, 10**6),
         )
         d('ahead_block', 256, 'Steps per terrain/slopes_ahead message.', int_range=(1, 10**5))
+        # no int_range: a value outside {1, 2} is refused by check_lookahead_steps in one line
+        # naming the parameter (exit 2), not by rclpy's generic range exception
+        d(
+            'lookahead_steps',
+            1,
+            'Slopes the policy is told per state: 1 = the coming step\'s (gamma[n]); 2 = also '
+            'the next step\'s (gamma[n+1], in terrain/slope next_lookahead), as a two-step '
+            'policy table (format version 2) needs. Each with lookahead_noise_deg noise.',
+        )
         d(
             'qos_depth',
             names.STEP_QOS_DEPTH,
@@ -193,6 +212,7 @@ class TerrainNode(LoopNode):
             m = self._ahead_cls()
             m.header.frame_id = names.GROUND_FRAME
             m.first_step = first
+            m.lookahead_steps = self.lookahead_steps
             m.slope = array.array('d', sl)
             m.lookahead = array.array('d', la)
             self.pub_ahead.publish(m)
@@ -205,10 +225,12 @@ class TerrainNode(LoopNode):
         try:
             self.guard.check(g)
             smp = self.stream.sample(g)
+            told = self.stream.lookaheads_rad(g, self.lookahead_steps)
         except (ValueError, online.TerrainExhausted) as exc:
             self._error(f'no slope for {step_id}: {exc}', msg.header)
             return
-        sl = self._slope_cls(global_step=g, slope=smp.slope_rad, lookahead=smp.lookahead_rad)
+        sl = self._slope_cls(global_step=g, slope=smp.slope_rad, lookahead=smp.lookahead_rad,
+                             next_lookahead=array.array('d', told[1:]))
         sl.header.stamp = msg.header.stamp
         sl.header.frame_id = names.GROUND_FRAME
         self.pub_slope.publish(sl)
@@ -221,7 +243,7 @@ class TerrainNode(LoopNode):
 def main(args=None) -> int:
     """Run the node until SIGINT/SIGTERM; returns the exit code (0, or 2 for bad parameters)."""
     return run_node(PROG, __doc__.strip().splitlines()[0], TerrainNode, args,
-                    config_errors=(ValueError,))
+                    config_errors=(ValueError, ParameterException))
 
 
 if __name__ == '__main__':

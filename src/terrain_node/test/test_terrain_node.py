@@ -215,4 +215,59 @@ def test_terrain_node_publishes_the_slopes_ahead_of_the_walk(ros_graph):
             assert s == ref.sample(m.first_step + i).slope_rad
             assert la == ref.sample(m.first_step + i).lookahead_rad
     assert got["slope"][0].slope == ahead[0].slope[30]
+    # one slope told per state by default: no next lookahead
+    assert all(m.lookahead_steps == 1 for m in ahead)
+    assert len(got["slope"][0].next_lookahead) == 0
     assert g.stop(proc, signal.SIGINT) == 0
+
+
+def test_terrain_node_tells_two_slopes_per_state(ros_graph):
+    """
+    lookahead_steps 2: each state is also told the next step's lookahead (gamma[n+1]).
+
+    The next lookahead is that step's own noisy lookahead (TerrainStream.lookaheads_rad), so the
+    value told one state early is the one its own state is told, and the slopes ahead say 2.
+    """
+    from metastable_msgs.msg import SlopesAhead
+
+    g = ros_graph
+    pub, got = _probe(g)
+    ahead = []
+    g.node.create_subscription(SlopesAhead, names.SLOPES_AHEAD, ahead.append, step_qos(1000))
+    proc = g.start(
+        [
+            'terrain_node', '--ros-args', '-p', 'seed:=4', '-p', 'lookahead_noise_deg:=0.5',
+            '-p', 'lookahead_steps:=2', '-p', 'ahead_steps:=100', '-p', 'ahead_block:=50',
+        ],
+        name='terrain',
+    )
+    g.spin_until(lambda: pub.get_subscription_count() >= 1 and len(ahead) >= 2, 30, 'ahead')
+    n = 60
+    for gi in range(n):
+        pub.publish(_state(gi, 1000 + 3 * gi))
+    g.spin_until(lambda: len(got['slope']) >= n, 30, 'slopes')
+    ref = online.TerrainStream(0.0, 1.0, 4, lookahead_noise_deg=0.5)
+    told_early = {}
+    for m in got['slope']:
+        gi = m.global_step
+        assert m.lookahead == ref.sample(gi).lookahead_rad
+        assert list(m.next_lookahead) == [ref.sample(gi + 1).lookahead_rad]
+        told_early[gi + 1] = m.next_lookahead[0]
+    assert all(told_early[m.global_step] == m.lookahead for m in got['slope'] if m.global_step)
+    noisy = [m.next_lookahead[0] != ref.sample(m.global_step + 1).slope_rad for m in got['slope']]
+    assert any(noisy)
+    assert ahead and all(m.lookahead_steps == 2 for m in ahead)
+    assert g.stop(proc, signal.SIGINT) == 0
+
+
+@pytest.mark.parametrize('value, needle', [
+    ('3', 'lookahead_steps must be 1'),
+    ('0', 'lookahead_steps must be 1'),
+    ('two', "parameter 'lookahead_steps'"),
+])
+def test_terrain_node_refuses_other_lookahead_steps(ros_graph, value, needle):
+    proc = ros_graph.start(['terrain_node', '--ros-args', '-p', f'lookahead_steps:={value}'],
+                           name=f'terrain-{value}')
+    assert proc.wait(60) == 2
+    out = ros_graph.output(proc)
+    assert needle in out and 'Traceback' not in out, out

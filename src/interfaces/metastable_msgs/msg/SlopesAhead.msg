@@ -11,3 +11,8 @@ uint64 first_step
 float64[] slope
 # the slope the policy is told [rad] (true slope + lookahead noise)
 float64[] lookahead
+# how many coming slopes the policy is told at each state (terrain_node's lookahead_steps): 1 =
+# lookahead[i] at the state of step first_step + i; 2 = also the next step's lookahead (that of
+# step first_step + i + 1, announced in this or the next message). 0 in recordings made before
+# this field.
+uint8 lookahead_steps

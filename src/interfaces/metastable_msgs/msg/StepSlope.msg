@@ -8,3 +8,8 @@ uint64 global_step
 float64 slope
 # the slope the policy is told [rad]: the true slope plus lookahead noise, clipped to S's range
 float64 lookahead
+# the slopes the policy is told for the steps after this one [rad]: empty when terrain_node tells
+# one slope per state (lookahead_steps 1, the default); with lookahead_steps 2 one value, the
+# lookahead of step global_step + 1 (its own noise draw: the value its own state is told later).
+# Recordings made before this field have none (their schema has no such field).
+float64[] next_lookahead
