@@ -84,3 +84,37 @@ def make_threshold_table(
         "d_max": d_max,
     }
     return save_policy_table(Path(path), states, weights_r, choice, meta, config)
+
+
+def make_two_step_table(
+    path,
+    *,
+    threshold_deg: float = 0.0,
+    n_states: int = 60,
+    d_max: float = 0.05,
+    mean_deg: float = -1.5,
+    sigma_deg: float = 1.0,
+    config=None,
+) -> Path:
+    """
+    Write a tiny two-step table (format version 2) on the mesh of :func:`make_threshold_table`.
+
+    The choice is zeta_1 when the mean of the two coming slopes, (gamma[n] + gamma[n+1]) / 2, is
+    below ``threshold_deg``, else zeta_2: it reads both slopes, as a two-step lookahead does.
+    """
+    from metastable import terrain
+    from metastable.io.policy_table import load_policy_table, save_policy_table
+
+    one = load_policy_table(make_threshold_table(
+        Path(path).with_suffix('.one-step.npz'), threshold_deg=threshold_deg, n_states=n_states,
+        d_max=d_max, mean_deg=mean_deg, sigma_deg=sigma_deg, config=config))
+    s = terrain.SLOPES_DEG
+    both = (s[:, None] + s[None, :]) / 2
+    choice = np.where(both < threshold_deg, 1, 2).astype(np.int8)
+    choice = np.broadcast_to(choice, (len(one),) + choice.shape).copy()
+    meta = dict(one.metadata)
+    meta['policy_kind'] = f'two-step threshold {threshold_deg:g} deg on the mean slope (test)'
+    from metastable.config import ModelConfig
+
+    return save_policy_table(Path(path), one.mesh_states, one.weights_r, choice, meta,
+                             ModelConfig.from_dict(one.metadata['model_config']))

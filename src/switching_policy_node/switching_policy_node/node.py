@@ -27,6 +27,14 @@ joined by header stamp -- and publishes with the state's header and global step:
   squared weighted distance of eq. 15, in the table's d_max units), ``far`` (mesh_distance >
   far_factor * d_max) and ``decision_latency`` [s] (the later input received -> choice ready).
 
+A two-step table (format version 2, ``lookahead_steps`` 2) chooses from the state and two
+lookaheads, gamma[n] and gamma[n+1], as ``PolicyTable.choose(state, slope, next_slope)``: the next
+one is ``next_lookahead`` of ``terrain/slope``, or the announced lookahead of step g + 1 on
+``terrain/slopes_ahead`` (whose ``lookahead_steps`` must say 2; the node waits until step g + 1 is
+announced). A terrain that tells one slope per state (its ``lookahead_steps`` 1) cannot feed a
+two-step table: every such step is refused with an error naming the remedy (terrain_node
+``lookahead_steps:=2``), and no choice is published. A one-step table ignores the next slope.
+
 Bad input (non-finite values, a slope outside S, no usable table) is logged as an error and
 reported on /diagnostics; nothing is published for that step and the node keeps running.
 ``policy_path`` may be changed at run time; a file that does not load is rejected and the current
@@ -94,6 +102,7 @@ class SwitchingPolicyNode(LoopNode):
         )
         self.slopes_ahead = bool(self.get_parameter('slopes_ahead').value)
         self._ahead: dict[int, float] = {}
+        self._ahead_told = 0  # lookahead_steps of the latest terrain/slopes_ahead (0: none yet)
         # step index -> stamps of states whose lookahead is not announced yet
         self._waiting: dict[int, list] = {}
         self._highest = -1  # largest step index decided: announced lookaheads far below it go
@@ -105,7 +114,8 @@ class SwitchingPolicyNode(LoopNode):
         self._choice_cls = PolicyChoice
         self.pub_choice = self.create_publisher(PolicyChoice, names.CHOICE, qos)
         self._states: OrderedDict[int, tuple] = OrderedDict()
-        self._lookaheads: OrderedDict[int, float] = OrderedDict()
+        # stamp -> (lookahead [rad], next step's lookahead [rad] or None)
+        self._lookaheads: OrderedDict[int, tuple] = OrderedDict()
         self.decisions = 0
         self.far_count = 0
         self._last_far_warn = -1e18
@@ -138,7 +148,7 @@ class SwitchingPolicyNode(LoopNode):
         self.get_logger().info(
             f"policy table {agent.path}: kind {meta.get('policy_kind', '?')}, mesh "
             f"{meta.get('mesh_size', '?')} states, mean {meta.get('mean_deg', '?')} deg, "
-            f'far threshold {agent.far_distance:g}'
+            f'far threshold {agent.far_distance:g}, {agent.lookahead_steps}-step lookahead'
         )
         return None
 
@@ -171,13 +181,30 @@ class SwitchingPolicyNode(LoopNode):
         if self.slopes_ahead:
             # kept, not popped: a second state claiming the same step (a restarted simulator, a
             # stranger) must not take the lookahead of the real one
-            s = self._ahead.get(g)
-            if s is None:  # its slope has not been announced yet: wait for terrain/slopes_ahead
+            told = self._told_ahead(g)
+            if told is None:  # not announced yet: wait for terrain/slopes_ahead
                 self._waiting.setdefault(g, []).append(key)
                 return
-            self._remember(self._lookaheads, key, s)
+            self._remember(self._lookaheads, key, told)
             self._forget_ahead(g)
         self._try_decide(key, t_in)
+
+    def _told_ahead(self, g: int):
+        """
+        Return what the policy is told at the state of step ``g`` from the slopes ahead.
+
+        (lookahead of g, lookahead of g + 1 or None); None while it must wait: g not announced,
+        or a two-step table and a terrain telling two slopes but g + 1 not announced yet.
+        """
+        s = self._ahead.get(g)
+        if s is None:
+            return None
+        if self._ahead_told < 2:  # the terrain tells one slope: the next one is not the policy's
+            return (s, None)
+        nxt = self._ahead.get(g + 1)
+        if nxt is None and self.agent is not None and self.agent.lookahead_steps == 2:
+            return None
+        return (s, nxt)
 
     def _forget_ahead(self, g: int) -> None:
         """Drop announced lookaheads more than MAX_PENDING steps behind the latest state."""
@@ -191,16 +218,18 @@ class SwitchingPolicyNode(LoopNode):
         """Take the lookaheads [rad] of coming steps, keyed by step index."""
         t_in = time.perf_counter()
         first = int(msg.first_step)
+        self._ahead_told = int(msg.lookahead_steps)
         for i, v in enumerate(msg.lookahead):
             try:
                 self._ahead[first + i] = online.validate_slope_rad(v, 'lookahead slope')
             except ValueError as exc:
                 self._error(f'rejected lookahead ahead for step {first + i}: {exc}')
         for g, keys in list(self._waiting.items()):
-            if g in self._ahead:
+            told = self._told_ahead(g)
+            if told is not None:
                 del self._waiting[g]
                 for key in keys:
-                    self._remember(self._lookaheads, key, self._ahead[g])
+                    self._remember(self._lookaheads, key, told)
                     self._try_decide(key, t_in)
 
     def on_slope(self, msg) -> None:
@@ -208,25 +237,29 @@ class SwitchingPolicyNode(LoopNode):
         t_in = time.perf_counter()
         try:
             s = online.validate_slope_rad(msg.lookahead, 'lookahead slope')
+            if len(msg.next_lookahead) > 1:
+                raise ValueError(f'{len(msg.next_lookahead)} next lookaheads (at most 1 is told)')
+            nxt = (online.validate_slope_rad(msg.next_lookahead[0], 'next lookahead slope')
+                   if len(msg.next_lookahead) else None)
         except ValueError as exc:
             self._error(f'rejected lookahead at stamp {_key(msg.header)} ns: {exc}', msg.header)
             return
         key = _key(msg.header)
-        self._remember(self._lookaheads, key, s)
+        self._remember(self._lookaheads, key, (s, nxt))
         self._try_decide(key, t_in)
 
     def _try_decide(self, key: int, t_in: float) -> None:
         st = self._states.get(key)
         if st is None or key not in self._lookaheads:
             return
-        slope = self._lookaheads.pop(key)
+        slope, nxt = self._lookaheads.pop(key)
         del self._states[key]
         x, header, g = st
         if self.agent is None:
             self._error(f'no policy table loaded: no choice at stamp {_key(header)} ns', header)
             return
         try:
-            dec = self.agent.decide(x, slope)
+            dec = self.agent.decide(x, slope, nxt)
         except ValueError as exc:
             self._error(f'no choice at stamp {_key(header)} ns: {exc}', header)
             return

@@ -66,7 +66,7 @@ class Probe:
         h.frame_id = 'base_link'
         return h
 
-    def send(self, gi, t_ns, position=None, velocity=None, slope_rad=0.0):
+    def send(self, gi, t_ns, position=None, velocity=None, slope_rad=0.0, next_rad=None):
         h = self.header(t_ns)
         if position is not None:
             m = self._state_cls(global_step=gi, walk=0, walk_step=gi, position=position,
@@ -74,7 +74,8 @@ class Probe:
             m.header = h
             self.pub_state.publish(m)
         if slope_rad is not None:
-            la = self._slope_cls(global_step=gi, slope=0.0, lookahead=float(slope_rad))
+            la = self._slope_cls(global_step=gi, slope=0.0, lookahead=float(slope_rad),
+                                 next_lookahead=[] if next_rad is None else [float(next_rad)])
             la.header = h
             self.pub_la.publish(la)
 
@@ -190,3 +191,116 @@ def test_policy_node_without_a_usable_table_stays_alive_and_silent(
     probe.send(1, 20, x[:5], x[5:], slope_rad=0.0)
     g.spin_until(lambda: len(probe.choices) == 1, 20, "a choice once a table is loaded")
     assert g.stop(proc, signal.SIGTERM) == 0
+
+
+@pytest.fixture(scope='module')
+def two_step_table(tmp_path_factory):
+    from metastable_launch.tables import make_two_step_table
+
+    return make_two_step_table(tmp_path_factory.mktemp('tables') / 'two_step.npz', n_states=25)
+
+
+def _stamp(m):
+    return online.join_ns(m.header.stamp.sec, m.header.stamp.nanosec)
+
+
+def test_policy_node_chooses_from_two_slopes_with_a_two_step_table(ros_graph, two_step_table):
+    """
+    A version-2 table chooses from (state, gamma[n], gamma[n+1]) as PolicyTable.choose does.
+
+    The terrain round trip (terrain/slope with next_lookahead); a state told one slope only is
+    refused with an error naming the remedy, no choice, and the node stays up.
+    """
+    from metastable.io.policy_table import load_policy_table
+
+    g = ros_graph
+    probe = Probe(g)
+    proc = g.start(
+        ['switching_policy_node', '--ros-args', '-p', f'policy_path:={two_step_table}'],
+        name='policy',
+    )
+    g.spin_until(probe.matched, 30, 'the policy node to subscribe')
+    table = load_policy_table(two_step_table)
+    rng = np.random.default_rng(4)
+    cases = []
+    for i in range(40):
+        x = table.mesh_states[i % len(table)] + 1e-3 * rng.standard_normal(10)
+        s, n = (math.radians(float(v)) for v in rng.choice([-2.0, -0.5, 0.0, 0.75, 2.0], 2))
+        cases.append((x, s, n))
+        probe.send(i, 1000 + i, x[:5], x[5:], slope_rad=s, next_rad=n)
+    g.spin_until(lambda: len(probe.choices) >= 40, 30, '40 choices')
+    by = {_stamp(m): m for m in probe.choices}
+    for i, (x, s, n) in enumerate(cases):
+        c, dist, idx = table.choose(x, math.degrees(s), math.degrees(n))
+        m = by[1000 + i]
+        assert (m.controller, m.mesh_index, m.mesh_distance) == (c, idx, dist)
+    # the next slope decides some of them: the same slope now, a different one next
+    assert {int(m.controller) for m in probe.choices} == {1, 2}
+    assert any(table.choose(x, math.degrees(s), 2.0)[0]
+               != table.choose(x, math.degrees(s), -2.0)[0] for x, s, _ in cases)
+
+    x = cases[0][0]
+    probe.send(200, 9000, x[:5], x[5:], slope_rad=0.0)  # a terrain telling one slope
+    g.spin_until(lambda: len(probe.diag) >= 1, 20, 'the error diagnostic')
+    g.spin_for(0.3)
+    assert len(probe.choices) == 40
+    text = probe.diag[0].status[0].message
+    assert 'two-step policy table' in text and 'lookahead_steps:=2' in text, text
+    probe.send(201, 9001, x[:5], x[5:], slope_rad=0.0, next_rad=0.0)
+    g.spin_until(lambda: len(probe.choices) == 41, 20, 'a choice once both slopes are told')
+    assert g.stop(proc, signal.SIGINT) == 0
+
+
+def test_policy_node_takes_both_slopes_from_the_slopes_ahead(ros_graph, two_step_table, table):
+    """
+    With slopes_ahead, a two-step table waits until step g + 1 is announced too.
+
+    The terrain's lookahead_steps on terrain/slopes_ahead must say 2; a terrain that says 1 gets
+    the error; a one-step table decides as before from the same messages.
+    """
+    from metastable.io.policy_table import load_policy_table
+    from metastable_msgs.msg import SlopesAhead
+
+    g = ros_graph
+    probe = Probe(g)
+    pub_ahead = g.node.create_publisher(SlopesAhead, names.SLOPES_AHEAD, step_qos(1000))
+    proc = g.start(
+        ['switching_policy_node', '--ros-args', '-p', f'policy_path:={two_step_table}',
+         '-p', 'slopes_ahead:=true'],
+        name='policy',
+    )
+    g.spin_until(lambda: pub_ahead.get_subscription_count() >= 1
+                 and probe.pub_state.get_subscription_count() >= 1, 30, 'the policy node')
+    tab = load_policy_table(two_step_table)
+    la = [math.radians(v) for v in (-2.0, 1.5, 2.0, -2.0, 0.5, -1.5)]
+
+    def announce(first, values, told=2):
+        m = SlopesAhead(first_step=first, slope=values, lookahead=values, lookahead_steps=told)
+        pub_ahead.publish(m)
+
+    announce(0, la[:3])
+    x = tab.mesh_states[3]
+    for gi in range(3):
+        probe.send(gi, 100 + gi, x[:5], x[5:], slope_rad=None)
+    g.spin_until(lambda: len(probe.choices) >= 2, 20, 'choices of steps 0 and 1')
+    g.spin_for(0.5)
+    assert len(probe.choices) == 2, 'step 2 must wait for the lookahead of step 3'
+    announce(3, la[3:])
+    g.spin_until(lambda: len(probe.choices) >= 3, 20, 'the choice of step 2')
+    by = {m.global_step: m for m in probe.choices}
+    for gi in range(3):
+        c, dist, idx = tab.choose(x, math.degrees(la[gi]), math.degrees(la[gi + 1]))
+        assert (by[gi].controller, by[gi].mesh_index, by[gi].mesh_distance) == (c, idx, dist)
+    assert [by[gi].controller for gi in range(3)] == [1, 2, 2]  # mean slope: -0.25, 1.75, 0
+
+    announce(10, la[:3], told=1)  # a terrain that tells one slope per state
+    probe.send(10, 200, x[:5], x[5:], slope_rad=None)
+    g.spin_until(lambda: len(probe.diag) >= 1, 20, 'the error diagnostic')
+    assert 'lookahead_steps:=2' in probe.diag[0].status[0].message
+    # a one-step table set at run time decides from the same messages (gamma[n] only)
+    assert _set_policy_path(g, str(table)).successful
+    probe.send(11, 300, x[:5], x[5:], slope_rad=None)
+    g.spin_until(lambda: any(m.global_step == 11 for m in probe.choices), 20, 'step 11')
+    m11 = next(m for m in probe.choices if m.global_step == 11)
+    assert m11.controller == online.PolicyAgent.from_file(table).decide(x, la[1]).controller
+    assert g.stop(proc, signal.SIGINT) == 0
