@@ -44,11 +44,11 @@ def table(tmp_path_factory):
 _domains = iter(range(1000))
 
 
-def _cmd(table, out, steps, falls, *extra, noise=0.0):
+def _cmd(table, out, steps, falls, *extra, noise=0.0, walk=WALK):
     return [sys.executable, "-m", "metastable_launch.runner", "--policy", str(table), "--out", str(out),
-            "--steps", str(steps), "--max-falls", str(falls), "--mean-deg", str(WALK["mean_deg"]),
-            "--sigma-deg", str(WALK["sigma_deg"]), "--seed", str(WALK["seed"]),
-            "--gait-controller", str(WALK["gait_controller"]), "--gait-slope-deg", str(WALK["gait_slope_deg"]),
+            "--steps", str(steps), "--max-falls", str(falls), "--mean-deg", str(walk["mean_deg"]),
+            "--sigma-deg", str(walk["sigma_deg"]), "--seed", str(walk["seed"]),
+            "--gait-controller", str(walk["gait_controller"]), "--gait-slope-deg", str(walk["gait_slope_deg"]),
             "--lookahead-noise-deg", str(noise),
             "--domain-id", str(graph_domain_id(50 + next(_domains))), *extra]
 
@@ -57,12 +57,18 @@ def _env(tmp_path):
     return dds.dds_env(None, tmp_path / "roslog")
 
 
-def _reference(table, steps, falls, noise=0.0) -> online.WalkLog:
+TWO_STEP_TABLE = Path(__file__).resolve().parents[1] / "policies" / "two_step.npz"
+# rougher than WALK, where the two-step table (made for N(0, 1)) walks on zeta_1 alone: here it
+# uses both controllers, falls once, and the next slope changes some choices
+WALK2 = dict(mean_deg=1.0, sigma_deg=2.0, seed=5, gait_controller=1, gait_slope_deg=0.0)
+
+
+def _reference(table, steps, falls, noise=0.0, walk=WALK) -> online.WalkLog:
     from metastable.config import ModelConfig
     agent = online.PolicyAgent.from_file(table)
     config = ModelConfig.from_dict(agent.metadata["model_config"])  # what the runner gives the simulator
-    terrain = online.TerrainStream(WALK["mean_deg"], WALK["sigma_deg"], WALK["seed"], lookahead_noise_deg=noise)
-    sess = online.SimulatorSession.from_gait(WALK["gait_controller"], WALK["gait_slope_deg"], config,
+    terrain = online.TerrainStream(walk["mean_deg"], walk["sigma_deg"], walk["seed"], lookahead_noise_deg=noise)
+    sess = online.SimulatorSession.from_gait(walk["gait_controller"], walk["gait_slope_deg"], config,
                                              max_steps=steps, max_falls=falls)
     return online.closed_loop_walk(agent, terrain, sess)
 
@@ -152,6 +158,64 @@ def test_three_processes_match_the_in_process_loop(table, tmp_path, _session_shm
     # the printed summary
     assert f"steps {tab.steps}" in res.stdout and "decision latency" in res.stdout
     assert summary["controller_usage"] == {"1": int(np.sum(ref.controller == 1)), "2": int(np.sum(ref.controller == 2))}
+
+
+def _assert_told_the_next_slope(raw: recording.RawRecording, ref: online.WalkLog):
+    """terrain/slope carried gamma[n+1] as told (next_lookahead), step by step as the reference."""
+    told = {int(m.global_step): list(m.next_lookahead) for _, m in raw.get(recording.SLOPE_TOPIC)}
+    assert len(told) == len(ref)
+    assert [told[int(g)] for g in ref.global_step] == [[v] for v in ref.next_lookahead_rad.tolist()]
+
+
+def test_two_step_table_three_processes_match_the_in_process_loop(tmp_path, _session_shm_janitor):
+    """Issue G part 2: ``--policy`` of a version-2 table runs the loop with two slopes told per
+    state (terrain lookahead_steps 2 by itself); the recorded walk is the in-process
+    ``closed_loop_walk`` with the same seeds bit for bit, with lookahead noise on both slopes."""
+    out = tmp_path / "run"
+    res = subprocess.run(_cmd(TWO_STEP_TABLE, out, 220, 40, noise=0.3, walk=WALK2), env=_env(tmp_path),
+                         capture_output=True, text=True, timeout=600)
+    assert res.returncode == 0, res.stdout + res.stderr
+    raw = recording.read_recording(out / "bag")
+    assert raw.complete
+    assert json.loads(raw.custom_data["params"])["terrain_node"]["lookahead_steps"] == 2
+    tab = recording.step_table(raw)
+    assert tab.missing() == {"slope": 0, "lookahead": 0, "choice": 0, "mesh_distance": 0}
+    ref = _reference(TWO_STEP_TABLE, 220, 40, noise=0.3, walk=WALK2)
+    assert ref.next_lookahead_rad is not None
+    _assert_same_walk(tab, ref)
+    _assert_told_the_next_slope(raw, ref)
+    assert set(ref.controller.tolist()) == {1, 2}, "the test walk should use both controllers"
+    assert ref.falls >= 1 and len(set(tab.walk.tolist())) >= 2  # a fall and a new walk on the way
+    # the second slope mattered: a one-step reading of the same table (next = this slope) differs
+    from metastable.io.policy_table import load_policy_table
+    t2 = load_policy_table(TWO_STEP_TABLE)
+    deg = np.degrees
+    alt = [t2.choose(x, deg(a), deg(a))[0] for x, a in zip(ref.state, ref.lookahead_rad)]
+    assert alt != ref.controller.tolist()
+    for ahead in (m for _, m in raw.get("/terrain/slopes_ahead")):
+        assert ahead.lookahead_steps == 2
+
+
+def test_two_step_table_on_the_terrain_round_trip_in_one_process(tmp_path, _session_shm_janitor):
+    """The same with ``--no-slopes-ahead`` (the policy reads next_lookahead of terrain/slope)."""
+    out = tmp_path / "run"
+    res = subprocess.run(_cmd(TWO_STEP_TABLE, out, 120, 20, "--single-process", "--no-slopes-ahead",
+                              noise=0.3, walk=WALK2), env=_env(tmp_path), capture_output=True, text=True,
+                         timeout=600)
+    assert res.returncode == 0, res.stdout + res.stderr
+    raw = recording.read_recording(out / "bag")
+    ref = _reference(TWO_STEP_TABLE, 120, 20, noise=0.3, walk=WALK2)
+    _assert_same_walk(recording.step_table(raw), ref)
+    _assert_told_the_next_slope(raw, ref)
+
+
+def test_a_two_step_table_told_one_slope_is_refused_before_any_process(tmp_path):
+    res = subprocess.run([sys.executable, "-m", "metastable_launch.runner", "--policy", str(TWO_STEP_TABLE),
+                          "--lookahead-steps", "1", "--out", str(tmp_path / "run")], env=_env(tmp_path),
+                         capture_output=True, text=True, timeout=120)
+    assert res.returncode == 2
+    assert "two-step table" in res.stderr and len(res.stderr.strip().splitlines()) == 1, res.stderr
+    assert not (tmp_path / "run").exists()
 
 
 def test_single_process_matches_too(table, tmp_path, _session_shm_janitor):

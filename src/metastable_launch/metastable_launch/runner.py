@@ -151,6 +151,13 @@ def build_parser():
         help="Gaussian noise on the policy's lookahead only [deg]",
     )
     ap.add_argument(
+        "--lookahead-steps",
+        type=int,
+        default=None,
+        help="slopes the terrain tells the policy per state: 1 (gamma[n]) or 2 (also gamma[n+1]); "
+        "default: what the table needs (2 for a two-step table, format version 2, else 1)",
+    )
+    ap.add_argument(
         "--gait-controller",
         type=int,
         choices=(1, 2),
@@ -311,6 +318,17 @@ def resolve_config(a) -> dict:
         agent = online.PolicyAgent.from_file(policy, far_factor=a.far_factor)
     except (ValueError, OSError) as exc:
         raise RunError(str(exc)) from None
+    told = agent.lookahead_steps
+    if a.lookahead_steps is not None:
+        try:
+            told = online.check_lookahead_steps(a.lookahead_steps, "--lookahead-steps")
+        except ValueError as exc:
+            raise RunError(str(exc)) from None
+        if told < agent.lookahead_steps:
+            raise RunError(
+                f"policy table {policy} is a two-step table (format version 2): the policy "
+                "needs two slopes per state; drop --lookahead-steps 1 (or give a one-step table)"
+            )
     meta = agent.metadata
     try:
         mean = a.mean_deg if a.mean_deg is not None else float(meta.get("mean_deg", 0.0) or 0.0)
@@ -381,6 +399,7 @@ def resolve_config(a) -> dict:
             "lookahead_noise_deg": float(a.lookahead_noise_deg),
             "qos_depth": T.STEP_QOS_DEPTH,
             "ahead_steps": 0 if a.no_slopes_ahead else 512,
+            "lookahead_steps": int(told),
         },
         "switching_policy_node": {
             "policy_path": str(policy.resolve()),

@@ -31,6 +31,7 @@
     ahead_steps: 512
     discretisation: pdf
     lookahead_noise_deg: 0.0
+    lookahead_steps: 1
     mean_deg: 0.0
     qos_depth: 5000
     seed: 0
