@@ -158,3 +158,78 @@ def test_wall_clock_nanoseconds_of_19_digits_are_read():
     assert _stat_int(cd, "wall_first_state_ns", max_digits=20) == 1765843852123456789
     assert _stat_int(cd, "wall_first_state_ns") is None          # walk_stats fields stay bounded
     assert _stat_int({"x": "1" * 25}, "x", max_digits=20) is None
+
+
+# StepSlope and SlopesAhead as recorded before the two-step lookahead (issue G part 2) added
+# next_lookahead and lookahead_steps; such bags carry these schemas and must still read
+OLD_STEP_SLOPE = """std_msgs/Header header
+uint64 global_step
+float64 slope
+float64 lookahead
+"""
+OLD_SLOPES_AHEAD = """std_msgs/Header header
+uint64 first_step
+float64[] slope
+float64[] lookahead
+"""
+
+
+def _write_step_bag(path, slope_def: str, ahead_def: str, n=12):
+    """A bag of StepState and StepSlope (+ SlopesAhead) messages with the given definitions."""
+    from rosbags.rosbag2 import StoragePlugin, Writer
+    from rosbags.typesys import Stores, get_types_from_msg, get_typestore
+
+    from metastable_launch import msgdefs
+
+    ts = get_typestore(Stores.ROS2_JAZZY)
+    state_def = msgdefs.msgdef("metastable_msgs/msg/StepState").split("\n" + "=" * 80 + "\n")[0]
+    types = {}
+    for name, text in (("StepState", state_def), ("StepSlope", slope_def), ("SlopesAhead", ahead_def)):
+        types.update(get_types_from_msg(text, f"metastable_msgs/msg/{name}"))
+    ts.register(types)
+    St, Sl, Ah = (ts.types[f"metastable_msgs/msg/{n}"] for n in ("StepState", "StepSlope", "SlopesAhead"))
+    H, T = ts.types["std_msgs/msg/Header"], ts.types["builtin_interfaces/msg/Time"]
+    new = "next_lookahead" in slope_def
+    w = Writer(path, version=9, storage_plugin=StoragePlugin.MCAP)
+    w.open()
+    c = {t: w.add_connection(t, ty.__msgtype__, typestore=ts) for t, ty in (
+        (recording.STATE_TOPIC, St), (recording.SLOPE_TOPIC, Sl), ("/terrain/slopes_ahead", Ah))}
+    la = [math.radians(0.25 * (g % 7)) for g in range(n + 1)]
+    extra = {"lookahead_steps": 2} if new else {}
+    w.write(c["/terrain/slopes_ahead"], 1, ts.serialize_cdr(
+        Ah(header=H(stamp=T(sec=0, nanosec=0), frame_id="world"), first_step=0,
+           slope=np.array(la), lookahead=np.array(la), **extra), Ah.__msgtype__))
+    for g in range(n):
+        h = H(stamp=T(sec=g + 1, nanosec=0), frame_id="base_link")
+        x = np.full(5, 0.01 * g)
+        w.write(c[recording.STATE_TOPIC], 10 * g + 2, ts.serialize_cdr(
+            St(header=h, global_step=g, walk=0, walk_step=g, position=x, velocity=-x), St.__msgtype__))
+        extra = {"next_lookahead": np.array([la[g + 1]])} if new else {}
+        w.write(c[recording.SLOPE_TOPIC], 10 * g + 3, ts.serialize_cdr(
+            Sl(header=h, global_step=g, slope=la[g], lookahead=la[g], **extra), Sl.__msgtype__))
+    w.close()
+    return la
+
+
+@pytest.mark.parametrize("era", ["before two-step", "now"])
+def test_step_slopes_of_either_definition_read(tmp_path, era):
+    from metastable_launch import msgdefs  # the current definitions: the venv's share/*.msg
+
+    if era == "now":
+        defs = [msgdefs.msgdef(f"metastable_msgs/msg/{n}").split("\n" + "=" * 80 + "\n")[0]
+                for n in ("StepSlope", "SlopesAhead")]
+        assert "float64[] next_lookahead" in defs[0] and "uint8 lookahead_steps" in defs[1]
+    else:
+        defs = [OLD_STEP_SLOPE, OLD_SLOPES_AHEAD]
+    la = _write_step_bag(tmp_path / "bag", *defs)
+    raw = recording.read_recording(tmp_path / "bag")  # rosbags: schemas against their RIHS01 hashes
+    tab = recording.step_table(raw)
+    assert tab.step.tolist() == list(range(12))
+    assert tab.lookahead_rad.tolist() == la[:12] and tab.slope_rad.tolist() == la[:12]
+    slopes = [m for _, m in raw.get(recording.SLOPE_TOPIC)]
+    ahead = [m for _, m in raw.get("/terrain/slopes_ahead")]
+    if era == "now":
+        assert [list(m.next_lookahead) for m in slopes] == [[v] for v in la[1:13]]
+        assert ahead[0].lookahead_steps == 2
+    else:
+        assert not hasattr(slopes[0], "next_lookahead") and not hasattr(ahead[0], "lookahead_steps")
