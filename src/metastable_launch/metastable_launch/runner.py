@@ -776,7 +776,8 @@ def run(a) -> int:
         _say(
             a,
             f"domain {domain}, namespace {ns or '/'}, "
-            f"policy {params['switching_policy_node']['policy_path']}, "
+            f"policy {params['switching_policy_node']['policy_path']} "
+            f"({params['terrain_node']['lookahead_steps']} slope(s) told per state), "
             f"out {out}",
         )
         if a.single_process:

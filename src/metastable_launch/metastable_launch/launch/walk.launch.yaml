@@ -3,6 +3,11 @@
 #   ros2 launch metastable_launch walk.launch.yaml                       # the shipped defaults
 #   ros2 launch metastable_launch walk.launch.yaml params_file:=runs/<run>/params.yaml
 #
+# A two-step table (format version 2) needs terrain_node's lookahead_steps 2: run it from the
+# params.yaml of `metastable-walk --policy policies/two_step.npz` (the runner sets it for a
+# version-2 table), or a params file of your own with `lookahead_steps: 2` under terrain_node and
+# the table's `policy_path` under switching_policy_node (docs/ros.md, "Two-step lookahead").
+#
 # metastable-walk reads this same file to know which processes to start (package, executable,
 # name, arguments, parameters, remappings; metastable_launch.launch_file), and adds what only a
 # runner has: the run's params.yaml, its trust folder, the recording's custom data and the order
