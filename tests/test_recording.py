@@ -231,5 +231,12 @@ def test_step_slopes_of_either_definition_read(tmp_path, era):
     if era == "now":
         assert [list(m.next_lookahead) for m in slopes] == [[v] for v in la[1:13]]
         assert ahead[0].lookahead_steps == 2
+        assert tab.next_lookahead_rad.tolist() == la[1:13]
     else:
         assert not hasattr(slopes[0], "next_lookahead") and not hasattr(ahead[0], "lookahead_steps")
+        assert np.isnan(tab.next_lookahead_rad).all()
+    csv = tmp_path / "steps.csv"
+    recording.write_csv(tab, csv)
+    head, first = csv.read_text().splitlines()[:2]
+    assert head.split(",")[-1] == "next_lookahead_rad"
+    assert first.split(",")[-1] == (repr(la[1]) if era == "now" else "nan")

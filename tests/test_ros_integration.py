@@ -165,6 +165,7 @@ def _assert_told_the_next_slope(raw: recording.RawRecording, ref: online.WalkLog
     told = {int(m.global_step): list(m.next_lookahead) for _, m in raw.get(recording.SLOPE_TOPIC)}
     assert len(told) == len(ref)
     assert [told[int(g)] for g in ref.global_step] == [[v] for v in ref.next_lookahead_rad.tolist()]
+    assert np.array_equal(recording.step_table(raw).next_lookahead_rad, ref.next_lookahead_rad)
 
 
 def test_two_step_table_three_processes_match_the_in_process_loop(tmp_path, _session_shm_janitor):

@@ -606,6 +606,9 @@ class StepTable:
     foreign: dict = dataclasses.field(default_factory=dict)  # topic -> messages of other publishers
     provenance: str = ""
     custom_data: dict = dataclasses.field(default_factory=dict)  # metadata.yaml custom_data
+    # lookahead of step g + 1 told at the state of g [rad] (terrain lookahead_steps 2); NaN where
+    # one slope was told (and in recordings before StepSlope.next_lookahead)
+    next_lookahead_rad: np.ndarray | None = None
 
     def __len__(self) -> int:
         return int(self.step.size)
@@ -733,7 +736,8 @@ def step_table(rec: RawRecording) -> StepTable:
         fell=np.zeros(n, dtype=bool), reason=[""] * n,
         receive_time_ns=np.array([r[5] for r in rows], dtype=np.int64),
         walks=[], complete=rec.complete, errors=[], invalid=invalid, damage=list(rec.damage),
-        foreign=rec.foreign(), provenance=rec.provenance, custom_data=dict(rec.custom_data))
+        foreign=rec.foreign(), provenance=rec.provenance, custom_data=dict(rec.custom_data),
+        next_lookahead_rad=nan.copy())
 
     def bad(topic):
         invalid[topic] = invalid.get(topic, 0) + 1
@@ -743,6 +747,9 @@ def step_table(rec: RawRecording) -> StepTable:
         if (m := by[SLOPE_TOPIC].get(key)) is not None:
             if hasattr(m, "lookahead"):  # metastable_msgs/StepSlope: both slopes of the step
                 tab.slope_rad[i], tab.lookahead_rad[i] = m.slope, m.lookahead
+                told = getattr(m, "next_lookahead", ())  # two slopes told (lookahead_steps 2)
+                if len(told) == 1:
+                    tab.next_lookahead_rad[i] = told[0]
             else:  # older recordings: geometry_msgs/Vector3Stamped, x = slope
                 tab.slope_rad[i] = m.vector.x
         if (m := by[LOOKAHEAD_TOPIC].get(key)) is not None:
@@ -769,8 +776,9 @@ def step_table(rec: RawRecording) -> StepTable:
             tab.reason[i] = m.status[0].message if m.status else "fall"
     # with slopes ahead the loop used the announced values: a step whose stamped echo was not
     # recorded (the terrain stopped first) takes its slope from /terrain/slopes_ahead, by index
-    ahead_s, ahead_l = {}, {}
+    ahead_s, ahead_l, ahead_told = {}, {}, 1
     for _, m in rec.get(SLOPES_AHEAD_TOPIC):
+        ahead_told = max(ahead_told, int(getattr(m, "lookahead_steps", 1)))
         for i, (sl, la) in enumerate(zip(m.slope, m.lookahead)):
             ahead_s.setdefault(int(m.first_step) + i, float(sl))
             ahead_l.setdefault(int(m.first_step) + i, float(la))
@@ -781,6 +789,8 @@ def step_table(rec: RawRecording) -> StepTable:
                 tab.slope_rad[i] = ahead_s[g]
             if np.isnan(tab.lookahead_rad[i]) and g in ahead_l:
                 tab.lookahead_rad[i] = ahead_l[g]
+            if ahead_told >= 2 and np.isnan(tab.next_lookahead_rad[i]) and g + 1 in ahead_l:
+                tab.next_lookahead_rad[i] = ahead_l[g + 1]
     for _, m in rec.get(STATS_TOPIC):
         for st in m.status:
             tab.walks.append(_kv(st) | {"message": st.message})
@@ -900,8 +910,9 @@ def format_table(tab: StepTable, limit: int | None = None) -> str:
 CSV_COLUMNS = (("step", "walk", "walk_step", "sim_time_ns")
                + tuple(f"q{i}" for i in range(1, 6)) + tuple(f"dq{i}" for i in range(1, 6))
                + ("slope_rad", "lookahead_rad", "controller", "mesh_index", "mesh_distance", "far",
-                  "latency_s", "fell", "reason"))
-"""Columns of :func:`write_csv`: indices, sim time [ns], state [rad, rad/s], slopes [rad], choice."""
+                  "latency_s", "fell", "reason", "next_lookahead_rad"))
+"""Columns of :func:`write_csv`: indices, sim time [ns], state [rad, rad/s], slopes [rad], choice,
+and the next step's lookahead told with two slopes per state [rad] (NaN otherwise)."""
 
 
 def csv_rows(tab: StepTable) -> list:
@@ -911,7 +922,8 @@ def csv_rows(tab: StepTable) -> list:
         rows.append([int(tab.step[i]), int(tab.walk[i]), int(tab.walk_step[i]), int(tab.sim_time_ns[i]),
                      *(float(v) for v in tab.state[i]), float(tab.slope_rad[i]), float(tab.lookahead_rad[i]),
                      int(tab.controller[i]), int(tab.mesh_index[i]), float(tab.distance[i]), int(bool(tab.far[i])),
-                     float(tab.latency_s[i]), int(bool(tab.fell[i])), tab.reason[i]])
+                     float(tab.latency_s[i]), int(bool(tab.fell[i])), tab.reason[i],
+                     float(tab.next_lookahead_rad[i])])
     return rows
 
 
