@@ -166,6 +166,10 @@ def _assert_told_the_next_slope(raw: recording.RawRecording, ref: online.WalkLog
     assert len(told) == len(ref)
     assert [told[int(g)] for g in ref.global_step] == [[v] for v in ref.next_lookahead_rad.tolist()]
     assert np.array_equal(recording.step_table(raw).next_lookahead_rad, ref.next_lookahead_rad)
+    from metastable import terrain
+    used = {int(m.global_step): int(m.next_slope_index) for _, m in raw.get(recording.CHOICE_TOPIC)}
+    assert [used[int(g)] for g in ref.global_step] == \
+        terrain.slope_index(np.degrees(ref.next_lookahead_rad)).tolist()
 
 
 def test_two_step_table_three_processes_match_the_in_process_loop(tmp_path, _session_shm_janitor):

@@ -23,7 +23,8 @@ state's global step (``slopes_ahead``), else from ``terrain/slope`` (metastable_
 joined by header stamp -- and publishes with the state's header and global step:
 
 - ``policy/choice`` (metastable_msgs/PolicyChoice): ``controller`` (1 or 2), ``mesh_index`` (the
-  nearest mesh state), ``slope_index`` (into S, of the lookahead used), ``mesh_distance`` (the
+  nearest mesh state), ``slope_index`` (into S, of the lookahead used), ``next_slope_index`` (of
+  the next step's lookahead used by a two-step table; -1 otherwise), ``mesh_distance`` (the
   squared weighted distance of eq. 15, in the table's d_max units), ``far`` (mesh_distance >
   far_factor * d_max) and ``decision_latency`` [s] (the later input received -> choice ready).
 
@@ -265,7 +266,8 @@ class SwitchingPolicyNode(LoopNode):
             return
         ch = self._choice_cls(global_step=g, controller=dec.controller,
                               mesh_index=dec.mesh_index, slope_index=dec.slope_index,
-                              mesh_distance=dec.distance, far=dec.far)
+                              mesh_distance=dec.distance, far=dec.far,
+                              next_slope_index=dec.next_slope_index)
         ch.header = header
         ch.decision_latency = time.perf_counter() - t_in
         self.pub_choice.publish(ch)

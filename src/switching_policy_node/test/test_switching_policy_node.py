@@ -25,7 +25,7 @@ from builtin_interfaces.msg import Time
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
 from std_msgs.msg import Header
 
-from metastable import online
+from metastable import online, terrain
 from metastable.online import names
 from metastable_node_common.loop import step_qos
 
@@ -115,6 +115,7 @@ def test_policy_node_chooses_like_the_agent_and_survives_bad_input(ros_graph, ta
             dec.slope_index,
         )
         assert m.mesh_distance == dec.distance and m.far == dec.far
+        assert m.next_slope_index == -1  # a one-step table reads one slope
         assert 0 < m.decision_latency < 0.5  # [s]
     assert {int(m.controller) for m in probe.choices} == {1, 2}
 
@@ -234,6 +235,8 @@ def test_policy_node_chooses_from_two_slopes_with_a_two_step_table(ros_graph, tw
         c, dist, idx = table.choose(x, math.degrees(s), math.degrees(n))
         m = by[1000 + i]
         assert (m.controller, m.mesh_index, m.mesh_distance) == (c, idx, dist)
+        assert m.next_slope_index == terrain.slope_index(math.degrees(n))
+        assert m.slope_index == terrain.slope_index(math.degrees(s))
     # the next slope decides some of them: the same slope now, a different one next
     assert {int(m.controller) for m in probe.choices} == {1, 2}
     assert any(table.choose(x, math.degrees(s), 2.0)[0]

@@ -16,3 +16,6 @@ bool far
 # decision latency [s]: from the later of the state and its lookahead received to the choice
 # ready to publish
 float64 decision_latency
+# index into S of the next step's lookahead the table was read at (a two-step table, format
+# version 2); -1 for a one-step table, which reads one slope. Absent in older recordings.
+int16 next_slope_index
