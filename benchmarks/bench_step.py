@@ -126,6 +126,8 @@ def main():
                   f"{same_bits(one['new'][2], one['old'][2]) and same_bits(alln['new'][2], one['old'][2])}")
         if wl_name == "gait":
             r1_gait = one["new"][0]
+            c1_gait = one["new"][1]
+            old_gait = one.get("old")
             ok = np.flatnonzero(codes == 0)
             gait = (X, S, C, ok)
     # solve_ivp reference and the integrator-step study, on the gait workload
@@ -154,9 +156,19 @@ def main():
     print(f"integrator step halved (substeps 2) on {len(sub)} successful steps: max |next state change| {dt_diff:.2e}")
     load1 = os.getloadavg()
     print(f"load average after: {load1[0]:.2f} {load1[1]:.2f} {load1[2]:.2f}")
-    print(f"targets: >= 1500 steps/s/core [{'met' if r1_gait >= 1500 else 'NOT met'}], >= 100x solve_ivp "
-          f"[{'met' if r1_gait / ref_rate >= 100 else 'NOT met'}], agreement with solve_ivp 1e-6 "
-          f"[{'met' if worst < 1e-6 else 'NOT met'}], dt-converged 1e-6 [{'met' if dt_diff <= 1e-6 else 'NOT met'}]")
+    # the per-core target on the gait workload, beside its same-run baselines. The wall rate on one
+    # thread is what a core gives while the process is scheduled on it all the time; on a shared
+    # machine (load above the core count) the process gets part of a core and the rate per CPU
+    # second is the closer figure for a core of its own. Both are printed; the verdict names which.
+    base = (f"; baseline kernel of {PINNED_REVISION}: {old_gait[0]:.0f} wall, {old_gait[1]:.0f} per CPU s "
+            f"(ratio {r1_gait / old_gait[0]:.2f}x wall, {c1_gait / old_gait[1]:.2f}x per CPU s)") if old_gait else ""
+    print(f"target >= 1500 steps/s/core (gait workload): {r1_gait:.0f} steps/s wall on 1 thread "
+          f"[{'met' if r1_gait >= 1500 else 'NOT met'}], {c1_gait:.0f} per CPU second "
+          f"[{'met' if c1_gait >= 1500 else 'NOT met'}]{base}")
+    print(f"target >= 100x solve_ivp: {r1_gait / ref_rate:.0f}x ({r1_gait:.0f} vs {ref_rate:.2f} steps/s, same run) "
+          f"[{'met' if r1_gait / ref_rate >= 100 else 'NOT met'}]")
+    print(f"agreement with solve_ivp <= 1e-6: {worst:.2e} [{'met' if worst < 1e-6 else 'NOT met'}]; "
+          f"dt-converged <= 1e-6: {dt_diff:.2e} [{'met' if dt_diff <= 1e-6 else 'NOT met'}]")
 
 
 if __name__ == "__main__":
