@@ -120,13 +120,18 @@ def main(argv=None):
         t0 = time.perf_counter()
         prev = markov.mfpt_over_means(T, c1, terrain.MEANS_DEG, block=False)
         dt_prev = time.perf_counter() - t0
-        t0 = time.perf_counter()
+        t0, cpu0 = time.perf_counter(), time.process_time()
         curve = markov.mfpt_over_means(T, c1, terrain.MEANS_DEG)
-        dt = time.perf_counter() - t0
+        dt, cpu = time.perf_counter() - t0, time.process_time() - cpu0
         rel = np.max(np.abs(curve.mfpt - prev.mfpt) / prev.mfpt)
         print(f"MFPT over 65 means (zeta_1): block iteration {dt:.2f} s ({curve.sweeps.max()} sweeps at most), "
               f"previous mean-by-mean {dt_prev:.2f} s ({prev.sweeps.mean():.0f} sweeps on average): "
               f"{dt_prev / dt:.1f}x faster; largest relative MFPT difference {rel:.1e}", flush=True)
+        print(f"target: MFPT of one policy for all 65 means on N = {n} <= 10 s: {dt:.2f} s "
+              f"[{'met' if dt <= 10 else 'NOT met'}] (same-run baseline, mean by mean: {dt_prev:.2f} s, "
+              f"ratio {dt_prev / dt:.1f}x; load average {os.getloadavg()[0]:.2f}); CPU time {cpu:.2f} s on "
+              f"{numba.config.NUMBA_NUM_THREADS} threads, i.e. ~{cpu / numba.config.NUMBA_NUM_THREADS:.1f} s "
+              f"on cores of its own", flush=True)
 
     # value iteration. Baseline: value iteration proper (solver="sweeps", 16 slots per pass over the
     # compacted T_d), whose 65 means x 1000 sweeps would take ~20 minutes here: its per-sweep cost
@@ -176,7 +181,9 @@ def main(argv=None):
     print(f"  baseline, value iteration proper (solver='sweeps'): {base_sweep * 1e3:7.1f} ms per sweep of 65 means "
           f"-> 65 x 1000 sweeps = {base_total:6.0f} s (extrapolated from {k} sweeps, best of {args.repeats})",
           flush=True)
+    cpu0 = time.process_time()
     dt_pi, pi = timed(policies.value_iteration, T, means_deg=means)
+    cpu_pi = time.process_time() - cpu0
     print(f"  new, policy iteration (solver='policy', the default), real run: {dt_pi:6.1f} s "
           f"({pi.sweeps.mean():.0f} passes over T_d per mean, {pi.sweeps.min()}-{pi.sweeps.max()}; "
           f"bound <= {pi.value_bound.max():.1e} steps for all: {bool(pi.stopped_early.all())}): "
@@ -200,6 +207,14 @@ def main(argv=None):
               f"iteration): {ndiff} of {check.size * n * 81} choices differ"
               + (f", all where the controllers' values differ by <= {gap:.1e} steps" if ndiff else "")
               + f"; values differ by <= {dv:.1e} steps", flush=True)
+        same = ndiff == 0 or (gap <= 1e-9 and dv <= 1e-9)
+        print(f"  check: policy iteration's policies the same as value iteration's, or equal in value to 1e-9 "
+              f"where ties differ: [{'met' if same else 'NOT met'}] ({ndiff} differing choices, tie gap "
+              f"{gap:.1e}, values {dv:.1e})", flush=True)
+    print(f"target: value iteration of 65 means (the work of 65 x 1000 sweeps) on N = {n} <= 300 s: policy "
+          f"iteration {dt_pi:.1f} s [{'met' if dt_pi <= 300 else 'NOT met'}] (same-run baseline, 65 x 1000 sweeps "
+          f"of solver='sweeps' extrapolated: {base_total:.0f} s, ratio {base_total / dt_pi:.1f}x); policy iteration's "
+          f"CPU time {cpu_pi:.1f} s on {numba.config.NUMBA_NUM_THREADS} threads", flush=True)
     print(f"load average at the end {os.getloadavg()[0]:.2f}")
     return 0
 

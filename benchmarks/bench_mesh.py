@@ -142,11 +142,18 @@ def main():
     dec_s = sims * decide_s_per_sim
     print(f"extrapolated 139,241-state pass ({sims / 1e6:.1f} M simulations) on {cores} cores, plus "
           f"{dec_s / 60:.1f} min of driver decisions ({decide_s_per_sim * 1e6:.1f} us per simulation, serial):")
+    totals = []
     for label, per_core in (("per-worker rate with 2 workers (all cores busy)", r2 / 2),
                             ("rate of 1 worker (a core to itself)", r1)):
         sim_s = sims / (cores * per_core)
+        totals.append((sim_s + dec_s) / 60)
         print(f"  at the {label}, {per_core:.0f} sims/s: {sim_s / 60:.1f} + {dec_s / 60:.1f} = "
               f"{(sim_s + dec_s) / 60:.1f} min")
+    need = sims / (cores * max(1e-9, 15 * 60 - dec_s))
+    print(f"target: 139,241-state pass on {cores} cores <= 15 min: {totals[0]:.1f} min at the contended rate "
+          f"[{'met' if totals[0] <= 15 else 'NOT met'}], {totals[1]:.1f} min at the 1-worker rate "
+          f"[{'met' if totals[1] <= 15 else 'NOT met'}]; 15 min needs {need:.0f} sims/s per core "
+          f"(same-run baseline, the local engine: {r_local / local.workers:.0f} per core)")
     print(f"load average at the end {os.getloadavg()[0]:.2f}")
 
 
