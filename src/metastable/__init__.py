@@ -38,7 +38,27 @@ def _configure_numba_cache() -> None:
         os.environ["NUMBA_CACHE_DIR"] = path
 
 
+def _configure_openmp() -> None:
+    """Let idle OpenMP threads sleep instead of spinning (``OMP_WAIT_POLICY=PASSIVE``), unless set.
+
+    numba's parallel kernels (value and policy iteration, the MFPT power iterations) run on the
+    OpenMP threading layer, whose threads by default spin between parallel regions. On a machine
+    whose cores are shared with other jobs a spinning thread holds a core the other thread of the
+    same region waits for, and every one of the thousands of short regions of a solve pays a
+    scheduler time slice: measured on this 2-core machine at load 8-9, one optimal policy on the
+    791-state mesh took 0.7-3 s on two threads against 0.14 s on one; with passive waiting two
+    threads took 0.06 s (benchmarks/bench_policies.py, docs/reproduction.md "Performance").
+    Results do not depend on the thread count or the wait policy (the reductions have a fixed
+    order). libgomp reads the variable when it is loaded, i.e. at the first parallel kernel, so
+    setting it here, at import, is in time; an explicit ``OMP_WAIT_POLICY`` in the environment wins.
+    """
+    import os
+
+    os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
+
+
 _configure_numba_cache()
+_configure_openmp()
 
 from metastable import _compat  # noqa: E402 - after the cache is configured
 
