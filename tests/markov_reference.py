@@ -147,7 +147,6 @@ def paper_slow_reference(mesh) -> dict:
 def kernel_reference(mesh) -> dict:
     from metastable import terrain
     from metastable.analysis import transitions
-    from metastable.io.policy_table import load_policy_table
 
     tm = kernel_map(mesh)
     out: dict = {"map": {"succ": digest(tm.succ), "weight": digest(tm.weight)}}
@@ -159,17 +158,17 @@ def kernel_reference(mesh) -> dict:
         out[f"vimap_tol_{mu:g}"] = {"choice": digest(c2), "values": digest(v2)}
     c0 = transitions.optimal_on_map(tm, 0.0, 1.0)
     out["optimal_on_map_0"] = digest(c0)
-    table = load_policy_table(ROOT / "policies" / "default.npz")
-    out["default_table_choice"] = digest(table.choice)
+    table_choice = c0   # zeta_o(0) on this map: the choice table of policies/default.npz until 2026-12-16
+    out["default_table_choice"] = digest(table_choice)
     choice, peak, curve = transitions.suggested_on_map(tm, 1.0)
     out["suggested"] = {"choice": digest(choice), "peak": fx(peak),
                         "curve": [fx(curve[float(m)]) for m in terrain.MEANS_DEG]}
     for mu in (0.0, 2.0):
         p = terrain.slope_probabilities(mu, 1.0)
-        r = transitions.mfpt_on_map(tm, table.choice, p)
+        r = transitions.mfpt_on_map(tm, table_choice, p)
         out[f"mfpt_on_map_{mu:g}"] = {"mfpt": fx(r.mfpt), "phi": digest(r.phi), "sweeps": r.sweeps}
-        out[f"passage_{mu:g}"] = [fx(transitions.passage_time_from(tm, table.choice, p, s)) for s in (0, 100, 790)]
-        out[f"survival_{mu:g}"] = digest(transitions.survival_curve(tm, table.choice, p, 0, 200))
+        out[f"passage_{mu:g}"] = [fx(transitions.passage_time_from(tm, table_choice, p, s)) for s in (0, 100, 790)]
+        out[f"survival_{mu:g}"] = digest(transitions.survival_curve(tm, table_choice, p, 0, 200))
     return out
 
 

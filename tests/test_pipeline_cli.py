@@ -60,6 +60,20 @@ def test_policy_and_export_write_loadable_tables(mesh_file, capsys, tmp_path):
     assert rc == 0 and "suggested" in load_policy_table(tmp_path / "d.npz").metadata["policy_kind"]
 
 
+def test_policy_records_the_chain_its_promise_is_computed_on(mesh_file, capsys, tmp_path):
+    """A table optimised on one chain can promise on another (validate's default chain)."""
+    path, _ = mesh_file
+    rc, _, _ = run(capsys, "policy", "--mesh", str(path), "--kind", "optimal", "--out", str(tmp_path / "a.npz"))
+    meta = load_policy_table(tmp_path / "a.npz").metadata
+    assert rc == 0 and meta["transitions"] == "paper" and meta["prediction_transitions"] == "paper"
+    rc, _, _ = run(capsys, "policy", "--mesh", str(path), "--kind", "optimal", "--predict-transitions", "kernel:0.25",
+                   "--out", str(tmp_path / "b.npz"))
+    assert rc == 0 and load_policy_table(tmp_path / "b.npz").metadata["prediction_transitions"] == "kernel:0.25"
+    rc, _, err = run(capsys, "policy", "--mesh", str(path), "--kind", "optimal", "--predict-transitions", "snap",
+                     "--out", str(tmp_path / "c.npz"))
+    assert rc == 2 and "--predict-transitions" in err and not (tmp_path / "c.npz").exists()
+
+
 def test_report_writes_tables_and_figures(mesh_file, capsys, tmp_path):
     path, _ = mesh_file
     rc, out, _ = run(capsys, "report", "--mesh", str(path), "--out", str(tmp_path / "rep"), "--walkers", "500",

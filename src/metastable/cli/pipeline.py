@@ -206,6 +206,13 @@ def cmd_policy(a) -> int:
     cfg = cli.load_config(a.config)
     mesh = _load_mesh(a.mesh, cfg)
     method = getattr(a, "transitions", None) or "paper"
+    predict = getattr(a, "predict_transitions", None) or method
+    from metastable.analysis.transitions import parse_method
+
+    try:
+        parse_method(predict)
+    except ValueError as exc:
+        raise cli.CliError(f"--predict-transitions: {exc}") from None
     noise = getattr(a, "lookahead_noise_deg", 0.0)
     if not (math.isfinite(noise) and noise >= 0):
         raise cli.CliError(f"--lookahead-noise-deg must be finite and >= 0, got {noise:g}")
@@ -230,7 +237,8 @@ def cmd_policy(a) -> int:
         raise cli.CliError("a random policy cannot be written as a table")
     p = save_policy_table(a.out, mesh.states, mesh.weights_r, choice,
                           {"policy_kind": desc, "mean_deg": a.mean_deg, "sigma_deg": a.sigma_deg, "d_max": mesh.d_max,
-                           "mesh_file": str(a.mesh), "transitions": method, "lookahead_noise_deg": noise}, cfg)
+                           "mesh_file": str(a.mesh), "transitions": method, "prediction_transitions": predict,
+                           "lookahead_noise_deg": noise}, cfg)
     cli.print_json({"policy_table": str(p), "policy_kind": desc, "n_states": mesh.n_states,
                      "controller_2_fraction": float(np.mean(choice == 2))})
     return 0
@@ -475,7 +483,9 @@ def cmd_validate(a) -> int:
     mesh = _load_mesh(mesh_path, cfg)
     mean = a.mean_deg if a.mean_deg is not None else float((table.metadata if table else {}).get("mean_deg", 0.0))
     sigma = a.sigma_deg if a.sigma_deg is not None else float((table.metadata if table else {}).get("sigma_deg", 1.0))
-    method = a.transitions or ((table.metadata.get("transitions") if table is not None else None) or "paper")
+    meta = table.metadata if table is not None else {}
+    # the chain the table's promise is computed on (tables before 2026-12-16: the one it was optimised on)
+    method = a.transitions or meta.get("prediction_transitions") or meta.get("transitions") or "paper"
     noise = a.lookahead_noise_deg
     if noise is None:  # the table's design noise, else none
         noise = float((table.metadata if table else {}).get("lookahead_noise_deg", 0.0))
@@ -593,6 +603,9 @@ def register(sub) -> None:
     p.add_argument("--transitions", default="paper",
                    help="chain the policy is optimised on: paper (T_d of Algorithm 1), knn:K or cell:K "
                    "(docs/mesh_fidelity.md); non-paper maps are cached beside the mesh")
+    p.add_argument("--predict-transitions", default=None, metavar="MAP",
+                   help="chain the table's promise is computed on by metastable validate (metadata "
+                   "prediction_transitions); default: the chain it is optimised on")
     p.set_defaults(func=cmd_policy)
 
     p = sub.add_parser("export", help="write the policy table the policy node loads (default: suggested policy)",
@@ -610,7 +623,8 @@ def register(sub) -> None:
     p.add_argument("table", nargs="?", help="policy table .npz (or use --mesh with --policy)")
     p.add_argument("--mesh", metavar="FILE", help="mesh.npz (default: the table's mesh_file)")
     p.add_argument("--policy", help="1, 2, random, simple:G, avoid:G, optimal, suggested, mfpt-optimal")
-    p.add_argument("--transitions", help="chain's transition map: paper (default), knn:K or cell:K")
+    p.add_argument("--transitions", help="chain's transition map: paper, knn:K, kernel:H or cell:K (default: the "
+                   "table's prediction_transitions, else the chain it was optimised on, else paper)")
     p.add_argument("--mean-deg", type=cli.number_arg, default=None, help="terrain mean (default: the table's, else 0)")
     p.add_argument("--sigma-deg", type=cli.number_arg, default=None, help="terrain std (default: the table's, else 1)")
     p.add_argument("--discretisation", choices=("pdf", "cdf"), default="pdf")
