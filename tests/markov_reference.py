@@ -11,7 +11,7 @@ Two chains of ``meshes/default/mesh.npz`` (791 states):
   (default stopping rule and variants), :func:`~metastable.policies.optimal_policies`,
   :func:`metastable.markov.mfpt_over_means` (block and mean-by-mean) and
   :func:`~metastable.markov.passage_times`;
-* ``kernel``: the ``kernel:0.5`` map that ``policies/default.npz`` is optimised on, through
+* ``kernel``: the ``kernel:0.5`` map (the default table's chain until 2026-12-16), through
   :func:`metastable.transitions.value_iteration_map`, ``optimal_on_map``, ``suggested_on_map``,
   ``mfpt_on_map``, ``passage_time_from`` and ``survival_curve``.
 
