@@ -32,6 +32,7 @@ def main(argv=None) -> int:
     from metastable.cli.pipeline import _transition_map
     from metastable.analysis.transitions import optimal_on_map
     from metastable.analysis.validation import jsonable, validate_policy
+    from metastable.io.safeio import read_jsonl
 
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--meshes", nargs="+", required=True, help="mesh folders (each with mesh.npz)")
@@ -46,14 +47,7 @@ def main(argv=None) -> int:
     cases = CASES if not a.cases else [(c.split(":")[0], float(c.split(":")[1]), float(c.split(":")[2]))
                                        for c in a.cases]
     out = Path(a.out)
-    done = {}
-    if out.exists():
-        for line in out.read_text().splitlines():
-            try:
-                r = json.loads(line)
-            except json.JSONDecodeError:
-                continue
-            done[r["key"]] = r
+    done = {r["key"]: r for r in read_jsonl(out)}
     cfg = DEFAULT_CONFIG
     for mdir in a.meshes:
         mpath = Path(mdir) / "mesh.npz"

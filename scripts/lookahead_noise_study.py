@@ -17,7 +17,6 @@ interrupted study resumes; ``--plot`` draws MFPT against sigma_n, one curve per 
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 from pathlib import Path
 
@@ -34,9 +33,9 @@ def run(tables, noises, walkers, max_steps, seed, out: Path, progress: bool) -> 
     from metastable.config import ModelConfig
     from metastable.io.jsonio import jsonable
     from metastable.io.policy_table import load_policy_table
-    from metastable.io.safeio import append_jsonl
+    from metastable.io.safeio import append_jsonl, read_jsonl
 
-    done = {r["key"]: r for r in _read(out)}
+    done = {r["key"]: r for r in read_jsonl(out)}
     loaded = {}
     for path in tables:  # every table with its mesh and chain, loaded once
         table = load_policy_table(path)
@@ -65,16 +64,6 @@ def run(tables, noises, walkers, max_steps, seed, out: Path, progress: bool) -> 
                   f"{sim['walker_steps']} walker-steps), {row['verdict']}", file=sys.stderr, flush=True)
     return list(done.values())
 
-
-def _read(out: Path) -> list[dict]:
-    rows = []
-    if out.exists():
-        for line in out.read_text().splitlines():
-            try:
-                rows.append(json.loads(line))
-            except json.JSONDecodeError:
-                continue
-    return rows
 
 
 def chain_curves(tables, noises) -> dict:

@@ -24,17 +24,6 @@ CASES = (("1", 0.0, 1.0), ("2", 0.0, 1.0), ("optimal", 0.0, 1.0),   # the design
 """(policy, mean [deg], sigma [deg]) of every column."""
 
 
-def _read(out: Path) -> dict:
-    rows = {}
-    if out.exists():
-        for line in out.read_text().splitlines():
-            try:
-                r = json.loads(line)
-            except json.JSONDecodeError:
-                continue
-            rows[r["key"]] = r
-    return rows
-
 
 def run(meshes, transitions: str, out: Path) -> dict:
     """Every (mesh, case) not yet in ``out``; returns all rows of ``out`` by key."""
@@ -43,12 +32,12 @@ def run(meshes, transitions: str, out: Path) -> dict:
     from metastable.analysis.transitions import mfpt_on_map, optimal_on_map
     from metastable.cli.pipeline import _transition_map
     from metastable.config import DEFAULT_CONFIG
-    from metastable.io.safeio import append_jsonl
+    from metastable.io.safeio import append_jsonl, read_jsonl
 
     import numpy as np
 
     cfg = DEFAULT_CONFIG
-    done = _read(out)
+    done = {r["key"]: r for r in read_jsonl(out)}
     for path in meshes:
         mesh = tmap = None
         for pol, mu, sigma in CASES:

@@ -20,21 +20,10 @@ are appended to a JSON-lines file as each mean finishes, so an interrupted study
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 import time
 from pathlib import Path
 
-
-def _read(out: Path) -> list[dict]:
-    rows = []
-    if out.exists():
-        for line in out.read_text().splitlines():
-            try:
-                rows.append(json.loads(line))
-            except json.JSONDecodeError:
-                continue
-    return rows
 
 
 def run(mesh_path: str, transitions: str, means, sigma_deg: float, out: Path, progress: bool) -> list[dict]:
@@ -49,7 +38,7 @@ def run(mesh_path: str, transitions: str, means, sigma_deg: float, out: Path, pr
     from metastable.analysis.validation import nearest_mesh_state
     from metastable.cli.pipeline import _transition_map
     from metastable.config import DEFAULT_CONFIG
-    from metastable.io.safeio import append_jsonl
+    from metastable.io.safeio import append_jsonl, read_jsonl
     from metastable.online import gait_initial_state
 
     cfg = DEFAULT_CONFIG
@@ -57,7 +46,7 @@ def run(mesh_path: str, transitions: str, means, sigma_deg: float, out: Path, pr
     tmap = _transition_map(mesh, mesh_path, transitions, cfg, progress)
     i0, _ = nearest_mesh_state(mesh.states, mesh.weights_r, gait_initial_state(1, 0.0, cfg))
     key_base = f"{Path(mesh_path).parent.name}/{Path(mesh_path).name}|{transitions}|{sigma_deg:g}"
-    done = {r["key"]: r for r in _read(out)}
+    done = {r["key"]: r for r in read_jsonl(out)}
     for mu in means:
         key = f"{key_base}|{mu:g}"
         if key in done:

@@ -289,3 +289,16 @@ def test_a_device_is_not_reported_as_missing(capsys):
     rc, _, err = run(capsys, "mfpt", "--mesh", "/dev/zero", "--policy", "1")
     one_line_error(rc, err)
     assert "not a regular file" in err and "does not exist" not in err
+
+
+def test_results_of_a_resumable_job_survive_a_torn_last_line(tmp_path):
+    """append_jsonl / read_jsonl: what the resumable studies keep; an interrupted write loses one line only."""
+    from metastable.io.safeio import append_jsonl, read_jsonl
+
+    p = tmp_path / "rows.jsonl"
+    assert read_jsonl(p) == []
+    append_jsonl(p, {"key": "a", "v": 1.5})
+    append_jsonl(p, {"key": "b", "v": None})
+    with open(p, "a") as fh:
+        fh.write('{"key": "c", "v"')          # killed mid-line
+    assert read_jsonl(p) == [{"key": "a", "v": 1.5}, {"key": "b", "v": None}]

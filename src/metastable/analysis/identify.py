@@ -338,18 +338,9 @@ def default_fit_candidates() -> list:
 
 def load_fit_results(path) -> list:
     """Results saved so far by :func:`fit` (one JSON object per line; a torn last line is ignored)."""
-    from pathlib import Path
+    from metastable.io.safeio import read_jsonl
 
-    p = Path(path)
-    if not p.exists():
-        return []
-    out = []
-    for line in p.read_text().splitlines():
-        try:
-            out.append(json.loads(line))
-        except json.JSONDecodeError:
-            continue
-    return out
+    return read_jsonl(path)
 
 
 def fit(candidates, results_path, *, runs: int = 100, seed: int = 2013, max_steps: int = 3000,

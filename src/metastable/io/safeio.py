@@ -144,6 +144,23 @@ def atomic_write_text(path, text: str) -> Path:
     return atomic_write_bytes(path, text.encode("utf-8"))
 
 
+def read_jsonl(path) -> list:
+    """The records of a JSON-lines file written by :func:`append_jsonl`, in order; [] if it does
+    not exist. A line that does not parse (the torn last line of an interrupted job) is skipped."""
+    import json
+
+    p = Path(path)
+    if not p.exists():
+        return []
+    out = []
+    for line in p.read_text().splitlines():
+        try:
+            out.append(json.loads(line))
+        except json.JSONDecodeError:
+            continue
+    return out
+
+
 def append_jsonl(path, record: dict) -> None:
     """Append ``record`` as one JSON line to ``path`` and fsync it (results of a resumable job).
 
