@@ -7,35 +7,25 @@ exercised by the integration tests (tests/test_ros_integration.py) and the slow 
 from __future__ import annotations
 
 import math
-import dataclasses
 
 import numpy as np
 import pytest
 
 from metastable import online, terrain
+from metastable.dynamics.step import StepResult
 from metastable.online import (PolicyAgent, SimulatorSession, TerrainExhausted, TerrainStream,
                                closed_loop_walk, load_slope_file)
 
 
 # ---------------------------------------------------------------------------------------- fakes
-@dataclasses.dataclass
-class FakeResult:
-    failed: bool
-    reason: str | None
-    next_state: np.ndarray | None
-    duration_s: float
-    step_length_m: float
-    post_impact_state: np.ndarray | None = None
-
-
 def fake_step(state, slope_rad, controller, config):
     """Deterministic toy map: contracts towards a slope-dependent point; falls if q1 leaves [-1, 1]."""
     x = np.asarray(state, dtype=float)
     target = np.full(10, 4.0 * slope_rad) + (0.05 if controller == 2 else -0.05)
     nxt = 0.5 * x + 0.5 * target + 0.01 * np.sin(7.0 * x)
     if abs(nxt[0]) > 0.3:
-        return FakeResult(True, "stance_slip", None, 0.123456789, 0.0)
-    return FakeResult(False, None, nxt, 0.5 + 0.01 * float(nxt[1]), 0.4)
+        return StepResult(True, "stance_slip", None, 0.123456789, 0.0)
+    return StepResult(False, None, nxt, 0.5 + 0.01 * float(nxt[1]), 0.4)
 
 
 class FakeTable:

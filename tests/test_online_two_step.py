@@ -10,13 +10,13 @@
 
 from __future__ import annotations
 
-import dataclasses
 import math
 
 import numpy as np
 import pytest
 
 from metastable import online, terrain
+from metastable.dynamics.step import StepResult
 from metastable.io.policy_table import load_policy_table, save_policy_table
 from metastable.online import PolicyAgent, SimulatorSession, TerrainStream, closed_loop_walk
 
@@ -128,20 +128,10 @@ def test_a_one_step_table_ignores_the_next_slope(tables):
 
 
 # ------------------------------------------------------------------------------- the loop
-@dataclasses.dataclass
-class _Result:
-    failed: bool
-    reason: str | None
-    next_state: np.ndarray | None
-    duration_s: float
-    step_length_m: float
-    post_impact_state: np.ndarray | None = None
-
-
 def _toy_step(state, slope_rad, controller, config):
     x = np.asarray(state, dtype=float)
     nxt = 0.6 * x + 0.4 * np.full(10, 2.0 * slope_rad) + (0.01 if controller == 2 else -0.01)
-    return _Result(False, None, nxt, 0.5, 0.4)
+    return StepResult(False, None, nxt, 0.5, 0.4)
 
 
 def test_closed_loop_tells_a_two_step_table_both_slopes(tables):
