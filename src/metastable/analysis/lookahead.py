@@ -140,10 +140,9 @@ def robust_value_iteration(tmap, slope_probs, sigma_n_deg: float | None = None, 
     values : (N,)
         The discounted values v_i.
     """
-    if not (0.0 < alpha <= 1.0):
-        raise ValueError(f"alpha must be in (0, 1], got {alpha}")
-    if sweeps < 1:
-        raise ValueError("sweeps must be >= 1")
+    from metastable.analysis.transitions import check_value_iteration_arguments, iterate_sweeps
+
+    check_value_iteration_arguments(alpha, sweeps)
     L = observation_matrix(sigma_n_deg) if observation is None else _check_observation_matrix(observation)
     p = validate_slope_probs(slope_probs)
     J = np.ascontiguousarray(p[:, None] * L)
@@ -153,16 +152,10 @@ def robust_value_iteration(tmap, slope_probs, sigma_n_deg: float | None = None, 
     n = tmap.n_states
     V = np.ones(n + 1)
     V[n] = 0.0
-    Vn = np.empty_like(V)
     act = np.empty((n, N_SLOPES), np.int8)
     q = np.empty((N_SLOPES, 2))
-    for _ in range(int(sweeps)):
-        _robust_sweep(tmap.succ, tmap.weight, J, lo, hi, V, Vn, float(alpha), act, q)
-        d = float(np.max(np.abs(Vn - V)))
-        V, Vn = Vn, V
-        if d <= tol:
-            break
-    _robust_sweep(tmap.succ, tmap.weight, J, lo, hi, V, Vn, float(alpha), act, q)  # greedy in the final values
+    V = iterate_sweeps(lambda v, v_new: _robust_sweep(tmap.succ, tmap.weight, J, lo, hi, v, v_new, float(alpha),
+                                                      act, q), V, sweeps, tol)
     return act, V[:n].copy()
 
 

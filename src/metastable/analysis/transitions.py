@@ -421,6 +421,34 @@ def _vi_sweep_stochastic(succ, weight, p, V, Vnew, alpha, act):
     Vnew[n] = 0.0
 
 
+def check_value_iteration_arguments(alpha: float, sweeps: int) -> None:
+    """ValueError unless the discount ``alpha`` is in (0, 1] and ``sweeps`` >= 1."""
+    if not (0.0 < alpha <= 1.0):
+        raise ValueError(f"alpha must be in (0, 1], got {alpha}")
+    if sweeps < 1:
+        raise ValueError("sweeps must be >= 1")
+
+
+def iterate_sweeps(sweep, values: np.ndarray, sweeps: int, tol: float) -> np.ndarray:
+    """Value iteration's loop, shared by every Bellman operator on a stochastic map.
+
+    ``sweep(v, v_new)`` writes one sweep from ``v`` into ``v_new`` (and its greedy choices wherever
+    the operator keeps them). Runs at most ``sweeps`` sweeps from ``values``, fewer once the
+    largest change is <= ``tol``, then one more sweep from the final values so that the greedy
+    choices are those of the values returned. Returns the final values (same shape as ``values``).
+    """
+    v = values
+    v_new = np.empty_like(v)
+    for _ in range(int(sweeps)):
+        sweep(v, v_new)
+        d = float(np.max(np.abs(v_new - v)))
+        v, v_new = v_new, v
+        if d <= tol:
+            break
+    sweep(v, v_new)  # the greedy policy of the final values
+    return v
+
+
 def value_iteration_map(tmap: TransitionMap, slope_probs, *, alpha: float = 0.95, sweeps: int = 1000,
                         tol: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
     """Optimal policy of eq. 36 (corrected) on a stochastic transition map.
@@ -429,24 +457,14 @@ def value_iteration_map(tmap: TransitionMap, slope_probs, *, alpha: float = 0.95
     from v = 1 (eq. 35), for ``sweeps`` sweeps (or until the largest change is below ``tol``).
     Ties go to controller 1. Returns (choice int8 (N, 81), values (N,)).
     """
-    if not (0.0 < alpha <= 1.0):
-        raise ValueError(f"alpha must be in (0, 1], got {alpha}")
-    if sweeps < 1:
-        raise ValueError("sweeps must be >= 1")
+    check_value_iteration_arguments(alpha, sweeps)
     p = validate_slope_probs(slope_probs)
     n = tmap.n_states
     V = np.ones(n + 1)
     V[n] = 0.0
-    Vn = np.empty_like(V)
     act = np.empty((n, N_SLOPES), np.int8)
-    for _ in range(int(sweeps)):
-        _vi_sweep_stochastic(tmap.succ, tmap.weight, p, V, Vn, float(alpha), act)
-        d = float(np.max(np.abs(Vn - V)))
-        V, Vn = Vn, V
-        if d <= tol:
-            break
-    # the greedy policy of the final values
-    _vi_sweep_stochastic(tmap.succ, tmap.weight, p, V, Vn, float(alpha), act)
+    V = iterate_sweeps(lambda v, v_new: _vi_sweep_stochastic(tmap.succ, tmap.weight, p, v, v_new, float(alpha), act),
+                       V, sweeps, tol)
     return act, V[:n].copy()
 
 
@@ -516,6 +534,7 @@ def suggested_on_map(tmap: TransitionMap, sigma_deg: float = 1.0, means_deg=None
 
 
 __all__ = ["TransitionMap", "parse_method", "build_transition_map", "raw_successors", "knn_map", "kernel_map", "cell_map",
-           "cell_populations", "value_iteration_map", "passage_time_from", "survival_curve",
+           "cell_populations", "value_iteration_map", "iterate_sweeps", "check_value_iteration_arguments",
+           "passage_time_from", "survival_curve",
            "save_transition_map", "load_transition_map", "mfpt_on_map", "optimal_on_map", "suggested_on_map",
            "METHODS"]

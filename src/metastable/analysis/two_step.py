@@ -77,23 +77,16 @@ def two_step_value_iteration(tmap, slope_probs, *, alpha: float = 0.95, sweeps: 
     values : (N, 81)
         W(i, s).
     """
-    if not (0.0 < alpha <= 1.0):
-        raise ValueError(f"alpha must be in (0, 1], got {alpha}")
-    if sweeps < 1:
-        raise ValueError("sweeps must be >= 1")
+    from metastable.analysis.transitions import check_value_iteration_arguments, iterate_sweeps
+
+    check_value_iteration_arguments(alpha, sweeps)
     p = validate_slope_probs(slope_probs)
     n = tmap.n_states
     W = np.ones((n + 1, N_SLOPES))
     W[n] = 0.0
-    Wn = np.empty_like(W)
     act = np.empty((n, N_SLOPES, N_SLOPES), np.int8)
-    for _ in range(int(sweeps)):
-        _two_step_sweep(tmap.succ, tmap.weight, p, W, Wn, float(alpha), act)
-        d = float(np.max(np.abs(Wn - W)))
-        W, Wn = Wn, W
-        if d <= tol:
-            break
-    _two_step_sweep(tmap.succ, tmap.weight, p, W, Wn, float(alpha), act)  # greedy in the final values
+    W = iterate_sweeps(lambda w, w_new: _two_step_sweep(tmap.succ, tmap.weight, p, w, w_new, float(alpha), act),
+                       W, sweeps, tol)
     return act, W[:n].copy()
 
 
