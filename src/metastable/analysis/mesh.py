@@ -40,6 +40,7 @@ import numpy as np
 
 from metastable import __version__, terrain
 from metastable.config import DEFAULT_CONFIG, ModelConfig
+from metastable.io.jsonio import file_metadata
 
 FORMAT = "metastable-mesh"
 FORMAT_VERSION = 1
@@ -246,14 +247,7 @@ def load_mesh(path, expected_model_hash: str | None = None) -> Mesh:
     missing = [k for k in need if k not in a]
     if missing:
         raise MeshError(f"mesh {p}: missing array(s) {missing}; not a {FORMAT} file")
-    try:
-        meta = json.loads(str(a["metadata_json"]))
-    except json.JSONDecodeError as exc:
-        raise MeshError(f"mesh {p}: metadata is not valid JSON ({exc.msg})") from None
-    except (RecursionError, ValueError):
-        raise MeshError(f"mesh {p}: metadata is not valid JSON") from None
-    if not isinstance(meta, dict) or meta.get("format") != FORMAT:
-        raise MeshError(f"mesh {p}: not a {FORMAT} file")
+    meta = file_metadata(a["metadata_json"], f"mesh {p}", FORMAT, MeshError)
     if meta.get("format_version") != FORMAT_VERSION:
         raise MeshError(f"mesh {p}: format version {meta.get('format_version')!r}, this library reads {FORMAT_VERSION}")
     if expected_model_hash is not None and meta.get("model_hash") != expected_model_hash:

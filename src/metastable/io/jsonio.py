@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import math
 
 import numpy as np
@@ -25,3 +26,21 @@ def jsonable(obj):
     if isinstance(obj, np.bool_):
         return bool(obj)
     return obj
+
+
+def file_metadata(raw, where: str, file_format: str, error: type) -> dict:
+    """The JSON metadata stored in a file of ``file_format`` (a mesh, a policy table), as a dict.
+
+    ``raw`` is the stored string (or 0-d array of it); ``where`` names the file in messages. Raises
+    ``error`` (the format's own exception class) when the text is not JSON, is nested too deeply to
+    parse, is not an object, or says another format.
+    """
+    try:
+        meta = json.loads(str(raw))
+    except json.JSONDecodeError as exc:
+        raise error(f"{where}: metadata is not valid JSON ({exc.msg})") from None
+    except (RecursionError, ValueError):
+        raise error(f"{where}: metadata is not valid JSON") from None
+    if not isinstance(meta, dict) or meta.get("format") != file_format:
+        raise error(f"{where}: not a {file_format} file")
+    return meta

@@ -34,6 +34,7 @@ from pathlib import Path
 import numpy as np
 
 from metastable import __version__, _validate, terrain
+from metastable.io.jsonio import file_metadata
 from metastable.io.safeio import PathError, atomic_write_bytes, check_input_file, check_output_file
 
 FORMAT = "metastable-policy-table"
@@ -190,14 +191,7 @@ def load_policy_table(path, expected_model_hash: str | None = None) -> PolicyTab
         raise
     except Exception as exc:  # noqa: BLE001 - any way the bytes fail to read (zlib.error, a bad .npy header, ...)
         raise PolicyTableError(f"{where} is truncated or corrupt ({type(exc).__name__}: {exc})") from None
-    try:
-        meta = json.loads(str(arrays["metadata_json"]))
-    except json.JSONDecodeError as exc:
-        raise PolicyTableError(f"{where}: metadata is not valid JSON ({exc.msg})") from None
-    except (RecursionError, ValueError):
-        raise PolicyTableError(f"{where}: metadata is not valid JSON") from None
-    if not isinstance(meta, dict) or meta.get("format") != FORMAT:
-        raise PolicyTableError(f"{where}: not a {FORMAT} file")
+    meta = file_metadata(arrays["metadata_json"], where, FORMAT, PolicyTableError)
     version = meta.get("format_version")
     if version not in READABLE_VERSIONS or isinstance(version, bool):
         raise PolicyTableError(f"{where}: format version {version!r}, this library reads "
