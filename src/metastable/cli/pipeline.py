@@ -477,18 +477,18 @@ def cmd_validate(a) -> int:
     if table is not None and table.metadata.get("model_hash") != cfg.model_hash():
         raise cli.CliError(f"policy table {a.table} was built for model {table.metadata.get('model_hash')!r}, "
                            f"not {cfg.model_hash()!r} (hash mismatch)")
-    mesh_path = a.mesh or (table.metadata.get("mesh_file") if table is not None else None)
+    meta = table.metadata if table is not None else {}
+    mesh_path = a.mesh or meta.get("mesh_file")
     if not mesh_path:
         raise cli.CliError("--mesh is needed (the chain's prediction comes from the mesh's transition map)")
     mesh = _load_mesh(mesh_path, cfg)
-    mean = a.mean_deg if a.mean_deg is not None else float((table.metadata if table else {}).get("mean_deg", 0.0))
-    sigma = a.sigma_deg if a.sigma_deg is not None else float((table.metadata if table else {}).get("sigma_deg", 1.0))
-    meta = table.metadata if table is not None else {}
+    mean = a.mean_deg if a.mean_deg is not None else float(meta.get("mean_deg", 0.0))
+    sigma = a.sigma_deg if a.sigma_deg is not None else float(meta.get("sigma_deg", 1.0))
     # the chain the table's promise is computed on (tables before 2026-12-16: the one it was optimised on)
     method = a.transitions or meta.get("prediction_transitions") or meta.get("transitions") or "paper"
     noise = a.lookahead_noise_deg
     if noise is None:  # the table's design noise, else none
-        noise = float((table.metadata if table else {}).get("lookahead_noise_deg", 0.0))
+        noise = float(meta.get("lookahead_noise_deg", 0.0))
     tmap = _transition_map(mesh, mesh_path, method, cfg, not a.no_progress)
     if table is not None:
         if table.mesh_states.shape != mesh.states.shape or not np.array_equal(table.mesh_states, mesh.states):
