@@ -591,6 +591,15 @@ def _start_vector(phi0, n: int) -> np.ndarray:
     return phi / phi.sum()
 
 
+def _dot(a: np.ndarray, b: np.ndarray) -> float:
+    """a . b by numpy's pairwise summation, in an order fixed by the length alone.
+
+    BLAS ``ddot`` (what ``a @ b`` calls) picks its kernel and blocking by the CPU, so its last bits
+    differ between machines; this sum gives the same bits everywhere (and is no less accurate).
+    """
+    return float(np.sum(a * b))
+
+
 def _scipy_sweeper(Q, p: np.ndarray):
     QT = Q.T  # CSC view: QT @ phi is the left product phi Q
 
@@ -618,7 +627,7 @@ def _power_iteration(sweep, p: np.ndarray, n: int, phi0, reach: np.ndarray | Non
     sweeps = 0
     rate = math.nan
     for damping in (0.0, 0.5):
-        eps_prev = float(phi @ p)
+        eps_prev = _dot(phi, p)
         dphi_prev = math.nan
         for it in range(1, max_sweeps + 1):
             s, eps, dphi = sweep(phi, y, damping)
@@ -640,7 +649,7 @@ def _power_iteration(sweep, p: np.ndarray, n: int, phi0, reach: np.ndarray | Non
             dphi_prev = dphi
     warnings.warn(f"quasi-stationary power iteration did not converge in {sweeps} sweeps "
                   f"(rate {rate:.4g}); the MFPT is approximate", RuntimeWarning, stacklevel=3)
-    return _qsd_result(phi, float(phi @ p), sweeps, False, 0.5, rate, "max_sweeps")
+    return _qsd_result(phi, _dot(phi, p), sweeps, False, 0.5, rate, "max_sweeps")
 
 
 def _qsd_result(phi, eps, sweeps, converged, damping, rate, reason) -> MFPTResult:
@@ -1189,7 +1198,7 @@ def _psi_deflated(Qs, qs: MFPTResult, rtol: float, max_sweeps: int):
         return d
 
     sweeps_r, conv_r = _iterate(perron_sweep, lambda: rtol, max_sweeps)
-    u = r / float(phi @ r)                 # phi . u = 1
+    u = r / _dot(phi, r)                   # phi . u = 1
     b = np.ones(Qs.shape[0]) - u           # phi . b = 0
     y = b.copy()
     term = b.copy()
@@ -1198,7 +1207,7 @@ def _psi_deflated(Qs, qs: MFPTResult, rtol: float, max_sweeps: int):
     def correction_sweep():
         nonlocal term
         term = Qs @ term
-        term -= u * float(phi @ term)
+        term -= u * _dot(phi, term)
         y[:] += term
         return float(np.abs(term).max())
 
