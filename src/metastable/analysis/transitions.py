@@ -306,30 +306,38 @@ def cell_map(mesh, config, raw_next, samples: int, *, seed: int = 0, step_fn=Non
             else:
                 pick = np.repeat(mesh.states[i][None], K - 1, axis=0)
             members[i, 1:] = pick
-    # entries x members, in (state, slope, controller, member) order
+    # entries x members, in (state, slope, controller, member) order; member 0 is the mesh state
+    # itself, whose step is the raw successor already simulated (NaN row: a fall), so only the
+    # K - 1 other members are stepped (the step map is pure: the same result as re-stepping it)
     i, j, k = _entries(n)
     E = i.size
     succ = np.empty((E, K), np.int32)
     inv = 1.0 / mesh.weights_r
     tree = cKDTree(mesh.states * inv)
     slopes = np.deg2rad(terrain.SLOPES_DEG)
-    total = E * K
-    bar = _bar(total, f"cell:{K} transitions", progress)
-    per = max(1, batch // K)
-    for a in range(0, E, per):
-        b = min(a + per, E)
-        X = members[i[a:b]].reshape(-1, 10)
-        S = np.repeat(slopes[j[a:b]], K)
-        C = np.repeat(k[a:b], K)
-        nxt, codes, _, _ = step_fn(X, S, C, config)
-        out = np.full(X.shape[0], n, np.int32)
-        ok = codes == 0
+    raw_flat = np.asarray(raw_next, dtype=np.float64).reshape(E, 10)
+    bar = _bar(E * (K - 1), f"cell:{K} transitions", progress) if K > 1 else None
+
+    def snap(nxt):
+        out = np.full(nxt.shape[0], n, np.int32)
+        ok = np.all(np.isfinite(nxt), axis=1)
         if ok.any():
             _, idx = tree.query(nxt[ok] * inv)
             out[ok] = idx
-        succ[a:b] = out.reshape(b - a, K)
+        return out
+
+    succ[:, 0] = snap(raw_flat)
+    per = max(1, batch // max(K - 1, 1))
+    for a in range(0, E if K > 1 else 0, per):
+        b = min(a + per, E)
+        X = members[i[a:b], 1:].reshape(-1, 10)
+        S = np.repeat(slopes[j[a:b]], K - 1)
+        C = np.repeat(k[a:b], K - 1)
+        nxt, codes, _, _ = step_fn(X, S, C, config)
+        nxt = np.where((codes == 0)[:, None], nxt, np.nan)
+        succ[a:b, 1:] = snap(nxt).reshape(b - a, K - 1)
         if bar is not None:
-            bar.update((b - a) * K)
+            bar.update((b - a) * (K - 1))
     if bar is not None:
         bar.close()
     weight = np.full((E, K), 1.0 / K)
