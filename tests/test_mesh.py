@@ -8,7 +8,8 @@ import pytest
 
 from metastable import terrain
 from metastable.config import DEFAULT_CONFIG
-from metastable.analysis.mesh import CANDIDATES_PER_STATE, MeshError, build_mesh, load_mesh, save_mesh, two_pass_mesh
+from metastable.analysis.mesh import (CANDIDATES_PER_STATE, MeshError, build_mesh, load_mesh, save_mesh,
+                                     sensitivity_weights, two_pass_mesh)
 
 RNG = np.random.default_rng(0)
 A = np.diag(RNG.uniform(0.3, 0.8, 10))
@@ -126,6 +127,47 @@ def test_two_pass_uses_std_of_first_mesh():
     first, final = two_pass_mesh(P0, 0.05, step_fn=synthetic_step, progress=False)
     np.testing.assert_allclose(final.weights_r, first.states.std(axis=0))
     np.testing.assert_array_equal(first.weights_r, np.ones(10))
+
+
+def test_sensitivity_weights_of_a_linear_map():
+    """For h(x) = B x the sensitivity of coordinate k is ||B[:, k] r_k / r|| exactly."""
+    rng = np.random.default_rng(3)
+    B = rng.normal(size=(10, 10))
+    r0 = rng.uniform(0.1, 2.0, 10)
+
+    def linear(X, slopes, ctrls, config):
+        return np.asarray(X) @ B.T, np.zeros(len(X), np.int8), np.full(len(X), 0.5), np.zeros(len(X))
+
+    X = rng.normal(size=(30, 10))
+    R, info = sensitivity_weights(X, r0, step_fn=linear, max_states=12)
+    sens = np.linalg.norm(B * r0[None, :] / r0[:, None], axis=0)
+    expected = r0 / sens
+    expected *= np.exp(np.mean(np.log(r0)) - np.mean(np.log(expected)))
+    np.testing.assert_allclose(R, expected, rtol=1e-6)
+    np.testing.assert_allclose(info["sensitivity"], sens, rtol=1e-6)
+    assert info["states_sampled"] == 12 and info["pairs_used"] == [12 * 3 * 2] * 10
+    np.testing.assert_allclose(np.exp(np.mean(np.log(R))), np.exp(np.mean(np.log(r0))))
+
+    def failing(X, slopes, ctrls, config):
+        nxt, codes, d, l = linear(X, slopes, ctrls, config)
+        return nxt, np.where(np.asarray(X)[:, 0] > 0, 7, 0).astype(np.int8), d, l
+
+    R2, info2 = sensitivity_weights(X, r0, step_fn=failing, max_states=12)   # failed pairs are left out
+    np.testing.assert_allclose(R2, expected, rtol=1e-6)
+    assert 0 < min(info2["pairs_used"]) < 12 * 6
+    with pytest.raises(ValueError, match="every perturbed step failed"):
+        sensitivity_weights(np.abs(X) + 1, r0, step_fn=failing)
+    with pytest.raises(ValueError, match="weights_r"):
+        sensitivity_weights(X, -r0, step_fn=linear)
+
+
+def test_two_pass_with_sensitivity_weights():
+    first, final = two_pass_mesh(P0, 0.05, step_fn=synthetic_step, progress=False, weights="sensitivity")
+    R, info = sensitivity_weights(first.states, first.states.std(axis=0), step_fn=synthetic_step)
+    np.testing.assert_allclose(final.weights_r, R)
+    assert final.metadata["weights"]["weights"] == "sensitivity"
+    with pytest.raises(ValueError, match="unknown weights"):
+        two_pass_mesh(P0, 0.05, step_fn=synthetic_step, progress=False, weights="bogus")
 
 
 @pytest.mark.slow

@@ -398,17 +398,91 @@ def outcome_shares(reasons) -> dict:
     return {FAILURE_REASONS[k]: round(float(c) / total, 6) for k, c in enumerate(counts) if c}
 
 
+WEIGHTS = ("std", "sensitivity")
+SENSITIVITY_SLOPES_DEG = (-4.0, 0.0, 4.0)
+
+
+def sensitivity_weights(states, weights_r, config: ModelConfig = DEFAULT_CONFIG, *, step_fn=None,
+                        slopes_deg=SENSITIVITY_SLOPES_DEG, max_states: int = 200, rel_step: float = 1e-3,
+                        seed: int = 0) -> tuple[np.ndarray, dict]:
+    """Weights R from the local sensitivity of the step map (the paper's Section VII suggestion).
+
+    With the step map's output measured in units of ``weights_r`` (the paper's R, one standard
+    deviation per coordinate), coordinate k's sensitivity is the RMS over a sample of ``states``
+    (at most ``max_states``, seeded), the slopes ``slopes_deg`` and both controllers of
+    ``||(h(x + e_k delta_k) - h(x - e_k delta_k)) / weights_r|| / (2 rel_step)`` with
+    ``delta_k = rel_step weights_r[k]`` (central differences; entries where either side fails
+    are left out). The new weight is ``weights_r[k] / sensitivity_k``: a move of one weight along
+    any coordinate moves the next state by about one standard deviation, so eq. 15's distance
+    measures how far apart two states' successors land rather than how far apart the states are.
+    The weights are scaled to the geometric mean of ``weights_r`` so that a cell of a given
+    ``d_max`` keeps its 10-D volume (a mesh of the same d_max has a comparable size).
+
+    Returns (R (10,), info dict with the sensitivities, the samples used and the settings).
+    Raises ValueError when no perturbed pair survives.
+    """
+    from metastable.dynamics.step import step_batch
+
+    step_fn = step_fn or step_batch
+    X = np.asarray(states, dtype=np.float64)
+    R0 = np.asarray(weights_r, dtype=np.float64)
+    if X.ndim != 2 or X.shape[1] != 10 or len(X) == 0 or not np.all(np.isfinite(X)):
+        raise ValueError("states must be a non-empty (N, 10) array of finite pre-impact states")
+    if R0.shape != (10,) or not np.all(np.isfinite(R0)) or np.any(R0 <= 0):
+        raise ValueError("weights_r must be 10 finite positive values")
+    if not (math.isfinite(rel_step) and rel_step > 0):
+        raise ValueError(f"rel_step must be a positive number, got {rel_step!r}")
+    rng = np.random.default_rng(seed)
+    if len(X) > max_states:
+        X = X[np.sort(rng.choice(len(X), size=max_states, replace=False))]
+    slopes = np.deg2rad(np.asarray(slopes_deg, dtype=np.float64))
+    M, S = len(X), len(slopes)
+    # rows ordered (state, slope, controller, coordinate, sign)
+    base = np.repeat(X, S * 2 * 10 * 2, axis=0)
+    k = np.tile(np.repeat(np.arange(10), 2), M * S * 2)
+    sign = np.tile(np.array([1.0, -1.0]), M * S * 2 * 10)
+    base[np.arange(len(base)), k] += sign * rel_step * R0[k]
+    sl = np.tile(np.repeat(slopes, 2 * 10 * 2), M)
+    ctrl = np.tile(np.repeat(np.array([1, 2]), 10 * 2), M * S)
+    nxt, codes, _, _ = step_fn(base, sl, ctrl, config)
+    nxt = nxt.reshape(M * S * 2, 10, 2, 10)
+    ok = (np.asarray(codes).reshape(M * S * 2, 10, 2) == 0).all(axis=2)          # (entries, coordinate)
+    g = np.linalg.norm((nxt[:, :, 0] - nxt[:, :, 1]) / R0, axis=2) / (2 * rel_step)   # (entries, coordinate)
+    used = ok.sum(axis=0)
+    if np.any(used == 0):
+        raise ValueError("sensitivity_weights: every perturbed step failed for coordinate(s) "
+                         f"{np.flatnonzero(used == 0).tolist()}; give states that walk")
+    sens = np.sqrt(np.where(ok, g ** 2, 0.0).sum(axis=0) / used)
+    sens = np.where(sens > 1e-12, sens, 1e-12)
+    R = R0 / sens
+    R *= math.exp(float(np.mean(np.log(R0)) - np.mean(np.log(R))))
+    info = {"weights": "sensitivity", "sensitivity": [float(v) for v in sens], "states_sampled": int(M),
+            "slopes_deg": [float(v) for v in slopes_deg], "rel_step": float(rel_step), "seed": int(seed),
+            "pairs_used": [int(v) for v in used], "reference_weights_r": [float(v) for v in R0]}
+    return R, info
+
+
 def two_pass_mesh(initial_states, d_max: float, config: ModelConfig = DEFAULT_CONFIG, *, d_max_first: float | None = None,
-                  checkpoint_dir=None, progress: bool = True, **kwargs) -> tuple[Mesh, Mesh]:
+                  checkpoint_dir=None, progress: bool = True, weights: str = "std", **kwargs) -> tuple[Mesh, Mesh]:
     """The paper's two passes: R = 1 first, then R = the standard deviation of the first mesh's
-    states. ``d_max_first`` (default ``d_max``) is the first pass's threshold, in raw units."""
+    states. ``d_max_first`` (default ``d_max``) is the first pass's threshold, in raw units.
+
+    ``weights="sensitivity"``: the second pass uses :func:`sensitivity_weights` of the first
+    mesh's states (relative to their standard deviations) instead; recorded in the metadata.
+    """
+    if weights not in WEIGHTS:
+        raise ValueError(f"unknown weights {weights!r}; expected one of {', '.join(WEIGHTS)}")
     ckd = None if checkpoint_dir is None else Path(checkpoint_dir)
     first = build_mesh(initial_states, np.ones(10), d_max if d_max_first is None else d_max_first, config,
                        checkpoint=None if ckd is None else ckd / "pass1.ckpt.npz", progress=progress,
                        label="pass 1 (R = 1)", **kwargs)
     R = first.states.std(axis=0)
     R = np.where(R > 1e-12, R, 1.0)
+    info = {"weights": "std"}
+    if weights == "sensitivity":
+        R, info = sensitivity_weights(first.states, R, config, step_fn=kwargs.get("step_fn"))
     final = build_mesh(initial_states, R, d_max, config, checkpoint=None if ckd is None else ckd / "pass2.ckpt.npz",
-                       progress=progress, label="pass 2 (R = std)", **kwargs)
+                       progress=progress, label=f"pass 2 (R = {weights})", **kwargs)
     final.metadata["first_pass"] = {"n_states": first.n_states, "d_max": first.d_max, "wall_s": first.metadata["wall_s"]}
+    final.metadata["weights"] = info
     return first, final

@@ -86,7 +86,7 @@ def cmd_mesh(a) -> int:
     print(f"initial set: {len(P0)} states ({time.time() - t0:.0f} s)", file=sys.stderr, flush=True)
     with engine:
         try:
-            first, final = two_pass_mesh(P0, a.d_max, cfg, d_max_first=a.d_max_first, checkpoint_dir=out,
+            first, final = two_pass_mesh(P0, a.d_max, cfg, d_max_first=a.d_max_first, checkpoint_dir=out, weights=a.weights,
                                          progress=not a.no_progress, max_states=a.max_states,
                                          checkpoint_every_s=a.checkpoint_every, step_fn=engine)
         except MeshError as exc:
@@ -560,6 +560,9 @@ def register(sub) -> None:
                        "same command after an interruption resumes from the checkpoints in --out.")
     p.add_argument("--d-max", type=cli.number_arg, required=True, help="threshold of eq. 15 for the final pass (R = std)")
     p.add_argument("--d-max-first", type=cli.number_arg, help="threshold of the first pass (R = 1, raw units); default --d-max")
+    p.add_argument("--weights", choices=("std", "sensitivity"), default="std",
+                   help="R of the final pass: the first mesh's standard deviations (the paper's) or weights "
+                        "from the step map's local sensitivity, scaled to the same geometric mean")
     p.add_argument("--out", required=True, metavar="DIR", help="output folder (mesh.npz, checkpoints)")
     p.add_argument("--initial-steps", type=cli.integer_arg, default=100, help="steps walked per (controller, slope) for P_i")
     p.add_argument("--max-states", type=cli.integer_arg, default=400_000, help="stop with an error beyond this mesh size")
