@@ -342,6 +342,37 @@ def test_validation_errors():
         markov.mfpt_exact(T, ones(4), P0)
 
 
+def test_block_left_product_by_source_blocks_is_bit_for_bit(monkeypatch):
+    """The block left product cut into source blocks (any block size) gives bit for bit the sums of
+    the single-distribution product for every column, for deterministic and stochastic policies;
+    and the block iteration's MFPTs do not depend on the block size."""
+    rng = np.random.default_rng(5)
+    n = 150
+    T = rng.integers(0, n, size=(n, 81, 2)).astype(np.int32)
+    T[rng.random((n, 81, 2)) < 0.05] = n
+    P = np.stack([terrain.slope_probabilities(mu, 1.0) for mu in (-6.0, -1.0, 0.0, 2.5, 7.0)], axis=1)
+    phi = rng.random((n, P.shape[1]))
+    for choice in (rng.integers(1, 3, size=(n, 81)).astype(np.int8), rng.random((n, 81))):
+        c, stochastic = markov.validate_choice(choice, n)
+        pat = markov._Pattern(T, c, stochastic)
+        want = np.stack([pat.left(np.ascontiguousarray(phi[:, k]), P[:, k]) for k in range(P.shape[1])], axis=1)
+        for rows in (1, 7, 64, n):
+            got = np.empty_like(phi)
+            markov._left_product_block(*pat.source_blocks(rows), pat.src, pat.slope, pat.wt, stochastic, phi,
+                                       np.ascontiguousarray(P), got)
+            np.testing.assert_array_equal(got, want)
+        pf = pat.p_fail_block(P)
+        for k in range(P.shape[1]):
+            np.testing.assert_array_equal(pf[:, k], pat.p_fail(np.ascontiguousarray(P[:, k])))
+        means = terrain.MEANS_DEG[::3]
+        one = markov.mfpt_over_means(T, choice, means)
+        monkeypatch.setattr(markov, "_source_block_rows", lambda n, K: 11)
+        many = markov.mfpt_over_means(T, choice, means)
+        monkeypatch.undo()
+        np.testing.assert_array_equal(many.mfpt, one.mfpt)
+        np.testing.assert_array_equal(many.sweeps, one.sweeps)
+
+
 def test_mfpt_over_means_block_iteration_matches_mean_by_mean():
     """One policy for all means: the block power iteration (all means per pass) agrees with the
     mean-by-mean iteration, for deterministic and stochastic policies, and keeps the special

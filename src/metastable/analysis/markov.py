@@ -322,6 +322,26 @@ def _fail_probs(fptr, fslope, fwt, weighted, p, out):
         out[i] = acc
 
 
+@nb.njit(parallel=True, cache=True)
+def _fail_probs_block(fptr, fslope, fwt, weighted, P, out):
+    """out[:, c] = :func:`_fail_probs` for the slope distribution P[:, c] (P (81, M), out (N, M)),
+    summed in the same order (bit for bit the same)."""
+    n = fptr.size - 1
+    M = P.shape[1]
+    for i in nb.prange(n):
+        for c in range(M):
+            out[i, c] = 0.0
+        for e in range(fptr[i], fptr[i + 1]):
+            j = fslope[e]
+            if weighted:
+                w = fwt[e]
+                for c in range(M):
+                    out[i, c] += P[j, c] * w
+            else:
+                for c in range(M):
+                    out[i, c] += P[j, c]
+
+
 @nb.njit(cache=True)
 def _reach_back(indptr, src, edge_ok, seeds_mask):
     """Backward BFS from the seed states over the predecessor lists ``src[indptr[k]:indptr[k + 1]]``
@@ -362,6 +382,7 @@ class _Pattern:
             self.fwt = np.empty(0, np.float64)
         self._support = None
         self._reach = None
+        self._blocks = {}
 
     def left(self, phi: np.ndarray, p: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
         """phi Q for the slope distribution p."""
@@ -381,6 +402,18 @@ class _Pattern:
         out = np.empty(self.n)
         _fail_probs(self.fptr, self.fslope, self.fwt, self.stochastic, p, out)
         return out
+
+    def p_fail_block(self, P: np.ndarray) -> np.ndarray:
+        """``p_fail`` of every column of P (81, M) in one pass; (N, M), columns bit for bit ``p_fail``."""
+        out = np.empty((self.n, P.shape[1]))
+        _fail_probs_block(self.fptr, self.fslope, self.fwt, self.stochastic, np.ascontiguousarray(P), out)
+        return out
+
+    def source_blocks(self, rows: int) -> tuple:
+        """The gather pattern cut into source blocks of ``rows`` states (:func:`_source_blocks`), cached."""
+        if rows not in self._blocks:
+            self._blocks[rows] = _source_blocks(self.indptr, self.src, rows)
+        return self._blocks[rows]
 
     def reach(self, p: np.ndarray, p_fail: np.ndarray) -> np.ndarray:
         """can_reach_failure, cached while the support of p is unchanged."""
@@ -686,29 +719,93 @@ def _mfpt_pattern(pat: "_Pattern", p: np.ndarray, phi0, rtol, phi_tol, max_sweep
 # :func:`_power_iteration` on its own and leaves the block when it stops.
 
 MFPT_BLOCK = 128   # slope distributions per block: memory 3 x 8 B per state and column
+# Source block of the block left product: the phi rows of one block of source states (8 B per
+# state and column) should stay in the last-level cache while every target gathers from them
+# (32 MB shared by the 2 cores here; the other jobs on the machine use it too).
+MFPT_SOURCE_BLOCK_BYTES = 8 << 20
+MFPT_COMPACT_FRACTION = 1 / 8   # stopped columns leave the block once they are this fraction of it
+
+
+def _source_block_rows(n: int, K: int) -> int:
+    """States per source block for K columns: the power of two nearest MFPT_SOURCE_BLOCK_BYTES / (8 K),
+    at least 1,024 and at most N (one block)."""
+    rows = 2 ** int(round(math.log2(max(MFPT_SOURCE_BLOCK_BYTES / (8.0 * max(K, 1)), 1.0))))
+    return int(min(max(rows, 1024), max(n, 1)))
+
+
+@nb.njit(cache=True)
+def _source_blocks(indptr, src, rows):
+    """Cut the gather pattern by source block: states ``[b * rows, (b + 1) * rows)`` form block b.
+
+    Returns ``(bptr, tgt, lo, hi)``: the pairs ``bptr[b]:bptr[b + 1]`` of block b give a target
+    state ``tgt`` (ascending) and the range ``[lo, hi)`` of its stored transitions whose sources lie
+    in block b. Sources are ascending within a target, so that range is contiguous and the blocks
+    in order visit every target's transitions in their stored order.
+    """
+    n = indptr.size - 1
+    nblk = (n + rows - 1) // rows
+    cnt = np.zeros(nblk + 1, np.int64)
+    for k in range(n):
+        last = -1
+        for e in range(indptr[k], indptr[k + 1]):
+            b = src[e] // rows
+            if b != last:
+                cnt[b + 1] += 1
+                last = b
+    for b in range(nblk):
+        cnt[b + 1] += cnt[b]
+    m = cnt[nblk]
+    tgt = np.empty(m, np.int32)
+    lo = np.empty(m, np.int64)
+    hi = np.empty(m, np.int64)
+    pos = cnt[:nblk].copy()
+    for k in range(n):
+        e = indptr[k]
+        e1 = indptr[k + 1]
+        while e < e1:
+            b = src[e] // rows
+            f = e + 1
+            while f < e1 and src[f] // rows == b:
+                f += 1
+            q = pos[b]
+            tgt[q] = k
+            lo[q] = e
+            hi[q] = f
+            pos[b] = q + 1
+            e = f
+    return cnt, tgt, lo, hi
 
 
 @nb.njit(parallel=True, cache=True)
-def _left_product_block(indptr, src, slope, wt, weighted, phi, P, out):
-    """out[:, c] = phi[:, c] Q(P[:, c]) for every column (phi, out (N, K); P (81, K))."""
-    n = indptr.size - 1
-    K = phi.shape[1]
+def _left_product_block(bptr, tgt, lo, hi, src, slope, wt, weighted, phi, P, out):
+    """out[:, c] = phi[:, c] Q(P[:, c]) for every column (phi, out (N, K); P (81, K)).
+
+    Source block by source block (:func:`_source_blocks`; targets in parallel within a block), so
+    that the gathered rows of phi come from the cache rather than from memory. ``out[k, c]``
+    accumulates the transitions into k in their stored order (sources ascending), whatever the
+    blocks: the sums are bit for bit those of a plain pass over the gather pattern.
+    """
+    n = out.shape[0]
+    K = out.shape[1]
     for k in nb.prange(n):
         for c in range(K):
             out[k, c] = 0.0
-        if weighted:
-            for e in range(indptr[k], indptr[k + 1]):
-                s = src[e]
-                j = slope[e]
-                w = wt[e]
-                for c in range(K):
-                    out[k, c] += phi[s, c] * P[j, c] * w
-        else:
-            for e in range(indptr[k], indptr[k + 1]):
-                s = src[e]
-                j = slope[e]
-                for c in range(K):
-                    out[k, c] += phi[s, c] * P[j, c]
+    for b in range(bptr.size - 1):
+        for q in nb.prange(bptr[b], bptr[b + 1]):
+            k = tgt[q]
+            if weighted:
+                for e in range(lo[q], hi[q]):
+                    s = src[e]
+                    j = slope[e]
+                    w = wt[e]
+                    for c in range(K):
+                        out[k, c] += phi[s, c] * P[j, c] * w
+            else:
+                for e in range(lo[q], hi[q]):
+                    s = src[e]
+                    j = slope[e]
+                    for c in range(K):
+                        out[k, c] += phi[s, c] * P[j, c]
 
 
 @nb.njit(parallel=True, cache=True)
@@ -764,42 +861,50 @@ def _mfpt_block(pat: "_Pattern", probs, rtol: float, phi_tol: float, max_sweeps:
     n = pat.n
     m = len(probs)
     results: list = [None] * m
-    pfs = [pat.p_fail(p) for p in probs]
+    PFall = pat.p_fail_block(np.stack(probs, axis=1)) if m else np.empty((n, 0))
+    pfs = [PFall[:, k] for k in range(m)]                     # views; copied where a kernel needs one
     todo = []
     for k in range(m):
         reach = pat.reach(probs[k], pfs[k])
         if reach.all():
             todo.append(k)
         else:
-            results[k] = _power_iteration(pat.sweeper(probs[k], pfs[k]), pfs[k], n, None, reach, rtol, phi_tol,
+            pf = np.ascontiguousarray(pfs[k])
+            results[k] = _power_iteration(pat.sweeper(probs[k], pf), pf, n, None, reach, rtol, phi_tol,
                                           max_sweeps)
     nchunk = max(1, min(256, n))
     for g0 in range(0, len(todo), MFPT_BLOCK):
         cols = np.array(todo[g0:g0 + MFPT_BLOCK], dtype=np.int64)     # column -> distribution
         K = cols.size
-        phi = np.full((n, K), 1.0 / n)
-        y = np.empty_like(phi)
-        PF = np.ascontiguousarray(np.stack([pfs[k] for k in cols], axis=1))
+        # three flat buffers hold phi, y and the target of a compaction, so that dropping stopped
+        # columns allocates nothing (no page faults on fresh memory) and copies once
+        bufs = [np.empty(n * K) for _ in range(3)]
+        ip, iy, isp = 0, 1, 2                                          # buffers of phi, y, spare
+        phi = bufs[ip].reshape(n, K)
+        phi.fill(1.0 / n)
+        y = bufs[iy].reshape(n, K)
+        PF = np.ascontiguousarray(PFall[:, cols])
         Pc = np.ascontiguousarray(np.stack([probs[k] for k in cols], axis=1))
         part = np.empty((nchunk, 3, K))
         eps_prev = (phi * PF).sum(axis=0)
         dphi_prev = np.full(K, math.nan)
         rate = np.full(K, math.nan)
+        active = np.ones(K, dtype=bool)     # stopped columns stay in the arrays until compacted
         it = 0
-        while cols.size:
+        while active.any():
             it += 1
-            _left_product_block(pat.indptr, pat.src, pat.slope, pat.wt, pat.stochastic, phi, Pc, y)
+            blocks = pat.source_blocks(_source_block_rows(n, cols.size))
+            _left_product_block(*blocks, pat.src, pat.slope, pat.wt, pat.stochastic, phi, Pc, y)
             s, eps, dphi = _normalise_stats_block(y, phi, PF, part)
-            done = np.zeros(cols.size, dtype=bool)
-            for c in range(cols.size):
+            for c in np.flatnonzero(active):
                 k = int(cols[c])
                 if s[c] == 0.0:
                     results[k] = MFPTResult(1.0, 1.0, 0.0, phi[:, c].copy(), it, True, 0.0, 0.0, "nilpotent")
-                    done[c] = True
+                    active[c] = False
                     continue
                 if dphi[c] == 0.0:
                     results[k] = _qsd_result(y[:, c].copy(), float(eps[c]), it, True, 0.0, 0.0, "converged")
-                    done[c] = True
+                    active[c] = False
                     continue
                 if it >= 2 and dphi_prev[c] > 0:
                     rate[c] = min(max(dphi[c] / dphi_prev[c], 0.0), 0.99)
@@ -808,25 +913,36 @@ def _mfpt_block(pat: "_Pattern", probs, rtol: float, phi_tol: float, max_sweeps:
                     deps = abs(e - ep) / e if e > 0 else (0.0 if ep == 0 else math.inf)
                     if deps <= rtol * (1.0 - rate[c]) and dphi[c] <= phi_tol * (1.0 - rate[c]):
                         results[k] = _qsd_result(y[:, c].copy(), e, it, True, 0.0, float(rate[c]), "converged")
-                        done[c] = True
+                        active[c] = False
                         continue
                 if it >= max_sweeps:
-                    res = _power_iteration(pat.sweeper(probs[k], pfs[k]), pfs[k], n, y[:, c], None, rtol,
+                    pf = np.ascontiguousarray(pfs[k])
+                    res = _power_iteration(pat.sweeper(probs[k], pf), pf, n, y[:, c], None, rtol,
                                            phi_tol, max_sweeps)
                     res.sweeps += it
                     results[k] = res
-                    done[c] = True
+                    active[c] = False
             eps_prev, dphi_prev = eps, dphi
             phi, y = y, phi
-            if done.any():
-                live = ~done
+            ip, iy = iy, ip
+            # Drop the stopped columns once they are MFPT_COMPACT_FRACTION of the block: until then they ride
+            # along, which costs less than copying the block every time one column stops.
+            # Columns are independent, so this changes no live column.
+            n_stopped = cols.size - int(active.sum())
+            if active.any() and n_stopped and n_stopped >= MFPT_COMPACT_FRACTION * cols.size:
+                live = active
+                kl = int(live.sum())
+                new_phi = bufs[isp][:n * kl].reshape(n, kl)
+                np.take(phi, np.flatnonzero(live), axis=1, out=new_phi)
+                ip, iy, isp = isp, ip, iy
+                phi = new_phi
+                y = bufs[iy][:n * kl].reshape(n, kl)
                 cols = cols[live]
-                phi = np.ascontiguousarray(phi[:, live])
-                y = np.empty_like(phi)
                 PF = np.ascontiguousarray(PF[:, live])
                 Pc = np.ascontiguousarray(Pc[:, live])
-                part = np.empty((nchunk, 3, cols.size))
+                part = np.empty((nchunk, 3, kl))
                 eps_prev, dphi_prev, rate = eps_prev[live], dphi_prev[live], rate[live]
+                active = np.ones(kl, dtype=bool)
     return results
 
 
