@@ -7,6 +7,8 @@ every (mesh, map) pair is judged against them; only the chain prediction is reco
 
     .venv/bin/python scripts/map_scan.py --meshes meshes/default_d1.0 meshes/default_d0.7 \
         --maps paper knn:4 kernel:0.25 cell:4 --walks docs/mesh_fidelity_walks.json
+
+``cellfail:K`` (this script only) is derived from the cached ``cell:K`` map: :func:`cell_failure_map`.
 """
 
 from __future__ import annotations
@@ -19,6 +21,27 @@ from pathlib import Path
 import numpy as np
 
 CASES = (("1", 0.0, 2.0), ("2", 0.0, 1.5), ("random", -1.0, 2.0))
+
+
+def cell_failure_map(cell):
+    """``cellfail:K``, derived from a ``cell:K`` map: each entry's failure probability is the share
+    of the K cell members that fell (as ``cell:K``), and the rest goes to the centre's own snapped
+    successor (as ``paper``); only where the centre itself falls do the surviving members'
+    successors carry the mass. Cell-aware failures without the successors' spread."""
+    from metastable.analysis.transitions import TransitionMap
+
+    n = cell.succ.shape[0]
+    fail = cell.succ == n
+    pf = (fail * cell.weight).sum(axis=3)
+    centre_ok = ~fail[..., 0]
+    succ = np.concatenate([np.full(pf.shape + (1,), n, np.int32),
+                           np.where(centre_ok, cell.succ[..., 0], n)[..., None], cell.succ], axis=3)
+    weight = np.zeros(succ.shape)
+    weight[..., 0] = pf
+    weight[..., 1] = np.where(centre_ok, 1.0 - pf, 0.0)
+    weight[~centre_ok, 2:] = cell.weight[~centre_ok]
+    weight[~centre_ok, 0] = 0.0
+    return TransitionMap(succ, weight, "cellfail:" + cell.method.split(":")[1])
 
 
 def main(argv=None) -> int:
@@ -39,12 +62,27 @@ def main(argv=None) -> int:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--walks", required=True, help="JSON cache of the full-model walks")
     ap.add_argument("--out", help="JSON results")
+    ap.add_argument("--cases", nargs="+", metavar="POLICY:MEAN:SIGMA",
+                    help="fixed-policy cases (1, 2 or random; degrees), default: "
+                         + " ".join(f"{p}:{m:g}:{s:g}" for p, m, s in CASES)
+                         + "; the whole suite's five: 1:0:2 1:-1:2 2:1:2 2:0:1.5 random:-1:2")
     a = ap.parse_args(argv)
+    cases = CASES
+    if a.cases:
+        cases = []
+        for c in a.cases:
+            try:
+                pol, mean, sigma = c.split(":")
+                if pol not in ("1", "2", "random"):
+                    raise ValueError
+                cases.append((pol, float(mean), float(sigma)))
+            except ValueError:
+                ap.error(f"--cases: expected POLICY:MEAN:SIGMA with POLICY 1, 2 or random, got {c!r}")
     cfg = DEFAULT_CONFIG
     x0 = gait_initial_state(1, 0.0, cfg)
     wpath = Path(a.walks)
     walks = json.loads(wpath.read_text()) if wpath.exists() else {}
-    for pol, mean, sigma in CASES:
+    for pol, mean, sigma in cases:
         key = f"{pol}|{mean:g}|{sigma:g}|{a.walkers}|{a.max_steps}|{a.seed}"
         if key not in walks:
             fixed = 1 if pol == "random" else int(pol)      # random: the table's choice is ignored
@@ -59,8 +97,11 @@ def main(argv=None) -> int:
         mesh = load_mesh(mpath, expected_model_hash=cfg.model_hash())
         i0, _ = nearest_mesh_state(mesh.states, mesh.weights_r, x0)
         for method in a.maps:
-            tmap = _transition_map(mesh, mpath, method, cfg, True)
-            for pol, mean, sigma in CASES:
+            if method.startswith("cellfail:"):
+                tmap = cell_failure_map(_transition_map(mesh, mpath, "cell:" + method.split(":")[1], cfg, True))
+            else:
+                tmap = _transition_map(mesh, mpath, method, cfg, True)
+            for pol, mean, sigma in cases:
                 sim = walks[f"{pol}|{mean:g}|{sigma:g}|{a.walkers}|{a.max_steps}|{a.seed}"]
                 n = mesh.n_states
                 choice = np.full((n, 81), 0.5) if pol == "random" else np.full((n, 81), int(pol), np.int8)

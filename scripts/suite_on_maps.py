@@ -12,7 +12,8 @@ per map (docs/mesh_fidelity.md, "The whole suite on every map").
 
 ``mean:K`` is the mean-preserving map of the study: each raw successor spread over its K nearest
 mesh states with simplex weights whose weighted mean reproduces it (least squares in the weighted
-space of eq. 15, by projected gradient).
+space of eq. 15, by projected gradient). ``cellfail:K``: cell-aware failures with the centre's
+successor (``scripts/map_scan.py``, ``cell_failure_map``).
 """
 
 from __future__ import annotations
@@ -114,6 +115,9 @@ def main(argv=None) -> int:
     for spec in a.maps:
         if spec.startswith("mean:"):
             tmap = mean_preserving_map(mesh, _raw_successors(mesh, a.mesh, cfg, True), int(spec.split(":")[1]))
+        elif spec.startswith("cellfail:"):
+            from map_scan import cell_failure_map     # scripts/map_scan.py, beside this script
+            tmap = cell_failure_map(_transition_map(mesh, a.mesh, "cell:" + spec.split(":")[1], cfg, True))
         else:
             tmap = _transition_map(mesh, a.mesh, spec, cfg, True)
         cells, ok = [], 0
