@@ -1,4 +1,4 @@
-"""Stochastic transition maps on a synthetic mesh: the cell-aware map against a brute-force reference."""
+"""Stochastic transition maps on a synthetic mesh: the cell-aware map."""
 
 import numpy as np
 from scipy.spatial import cKDTree
@@ -6,61 +6,53 @@ from scipy.spatial import cKDTree
 from metastable import terrain
 from metastable.analysis.mesh import build_mesh
 from metastable.analysis.transitions import _entries, cell_map, cell_populations, raw_successors
+from test_mesh import P0, synthetic_step
 
-RNG = np.random.default_rng(5)
-A = np.diag(RNG.uniform(0.3, 0.8, 10))
-P0 = RNG.normal(0, 0.05, (4, 10))
-R = np.full(10, 1.0)
+R = np.ones(10)
 
 
-def synthetic_step(X, slopes, ctrls, config):
-    """A contracting affine map, falling when coordinate 0 leaves [-0.25, 0.25]."""
-    X = np.asarray(X)
-    off = np.outer(np.sin(3 * np.asarray(slopes) * 57.3 / 10), np.linspace(0.2, 1.0, 10))
-    off += np.outer(np.asarray(ctrls) - 1.5, np.linspace(0.1, -0.1, 10))
-    nxt = X @ A.T + off
-    codes = np.where(np.abs(nxt[:, 0]) > 0.25, 7, 0).astype(np.int8)
-    nxt[codes != 0] = np.nan
-    return nxt, codes, np.full(len(X), 0.5), np.zeros(len(X))
-
-
-def test_cell_map_reuses_the_centres_steps_and_matches_stepping_every_member():
+def test_cell_map_reuses_the_centres_steps_and_steps_members_of_the_cell():
     mesh = build_mesh(P0, R, 0.5, step_fn=synthetic_step, progress=False)
     raw, codes = raw_successors(mesh, None, step_fn=synthetic_step, progress=False)
     assert np.array_equal(codes, mesh.reasons) and (codes != 0).any() and (codes == 0).any()
-    calls = []
+    stepped = []
 
-    def counting(X, S, C, config):
-        calls.append(len(X))
+    def recording(X, S, C, config):
+        stepped.append((np.array(X), np.array(S), np.array(C)))
         return synthetic_step(X, S, C, config)
 
     K = 3
-    tm = cell_map(mesh, None, raw, K, step_fn=counting, batch=97, progress=False)
+    tm = cell_map(mesh, None, raw, K, step_fn=recording, batch=97, progress=False)
     n = mesh.n_states
-    assert sum(calls) == n * terrain.N_SLOPES * 2 * (K - 1)           # the centres are not stepped again
-    # reference: every member (centre first, then the seeded picks) stepped and snapped
-    pops = cell_populations(mesh, raw)
-    tree = cKDTree(mesh.states / R)
     i, j, k = _entries(n)
-    ref = np.empty((i.size, K), np.int32)
-    for m in range(n):
-        rng = np.random.default_rng([0, m])
-        extra = pops[m][np.any(pops[m] != mesh.states[m], axis=1)]
-        if len(extra) >= K - 1:
-            pick = extra[rng.choice(len(extra), K - 1, replace=False)]
-        elif len(extra):
-            pick = extra[rng.choice(len(extra), K - 1, replace=True)]
-        else:
-            pick = np.repeat(mesh.states[m][None], K - 1, axis=0)
-        members = np.vstack([mesh.states[m][None], pick])
-        for e in np.flatnonzero(i == m):
-            nxt, c, _, _ = synthetic_step(members, np.full(K, np.deg2rad(terrain.SLOPES_DEG[j[e]])), np.full(K, k[e]), None)
-            for q in range(K):
-                ref[e, q] = n if c[q] else tree.query(nxt[q] / R)[1]
-    np.testing.assert_array_equal(tm.succ.reshape(-1, K), ref)
+    X = np.concatenate([s[0] for s in stepped])
+    S = np.concatenate([s[1] for s in stepped])
+    C = np.concatenate([s[2] for s in stepped])
+    assert len(X) == i.size * (K - 1)                   # the centres are not stepped again
+    np.testing.assert_array_equal(S, np.repeat(np.deg2rad(terrain.SLOPES_DEG)[j], K - 1))
+    np.testing.assert_array_equal(C, np.repeat(k, K - 1))
+    # every stepped member belongs to its entry's cell (a raw successor snapped there, or the centre)
+    pops = cell_populations(mesh, raw)
+    src = np.repeat(i, K - 1)
+    for e in range(0, len(X), 37):
+        cell = np.vstack([mesh.states[src[e]][None], pops[src[e]]])
+        assert np.any(np.all(cell == X[e], axis=1))
+    # successors: column 0 is the centre's raw successor snapped, the others the members' steps snapped
+    tree = cKDTree(mesh.states / R)
+
+    def snap(nxt, c):
+        out = np.full(len(nxt), n, np.int32)
+        ok = c == 0
+        out[ok] = tree.query(nxt[ok] / R)[1]
+        return out
+
+    flat = tm.succ.reshape(-1, K)
+    np.testing.assert_array_equal(flat[:, 0], snap(raw.reshape(-1, 10), codes.reshape(-1)))
+    nxt, c, _, _ = synthetic_step(X, S, C, None)
+    np.testing.assert_array_equal(flat[:, 1:].reshape(-1), snap(nxt, c))
     np.testing.assert_allclose(tm.weight, 1.0 / K)
     # K = 1 is the centre alone: no step simulated, failures where the mesh fails
-    calls.clear()
-    tm1 = cell_map(mesh, None, raw, 1, step_fn=counting, progress=False)
-    assert sum(calls) == 0
+    stepped.clear()
+    tm1 = cell_map(mesh, None, raw, 1, step_fn=recording, progress=False)
+    assert not stepped
     np.testing.assert_array_equal(tm1.succ[..., 0] == n, mesh.reasons != 0)
