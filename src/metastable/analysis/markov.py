@@ -310,22 +310,9 @@ def _normalise_stats(y, phi, pf, damping):
 
 
 @nb.njit(parallel=True, cache=True)
-def _fail_probs(fptr, fslope, fwt, weighted, p, out):
-    n = fptr.size - 1
-    for i in nb.prange(n):
-        acc = 0.0
-        for e in range(fptr[i], fptr[i + 1]):
-            if weighted:
-                acc += p[fslope[e]] * fwt[e]
-            else:
-                acc += p[fslope[e]]
-        out[i] = acc
-
-
-@nb.njit(parallel=True, cache=True)
 def _fail_probs_block(fptr, fslope, fwt, weighted, P, out):
-    """out[:, c] = :func:`_fail_probs` for the slope distribution P[:, c] (P (81, M), out (N, M)),
-    summed in the same order (bit for bit the same)."""
+    """out[i, c] = Pr(fail from i) under the slope distribution P[:, c] (P (81, M), out (N, M)):
+    the failing transitions of i summed in their stored order, for every column."""
     n = fptr.size - 1
     M = P.shape[1]
     for i in nb.prange(n):
@@ -399,12 +386,11 @@ class _Pattern:
         return sweep
 
     def p_fail(self, p: np.ndarray) -> np.ndarray:
-        out = np.empty(self.n)
-        _fail_probs(self.fptr, self.fslope, self.fwt, self.stochastic, p, out)
-        return out
+        """Pr(fail in one step) of every state under the slope distribution p (81,); (N,)."""
+        return self.p_fail_block(np.asarray(p, dtype=np.float64)[:, None])[:, 0]
 
     def p_fail_block(self, P: np.ndarray) -> np.ndarray:
-        """``p_fail`` of every column of P (81, M) in one pass; (N, M), columns bit for bit ``p_fail``."""
+        """``p_fail`` of every column of P (81, M) in one pass; (N, M)."""
         out = np.empty((self.n, P.shape[1]))
         _fail_probs_block(self.fptr, self.fslope, self.fwt, self.stochastic, np.ascontiguousarray(P), out)
         return out
