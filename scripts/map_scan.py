@@ -44,12 +44,21 @@ def cell_failure_map(cell):
     return TransitionMap(succ, weight, "cellfail:" + cell.method.split(":")[1])
 
 
+def study_map(mesh, mesh_path, spec: str, cfg):
+    """The transition map ``spec`` of a mesh: ``cellfail:K`` derived here, every other map from the
+    CLI's cache beside the mesh file."""
+    from metastable.cli.pipeline import _transition_map
+
+    if spec.startswith("cellfail:"):
+        return cell_failure_map(_transition_map(mesh, mesh_path, "cell:" + spec.split(":")[1], cfg, True))
+    return _transition_map(mesh, mesh_path, spec, cfg, True)
+
+
 def main(argv=None) -> int:
     from metastable.io.jsonio import jsonable
     from metastable.config import DEFAULT_CONFIG
     from metastable.analysis.mesh import load_mesh
     from metastable.online import gait_initial_state
-    from metastable.cli.pipeline import _transition_map
     from metastable.io.policy_table import PolicyTable
     from metastable import terrain
     from metastable.analysis.validation import censored_mean, chain_prediction, closed_loop_walks, nearest_mesh_state, verdict
@@ -97,10 +106,7 @@ def main(argv=None) -> int:
         mesh = load_mesh(mpath, expected_model_hash=cfg.model_hash())
         i0, _ = nearest_mesh_state(mesh.states, mesh.weights_r, x0)
         for method in a.maps:
-            if method.startswith("cellfail:"):
-                tmap = cell_failure_map(_transition_map(mesh, mpath, "cell:" + method.split(":")[1], cfg, True))
-            else:
-                tmap = _transition_map(mesh, mpath, method, cfg, True)
+            tmap = study_map(mesh, mpath, method, cfg)
             for pol, mean, sigma in cases:
                 sim = walks[f"{pol}|{mean:g}|{sigma:g}|{a.walkers}|{a.max_steps}|{a.seed}"]
                 n = mesh.n_states

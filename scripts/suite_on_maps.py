@@ -84,7 +84,7 @@ def main(argv=None) -> int:
     from metastable import terrain
     from metastable.analysis.mesh import load_mesh
     from metastable.analysis.validation import verdict
-    from metastable.cli.pipeline import _raw_successors, _transition_map
+    from metastable.cli.pipeline import _raw_successors
     from metastable.config import DEFAULT_CONFIG
     from metastable.io.policy_table import load_policy_table
     from metastable.analysis.transitions import passage_time_from
@@ -115,11 +115,9 @@ def main(argv=None) -> int:
     for spec in a.maps:
         if spec.startswith("mean:"):
             tmap = mean_preserving_map(mesh, _raw_successors(mesh, a.mesh, cfg, True), int(spec.split(":")[1]))
-        elif spec.startswith("cellfail:"):
-            from map_scan import cell_failure_map     # scripts/map_scan.py, beside this script
-            tmap = cell_failure_map(_transition_map(mesh, a.mesh, "cell:" + spec.split(":")[1], cfg, True))
         else:
-            tmap = _transition_map(mesh, a.mesh, spec, cfg, True)
+            from map_scan import study_map            # scripts/map_scan.py, beside this script
+            tmap = study_map(mesh, a.mesh, spec, cfg)
         cells, ok = [], 0
         for r in rows:
             probs = terrain.slope_probabilities(r["mean_deg"], r["sigma_deg"])
