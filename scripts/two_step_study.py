@@ -8,6 +8,8 @@ a JSON-lines file, so an interrupted study resumes.
 
     .venv/bin/python scripts/two_step_study.py --mesh meshes/default/mesh.npz --transitions kernel:0.5 \
         --means -2 -1 0 1 2 --sigma-deg 1 --out docs/two_step_gain.jsonl
+    .venv/bin/python scripts/two_step_study.py --mesh meshes/default/mesh.npz --transitions kernel:0.5 \
+        --means 0 --sigma-deg 3 --walkers 1600 --seed 5 --out docs/two_step_gain.jsonl
 """
 
 from __future__ import annotations
@@ -17,6 +19,34 @@ import json
 import sys
 import time
 from pathlib import Path
+
+
+def full_model_gain(mesh, one, two, mean_deg, sigma_deg, walkers, max_steps, seed, cfg, boot: int = 4000) -> dict:
+    """Walk both tables on the full model with the same seed; the two-step gain in steps per fall."""
+    import numpy as np
+
+    from metastable.analysis.validation import censored_mean, closed_loop_walks
+    from metastable.io.policy_table import PolicyTable
+    from metastable.online import gait_initial_state
+
+    x0 = gait_initial_state(1, 0.0, cfg)
+    res, runs = {}, {}
+    for name, choice in (("one_step", one), ("two_step", two)):
+        table = PolicyTable(mesh.states, mesh.weights_r, choice, {"d_max": mesh.d_max})
+        t0 = time.perf_counter()
+        w = closed_loop_walks(table, mean_deg, sigma_deg, walkers, max_steps, seed, x0, cfg)
+        sim = censored_mean(w.steps, w.censored)
+        sim["walk_s"] = time.perf_counter() - t0
+        res[f"{name}_simulated"] = sim
+        runs[name] = (w.steps.astype(float), (~w.censored).astype(float))
+    (s1, f1), (s2, f2) = runs["one_step"], runs["two_step"]
+    gain = (s2.sum() / max(f2.sum(), 1)) / (s1.sum() / max(f1.sum(), 1))
+    rng = np.random.default_rng(seed)
+    idx = rng.integers(0, walkers, size=(boot, walkers))
+    g = (s2[idx].sum(1) / np.maximum(f2[idx].sum(1), 1)) / (s1[idx].sum(1) / np.maximum(f1[idx].sum(1), 1))
+    res.update(walkers=walkers, max_steps=max_steps, seed=seed, full_model_gain=float(gain),
+               full_model_gain_ci=[float(np.quantile(g, 0.025)), float(np.quantile(g, 0.975))])
+    return res
 
 
 def main(argv=None) -> int:
@@ -36,6 +66,9 @@ def main(argv=None) -> int:
     ap.add_argument("--means", nargs="+", type=float, default=[-2.0, -1.0, 0.0, 1.0, 2.0])
     ap.add_argument("--sigma-deg", type=float, default=1.0)
     ap.add_argument("--out", required=True, help="JSON-lines results (resumed)")
+    ap.add_argument("--walkers", type=int, default=0, help="full-model walks of each policy (0: the chain only)")
+    ap.add_argument("--max-steps", type=int, default=2000, help="cap of each walk [steps]")
+    ap.add_argument("--seed", type=int, default=0, help="seed of the walks (the same for both policies)")
     a = ap.parse_args(argv)
     cfg = DEFAULT_CONFIG
     mesh = load_mesh(a.mesh, expected_model_hash=cfg.model_hash())
@@ -47,6 +80,8 @@ def main(argv=None) -> int:
         done = {json.loads(line)["key"] for line in out.read_text().splitlines() if line.strip()}
     for mean in a.means:
         key = f"{Path(a.mesh).parent.name}|{a.transitions}|{mean:g}|{a.sigma_deg:g}"
+        if a.walkers > 0:
+            key += f"|walk:{a.walkers}:{a.max_steps}:{a.seed}"
         if key in done:
             continue
         probs = terrain.slope_probabilities(mean, a.sigma_deg)
@@ -64,9 +99,16 @@ def main(argv=None) -> int:
                "mean_deg": mean, "sigma_deg": a.sigma_deg, "one_step_mfpt": psi_one, "two_step_mfpt": psi_two,
                "gain": psi_two / psi_one, "one_step_vi_s": t_one, "two_step_vi_s": t_two,
                "two_step_mfpt_s": t_mfpt, "two_step_table_mb": two.nbytes / 1e6}
+        if a.walkers > 0:
+            row.update(full_model_gain(mesh, one, two, mean, a.sigma_deg, a.walkers, a.max_steps, a.seed, cfg))
         append_jsonl(out, row)
         print(f"mean {mean:g}: one-step {psi_one:.5g}, two-step {psi_two:.5g} (x{psi_two / psi_one:.3f}); "
               f"VI {t_one:.1f} s / {t_two:.1f} s, two-step MFPT {t_mfpt:.1f} s", file=sys.stderr, flush=True)
+        if a.walkers > 0:
+            lo, hi = row["full_model_gain_ci"]
+            print(f"  full model ({a.walkers} walkers each, seed {a.seed}): one-step "
+                  f"{row['one_step_simulated']['rate_mfpt']:.5g}, two-step {row['two_step_simulated']['rate_mfpt']:.5g} "
+                  f"steps per fall (x{row['full_model_gain']:.3f} [{lo:.3f}, {hi:.3f}])", file=sys.stderr, flush=True)
     return 0
 
 
