@@ -10,8 +10,8 @@ from metastable import terrain
 from metastable.io.jsonio import jsonable
 from metastable.analysis.mesh import Mesh, save_mesh
 from metastable.analysis.transitions import TransitionMap
-from metastable.analysis.validation import (censored_mean, closed_loop_walks, poisson_interval, poisson_p_value,
-                                   validate_policy, verdict)
+from metastable.analysis.validation import (SUITE, censored_mean, closed_loop_walks, poisson_interval, poisson_p_value,
+                                   validate_policy, validation_suite, verdict)
 
 X0 = np.array([2.8265, 3.6657, -0.0071, -0.3684, -0.0705, -2.291, -0.7284, 0.0705, 0.0376, 0.38])
 FAIL_FROM = 46   # slopes S[46:] (>= +1.5 deg) make the synthetic walker fall
@@ -234,3 +234,44 @@ def test_slopes_drawn_a_block_ahead_are_the_slopes_of_each_block():
     cdf = np.cumsum(probs)
     cdf[-1] = 1.0
     assert np.array_equal(first[0], np.minimum(np.searchsorted(cdf, g.random(_Streams.BLOCK), side="right"), 80))
+
+
+def test_the_suite_predicts_every_case_exactly_on_a_synthetic_map():
+    """Issue D's suite: each fixed, random and table case gets its closed-form chain MFPT and is walked
+    with its own walker count (the design point with design_walkers)."""
+    T = np.zeros((1, 81, 2), np.int32)
+    T[0, FAIL_FROM:, 1] = 1
+    T[0, :81 - FAIL_FROM, 0] = 1
+    mesh = Mesh(X0[None].copy(), np.ones(10), 1.0, T, (T == 1).astype(np.int8), np.zeros((1, 81, 2), np.float32), {})
+    tmap = TransitionMap.from_deterministic(mesh.T_d)
+    table = np.where(np.arange(81) < 40, 2, 1).astype(np.int8)[None]   # 2 downhill, 1 uphill: never falls
+    rows = validation_suite(mesh, tmap, table, None, walkers=60, max_steps=300, design_walkers=90, seed=2,
+                            start_state=X0, table_name="tbl", step_fn=_fail_by_controller)
+    assert [(r["mean_deg"], r["sigma_deg"]) for r in rows] == [(m, s) for _, m, s in SUITE]
+    for (pol, mean, sigma), r in zip(SUITE, rows):
+        probs = terrain.slope_probabilities(mean, sigma)
+        p1, p2 = probs[:81 - FAIL_FROM].sum(), probs[FAIL_FROM:].sum()
+        if pol == "table":
+            assert r["policy"] == "tbl" and math.isinf(r["predicted_mfpt"])
+            assert r["simulated"]["falls"] == 0 and r["verdict"] == "consistent"
+        else:
+            p = {"1": p1, "2": p2, "random": 0.5 * (p1 + p2)}[pol]
+            assert r["predicted_mfpt"] == pytest.approx(1.0 / p, rel=1e-9), (pol, mean, sigma)
+        walkers = 90 if (pol, mean, sigma) == ("table", 0.0, 1.0) else 60
+        assert r["walkers"] == walkers and r["simulated"]["runs"] == walkers
+
+
+def test_cli_suite_records_its_mesh_and_table(tiny_mesh, tmp_path, capsys):
+    from metastable.io.policy_table import save_policy_table
+
+    t = save_policy_table(tmp_path / "t.npz", X0[None], np.ones(10), np.ones((1, 81), np.int8),
+                          {"mean_deg": 0.0, "sigma_deg": 1.0, "d_max": 1.0, "mesh_file": str(tiny_mesh)})
+    out = tmp_path / "suite.json"
+    rc, stdout, err = _run(["validate", str(t), "--suite", str(out), "--walkers", "2", "--max-steps", "2",
+                            "--no-progress"], capsys)
+    assert rc == 0, err
+    d = json.loads(out.read_text())
+    assert d["suite"]["mesh"] == str(tiny_mesh) and d["suite"]["table"] == str(t)
+    assert len(d["rows"]) == len(SUITE) and stdout.count("\n| ") == len(SUITE)
+    # a table without a policy_kind is named by its file
+    assert [r["policy"] for r in d["rows"] if r["mean_deg"] == 0.0 and r["sigma_deg"] == 1.0] == [str(t)]

@@ -149,7 +149,7 @@ def _policy_from_spec(spec: str, mesh, mean_deg: float, sigma_deg: float):
             raise cli.CliError(f"policy table {p} is not usable ({type(exc).__name__}: {exc})") from None
         if t.mesh_states.shape != mesh.states.shape or not np.array_equal(t.mesh_states, mesh.states):
             raise cli.CliError(f"policy table {p} was made for another mesh")
-        return t.choice, t.metadata.get("policy_kind", str(p))
+        return t.choice, t.metadata.get("policy_kind") or str(p)
     raise cli.CliError(f"unknown policy {spec!r}; use 1, 2, random, simple:G, avoid:G, simple_mu, avoid_mu, "
                        "optimal, suggested, mfpt-optimal or a policy-table .npz")
 
@@ -493,7 +493,7 @@ def cmd_validate(a) -> int:
     if table is not None:
         if table.mesh_states.shape != mesh.states.shape or not np.array_equal(table.mesh_states, mesh.states):
             raise cli.CliError(f"policy table {a.table} was made for another mesh than {mesh_path}")
-        choice, desc = table.choice, str(table.metadata.get("policy_kind", a.table))
+        choice, desc = table.choice, str(table.metadata.get("policy_kind") or a.table)
     else:
         if not a.policy:
             raise cli.CliError("give a policy table file or --policy 1|2|random|simple:G|optimal|suggested")
@@ -503,7 +503,7 @@ def cmd_validate(a) -> int:
         start = cli.parse_state(a.start_state)
     with cli.engine_from_cli(a) as engine:
         if a.suite:
-            return _run_suite(a, mesh, tmap, choice, desc, cfg, start, engine)
+            return _run_suite(a, mesh, mesh_path, tmap, choice, desc, cfg, start, engine)
         try:
             res = validate_policy(mesh, tmap, choice, cfg, mean_deg=mean, sigma_deg=sigma, walkers=a.walkers,
                                   max_steps=a.max_steps, seed=a.seed, start_state=start,
@@ -530,7 +530,7 @@ def cmd_validate(a) -> int:
     return 0
 
 
-def _run_suite(a, mesh, tmap, choice, desc, cfg, start, engine=None) -> int:
+def _run_suite(a, mesh, mesh_path, tmap, choice, desc, cfg, start, engine=None) -> int:
     from metastable.analysis.validation import suite_markdown, validation_suite
     if choice.dtype.kind == "f":
         raise cli.CliError("--suite needs a deterministic policy (a table or 1, 2, simple:G, optimal, suggested)")
@@ -540,7 +540,7 @@ def _run_suite(a, mesh, tmap, choice, desc, cfg, start, engine=None) -> int:
                                 progress=not a.no_progress, log=sys.stderr, step_fn=engine)
     except ValueError as exc:
         raise cli.CliError(str(exc)) from None
-    meta = {"mesh": str(a.mesh or ""), "n_states": mesh.n_states, "d_max": mesh.d_max, "transitions": tmap.method,
+    meta = {"mesh": str(mesh_path), "table": str(a.table or ""), "n_states": mesh.n_states, "d_max": mesh.d_max, "transitions": tmap.method,
             "policy": desc, "walkers": a.walkers, "max_steps": a.max_steps, "seed": a.seed}
     Path(a.suite).write_text(json.dumps(cli.jsonable({"suite": meta, "rows": rows}), indent=1) + "\n")
     print(suite_markdown(rows))
