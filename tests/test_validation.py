@@ -275,3 +275,13 @@ def test_cli_suite_records_its_mesh_and_table(tiny_mesh, tmp_path, capsys):
     assert len(d["rows"]) == len(SUITE) and stdout.count("\n| ") == len(SUITE)
     # a table without a policy_kind is named by its file
     assert [r["policy"] for r in d["rows"] if r["mean_deg"] == 0.0 and r["sigma_deg"] == 1.0] == [str(t)]
+
+
+def test_cli_names_a_missing_table_mesh_and_how_to_rebuild_it(tmp_path, capsys):
+    from metastable.io.policy_table import save_policy_table
+
+    gone = tmp_path / "meshes" / "big" / "mesh.npz"
+    t = save_policy_table(tmp_path / "t.npz", X0[None], np.ones(10), np.ones((1, 81), np.int8),
+                          {"mean_deg": 0.0, "sigma_deg": 1.0, "d_max": 1.0, "mesh_file": str(gone)})
+    rc, _, err = _run(["validate", str(t), "--walkers", "2", "--max-steps", "2"], capsys)
+    assert rc == 2 and str(gone) in err and "is not on this machine" in err and "policies/README.md" in err

@@ -481,6 +481,10 @@ def cmd_validate(a) -> int:
     mesh_path = a.mesh or meta.get("mesh_file")
     if not mesh_path:
         raise cli.CliError("--mesh is needed (the chain's prediction comes from the mesh's transition map)")
+    if not a.mesh and not Path(mesh_path).exists():
+        raise cli.CliError(f"the mesh of policy table {a.table}, {mesh_path}, is not on this machine (meshes "
+                           "larger than ~25 MB are not in git): rebuild it with the command in policies/README.md "
+                           "or docs/mesh_fidelity.md, or name it with --mesh")
     mesh = _load_mesh(mesh_path, cfg)
     mean = a.mean_deg if a.mean_deg is not None else float(meta.get("mean_deg", 0.0))
     sigma = a.sigma_deg if a.sigma_deg is not None else float(meta.get("sigma_deg", 1.0))
