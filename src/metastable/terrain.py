@@ -15,6 +15,8 @@ import math
 
 import numpy as np
 
+from metastable import _numerics
+
 SLOPES_DEG = np.round(-10.0 + np.arange(81) / 4.0, 10)
 """Slope set S in degrees (eq. 16)."""
 MEANS_DEG = np.round(-8.0 + np.arange(65) / 4.0, 10)
@@ -58,7 +60,7 @@ def slope_probabilities(mean_deg: float, sigma_deg: float, method: str = "pdf") 
         raise ValueError(f"sigma_deg must be > 0, got {sigma_deg}")
     if method == "pdf":
         z = (SLOPES_DEG - mean_deg) / sigma_deg
-        w = np.exp(-0.5 * z * z)
+        w = _numerics.exp(-0.5 * z * z)   # the C library's exp: the same bits on every CPU
     elif method == "cdf":
         from scipy.special import ndtr
 

@@ -45,7 +45,7 @@ import numba as nb
 import numpy as np
 import scipy.sparse as sp
 
-from metastable import terrain
+from metastable import _numerics, terrain
 from metastable.analysis.markov import TransientChain, validate_choice, validate_slope_probs, validate_transition_map
 
 N_SLOPES = terrain.N_SLOPES
@@ -261,7 +261,7 @@ def kernel_map(mesh, raw_next, h: float) -> TransitionMap:
     to the cell size (H -> 0 is the paper's snap; neighbours beyond a few H d_max get no weight)."""
     k = min(KERNEL_NEIGHBOURS, mesh.n_states)
     # relative to the nearest neighbour's distance, so the weights never all underflow
-    return _spread_map(mesh, raw_next, k, lambda d2: np.exp(-(d2 - d2[:, :1]) / (h * mesh.d_max)), f"kernel:{h:g}")
+    return _spread_map(mesh, raw_next, k, lambda d2: _numerics.exp(-(d2 - d2[:, :1]) / (h * mesh.d_max)), f"kernel:{h:g}")
 
 
 def cell_populations(mesh, raw_next) -> list:
