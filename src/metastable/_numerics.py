@@ -18,7 +18,8 @@ _SHORT = 4096
 
 
 def exp(x) -> np.ndarray:
-    """e**x elementwise, float64, bit-identical on every x86-64 CPU (the C library's ``exp``)."""
+    """e**x elementwise, float64, by the C library's ``exp`` (numpy's CPU dispatch is not involved;
+    the result is what this machine's libm gives, the same on machines with the same libm variant)."""
     a = np.ascontiguousarray(x, dtype=np.float64)
     if a.size <= _SHORT:
         return np.array([_exp1(v) for v in a.ravel().tolist()], dtype=np.float64).reshape(a.shape)
