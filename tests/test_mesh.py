@@ -8,8 +8,10 @@ import pytest
 
 from metastable import terrain
 from metastable.config import DEFAULT_CONFIG
-from metastable.analysis.mesh import (CANDIDATES_PER_STATE, MeshError, build_mesh, load_mesh, save_mesh,
-                                     sensitivity_weights, two_pass_mesh)
+from metastable.analysis.mesh import (CANDIDATES_PER_STATE, MeshError, build_mesh, load_mesh, load_raw_successors,
+                                     raw_successors_path, save_mesh, save_raw_successors, sensitivity_weights,
+                                     two_pass_mesh)
+from metastable.analysis.transitions import raw_successors
 
 RNG = np.random.default_rng(0)
 A = np.diag(RNG.uniform(0.3, 0.8, 10))
@@ -88,6 +90,76 @@ def test_resume_after_interruption_gives_the_same_mesh(tmp_path):
     np.testing.assert_array_equal(resumed.states, full.states)
     np.testing.assert_array_equal(resumed.T_d, full.T_d)
     np.testing.assert_array_equal(resumed.reasons, full.reasons)
+
+
+def test_kept_raw_successors_equal_a_re_simulation(tmp_path):
+    """The successors Algorithm 1 simulated, kept row by row, are those raw_successors re-simulates."""
+    m = build_mesh(P0, R, 0.2, step_fn=synthetic_step, progress=False, batch_states=4,
+                   raw_successors_file=tmp_path / "raw.f8")
+    again, _ = raw_successors(m, None, step_fn=synthetic_step, progress=False)
+    assert m.raw_next.shape == (m.n_states, 81, 2, 10)
+    np.testing.assert_array_equal(m.raw_next, again)   # NaN rows (falls) compare equal
+    assert np.isnan(m.raw_next).any() and not np.isnan(m.raw_next[m.reasons == 0]).any()
+    assert build_mesh(P0, R, 0.2, step_fn=synthetic_step, progress=False).raw_next is None
+
+
+def test_kept_raw_successors_survive_interruptions(tmp_path):
+    full = build_mesh(P0, R, 0.2, step_fn=synthetic_step, progress=False, batch_states=4,
+                      raw_successors_file=tmp_path / "full.f8")
+    ck, f = tmp_path / "run.ckpt.npz", tmp_path / "run.f8"
+    for k in (2, 1, 4):
+        assert build_mesh(P0, R, 0.2, step_fn=synthetic_step, progress=False, batch_states=4, checkpoint=ck,
+                          checkpoint_every_s=1e9, stop_after_batches=k, raw_successors_file=f) is None
+    # rows written after the last checkpoint by a run that then died are rewritten on resume
+    with open(f, "r+b") as fh:
+        fh.seek(0, 2)
+        fh.write(b"\xff" * 12_960 * 3)
+    resumed = build_mesh(P0, R, 0.2, step_fn=synthetic_step, progress=False, batch_states=4, checkpoint=ck,
+                         raw_successors_file=f)
+    np.testing.assert_array_equal(resumed.raw_next, full.raw_next)
+
+
+def test_resume_without_kept_rows_keeps_none(tmp_path, capsys):
+    """A checkpoint made without the raw file (or whose file is gone) resumes without it, and says so."""
+    ck = tmp_path / "run.ckpt.npz"
+    build_mesh(P0, R, 0.2, step_fn=synthetic_step, progress=False, batch_states=4, checkpoint=ck, stop_after_batches=2)
+    m = build_mesh(P0, R, 0.2, step_fn=synthetic_step, progress=False, batch_states=4, checkpoint=ck,
+                   raw_successors_file=tmp_path / "raw.f8")
+    assert m.raw_next is None and "made without keeping them" in capsys.readouterr().err
+    ck2, f2 = tmp_path / "b.ckpt.npz", tmp_path / "b.f8"
+    build_mesh(P0, R, 0.2, step_fn=synthetic_step, progress=False, batch_states=4, checkpoint=ck2,
+               stop_after_batches=3, raw_successors_file=f2)
+    f2.unlink()
+    m = build_mesh(P0, R, 0.2, step_fn=synthetic_step, progress=False, batch_states=4, checkpoint=ck2,
+                   raw_successors_file=f2)
+    assert m.raw_next is None and "which holds 0" in capsys.readouterr().err
+    with pytest.raises(ValueError, match="checkpoint_dir"):
+        two_pass_mesh(P0, 0.2, step_fn=synthetic_step, progress=False, keep_raw_successors=True)
+
+
+def test_raw_successors_file_round_trip_and_errors(tmp_path):
+    m = build_mesh(P0, R, 0.2, step_fn=synthetic_step, progress=False, raw_successors_file=tmp_path / "raw.f8")
+    p = raw_successors_path(tmp_path / "mesh.npz")
+    assert p.name == "mesh.raw-successors.npz"
+    save_raw_successors(p, m.raw_next, "hash-a", source="test")
+    np.testing.assert_array_equal(load_raw_successors(p, "hash-a", m.n_states), m.raw_next)
+    with pytest.raises(MeshError, match="belong to model 'hash-a', not 'hash-b'"):
+        load_raw_successors(p, "hash-b", m.n_states)
+    with pytest.raises(MeshError, match=r"expected float64 \(3,"):
+        load_raw_successors(p, "hash-a", 3)
+    p.write_bytes(p.read_bytes()[:200])
+    with pytest.raises(MeshError, match="truncated or corrupt"):
+        load_raw_successors(p, "hash-a", m.n_states)
+    with pytest.raises(ValueError, match="shape"):
+        save_raw_successors(p, np.zeros((2, 81, 10)), "hash-a")
+
+
+def test_two_pass_keeps_the_final_pass_raw_successors(tmp_path):
+    first, final = two_pass_mesh(P0, 0.2, step_fn=synthetic_step, progress=False, checkpoint_dir=tmp_path,
+                                 keep_raw_successors=True)
+    assert first.raw_next is None
+    again, _ = raw_successors(final, None, step_fn=synthetic_step, progress=False)
+    np.testing.assert_array_equal(final.raw_next, again)
 
 
 def test_checkpoint_of_another_run_is_refused(tmp_path):
@@ -171,15 +243,18 @@ def test_two_pass_with_sensitivity_weights():
 
 
 @pytest.mark.slow
-def test_small_real_mesh_of_the_biped():
+def test_small_real_mesh_of_the_biped(tmp_path):
     """Algorithm 1 with the real step map from a few gait states, coarse d_max."""
     from metastable.dynamics.gait import find_gait
 
     P = np.array([find_gait(1, math.radians(-2), perturbation_trials=0).state,
                   find_gait(2, math.radians(2), perturbation_trials=0).state])
     R = np.array([0.05, 0.1, 0.02, 0.05, 0.05, 0.5, 0.8, 0.3, 0.5, 0.4])
-    m = build_mesh(P, R, 40.0, progress=False, max_states=400)
+    m = build_mesh(P, R, 40.0, progress=False, max_states=400, batch_states=3, raw_successors_file=tmp_path / "raw.f8")
     assert 3 <= m.n_states <= 400
+    # the kept successors are those a re-simulation in batches of another make-up gives, bit for bit
+    again, _ = raw_successors(m, DEFAULT_CONFIG, batch=1_000, progress=False)
+    np.testing.assert_array_equal(m.raw_next, again)
     fail = m.T_d == m.n_states
     assert 0 < fail.mean() < 1
     ok = ~fail

@@ -125,3 +125,38 @@ def test_unknown_policy_spec(mesh_file, capsys):
     path, _ = mesh_file
     rc, _, err = run(capsys, "mfpt", "--mesh", str(path), "--policy", "zeta9")
     assert rc == 2 and "unknown policy" in err
+
+
+@pytest.mark.slow
+def test_mesh_command_keeps_the_raw_successors_the_maps_read(capsys, tmp_path, monkeypatch):
+    """`metastable mesh` saves the final pass's raw successors beside the mesh; a kernel map then
+    reads them instead of simulating the mesh again."""
+    import math
+
+    import metastable.analysis.transitions as transitions
+    import metastable.dynamics.gait as gait
+    from metastable.analysis.mesh import load_mesh, load_raw_successors
+    from metastable.config import DEFAULT_CONFIG
+
+    P = np.array([gait.find_gait(1, math.radians(-2), perturbation_trials=0).state,
+                  gait.find_gait(2, math.radians(2), perturbation_trials=0).state])
+    monkeypatch.setattr(gait, "initial_mesh_states", lambda cfg, steps: (P, {}))
+    out = tmp_path / "m"
+    rc, o, _ = run(capsys, "mesh", "--d-max", "8", "--d-max-first", "2", "--out", str(out), "--no-progress")
+    assert rc == 0
+    m = load_mesh(out / "mesh.npz")
+    raw = load_raw_successors(out / "mesh.raw-successors.npz", DEFAULT_CONFIG.model_hash(), m.n_states)
+    again, _ = transitions.raw_successors(m, DEFAULT_CONFIG, progress=False)
+    np.testing.assert_array_equal(raw, again)
+    assert not (out / "pass2.raw-successors.f8").exists()          # the scratch file is gone
+
+    def no_resimulation(*a, **k):
+        raise AssertionError("the kept raw successors were not used")
+
+    monkeypatch.setattr(transitions, "raw_successors", no_resimulation)
+    rc, o, _ = run(capsys, "policy", "--mesh", str(out / "mesh.npz"), "--transitions", "kernel:0.5", "--kind", "optimal",
+                   "--out", str(tmp_path / "t.npz"))
+    assert rc == 0
+    rc, o, _ = run(capsys, "mesh", "--d-max", "8", "--d-max-first", "2", "--out", str(tmp_path / "n"), "--no-progress",
+                   "--no-raw-successors")
+    assert rc == 0 and not (tmp_path / "n" / "mesh.raw-successors.npz").exists()

@@ -23,6 +23,14 @@ Files (format version 1): a mesh is an ``.npz`` written without pickle holding `
 (N, 10), ``weights_r`` (10,), ``T_d`` int32 (N, 81, 2) (failure index N), ``reasons`` int8
 (N, 81, 2) (:data:`metastable.step.FAILURE_REASONS` codes), ``durations`` float32 (N, 81, 2) and
 ``metadata_json`` (d_max, model hash and options, wall time, simulations per second, ...).
+
+Raw successors. Every transition map other than the paper's snapped T_d needs the unsnapped
+successor of every (state, slope, controller) entry. Algorithm 1 simulates each of them exactly
+once, so :func:`build_mesh` can keep them (``raw_successors_file``): row i of a flat float64 file
+(81 x 2 x 10 values, NaN for falls) is written when state i is processed, flushed to disk before
+every checkpoint, and rewritten identically after a resume. :func:`save_raw_successors` stores
+them beside the mesh as ``<mesh>.raw-successors.npz``, the file the transition maps read
+(:func:`load_raw_successors`), so no second pass of N x 162 step simulations is needed.
 """
 
 from __future__ import annotations
@@ -33,6 +41,7 @@ import math
 import os
 import sys
 import time
+import weakref
 from pathlib import Path
 
 import numba as nb
@@ -68,6 +77,9 @@ class Mesh:
     reasons: np.ndarray     # int8 (N, 81, 2)
     durations: np.ndarray   # float32 (N, 81, 2)
     metadata: dict
+    #: (N, 81, 2, 10) unsnapped successors (NaN for falls) when :func:`build_mesh` kept them;
+    #: not part of the mesh file (:func:`save_raw_successors` writes them beside it).
+    raw_next: np.ndarray | None = dataclasses.field(default=None, repr=False, compare=False)
 
     @property
     def n_states(self) -> int:
@@ -100,8 +112,11 @@ class _Builder:
         self.sims = 0
         self.sim_seconds = 0.0
 
-    def process(self, sources, step_fn, config, max_states=None):
-        """One batch of Algorithm 1: simulate the sources' candidates, decide them in order."""
+    def process(self, sources, step_fn, config, max_states=None, raw_sink=None):
+        """One batch of Algorithm 1: simulate the sources' candidates, decide them in order.
+
+        ``raw_sink``: a :class:`_RawSuccessorFile` that receives the sources' unsnapped successors.
+        """
         from scipy.spatial import cKDTree
 
         k = len(sources)
@@ -113,6 +128,8 @@ class _Builder:
         self.sim_seconds += time.perf_counter() - t0
         self.sims += len(X)
         codes = np.asarray(codes, dtype=np.int8)
+        if raw_sink is not None:
+            raw_sink.write(sources, nxt)
         okidx = np.flatnonzero(codes == 0)
         inv = 1.0 / self.R
         cand = np.ascontiguousarray(nxt[okidx] * inv)
@@ -203,6 +220,93 @@ def _decide_chunk(cand_w, tree_d2, tree_idx, d_max, base, max_buf, out_idx, buf_
     return m, n_buf
 
 
+# ----------------------------------------------------------------------------- raw successors
+
+RAW_ROW_SHAPE = (N_SLOPES, N_CONTROLLERS, 10)
+RAW_SCRATCH_NAME = "pass2.raw-successors.f8"
+_RAW_ROW_VALUES = N_SLOPES * N_CONTROLLERS * 10
+_RAW_ROW_BYTES = _RAW_ROW_VALUES * 8
+
+
+class _RawSuccessorFile:
+    """A flat little-endian float64 file whose row i holds mesh state i's unsnapped successors
+    (81 slopes x 2 controllers x 10 coordinates, NaN for falls), written at its row's offset.
+
+    Rows of states processed after the last checkpoint may be partly written when a run dies;
+    a resumed run processes those states again and writes the same values.
+    """
+
+    def __init__(self, path):
+        self.path = Path(path)
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        self._fd = os.open(self.path, os.O_RDWR | os.O_CREAT, 0o644)
+        self._closer = weakref.finalize(self, os.close, self._fd)   # closed even when the build raises
+
+    def write(self, sources, next_states):
+        rows = np.ascontiguousarray(np.asarray(next_states, dtype="<f8").reshape(len(sources), _RAW_ROW_VALUES))
+        # a batch's sources are consecutive states of a wave; write runs of consecutive indices at once
+        src = np.asarray(sources, dtype=np.int64)
+        breaks = np.flatnonzero(np.diff(src) != 1) + 1
+        for a, b in zip(np.r_[0, breaks], np.r_[breaks, len(src)]):
+            os.pwrite(self._fd, rows[a:b].tobytes(), int(src[a]) * _RAW_ROW_BYTES)
+
+    def flush(self):
+        os.fsync(self._fd)
+
+    def rows_on_disk(self) -> int:
+        return os.fstat(self._fd).st_size // _RAW_ROW_BYTES
+
+    def read(self, n: int) -> np.ndarray:
+        """The first ``n`` rows as an (n, 81, 2, 10) float64 array."""
+        self.flush()
+        if self.rows_on_disk() < n:
+            raise MeshError(f"raw successors file {self.path} holds {self.rows_on_disk()} rows, the mesh has {n} states")
+        a = np.fromfile(self.path, dtype="<f8", count=n * _RAW_ROW_VALUES)
+        return a.reshape((n,) + RAW_ROW_SHAPE).astype(np.float64, copy=False)
+
+    def close(self):
+        self._closer()
+
+
+def raw_successors_path(mesh_path) -> Path:
+    """Where the raw successors of the mesh file ``mesh_path`` live: ``<stem>.raw-successors.npz``."""
+    p = Path(mesh_path)
+    return p.with_name(p.stem + ".raw-successors.npz")
+
+
+def save_raw_successors(path, next_states, model_hash: str, *, source: str = "") -> Path:
+    """Write a mesh's raw successors, (N, 81, 2, 10) float64 with NaN for falls, atomically."""
+    nxt = np.asarray(next_states, dtype=np.float64)
+    if nxt.ndim != 4 or nxt.shape[1:] != RAW_ROW_SHAPE:
+        raise ValueError(f"raw successors must have shape (N, {N_SLOPES}, {N_CONTROLLERS}, 10), got {nxt.shape}")
+    p = Path(path)
+    p.parent.mkdir(parents=True, exist_ok=True)
+    meta = {"model_hash": model_hash, "n_states": int(nxt.shape[0]), "source": source}
+    _atomic_savez(p, next_states=nxt, metadata_json=np.array(json.dumps(meta)))
+    return p
+
+
+def load_raw_successors(path, model_hash: str, n_states: int) -> np.ndarray:
+    """The raw successors saved by :func:`save_raw_successors`; MeshError when the file is missing,
+    corrupt, of another model or of another number of states."""
+    p = Path(path)
+    a = _load_npz(p, "raw successors")
+    if "next_states" not in a or "metadata_json" not in a:
+        raise MeshError(f"raw successors {p}: missing next_states or metadata_json")
+    try:
+        meta = json.loads(str(a["metadata_json"]))
+    except ValueError:
+        raise MeshError(f"raw successors {p}: metadata_json is not JSON") from None
+    if not isinstance(meta, dict) or meta.get("model_hash") != model_hash:
+        got = meta.get("model_hash") if isinstance(meta, dict) else None
+        raise MeshError(f"raw successors {p} belong to model {got!r}, not {model_hash!r}")
+    nxt = a["next_states"]
+    if nxt.shape != (n_states,) + RAW_ROW_SHAPE or nxt.dtype != np.float64:
+        raise MeshError(f"raw successors {p}: shape {nxt.shape} {nxt.dtype}, expected float64 "
+                        f"({n_states}, {N_SLOPES}, {N_CONTROLLERS}, 10)")
+    return nxt
+
+
 # ----------------------------------------------------------------------------- files
 
 def _atomic_savez(path: Path, **arrays):
@@ -278,7 +382,7 @@ def load_mesh(path, expected_model_hash: str | None = None) -> Mesh:
 def build_mesh(initial_states, weights_r, d_max: float, config: ModelConfig = DEFAULT_CONFIG, *,
                step_fn=None, checkpoint=None, checkpoint_every_s: float = 120.0, batch_states: int = 64,
                max_states: int | None = None, progress: bool = True, stop_after_batches: int | None = None,
-               label: str = "mesh") -> Mesh | None:
+               label: str = "mesh", raw_successors_file=None) -> Mesh | None:
     """Algorithm 1 from ``initial_states`` with weights R and threshold d_max.
 
     ``checkpoint``: path of a checkpoint file; if it exists the run resumes from it (its model hash,
@@ -287,7 +391,10 @@ def build_mesh(initial_states, weights_r, d_max: float, config: ModelConfig = DE
     interruption (returns None after that many batches, leaving the checkpoint) for tests.
     ``step_fn``: where the step simulations run, with the signature of ``step_batch`` (default), e.g.
     a :class:`metastable.engine.RayEngine`; the mesh does not depend on it, and a checkpoint made
-    with one engine resumes with another.
+    with one engine resumes with another. ``raw_successors_file``: path of a scratch file in which
+    every simulated successor is kept (see the module docstring); the result's ``raw_next`` then
+    holds them, equal to what :func:`metastable.analysis.transitions.raw_successors` re-simulates.
+    A checkpoint made without it resumes without it (with a note on stderr).
     """
     from metastable.dynamics.step import step_batch
 
@@ -315,6 +422,22 @@ def build_mesh(initial_states, weights_r, d_max: float, config: ModelConfig = DE
         if not (np.array_equal(builder.R, R) and builder.d_max == float(d_max)):
             raise MeshError(f"mesh checkpoint {ck} was made with other weights or d_max")
         wall_before = float(meta.get("wall_s", 0.0))
+    raw = None
+    if raw_successors_file is not None:
+        raw = _RawSuccessorFile(raw_successors_file)
+        if builder is None:
+            os.ftruncate(raw._fd, 0)
+        else:
+            processed = np.flatnonzero((np.array(builder.T) >= 0).any(axis=(1, 2)) |
+                                       (np.array(builder.reasons) != 0).any(axis=(1, 2)))
+            need = int(processed[-1]) + 1 if processed.size else 0
+            if not meta.get("raw_successors") or raw.rows_on_disk() < need:
+                why = ("was made without keeping them" if not meta.get("raw_successors")
+                       else f"needs {need} rows of {raw.path}, which holds {raw.rows_on_disk()}")
+                print(f"mesh checkpoint {ck} {why}: the raw successors are not kept in this run "
+                      "(a transition map will simulate them again)", file=sys.stderr)
+                raw.close()
+                raw = None
     if builder is None:
         builder = _Builder(P0, R, d_max)
     bar = None
@@ -329,14 +452,17 @@ def build_mesh(initial_states, weights_r, d_max: float, config: ModelConfig = DE
     def save_checkpoint():
         if ck is None:
             return
-        meta = {"format": FORMAT + "-checkpoint", "model_hash": model_hash, "wall_s": wall_before + time.time() - wall0}
+        if raw is not None:
+            raw.flush()   # the checkpoint never claims rows that are not on disk
+        meta = {"format": FORMAT + "-checkpoint", "model_hash": model_hash, "wall_s": wall_before + time.time() - wall0,
+                "raw_successors": raw is not None}
         ck.parent.mkdir(parents=True, exist_ok=True)
         _atomic_savez(ck, metadata_json=np.array(json.dumps(meta)), **builder.to_arrays())
 
     while builder.wave:
         while builder.pos < len(builder.wave):
             sources = builder.wave[builder.pos:builder.pos + batch_states]
-            builder.process(sources, step_fn, config, max_states)
+            builder.process(sources, step_fn, config, max_states, raw_sink=raw)
             builder.pos += len(sources)
             batches += 1
             if bar is not None:
@@ -351,6 +477,8 @@ def build_mesh(initial_states, weights_r, d_max: float, config: ModelConfig = DE
                 save_checkpoint()
                 if bar is not None:
                     bar.close()
+                if raw is not None:
+                    raw.close()
                 return None
         builder.wave = builder.next_wave
         builder.next_wave = []
@@ -379,8 +507,17 @@ def build_mesh(initial_states, weights_r, d_max: float, config: ModelConfig = DE
             "failure_fraction": float(np.mean(T == n))}
     reasons = np.array(builder.reasons, dtype=np.int8)
     meta["candidate_outcomes"] = outcome_shares(reasons)
+    raw_next = None
+    if raw is not None:
+        try:
+            raw_next = raw.read(n)
+        finally:
+            raw.close()
+        if not np.array_equal(np.isnan(raw_next).any(axis=3), reasons != 0):
+            raise MeshError(f"raw successors file {raw.path} disagrees with the mesh's failures; delete it and "
+                            "build the transition map from a re-simulation")
     return Mesh(np.array(builder.states), R.copy(), float(d_max), T, reasons,
-                np.array(builder.durations, dtype=np.float32), meta)
+                np.array(builder.durations, dtype=np.float32), meta, raw_next=raw_next)
 
 
 def outcome_shares(reasons) -> dict:
@@ -463,9 +600,13 @@ def sensitivity_weights(states, weights_r, config: ModelConfig = DEFAULT_CONFIG,
 
 
 def two_pass_mesh(initial_states, d_max: float, config: ModelConfig = DEFAULT_CONFIG, *, d_max_first: float | None = None,
-                  checkpoint_dir=None, progress: bool = True, weights: str = "std", **kwargs) -> tuple[Mesh, Mesh]:
+                  checkpoint_dir=None, progress: bool = True, weights: str = "std", keep_raw_successors: bool = False,
+                  **kwargs) -> tuple[Mesh, Mesh]:
     """The paper's two passes: R = 1 first, then R = the standard deviation of the first mesh's
     states. ``d_max_first`` (default ``d_max``) is the first pass's threshold, in raw units.
+
+    ``keep_raw_successors``: the final pass keeps its raw successors (``final.raw_next``), in the
+    scratch file ``pass2.raw-successors.f8`` of ``checkpoint_dir`` (which it then requires).
 
     ``weights="sensitivity"``: the second pass uses :func:`sensitivity_weights` of the first
     mesh's states (relative to their standard deviations) instead; recorded in the metadata.
@@ -473,6 +614,8 @@ def two_pass_mesh(initial_states, d_max: float, config: ModelConfig = DEFAULT_CO
     if weights not in WEIGHTS:
         raise ValueError(f"unknown weights {weights!r}; expected one of {', '.join(WEIGHTS)}")
     ckd = None if checkpoint_dir is None else Path(checkpoint_dir)
+    if keep_raw_successors and ckd is None:
+        raise ValueError("keep_raw_successors needs a checkpoint_dir for its scratch file")
     first = build_mesh(initial_states, np.ones(10), d_max if d_max_first is None else d_max_first, config,
                        checkpoint=None if ckd is None else ckd / "pass1.ckpt.npz", progress=progress,
                        label="pass 1 (R = 1)", **kwargs)
@@ -482,7 +625,8 @@ def two_pass_mesh(initial_states, d_max: float, config: ModelConfig = DEFAULT_CO
     if weights == "sensitivity":
         R, info = sensitivity_weights(first.states, R, config, step_fn=kwargs.get("step_fn"))
     final = build_mesh(initial_states, R, d_max, config, checkpoint=None if ckd is None else ckd / "pass2.ckpt.npz",
-                       progress=progress, label=f"pass 2 (R = {weights})", **kwargs)
+                       progress=progress, label=f"pass 2 (R = {weights})",
+                       raw_successors_file=ckd / RAW_SCRATCH_NAME if keep_raw_successors else None, **kwargs)
     final.metadata["first_pass"] = {"n_states": first.n_states, "d_max": first.d_max, "wall_s": first.metadata["wall_s"]}
     final.metadata["weights"] = info
     return first, final

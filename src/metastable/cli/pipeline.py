@@ -64,7 +64,7 @@ def _threshold(spec: str) -> float:
 def cmd_mesh(a) -> int:
     """``metastable mesh``: Algorithm 1 (two passes), checkpointed and resumable, into ``--out``."""
     from metastable.dynamics.gait import initial_mesh_states
-    from metastable.analysis.mesh import MeshError, save_mesh, two_pass_mesh
+    from metastable.analysis.mesh import MeshError, raw_successors_path, save_mesh, save_raw_successors, two_pass_mesh
     cfg = cli.load_config(a.config)
     if not (a.d_max > 0 and math.isfinite(a.d_max)):
         raise cli.CliError(f"--d-max must be a positive number, got {a.d_max}")
@@ -88,7 +88,8 @@ def cmd_mesh(a) -> int:
         try:
             first, final = two_pass_mesh(P0, a.d_max, cfg, d_max_first=a.d_max_first, checkpoint_dir=out, weights=a.weights,
                                          progress=not a.no_progress, max_states=a.max_states,
-                                         checkpoint_every_s=a.checkpoint_every, step_fn=engine)
+                                         checkpoint_every_s=a.checkpoint_every, step_fn=engine,
+                                         keep_raw_successors=not a.no_raw_successors)
         except MeshError as exc:
             raise cli.CliError(str(exc)) from None
         final.metadata["engine"] = engine.describe()
@@ -96,6 +97,14 @@ def cmd_mesh(a) -> int:
     final.metadata["total_wall_s"] = round(time.time() - t0, 1)
     save_mesh(out / "mesh_pass1.npz", first)
     p = save_mesh(out / "mesh.npz", final)
+    if final.raw_next is not None:
+        from metastable.analysis.mesh import RAW_SCRATCH_NAME
+
+        try:
+            save_raw_successors(raw_successors_path(p), final.raw_next, cfg.model_hash(), source="mesh build")
+            (out / RAW_SCRATCH_NAME).unlink(missing_ok=True)
+        except OSError as exc:
+            print(f"could not save the raw successors beside the mesh: {exc}", file=sys.stderr)
     cli.print_json({"mesh": str(p), "n_states": final.n_states, "d_max": final.d_max,
                      "first_pass_states": first.n_states, "wall_s": final.metadata["total_wall_s"],
                      "step_simulations_per_s": final.metadata["step_simulations_per_s"],
@@ -382,22 +391,18 @@ def _transition_map(mesh, mesh_path, method: str, cfg, progress: bool):
 def _raw_successors(mesh, mesh_path, cfg, progress: bool):
     """The mesh's raw (unsnapped) successors, cached beside the mesh file (one pass of N x 162
     step simulations, reused by every knn/kernel/cell map)."""
-    from metastable.analysis.mesh import MeshError, _atomic_savez, _load_npz
+    from metastable.analysis.mesh import MeshError, load_raw_successors, raw_successors_path, save_raw_successors
     from metastable.analysis.transitions import raw_successors
 
-    cache = Path(mesh_path).with_name(Path(mesh_path).stem + ".raw-successors.npz")
+    cache = raw_successors_path(mesh_path)
     if cache.exists():
         try:
-            a = _load_npz(cache, "raw successors")
-            meta = json.loads(str(a["metadata_json"]))
-            if meta.get("model_hash") == cfg.model_hash() and a["next_states"].shape == (mesh.n_states, terrain.N_SLOPES, 2, 10):
-                return a["next_states"]
-        except (MeshError, KeyError, ValueError):
-            pass
-        print(f"ignoring stale raw successors {cache}", file=sys.stderr)
+            return load_raw_successors(cache, cfg.model_hash(), mesh.n_states)
+        except MeshError as exc:
+            print(f"ignoring stale raw successors: {exc}", file=sys.stderr)
     raw, _ = raw_successors(mesh, cfg, progress=progress)
     try:
-        _atomic_savez(cache, next_states=raw, metadata_json=np.array(json.dumps({"model_hash": cfg.model_hash()})))
+        save_raw_successors(cache, raw, cfg.model_hash(), source="re-simulation")
     except OSError as exc:
         print(f"could not cache the raw successors at {cache}: {exc}", file=sys.stderr)
     return raw
@@ -571,6 +576,9 @@ def register(sub) -> None:
     p.add_argument("--initial-steps", type=cli.integer_arg, default=100, help="steps walked per (controller, slope) for P_i")
     p.add_argument("--max-states", type=cli.integer_arg, default=400_000, help="stop with an error beyond this mesh size")
     p.add_argument("--checkpoint-every", type=cli.number_arg, default=120.0, metavar="S", help="seconds between checkpoints")
+    p.add_argument("--no-raw-successors", action="store_true",
+                   help="do not keep the final pass's unsnapped successors in mesh.raw-successors.npz "
+                        "(N x 12,960 bytes; without them a knn/kernel/cell transition map simulates them again)")
     p.add_argument("--no-progress", action="store_true")
     add_config(p)
     from metastable.engine import add_engine_arguments
