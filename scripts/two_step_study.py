@@ -23,9 +23,7 @@ from pathlib import Path
 
 def full_model_gain(mesh, one, two, mean_deg, sigma_deg, walkers, max_steps, seed, cfg, boot: int = 4000) -> dict:
     """Walk both tables on the full model with the same seed; the two-step gain in steps per fall."""
-    import numpy as np
-
-    from metastable.analysis.validation import censored_mean, closed_loop_walks
+    from metastable.analysis.validation import closed_loop_walks, paired_gain
     from metastable.io.policy_table import PolicyTable
     from metastable.online import gait_initial_state
 
@@ -34,18 +32,13 @@ def full_model_gain(mesh, one, two, mean_deg, sigma_deg, walkers, max_steps, see
     for name, choice in (("one_step", one), ("two_step", two)):
         table = PolicyTable(mesh.states, mesh.weights_r, choice, {"d_max": mesh.d_max})
         t0 = time.perf_counter()
-        w = closed_loop_walks(table, mean_deg, sigma_deg, walkers, max_steps, seed, x0, cfg)
-        sim = censored_mean(w.steps, w.censored)
-        sim["walk_s"] = time.perf_counter() - t0
-        res[f"{name}_simulated"] = sim
-        runs[name] = (w.steps.astype(float), (~w.censored).astype(float))
-    (s1, f1), (s2, f2) = runs["one_step"], runs["two_step"]
-    gain = (s2.sum() / max(f2.sum(), 1)) / (s1.sum() / max(f1.sum(), 1))
-    rng = np.random.default_rng(seed)
-    idx = rng.integers(0, walkers, size=(boot, walkers))
-    g = (s2[idx].sum(1) / np.maximum(f2[idx].sum(1), 1)) / (s1[idx].sum(1) / np.maximum(f1[idx].sum(1), 1))
-    res.update(walkers=walkers, max_steps=max_steps, seed=seed, full_model_gain=float(gain),
-               full_model_gain_ci=[float(np.quantile(g, 0.025)), float(np.quantile(g, 0.975))])
+        runs[name] = closed_loop_walks(table, mean_deg, sigma_deg, walkers, max_steps, seed, x0, cfg)
+        res[f"{name}_walk_s"] = time.perf_counter() - t0
+    g = paired_gain(runs["one_step"].steps, runs["one_step"].censored, runs["two_step"].steps,
+                    runs["two_step"].censored, seed=seed, boot=boot)
+    res["one_step_simulated"] = dict(g["a"], walk_s=res.pop("one_step_walk_s"))
+    res["two_step_simulated"] = dict(g["b"], walk_s=res.pop("two_step_walk_s"))
+    res.update(walkers=walkers, max_steps=max_steps, seed=seed, full_model_gain=g["gain"], full_model_gain_ci=g["ci"])
     return res
 
 

@@ -285,3 +285,26 @@ def test_cli_names_a_missing_table_mesh_and_how_to_rebuild_it(tmp_path, capsys):
                           {"mean_deg": 0.0, "sigma_deg": 1.0, "d_max": 1.0, "mesh_file": str(gone)})
     rc, _, err = _run(["validate", str(t), "--walkers", "2", "--max-steps", "2"], capsys)
     assert rc == 2 and str(gone) in err and "is not on this machine" in err and "policies/README.md" in err
+
+
+def test_paired_gain_of_walk_sets():
+    from metastable.analysis.validation import paired_gain
+
+    rng = np.random.default_rng(3)
+    steps = rng.geometric(1 / 50, size=400).astype(float)
+    cens = steps > 200
+    steps = np.minimum(steps, 200)
+    same = paired_gain(steps, cens, steps, cens, seed=1)
+    assert same["gain"] == 1.0 and same["ci"] == [1.0, 1.0] and same["p_not_better"] == 1.0
+    # B walks every walk twice as far and falls in the same walks: twice the steps per fall
+    g = paired_gain(steps, cens, 2 * steps, cens, seed=1, boot=500)
+    assert g["gain"] == pytest.approx(2.0) and g["ci"] == pytest.approx([2.0, 2.0])
+    assert g["a"]["falls"] == g["b"]["falls"] == int((~cens).sum())
+    # a noisy B: the interval brackets the point estimate, and the direction shows in p_not_better
+    b = np.minimum(rng.geometric(1 / 80, size=400).astype(float), 200)
+    g = paired_gain(steps, cens, b, b >= 200, seed=1)
+    assert g["ci"][0] < g["gain"] < g["ci"][1] and g["gain"] > 1 and g["p_not_better"] < 0.05
+    with pytest.raises(ValueError, match="same, non-zero length"):
+        paired_gain(steps, cens, steps[:-1], cens[:-1])
+    with pytest.raises(ValueError, match="boot"):
+        paired_gain(steps, cens, steps, cens, boot=0)

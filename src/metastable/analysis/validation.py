@@ -94,6 +94,36 @@ def censored_mean(steps, censored, confidence: float = 0.95) -> dict:
             "rate_mfpt": rate, "rate_ci_low": r_lo, "rate_ci_high": r_hi}
 
 
+def paired_gain(steps_a, censored_a, steps_b, censored_b, *, seed: int = 0, boot: int = 4000,
+                confidence: float = 0.95) -> dict:
+    """How much further policy B walks than policy A, from paired walks (walker w of both sets met
+    the same slopes and lookahead noise: :func:`closed_loop_walks` with the same seed).
+
+    The gain is the ratio of the rate estimates, (walker-steps per fall of B) / (of A); its
+    interval is a paired bootstrap over walkers (``boot`` resamples from ``default_rng(seed)``).
+    A set without a fall counts one (the gain is then a ratio of walker-steps, a lower bound).
+    Returns ``gain``, ``ci`` [low, high], ``p_not_better`` (share of resamples with gain <= 1) and
+    both sets' :func:`censored_mean`.
+    """
+    sa, sb = np.asarray(steps_a, dtype=float), np.asarray(steps_b, dtype=float)
+    fa, fb = (~np.asarray(censored_a, dtype=bool)).astype(float), (~np.asarray(censored_b, dtype=bool)).astype(float)
+    n = sa.size
+    if sa.ndim != 1 or n == 0 or not (sa.shape == sb.shape == fa.shape == fb.shape):
+        raise ValueError("paired walks must be four 1-D arrays of the same, non-zero length")
+    if isinstance(boot, bool) or int(boot) != boot or boot < 1:
+        raise ValueError(f"boot must be a positive integer, got {boot!r}")
+    if not 0 < confidence < 1:
+        raise ValueError(f"confidence must lie in (0, 1), got {confidence!r}")
+    gain = (sb.sum() / max(fb.sum(), 1)) / (sa.sum() / max(fa.sum(), 1))
+    rng = np.random.default_rng(seed)
+    idx = rng.integers(0, n, size=(int(boot), n))
+    g = (sb[idx].sum(1) / np.maximum(fb[idx].sum(1), 1)) / (sa[idx].sum(1) / np.maximum(fa[idx].sum(1), 1))
+    q = (1 - confidence) / 2
+    return {"gain": float(gain), "ci": [float(np.quantile(g, q)), float(np.quantile(g, 1 - q))],
+            "p_not_better": float(np.mean(g <= 1.0)), "boot": int(boot),
+            "a": censored_mean(sa, fa == 0, confidence), "b": censored_mean(sb, fb == 0, confidence)}
+
+
 def verdict(predicted_mfpt: float, simulated: dict, tolerance: float = TOLERANCE) -> dict:
     """Compare the chain's prediction with the full model's walks.
 
@@ -301,13 +331,16 @@ def chain_prediction(tmap, choice, slope_probs, start_index: int, max_steps: int
 
 def validate_policy(mesh, tmap, choice, config, *, mean_deg: float, sigma_deg: float, walkers: int, max_steps: int,
                     seed: int = 0, start_state=None, lookahead_noise_deg: float = 0.0, discretisation: str = "pdf",
-                    far_factor: float = 4.0, step_fn=None, progress: bool = False, policy_name: str = "") -> dict:
+                    far_factor: float = 4.0, step_fn=None, progress: bool = False, policy_name: str = "",
+                    return_walks: bool = False):
     """Chain prediction, full-model walks and verdict for one policy on one terrain.
 
     ``choice``: (N, 81) controllers, or the float table 0.5 for random switching. ``start_state``
     defaults to the runner's (:func:`metastable.online.gait_initial_state` of controller 1 on flat
     ground). A start state farther than ``far_factor * d_max`` from the mesh is an error.
-    Returns a JSON-able dict (see ``metastable validate --json``) plus the two survival curves.
+    Returns a JSON-able dict (see ``metastable validate --json``) plus the two survival curves;
+    with ``return_walks`` a pair (that dict, the :class:`ClosedLoopWalks`), e.g. for
+    :func:`paired_gain` against another table walked with the same seed.
     """
     from metastable.analysis.lookahead import noisy_choice
     from metastable.io.policy_table import PolicyTable
@@ -350,7 +383,7 @@ def validate_policy(mesh, tmap, choice, config, *, mean_deg: float, sigma_deg: f
     sim = censored_mean(walks.steps, walks.censored)
     sim.update(failure_reasons=walks.reasons, controller_usage=walks.controller_usage, far_steps=walks.far_steps)
     v = verdict(pred["predicted_mfpt"], sim)
-    return {
+    result = {
         "policy": policy_name, "transitions": getattr(tmap, "method", "paper"),
         "mean_deg": mean_deg, "sigma_deg": sigma_deg, "lookahead_noise_deg": lookahead_noise_deg,
         "discretisation": discretisation, "walkers": int(walkers), "max_steps": int(max_steps), "seed": int(seed),
@@ -360,6 +393,7 @@ def validate_policy(mesh, tmap, choice, config, *, mean_deg: float, sigma_deg: f
         "simulated": sim, "ratio": v["ratio"], "verdict": v["verdict"], "verdict_detail": v,
         "survival_chain": pred["survival"], "survival_model": walks.survival(),
     }
+    return (result, walks) if return_walks else result
 
 
 def plot_survival(result: dict, path) -> None:
