@@ -21,6 +21,12 @@ import sys
 from pathlib import Path
 
 
+def prediction_map(meta: dict) -> str:
+    """The chain a table's promises are computed on, as ``metastable validate`` picks it: its
+    ``prediction_transitions``, else the chain it was optimised on, else the paper's."""
+    return meta.get("prediction_transitions") or meta.get("transitions") or "paper"
+
+
 def _key(table: str, noise: float, walkers: int, max_steps: int, seed: int) -> str:
     return f"{Path(table).name}|{noise:g}|{walkers}|{max_steps}|{seed}"
 
@@ -42,7 +48,7 @@ def run(tables, noises, walkers, max_steps, seed, out: Path, progress: bool) -> 
         meta = table.metadata
         cfg = ModelConfig.from_dict(meta["model_config"])
         mesh = load_mesh(meta["mesh_file"], expected_model_hash=cfg.model_hash())
-        tmap = _transition_map(mesh, meta["mesh_file"], meta.get("transitions") or "paper", cfg, progress)
+        tmap = _transition_map(mesh, meta["mesh_file"], prediction_map(meta), cfg, progress)
         loaded[path] = (table, meta, cfg, mesh, tmap)
     for noise in noises:  # noise outermost: the policies are compared at each level as soon as it is done
         for path in tables:
@@ -66,9 +72,10 @@ def run(tables, noises, walkers, max_steps, seed, out: Path, progress: bool) -> 
 
 
 
-def chain_curves(tables, noises) -> dict:
+def chain_curves(tables, noises, *, mean_deg=None, sigma_deg=None) -> dict:
     """The chain's prediction (passage time from the start state's mesh state) of every table at
-    every lookahead noise in ``noises`` [deg]: {table: [psi, ...]} (no walks; cheap)."""
+    every lookahead noise in ``noises`` [deg]: {table: [psi, ...]} (no walks; cheap). The terrain
+    is each table's own unless ``mean_deg``/``sigma_deg`` are given."""
     from metastable import terrain
     from metastable.analysis.lookahead import noisy_choice
     from metastable.analysis.mesh import load_mesh
@@ -85,9 +92,10 @@ def chain_curves(tables, noises) -> dict:
         meta = table.metadata
         cfg = ModelConfig.from_dict(meta["model_config"])
         mesh = load_mesh(meta["mesh_file"], expected_model_hash=cfg.model_hash())
-        tmap = _transition_map(mesh, meta["mesh_file"], meta.get("transitions") or "paper", cfg, False)
+        tmap = _transition_map(mesh, meta["mesh_file"], prediction_map(meta), cfg, False)
         i0, _ = nearest_mesh_state(mesh.states, mesh.weights_r, gait_initial_state(1, 0.0, cfg))
-        probs = terrain.slope_probabilities(float(meta["mean_deg"]), float(meta["sigma_deg"]))
+        probs = terrain.slope_probabilities(float(meta["mean_deg"]) if mean_deg is None else mean_deg,
+                                            float(meta["sigma_deg"]) if sigma_deg is None else sigma_deg)
         out[str(path)] = [passage_time_from(tmap, noisy_choice(table.choice, n) if n > 0 else table.choice, probs, i0)
                           for n in noises]
     return out

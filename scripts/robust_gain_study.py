@@ -54,6 +54,8 @@ def main(argv=None) -> int:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--boot", type=int, default=4000)
     ap.add_argument("--out", required=True, help="JSON-lines results (resumed)")
+    ap.add_argument("--plot", help="figure: MFPT against sigma_n for both tables (the chain's curves on a grid, "
+                                   "the full model's walker-steps per fall at every noise level of --out)")
     a = ap.parse_args(argv)
     out = Path(a.out)
     done = {r["key"] for r in read_jsonl(out)}
@@ -91,7 +93,27 @@ def main(argv=None) -> int:
               f"({sa['falls']} falls) -> {sb['rate_mfpt']:.4g} ({sb['falls']} falls) steps per fall, "
               f"x{g['gain']:.3f} [{g['ci'][0]:.3f}, {g['ci'][1]:.3f}], Pr(not better) {g['p_not_better']:.3f}",
               file=sys.stderr, flush=True)
+    if a.plot:
+        plot_pair(read_jsonl(out), a.baseline, a.robust, mean, sigma, a.plot)
     return 0
+
+
+def plot_pair(rows, baseline, robust, mean, sigma, path, grid=None):
+    """The pair's rows of this terrain, drawn by the noise study's figure (chain dashed, full model
+    with 95 % intervals)."""
+    sys.path.insert(0, str(Path(__file__).resolve().parent))
+    from lookahead_noise_study import chain_curves, plot
+
+    grid = grid or [i * 0.125 for i in range(21)]
+    pts = []
+    for r in rows:
+        if (r["baseline"], r["robust"], r["mean_deg"], r["sigma_deg"]) != (baseline, robust, mean, sigma):
+            continue
+        for table, run in ((baseline, r["baseline_run"]), (robust, r["robust_run"])):
+            pts.append({"table": table, "noise_deg": r["noise_deg"], "predicted_mfpt": run["predicted_mfpt"],
+                        "simulated": run["simulated"], "mean_deg": mean, "sigma_deg": sigma})
+    curves = chain_curves([baseline, robust], grid, mean_deg=mean, sigma_deg=sigma)
+    plot(pts, path, curves, grid)
 
 
 if __name__ == "__main__":
