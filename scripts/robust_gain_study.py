@@ -104,7 +104,7 @@ def plot_pair(rows, baseline, robust, mean, sigma, path, grid=None):
     sys.path.insert(0, str(Path(__file__).resolve().parent))
     from lookahead_noise_study import chain_curves, plot
 
-    grid = grid or [i * 0.125 for i in range(21)]
+    grid = grid or [i * 0.25 for i in range(11)]
     pts = []
     for r in rows:
         if (r["baseline"], r["robust"], r["mean_deg"], r["sigma_deg"]) != (baseline, robust, mean, sigma):
