@@ -101,7 +101,8 @@ def paired_gain(steps_a, censored_a, steps_b, censored_b, *, seed: int = 0, boot
 
     The gain is the ratio of the rate estimates, (walker-steps per fall of B) / (of A); its
     interval is a paired bootstrap over walkers (``boot`` resamples from ``default_rng(seed)``).
-    A set without a fall counts one (the gain is then a ratio of walker-steps, a lower bound).
+    A set without a fall counts one fall, so the gain is then a bound: a lower bound when B has
+    no fall, an upper bound when A has none.
     Returns ``gain``, ``ci`` [low, high], ``p_not_better`` (share of resamples with gain <= 1) and
     both sets' :func:`censored_mean`.
     """
