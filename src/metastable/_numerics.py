@@ -10,6 +10,7 @@ by numba for long ones; numba uses no vector maths library here).
 
 from __future__ import annotations
 
+import functools
 import math
 
 import numpy as np
@@ -35,18 +36,14 @@ def _exp1(v: float) -> float:
     return math.exp(v) if v <= _EXP_MAX else (math.inf if v == v else v)   # inf as np.exp, not OverflowError
 
 
-_KERNEL = None
-
-
+@functools.cache
 def _exp_kernel():
-    global _KERNEL
-    if _KERNEL is None:
-        import numba as nb
+    """The numba loop, compiled on first use (importing the library does not import numba here)."""
+    import numba as nb
 
-        @nb.njit(cache=True)
-        def _exp_into(x, out):
-            for i in range(x.size):
-                out[i] = math.exp(x[i])
+    @nb.njit(cache=True)
+    def _exp_into(x, out):
+        for i in range(x.size):
+            out[i] = math.exp(x[i])
 
-        _KERNEL = _exp_into
-    return _KERNEL
+    return _exp_into
