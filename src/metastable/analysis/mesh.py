@@ -250,6 +250,10 @@ class _RawSuccessorFile:
         for a, b in zip(np.r_[0, breaks], np.r_[breaks, len(src)]):
             os.pwrite(self._fd, rows[a:b].tobytes(), int(src[a]) * _RAW_ROW_BYTES)
 
+    def clear(self):
+        """Drop every row (a fresh build rewrites them all)."""
+        os.ftruncate(self._fd, 0)
+
     def flush(self):
         os.fsync(self._fd)
 
@@ -426,7 +430,7 @@ def build_mesh(initial_states, weights_r, d_max: float, config: ModelConfig = DE
     if raw_successors_file is not None:
         raw = _RawSuccessorFile(raw_successors_file)
         if builder is None:
-            os.ftruncate(raw._fd, 0)
+            raw.clear()
         else:
             processed = np.flatnonzero((np.array(builder.T) >= 0).any(axis=(1, 2)) |
                                        (np.array(builder.reasons) != 0).any(axis=(1, 2)))

@@ -64,7 +64,8 @@ def _threshold(spec: str) -> float:
 def cmd_mesh(a) -> int:
     """``metastable mesh``: Algorithm 1 (two passes), checkpointed and resumable, into ``--out``."""
     from metastable.dynamics.gait import initial_mesh_states
-    from metastable.analysis.mesh import MeshError, raw_successors_path, save_mesh, save_raw_successors, two_pass_mesh
+    from metastable.analysis.mesh import (RAW_SCRATCH_NAME, MeshError, raw_successors_path, save_mesh, save_raw_successors,
+                                          two_pass_mesh)
     cfg = cli.load_config(a.config)
     if not (a.d_max > 0 and math.isfinite(a.d_max)):
         raise cli.CliError(f"--d-max must be a positive number, got {a.d_max}")
@@ -98,8 +99,6 @@ def cmd_mesh(a) -> int:
     save_mesh(out / "mesh_pass1.npz", first)
     p = save_mesh(out / "mesh.npz", final)
     if final.raw_next is not None:
-        from metastable.analysis.mesh import RAW_SCRATCH_NAME
-
         try:
             save_raw_successors(raw_successors_path(p), final.raw_next, cfg.model_hash(), source="mesh build")
             (out / RAW_SCRATCH_NAME).unlink(missing_ok=True)
