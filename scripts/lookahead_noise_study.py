@@ -27,29 +27,34 @@ def prediction_map(meta: dict) -> str:
     return meta.get("prediction_transitions") or meta.get("transitions") or "paper"
 
 
+def load_table(path, method: str | None = None, progress: bool = False):
+    """A policy table with what its predictions need: (table, metadata, model config, mesh,
+    transition map, the map's name). The map is ``method``, else :func:`prediction_map`."""
+    from metastable.analysis.mesh import load_mesh
+    from metastable.cli.pipeline import _transition_map
+    from metastable.config import ModelConfig
+    from metastable.io.policy_table import load_policy_table
+
+    table = load_policy_table(path)
+    meta = table.metadata
+    cfg = ModelConfig.from_dict(meta["model_config"])
+    mesh = load_mesh(meta["mesh_file"], expected_model_hash=cfg.model_hash())
+    method = method or prediction_map(meta)
+    return table, meta, cfg, mesh, _transition_map(mesh, meta["mesh_file"], method, cfg, progress), method
+
+
 def _key(table: str, noise: float, walkers: int, max_steps: int, seed: int) -> str:
     return f"{Path(table).name}|{noise:g}|{walkers}|{max_steps}|{seed}"
 
 
 def run(tables, noises, walkers, max_steps, seed, out: Path, progress: bool) -> list[dict]:
     """Validate every (table, noise) not yet in ``out``; return all rows of ``out``."""
-    from metastable.analysis.mesh import load_mesh
     from metastable.analysis.validation import validate_policy
-    from metastable.cli.pipeline import _transition_map
-    from metastable.config import ModelConfig
     from metastable.io.jsonio import jsonable
-    from metastable.io.policy_table import load_policy_table
     from metastable.io.safeio import append_jsonl, read_jsonl
 
     done = {r["key"]: r for r in read_jsonl(out)}
-    loaded = {}
-    for path in tables:  # every table with its mesh and chain, loaded once
-        table = load_policy_table(path)
-        meta = table.metadata
-        cfg = ModelConfig.from_dict(meta["model_config"])
-        mesh = load_mesh(meta["mesh_file"], expected_model_hash=cfg.model_hash())
-        tmap = _transition_map(mesh, meta["mesh_file"], prediction_map(meta), cfg, progress)
-        loaded[path] = (table, meta, cfg, mesh, tmap)
+    loaded = {path: load_table(path, progress=progress)[:5] for path in tables}  # each with its mesh and chain, once
     for noise in noises:  # noise outermost: the policies are compared at each level as soon as it is done
         for path in tables:
             key = _key(path, noise, walkers, max_steps, seed)
@@ -72,27 +77,20 @@ def run(tables, noises, walkers, max_steps, seed, out: Path, progress: bool) -> 
 
 
 
-def chain_curves(tables, noises, *, mean_deg=None, sigma_deg=None) -> dict:
+def chain_curves(tables, noises, *, mean_deg=None, sigma_deg=None, loaded=None) -> dict:
     """The chain's prediction (passage time from the start state's mesh state) of every table at
     every lookahead noise in ``noises`` [deg]: {table: [psi, ...]} (no walks; cheap). The terrain
-    is each table's own unless ``mean_deg``/``sigma_deg`` are given."""
+    is each table's own unless ``mean_deg``/``sigma_deg`` are given. ``loaded``: {table: what
+    :func:`load_table` returned} for tables already loaded."""
     from metastable import terrain
     from metastable.analysis.lookahead import noisy_choice
-    from metastable.analysis.mesh import load_mesh
     from metastable.analysis.validation import nearest_mesh_state
-    from metastable.cli.pipeline import _transition_map
-    from metastable.config import ModelConfig
-    from metastable.io.policy_table import load_policy_table
     from metastable.online import gait_initial_state
     from metastable.analysis.transitions import passage_time_from
 
     out = {}
     for path in tables:
-        table = load_policy_table(path)
-        meta = table.metadata
-        cfg = ModelConfig.from_dict(meta["model_config"])
-        mesh = load_mesh(meta["mesh_file"], expected_model_hash=cfg.model_hash())
-        tmap = _transition_map(mesh, meta["mesh_file"], prediction_map(meta), cfg, False)
+        table, meta, cfg, mesh, tmap, _ = (loaded or {}).get(path) or load_table(path)
         i0, _ = nearest_mesh_state(mesh.states, mesh.weights_r, gait_initial_state(1, 0.0, cfg))
         probs = terrain.slope_probabilities(float(meta["mean_deg"]) if mean_deg is None else mean_deg,
                                             float(meta["sigma_deg"]) if sigma_deg is None else sigma_deg)

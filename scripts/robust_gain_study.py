@@ -22,17 +22,10 @@ from pathlib import Path
 
 
 def _load(path, predict):
-    from metastable.analysis.mesh import load_mesh
-    from metastable.cli.pipeline import _transition_map
-    from metastable.config import ModelConfig
-    from metastable.io.policy_table import load_policy_table
+    sys.path.insert(0, str(Path(__file__).resolve().parent))
+    from lookahead_noise_study import load_table
 
-    table = load_policy_table(path)
-    meta = table.metadata
-    cfg = ModelConfig.from_dict(meta["model_config"])
-    mesh = load_mesh(meta["mesh_file"], expected_model_hash=cfg.model_hash())
-    method = predict or meta.get("prediction_transitions") or meta.get("transitions") or "paper"
-    return table, cfg, mesh, method, _transition_map(mesh, meta["mesh_file"], method, cfg, True)
+    return load_table(path, predict, progress=True)
 
 
 def main(argv=None) -> int:
@@ -59,8 +52,9 @@ def main(argv=None) -> int:
     a = ap.parse_args(argv)
     out = Path(a.out)
     done = {r["key"] for r in read_jsonl(out)}
-    ta, cfg_a, mesh_a, meth_a, tmap_a = _load(a.baseline, a.predict_transitions)
-    tb, cfg_b, mesh_b, meth_b, tmap_b = _load(a.robust, a.predict_transitions)
+    loaded = {path: _load(path, a.predict_transitions) for path in (a.baseline, a.robust)}
+    ta, _, cfg_a, mesh_a, tmap_a, meth_a = loaded[a.baseline]
+    tb, _, cfg_b, mesh_b, tmap_b, meth_b = loaded[a.robust]
     if cfg_a.model_hash() != cfg_b.model_hash():
         raise SystemExit("the two tables belong to different models")
     mean = float(ta.metadata["mean_deg"]) if a.mean_deg is None else a.mean_deg
@@ -94,13 +88,13 @@ def main(argv=None) -> int:
               f"x{g['gain']:.3f} [{g['ci'][0]:.3f}, {g['ci'][1]:.3f}], Pr(not better) {g['p_not_better']:.3f}",
               file=sys.stderr, flush=True)
     if a.plot:
-        plot_pair(read_jsonl(out), a.baseline, a.robust, mean, sigma, a.plot)
+        plot_pair(read_jsonl(out), a.baseline, a.robust, mean, sigma, a.plot, loaded=loaded)
     return 0
 
 
-def plot_pair(rows, baseline, robust, mean, sigma, path, grid=None):
+def plot_pair(rows, baseline, robust, mean, sigma, path, grid=None, loaded=None):
     """The pair's rows of this terrain, drawn by the noise study's figure (chain dashed, full model
-    with 95 % intervals)."""
+    with 95 % intervals). ``loaded``: the tables as :func:`_load` returned them."""
     sys.path.insert(0, str(Path(__file__).resolve().parent))
     from lookahead_noise_study import chain_curves, plot
 
@@ -112,7 +106,7 @@ def plot_pair(rows, baseline, robust, mean, sigma, path, grid=None):
         for table, run in ((baseline, r["baseline_run"]), (robust, r["robust_run"])):
             pts.append({"table": table, "noise_deg": r["noise_deg"], "predicted_mfpt": run["predicted_mfpt"],
                         "simulated": run["simulated"], "mean_deg": mean, "sigma_deg": sigma})
-    curves = chain_curves([baseline, robust], grid, mean_deg=mean, sigma_deg=sigma)
+    curves = chain_curves([baseline, robust], grid, mean_deg=mean, sigma_deg=sigma, loaded=loaded)
     plot(pts, path, curves, grid)
 
 
