@@ -195,11 +195,10 @@ def moving_transform_array(base, joints, config=None) -> np.ndarray:
     out = np.zeros((k, len(MOVING_EDGES), 7))
     out[:, 0, 0] = base[:, 0]
     out[:, 0, 2] = base[:, 1]
-    out[:, 0, 3:] = quaternion_about_minus_y(base[:, 2])
-    for i in range(2):  # left, right
-        out[:, 1 + 2 * i, 3:] = quaternion_about_minus_y(joints[:, i])
-        out[:, 2 + 2 * i, 2] = -float(p["L_femur"])
-        out[:, 2 + 2 * i, 3:] = quaternion_about_minus_y(joints[:, 2 + i])
+    # the edges' angles: base pitch, left hip, left knee, right hip, right knee
+    angles = np.stack([base[:, 2], joints[:, 0], joints[:, 2], joints[:, 1], joints[:, 3]], axis=1)
+    out[:, :, 3:] = quaternion_about_minus_y(angles)
+    out[:, 2, 2] = out[:, 4, 2] = -float(p["L_femur"])
     return out
 
 

@@ -36,9 +36,12 @@ import argparse
 import io
 import os
 import signal
+import struct
 import sys
 import time
 from pathlib import Path
+
+import numpy as np
 
 from metastable.online import names
 from metastable_node_common import provenance
@@ -143,6 +146,65 @@ def _rosbag2_channel_metadata(storage):
 
 ROS_DISTRO = "jazzy"
 
+# an MCAP Message record: opcode, record length, channel id, sequence, log time, publish time
+_RECORD_HEAD = struct.Struct("<BQHIQQ")
+_RECORD_DTYPE = np.dtype(
+    [
+        ("opcode", "u1"),
+        ("length", "<u8"),
+        ("channel", "<u2"),
+        ("sequence", "<u4"),
+        ("log_time", "<u8"),
+        ("publish_time", "<u8"),
+    ]
+)
+assert _RECORD_DTYPE.itemsize == _RECORD_HEAD.size == 31
+
+
+def _reusable_zstd(storage):
+    """Return a zstd compressor to reuse for chunks if it writes rosbags' frames, else None."""
+    from rosbags.rosbag2 import storage_mcap as sm
+
+    zstd = getattr(sm, "zstd", None)
+    if storage.compression != "zstd" or storage.compressor is not getattr(zstd, "compress", None):
+        return None
+    try:
+        comp = zstd.ZstdCompressor()
+        probe = bytes(range(256)) * 8
+        comp.set_pledged_input_size(len(probe))
+        same = comp.compress(probe, mode=comp.FLUSH_FRAME) == zstd.compress(probe)
+    except (AttributeError, TypeError, ValueError):
+        return None
+    return comp if same else None
+
+
+def _fast_append_possible(writer) -> bool:
+    """Whether :meth:`BagWriter._append` knows this rosbags writer's internals (else: its API)."""
+    from rosbags.rosbag2.enums import CompressionMode
+
+    st = writer.storage
+    chunk = getattr(st, "chunk", None)
+    return (
+        writer.compression_mode != CompressionMode.MESSAGE
+        and all(hasattr(writer, a) for a in ("counts", "min_timestamp", "max_timestamp"))
+        and all(
+            hasattr(st, a)
+            for a in (
+                "channel_stats",
+                "message_start_time",
+                "message_end_time",
+                "close_chunk",
+                "bio",
+                "chunks",
+                "compressor",
+                "compression",
+            )
+        )
+        and all(
+            hasattr(chunk, a) for a in ("bio", "msgs", "message_start_time", "message_end_time")
+        )
+    )
+
 
 class BagWriter:
     """
@@ -204,6 +266,8 @@ class BagWriter:
         self.closed = False
         storage = self.writer.storage
         self._can_flush = all(hasattr(storage, a) for a in ("close_chunk", "bio", "chunk"))
+        self._fast = _fast_append_possible(self.writer)
+        self._zstd = _reusable_zstd(self.writer.storage) if self._fast else None
         self.write_metadata()
 
     def write(self, topic: str, log_time_ns: int, data: bytes) -> None:
@@ -220,9 +284,168 @@ class BagWriter:
             The CDR wire bytes.
 
         """
-        self.writer.write(self.connections[topic], int(log_time_ns), data)
-        self.counts[topic] += 1
-        self.unflushed += 1
+        if not self._fast:
+            self.writer.write(self.connections[topic], int(log_time_ns), data)
+            self.counts[topic] += 1
+            self.unflushed += 1
+            return
+        t = int(log_time_ns)
+        self._append(
+            _RECORD_HEAD.pack(0x05, 22 + len(data), self.connections[topic].id, 0, t, t) + data,
+            ((topic, [t], [0]),),
+            t,
+            t,
+        )
+
+    def write_samples(self, stamps_ns, blocks) -> None:
+        """
+        Write K samples of several topics, interleaved sample by sample.
+
+        Writes ``blocks[0][1][i], blocks[1][1][i], ...`` for i = 0..K-1, all with log time
+        ``stamps_ns[i]``: the same bytes as that many :meth:`write` calls, built at once.
+
+        Parameters
+        ----------
+        stamps_ns : array_like of int, shape (K,)
+            Log time of each sample [ns] (sim time).
+        blocks : sequence of (topic, ndarray of uint8, shape (K, L))
+            Per topic its K serialised messages, all of one length L (a fixed layout).
+
+        """
+        stamps = np.asarray(stamps_ns, dtype=np.int64).reshape(-1)
+        k = stamps.size
+        if k == 0:
+            return
+        for topic, buf in blocks:
+            if buf.shape[0] != k or buf.dtype != np.uint8:
+                raise ValueError(
+                    f"{topic}: expected {k} rows of uint8, got {buf.shape} {buf.dtype}"
+                )
+        size = k * sum(_RECORD_DTYPE.itemsize + buf.shape[1] for _, buf in blocks)
+        if not self._fast or self.writer.storage.chunk.bio.tell() + size > 2**20:
+            # message by message where the chunk fills up (it closes after the message that
+            # takes it past 1 MiB, as rosbags' writer does)
+            for i in range(k):
+                for topic, buf in blocks:
+                    self.write(topic, int(stamps[i]), buf[i].tobytes())
+            return
+        parts, starts, row = [], [], 0
+        for topic, buf in blocks:
+            head = np.zeros(k, dtype=_RECORD_DTYPE)
+            head["opcode"] = 0x05
+            head["length"] = 22 + buf.shape[1]
+            head["channel"] = self.connections[topic].id
+            head["log_time"] = stamps
+            head["publish_time"] = stamps
+            parts += [head.view(np.uint8).reshape(k, _RECORD_DTYPE.itemsize), buf]
+            starts.append(row)
+            row += _RECORD_DTYPE.itemsize + buf.shape[1]
+        times = stamps.tolist()
+        self._append(
+            np.hstack(parts).tobytes(),
+            [
+                (topic, times, range(start, start + k * row, row))
+                for (topic, _), start in zip(blocks, starts)
+            ],
+            min(times),
+            max(times),
+        )
+
+    def _append(self, records: bytes, entries, lo: int, hi: int) -> None:
+        """
+        Append message records to the open chunk with rosbags' bookkeeping.
+
+        ``entries`` are (topic, log times, offsets of the records in ``records``) per topic;
+        ``lo`` and ``hi`` the least and the greatest log time [ns]. What rosbags'
+        ``Writer.write`` and its MCAP storage's ``write`` record message by message (chunk index,
+        time ranges, counts; a chunk closes past 1 MiB), without their per-message cost (a linear
+        search of the connections and a BytesIO per record). The chunk's message index lists
+        each channel's records in write order, as rosbags does.
+        """
+        w = self.writer
+        st = w.storage
+        chunk = st.chunk
+        base = chunk.bio.tell()
+        chunk.bio.write(records)
+        for topic, times, offsets in entries:
+            cid = self.connections[topic].id
+            chunk.msgs[cid].extend(zip(times, (base + off for off in offsets)))
+            n = len(times)
+            st.channel_stats[cid] += n
+            w.counts[cid] += n
+            self.counts[topic] += n
+            self.unflushed += n
+        st.message_start_time = min(lo, st.message_start_time)
+        st.message_end_time = max(hi, st.message_end_time)
+        chunk.message_start_time = min(lo, chunk.message_start_time)
+        chunk.message_end_time = max(hi, chunk.message_end_time)
+        w.min_timestamp = min(lo, w.min_timestamp)
+        w.max_timestamp = max(hi, w.max_timestamp)
+        if chunk.bio.tell() > 2**20:
+            self._close_chunk()
+
+    def _close_chunk(self) -> None:
+        """
+        Close the open chunk: what rosbags' MCAP storage ``close_chunk`` writes, byte for byte.
+
+        The Chunk record, a MessageIndex record per channel and the ChunkIndex kept for the
+        summary; the message indexes built from arrays instead of two writes per message.
+        """
+        from collections import defaultdict
+
+        from rosbags.rosbag2 import storage_mcap as sm
+
+        st = self.writer.storage
+        chunk = st.chunk
+        body = chunk.bio.getvalue()
+        if self._zstd is not None:  # the same frame as zstd.compress, without a new context
+            self._zstd.set_pledged_input_size(len(body))
+            compressed = self._zstd.compress(body, mode=self._zstd.FLUSH_FRAME)
+        else:
+            compressed = st.compressor(body)
+        comp = st.compression.encode()
+        rec = b"".join(
+            (
+                struct.pack(
+                    "<QQQI", chunk.message_start_time, chunk.message_end_time, len(body), 0
+                ),
+                struct.pack("<I", len(comp)),
+                comp,
+                struct.pack("<Q", len(compressed)),
+                compressed,
+            )
+        )
+        chunk_start = st.bio.tell()
+        st.bio.write(b"\x06" + struct.pack("<Q", len(rec)) + rec)
+        chunk_end = chunk_start + 9 + len(rec)
+        offsets, records, pos = [], [], chunk_end
+        for cid, msgs in chunk.msgs.items():
+            offsets.append(struct.pack("<HQ", cid, pos))
+            index = np.asarray(msgs, dtype="<u8").reshape(-1).tobytes()
+            records.append(b"\x07" + struct.pack("<QHI", 6 + len(index), cid, len(index)) + index)
+            pos += 15 + len(index)
+        st.bio.write(b"".join(records))
+        summary = io.BytesIO()
+        summary.write(
+            b"".join(
+                (
+                    struct.pack(
+                        "<QQQQI",
+                        chunk.message_start_time,
+                        chunk.message_end_time,
+                        chunk_start,
+                        chunk_end - chunk_start,
+                        len(offsets) * 10,
+                    ),
+                    *offsets,
+                    struct.pack("<QI", pos - chunk_end, len(comp)),
+                    comp,
+                    struct.pack("<QQ", len(compressed), len(body)),
+                )
+            )
+        )
+        st.chunks.append(summary)
+        st.chunk = sm.PendingChunk(2**63 - 1, 0, io.BytesIO(), defaultdict(list))
 
     def write_foreign(self, topic: str, log_time_ns: int, data: bytes, gid: str) -> None:
         """
@@ -263,14 +486,14 @@ class BagWriter:
             return
         if self._can_flush:
             if st.chunk.msgs:  # only chunks with messages (the first one also carries the schemas)
-                st.close_chunk()
+                self._close_chunk() if self._fast else st.close_chunk()
             st.bio.flush()
         self.unflushed = 0
 
     def _metadata_text(self) -> str:
         """metadata.yaml as rosbags' Writer.close writes it, for the bag as far as written."""
+        import yaml
         from rosbags.rosbag2.metadata import dump_qos_v9
-        from ruamel.yaml import YAML
 
         w = self.writer
         count = sum(w.counts.values())
@@ -312,11 +535,10 @@ class BagWriter:
                 "ros_distro": ROS_DISTRO,
             }
         }
-        yaml = YAML(typ="safe")
-        yaml.default_flow_style = False
-        s = io.StringIO()
-        yaml.dump(meta, s)
-        return s.getvalue()
+        # libyaml's emitter: ~3 ms for a bag of 20 topics, where ruamel's takes ~50 ms (the file
+        # is rewritten every second while recording); rosbags writes the final one on close
+        dumper = getattr(yaml, "CSafeDumper", yaml.SafeDumper)
+        return yaml.dump(meta, Dumper=dumper, default_flow_style=False, sort_keys=False)
 
     def write_metadata(self) -> None:
         """Rewrite metadata.yaml for the bag as written so far (atomically)."""
@@ -563,8 +785,9 @@ def make_recorder_node(
             from rclpy.serialization import deserialize_message
 
             m = deserialize_message(data, T.message_class(msgtype))
-            for topic, t, raw in self.encoder.motion(m):
-                self.bag.write(topic, t, raw)
+            stamps, blocks, marker = self.encoder.motion_samples(m)
+            self.bag.write_samples(stamps, blocks)
+            self.bag.write(*marker)
 
         def _tick(self):
             if self.bag.closed:

@@ -92,30 +92,27 @@ class _Template:
 
     def __init__(self, data: bytes, float_sentinels: list, time_sentinels: list):
         self.data = np.frombuffer(data, dtype=np.uint8)
-        self.float_offsets = [self._find(struct.pack("<d", v)) for v in float_sentinels]
-        self.time_offsets = [self._find(struct.pack("<i", s)) for s in time_sentinels]
-
-    def _find(self, pattern: bytes) -> int:
-        raw = self.data.tobytes()
-        i = raw.find(pattern)
-        if i < 0 or raw.find(pattern, i + 1) >= 0:
-            raise RuntimeError("message template: sentinel not unique")
-        return i
+        self.float_offsets = [_unique(data, struct.pack("<d", v)) for v in float_sentinels]
+        self.time_offsets = [_unique(data, struct.pack("<i", s)) for s in time_sentinels]
+        # byte columns of the numbers, in the order of the values written into them
+        self._float_columns = (np.asarray(self.float_offsets)[:, None] + np.arange(8)).ravel()
+        self._time_columns = (np.asarray(self.time_offsets)[:, None] + np.arange(8)).ravel()
 
     def fill(self, floats: np.ndarray, stamps_ns: np.ndarray) -> list:
         """``floats`` (K, n_float) and ``stamps_ns`` (K, n_time) into K serialised messages."""
+        return [row.tobytes() for row in self.fill_rows(floats, stamps_ns)]
+
+    def fill_rows(self, floats: np.ndarray, stamps_ns: np.ndarray) -> np.ndarray:
+        """As :meth:`fill`, the K messages as the rows of a (K, length) uint8 array."""
         k = floats.shape[0]
         buf = np.tile(self.data, (k, 1))
-        f = np.ascontiguousarray(floats, dtype="<f8").view(np.uint8).reshape(k, -1, 8)
-        for j, off in enumerate(self.float_offsets):
-            buf[:, off: off + 8] = f[:, j]
+        buf[:, self._float_columns] = np.ascontiguousarray(floats, dtype="<f8").view(np.uint8)
         st = np.asarray(stamps_ns, dtype=np.int64).reshape(k, -1)
-        sec = (st // 1_000_000_000).astype("<i4").view(np.uint8).reshape(k, -1, 4)
-        nsec = (st % 1_000_000_000).astype("<u4").view(np.uint8).reshape(k, -1, 4)
-        for j, off in enumerate(self.time_offsets):
-            buf[:, off: off + 4] = sec[:, j]
-            buf[:, off + 4: off + 8] = nsec[:, j]
-        return [row.tobytes() for row in buf]
+        stamp = np.empty(st.shape, dtype=[("sec", "<i4"), ("nanosec", "<u4")])
+        stamp["sec"] = st // 1_000_000_000
+        stamp["nanosec"] = st % 1_000_000_000
+        buf[:, self._time_columns] = stamp.view(np.uint8).reshape(k, -1)
+        return buf
 
 
 class ViewerEncoder:
@@ -164,6 +161,7 @@ class ViewerEncoder:
             tr.header.stamp.sec = s
         self.tf = _Template(ts.serialize_cdr(msg, "tf2_msgs/msg/TFMessage"), fs, tss)
         self.footholds = []
+        self._line_templates = {}
 
     def static_tf(self, stamp_ns: int = 0) -> bytes:
         """/tf_static: world -> odom and the fixed shin -> sole joints."""
@@ -175,41 +173,76 @@ class ViewerEncoder:
 
     def motion(self, m) -> list:
         """(topic, log_time_ns, bytes) for one StepMotion ``m`` (rclpy or rosbags message)."""
+        stamps, blocks, marker = self.motion_samples(m)
+        out = [
+            (topic, int(t), buf[i].tobytes())
+            for i, t in enumerate(stamps)
+            for topic, buf in blocks
+        ]
+        out.append(marker)
+        return out
+
+    def motion_samples(self, m):
+        """
+        Encode one StepMotion ``m`` as arrays, for :meth:`BagWriter.write_samples`.
+
+        Returns
+        -------
+        stamps_ns : ndarray of int64, shape (K,)
+            Sim time of each sample [ns].
+        blocks : list of (topic, ndarray of uint8, shape (K, L))
+            /joint_states and /tf, one serialised message per sample and row.
+        marker : (topic, log_time_ns, bytes)
+            /terrain/markers at the step's start.
+
+        """
         t0 = int(m.header.stamp.sec) * 1_000_000_000 + int(m.header.stamp.nanosec)
         offs = np.asarray(m.sample_offset_ns, dtype=np.int64)
         k = offs.size
-        out = []
+        stamps = t0 + offs
+        blocks = []
         if k:
             n = len(robot.JOINTS)
-            stamps = t0 + offs
             pos = np.asarray(m.position, dtype=float).reshape(k, n)
             vel = np.asarray(m.velocity, dtype=float).reshape(k, n)
             eff = np.asarray(m.effort, dtype=float).reshape(k, n)
             base = np.asarray(m.base_pose, dtype=float).reshape(k, 3)
-            js = self.joint_state.fill(np.hstack([pos, vel, eff]), stamps[:, None])
-            tf = self.tf.fill(
+            js = self.joint_state.fill_rows(np.hstack([pos, vel, eff]), stamps[:, None])
+            tf = self.tf.fill_rows(
                 robot.moving_transform_array(base, pos, self.lengths).reshape(k, -1),
                 np.repeat(stamps[:, None], self.n_tf, axis=1),
             )
-            for i in range(k):
-                out.append((JOINT_STATES_TOPIC, int(stamps[i]), js[i]))
-                out.append((TF_TOPIC, int(stamps[i]), tf[i]))
+            blocks = [(JOINT_STATES_TOPIC, js), (TF_TOPIC, tf)]
         foot = (float(m.stance_foot.x), float(m.stance_foot.z))
         self.footholds.append(foot)
-        out.append((MARKERS_TOPIC, t0, self.markers(t0, float(m.slope))))
-        return out
+        return stamps, blocks, (MARKERS_TOPIC, t0, self.markers(t0, float(m.slope)))
 
     def markers(self, t_ns: int, slope_ahead: float | None) -> bytes:
         """
         Encode /terrain/markers: the ground walked so far and the slope ahead.
 
         /terrain/markers: the ground walked so far (line strip through the footholds) and the
-        ground of the step being taken, in frame world.
+        ground of the step being taken, in frame world. The bytes are those of
+        :meth:`markers_reference`, written into a template of the message's fixed layout.
         """
+        walked, ahead = robot.terrain_lines(self.footholds, slope_ahead)
+        self.footholds = walked.tolist()  # keep the window bounded
+        lines = [walked] if ahead is None else [walked, ahead]
+        tpl = self._line_templates.get(len(lines))
+        if tpl is None:
+            tpl = self._line_templates[len(lines)] = _LineStripsTemplate(
+                self._marker_array_cdr, len(lines)
+            )
+        return tpl.fill(t_ns, lines)
+
+    def markers_reference(self, t_ns: int, lines) -> bytes:
+        """/terrain/markers for the line strips ``lines`` ((N, 2) x, z each), by rosbags."""
+        return self._marker_array_cdr(t_ns, lines)
+
+    @staticmethod
+    def _marker_array_cdr(t_ns: int, lines) -> bytes:
         ts = typestore()
         T = ts.types
-        walked, ahead = robot.terrain_lines(self.footholds, slope_ahead)
-        self.footholds = [tuple(p) for p in walked]  # keep the window bounded
 
         def marker(ns, mid, pts, rgba, width):
             return T["visualization_msgs/msg/Marker"](
@@ -241,10 +274,101 @@ class ViewerEncoder:
                 mesh_use_embedded_materials=False,
             )
 
-        ms = [marker("ground_walked", 0, walked, (0.35, 0.35, 0.35, 1.0), 0.02)]
-        if ahead is not None:
-            ms.append(marker("ground_ahead", 1, ahead, (0.1, 0.7, 0.2, 1.0), 0.03))
-        return ts.serialize_cdr(
-            T["visualization_msgs/msg/MarkerArray"](markers=ms),
-            "visualization_msgs/msg/MarkerArray",
+        ms = [
+            marker(ns, j, np.asarray(pts, dtype=float).reshape(-1, 2), rgba, width)
+            for j, (pts, (ns, rgba, width)) in enumerate(zip(lines, _LINE_STYLES))
+        ]
+        return bytes(
+            ts.serialize_cdr(
+                T["visualization_msgs/msg/MarkerArray"](markers=ms),
+                "visualization_msgs/msg/MarkerArray",
+            )
         )
+
+
+# the markers' line strips: namespace, colour, width [m]
+_LINE_STYLES = (
+    ("ground_walked", (0.35, 0.35, 0.35, 1.0), 0.02),
+    ("ground_ahead", (0.1, 0.7, 0.2, 1.0), 0.03),
+)
+
+
+class _LineStripsTemplate:
+    """
+    A MarkerArray of line strips whose stamps and points vary, from one serialisation.
+
+    The array's bytes are fixed segments around each marker's point count and points; a point
+    sequence keeps the stream's alignment (24 bytes a point), so the segments do not depend on
+    the number of points. Found through sentinel values in a serialisation by ``serialize`` and
+    checked against it on construction; an empty strip falls back to ``serialize``.
+    """
+
+    _SEC = 0x5EED0200
+
+    def __init__(self, serialize, n_lines: int):
+        self.serialize = serialize
+        self.n_lines = n_lines
+        t_ns = self._SEC * 1_000_000_000
+        one = [np.array([[1.0e6 + 0.5 + j, 3.0e6 + 0.25 + j]]) for j in range(n_lines)]
+        ref = bytes(serialize(t_ns, one))
+        cuts = []  # (count offset, points offset) of each line
+        for j, pts in enumerate(one):
+            p = _unique(ref, struct.pack("<d", pts[0, 0]))
+            if ref[p + 8: p + 24] != struct.pack("<dd", 0.0, pts[0, 1]):
+                raise RuntimeError("marker template: point layout not x, y, z")
+            two = [np.vstack([q, q]) if i == j else q for i, q in enumerate(one)]
+            ref2 = bytes(serialize(t_ns, two))
+            one_two = (struct.pack("<I", 1), struct.pack("<I", 2))
+            c = next(
+                (c for c in (p - 4, p - 8) if (ref[c: c + 4], ref2[c: c + 4]) == one_two), None
+            )
+            if c is None:
+                raise RuntimeError("marker template: point count not found")
+            cuts.append((c, p))
+        self.segments = []  # between the cuts: before count 0, count-to-points gap 0, ...
+        start = 0
+        for c, p in cuts:
+            self.segments += [ref[start:c], ref[c + 4: p]]
+            start = p + 24
+        self.segments.append(ref[start:])
+        self.stamps = []  # (segment, offset) of each header stamp
+        sec = struct.pack("<i", self._SEC)
+        for si, seg in enumerate(self.segments):
+            i = seg.find(sec)
+            while i >= 0:
+                self.stamps.append((si, i))
+                i = seg.find(sec, i + 1)
+        if len(self.stamps) != n_lines:
+            raise RuntimeError("marker template: header stamps not found")
+        rng = np.random.default_rng(0)
+        probe = [rng.normal(size=(3 + j, 2)) for j in range(n_lines)]
+        if self.fill(123_456_789_012, probe) != bytes(serialize(123_456_789_012, probe)):
+            raise RuntimeError("marker template: does not reproduce the serialiser")
+
+    def fill(self, t_ns: int, lines) -> bytes:
+        """Return the MarkerArray of ``lines`` ((N, 2) x, z each) stamped ``t_ns`` [ns]."""
+        pts = [np.asarray(q, dtype=float).reshape(-1, 2) for q in lines]
+        if len(pts) != self.n_lines or any(q.shape[0] == 0 for q in pts):
+            return bytes(self.serialize(t_ns, pts))
+        segs = list(self.segments)
+        stamp = struct.pack("<iI", int(t_ns) // 1_000_000_000, int(t_ns) % 1_000_000_000)
+        for si, off in self.stamps:
+            b = bytearray(segs[si])
+            b[off: off + 8] = stamp
+            segs[si] = bytes(b)
+        parts = []
+        for j, q in enumerate(pts):
+            xyz = np.zeros((q.shape[0], 3), dtype="<f8")
+            xyz[:, 0] = q[:, 0]
+            xyz[:, 2] = q[:, 1]
+            parts += [segs[2 * j], struct.pack("<I", q.shape[0]), segs[2 * j + 1], xyz.tobytes()]
+        parts.append(segs[-1])
+        return b"".join(parts)
+
+
+def _unique(data, pattern: bytes) -> int:
+    data = bytes(data)
+    i = data.find(pattern)
+    if i < 0 or data.find(pattern, i + 1) >= 0:
+        raise RuntimeError("message template: sentinel not unique")
+    return i

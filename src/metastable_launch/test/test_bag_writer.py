@@ -1,0 +1,161 @@
+# Copyright 2026 metastable developers
+#
+# Licensed under the Apache License, Version 2.0 (the "License");
+# you may not use this file except in compliance with the License.
+# You may obtain a copy of the License at
+#
+#     http://www.apache.org/licenses/LICENSE-2.0
+#
+# Unless required by applicable law or agreed to in writing, software
+# distributed under the License is distributed on an "AS IS" BASIS,
+# WITHOUT WARRANTIES OR CONDITIONS OF ANY KIND, either express or implied.
+# See the License for the specific language governing permissions and
+# limitations under the License.
+
+"""The recorder's batched MCAP writes and the viewer encoder's templates, without a ROS graph."""
+
+from __future__ import annotations
+
+from types import SimpleNamespace
+
+import numpy as np
+import pytest
+
+from metastable.online import names
+from metastable.viewer import robot
+from metastable_launch import recorder, viewer
+
+TOPICS = [(t.recorded, t.msgtype, t.qos) for t in names.VIEWER_TOPICS]
+
+
+def _motion(rng, t0_ns: int, k: int, slope: float):
+    """Return a StepMotion-like message of k samples."""
+    n = len(robot.JOINTS)
+    return SimpleNamespace(
+        header=SimpleNamespace(
+            stamp=SimpleNamespace(sec=t0_ns // 1_000_000_000, nanosec=t0_ns % 1_000_000_000)
+        ),
+        sample_offset_ns=np.arange(k, dtype=np.int64) * 10_000_000,
+        position=rng.normal(size=k * n),
+        velocity=rng.normal(size=k * n),
+        effort=rng.normal(size=k * n),
+        base_pose=rng.normal(size=k * 3),
+        stance_foot=SimpleNamespace(x=float(rng.normal()), z=float(rng.normal())),
+        slope=slope,
+    )
+
+
+def _write_steps(bag, steps, batched: bool):
+    encoder = viewer.ViewerEncoder(robot.urdf_xml())
+    for m in steps:
+        if batched:
+            stamps, blocks, marker = encoder.motion_samples(m)
+            bag.write_samples(stamps, blocks)
+            bag.write(*marker)
+        else:
+            for topic, t, raw in encoder.motion(m):
+                bag.write(topic, t, raw)
+        bag.flush()
+    bag.close()
+
+
+def _mcap_bytes(path):
+    return next(path.glob('*.mcap')).read_bytes()
+
+
+@pytest.mark.parametrize('big', [False, True])
+def test_batched_writes_give_rosbags_bytes(tmp_path, big):
+    """Batched records and fast chunk closing write the file rosbags' own writer writes."""
+    rng = np.random.default_rng(3)
+    # big: 1,500 samples a step (1.3 MB), so the 1 MiB chunk limit is crossed inside a step
+    k = 1500 if big else 56
+    t = 0
+    steps = []
+    for i in range(12):
+        steps.append(_motion(rng, t, 0 if i == 4 else k, 0.01 * i))  # one step without samples
+        t += 600_000_000
+    ref = recorder.BagWriter(tmp_path / 'a' / 'bag', TOPICS)
+    ref._fast, ref._zstd = False, None  # rosbags' Writer.write and close_chunk, message by message
+    _write_steps(ref, steps, batched=False)
+    fast = recorder.BagWriter(tmp_path / 'b' / 'bag', TOPICS)
+    assert fast._fast and fast._zstd is not None
+    rng = np.random.default_rng(3)
+    steps = []
+    t = 0
+    for i in range(12):
+        steps.append(_motion(rng, t, 0 if i == 4 else k, 0.01 * i))
+        t += 600_000_000
+    _write_steps(fast, steps, batched=True)
+    a, b = _mcap_bytes(tmp_path / 'a' / 'bag'), _mcap_bytes(tmp_path / 'b' / 'bag')
+    assert a == b
+    assert (tmp_path / 'a' / 'bag' / 'metadata.yaml').read_text() == (
+        tmp_path / 'b' / 'bag' / 'metadata.yaml'
+    ).read_text()
+    assert fast.counts == ref.counts
+    assert fast.counts[viewer.JOINT_STATES_TOPIC] == 11 * k
+
+
+def test_early_metadata_describes_the_bag_written_so_far(tmp_path):
+    import yaml
+
+    bag = recorder.BagWriter(tmp_path / 'bag', TOPICS)
+    rng = np.random.default_rng(0)
+    encoder = viewer.ViewerEncoder(robot.urdf_xml())
+    stamps, blocks, marker = encoder.motion_samples(_motion(rng, 5_000_000_000, 7, 0.02))
+    bag.write_samples(stamps, blocks)
+    bag.write(*marker)
+    bag.flush()
+    bag.write_metadata()
+    info = yaml.safe_load((tmp_path / 'bag' / 'metadata.yaml').read_text())
+    info = info['rosbag2_bagfile_information']
+    assert info['message_count'] == 15
+    assert info['ros_distro'] == 'jazzy'
+    counts = {
+        t['topic_metadata']['name']: t['message_count'] for t in info['topics_with_message_count']
+    }
+    assert counts[viewer.JOINT_STATES_TOPIC] == counts[viewer.TF_TOPIC] == 7
+    assert counts[viewer.MARKERS_TOPIC] == 1
+    assert info['starting_time']['nanoseconds_since_epoch'] == 5_000_000_000
+    assert info['duration']['nanoseconds'] == 60_000_000
+    bag.close()
+
+
+def test_write_samples_refuses_blocks_of_the_wrong_shape(tmp_path):
+    bag = recorder.BagWriter(tmp_path / 'bag', TOPICS)
+    with pytest.raises(ValueError, match='/joint_states: expected 3 rows of uint8'):
+        bag.write_samples([1, 2, 3], [(viewer.JOINT_STATES_TOPIC, np.zeros((2, 10), np.uint8))])
+    with pytest.raises(ValueError, match='/tf: expected 2 rows of uint8'):
+        bag.write_samples([1, 2], [(viewer.TF_TOPIC, np.zeros((2, 10)))])
+    bag.close()
+
+
+@pytest.mark.parametrize('with_ahead', [False, True])
+def test_marker_template_gives_the_serialisers_bytes(with_ahead):
+    encoder = viewer.ViewerEncoder(robot.urdf_xml())
+    rng = np.random.default_rng(1)
+    for n in (1, 2, 3, 17, 40):
+        lines = [rng.normal(size=(n, 2))]
+        if with_ahead:
+            lines.append(rng.normal(size=(2, 2)))
+        t = int(rng.integers(0, 2**31 - 1)) * 10**9 + int(rng.integers(0, 10**9))
+        tpl = viewer._LineStripsTemplate(encoder.markers_reference, len(lines))
+        assert tpl.fill(t, lines) == encoder.markers_reference(t, lines)
+    # an empty strip has no padding before its points: the serialiser itself writes it
+    empty = [np.zeros((0, 2))] + ([rng.normal(size=(2, 2))] if with_ahead else [])
+    tpl = viewer._LineStripsTemplate(encoder.markers_reference, len(empty))
+    assert tpl.fill(7, empty) == encoder.markers_reference(7, empty)
+
+
+def test_markers_of_a_walk_equal_the_reference_step_by_step():
+    encoder = viewer.ViewerEncoder(robot.urdf_xml())
+    rng = np.random.default_rng(2)
+    footholds = []
+    for i in range(60):  # beyond the 40 footholds the strip keeps
+        foot = (0.4 * i, float(rng.normal(scale=0.01)))
+        encoder.footholds.append(foot)
+        footholds.append(foot)
+        slope = None if i % 7 == 3 else float(rng.normal(scale=0.02))
+        walked, ahead = robot.terrain_lines(footholds, slope)
+        lines = [walked] if ahead is None else [walked, ahead]
+        assert encoder.markers(i * 10**9, slope) == encoder.markers_reference(i * 10**9, lines)
+        footholds = [tuple(p) for p in walked]
