@@ -134,3 +134,41 @@ def test_session_with_trajectories_gives_the_same_walk():
         assert oa.trajectory is None and ob.trajectory is not None and ob.trajectory["q"].shape[1] == 5
         if oa.next is not None:
             assert np.array_equal(oa.next.state, ob.next.state) and oa.next.sim_time_ns == ob.next.sim_time_ns
+
+
+def _nearest_rows(t, duration_s, rate_hz):
+    """Oracle of sample_indices, vectorised: the row nearest each grid point, each row once."""
+    grid = np.arange(0.0, max(duration_s, 0.0), 1.0 / rate_hz)
+    grid = grid[grid <= t[-1] + 0.5 / rate_hz]
+    j = np.clip(np.searchsorted(t, grid), 1, t.size - 1)
+    idx = np.unique(np.where(np.abs(grid - t[j - 1]) <= np.abs(t[j] - grid), j - 1, j))
+    return idx[t[idx] < duration_s] if duration_s > 0 else idx[:0]
+
+
+def test_compiled_sample_indices_equal_the_vectorised_definition():
+    rng = np.random.default_rng(0)
+    for trial in range(400):
+        n = int(rng.integers(2, 80))
+        t = np.sort(rng.uniform(0, 1, n)) if trial % 2 else np.arange(n) * 0.0005 * rng.uniform(0.5, 40)
+        d = float(rng.choice([rng.uniform(-0.1, 1.2), 0.0, t[-1]]))
+        rate = float(rng.choice([100.0, 1000.0, 33.3, rng.uniform(1, 300)]))
+        got = robot.sample_indices(t, d, rate)
+        assert got.dtype == np.int64 and np.array_equal(got, _nearest_rows(t, d, rate)), (n, d, rate)
+    assert robot.sample_indices(np.zeros(0), 1.0, 100.0).size == 0
+    assert robot.sample_indices(np.array([0.0]), 0.05, 100.0).tolist() == [0]
+    assert robot.sample_indices(np.array([0.0, 0.01]), 1.0, 0.0).size == 0
+
+
+def test_step_motion_equals_the_joint_map_and_the_base_pose(walk):
+    for k, (x, r) in enumerate(walk):
+        foot = np.array([0.3 * k, -0.01 * k])
+        m = robot.step_motion(r.trajectory, 0, r.duration_s, k, foot, 100.0, DEFAULT_CONFIG)
+        idx = robot.sample_indices(r.trajectory["t"], r.duration_s, 100.0)
+        q, dq, u = (r.trajectory[f][idx] for f in ("q", "dq", "u"))
+        pos, vel, eff = robot.joint_arrays(q, dq, u, k)
+        assert np.array_equal(m.position, pos) and np.array_equal(m.velocity, vel)
+        assert np.array_equal(m.effort, eff)
+        assert np.abs(m.base - robot.base_pose(q, foot, DEFAULT_CONFIG)).max() < 1e-15
+    odo = robot.Odometry(DEFAULT_CONFIG)
+    x = walk[1][0]
+    assert np.abs(odo.impact(x) - robot.swing_foot_offset(x[:5], DEFAULT_CONFIG)).max() < 1e-15

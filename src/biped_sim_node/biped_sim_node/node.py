@@ -197,6 +197,8 @@ class BipedSimNode(LoopNode):
         self._timer = self.create_timer(0.01, self._wait_for_peers)
         if session_factory is None:  # while discovery runs: the first step costs like the rest
             self.get_logger().info(f'step map loaded in {self.session.warm_up():.2f} s')
+            if self.pub_motion is not None:
+                self.get_logger().info(f'motion sampler loaded in {robot.load_kernels():.2f} s')
         slope_topic = names.SLOPES_AHEAD if self.slopes_ahead else names.SLOPE
         self.get_logger().info(
             f'waiting for {self.expected_subscribers} subscribers of {names.STATE}, '

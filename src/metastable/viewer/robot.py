@@ -26,6 +26,7 @@ joints.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 from xml.sax.saxutils import escape
 
@@ -134,6 +135,19 @@ def swing_foot_offset(q, config=None) -> np.ndarray:
     q = np.asarray(q, dtype=float)
     return (-p["L_tibia"] * _e(q[..., 0] + q[..., 2] + q[..., 4]) - p["L_femur"] * _e(q[..., 0] + q[..., 4])
             + p["L_femur"] * _e(q[..., 1] + q[..., 4]) + p["L_tibia"] * _e(q[..., 1] + q[..., 3] + q[..., 4]))
+
+
+def _swing_foot_offset_1(q, p) -> np.ndarray:
+    """:func:`swing_foot_offset` of one state (q1..q5 as floats) with scalar math (~1 us)."""
+    lt, lf = float(p["L_tibia"]), float(p["L_femur"])
+    q1, q2, q3, q4, q5 = q
+    x = 0.0
+    z = 0.0
+    for length, th, sign in ((lt, q1 + q3 + q5, -1.0), (lf, q1 + q5, -1.0), (lf, q2 + q5, 1.0),
+                             (lt, q2 + q4 + q5, 1.0)):
+        x += sign * length * -math.sin(th)
+        z += sign * length * math.cos(th)
+    return np.array([x, z])
 
 
 def quaternion_about_minus_y(theta) -> np.ndarray:
@@ -285,19 +299,52 @@ class StepMotion:
 
 def sample_indices(t, duration_s: float, rate_hz: float) -> np.ndarray:
     """Rows of a trajectory nearest to the grid 0, 1/rate, 2/rate, ... below ``duration_s``."""
-    t = np.asarray(t, dtype=float)
+    t = np.ascontiguousarray(t, dtype=float)
     if t.size == 0 or rate_hz <= 0:
         return np.zeros(0, dtype=np.int64)
-    grid = np.arange(0.0, max(float(duration_s), 0.0), 1.0 / float(rate_hz))
-    grid = grid[grid <= t[-1] + 0.5 / rate_hz]
-    j = np.clip(np.searchsorted(t, grid), 1, max(t.size - 1, 1))
     if t.size == 1:
-        return np.zeros(grid.size, dtype=np.int64)
-    left = t[j - 1]
-    right = t[j]
-    idx = np.where(np.abs(grid - left) <= np.abs(right - grid), j - 1, j)
-    idx = np.unique(idx)
-    return idx[t[idx] < float(duration_s)] if duration_s > 0 else idx[:0]
+        grid = np.arange(0.0, max(float(duration_s), 0.0), 1.0 / float(rate_hz))
+        return np.zeros(int(np.count_nonzero(grid <= t[-1] + 0.5 / rate_hz)), dtype=np.int64)
+    if not duration_s > 0:
+        return np.zeros(0, dtype=np.int64)
+    return _kernels().sample_rows(t, float(duration_s), float(rate_hz))
+
+
+def load_kernels() -> float:
+    """Load (or compile) the compiled samplers of :func:`step_motion`; returns the wall time [s].
+
+    A node calls this while discovery runs, so that its first step costs what the others do.
+    """
+    import time
+
+    t0 = time.perf_counter()
+    k = _kernels()
+    t = np.array([0.0, 0.005, 0.01])
+    idx = k.sample_rows(t, 0.01, 100.0)
+    z = np.zeros((3, 5))
+    k.swing_samples(z, z, np.zeros((3, 4)), idx, True, 0.4, 0.4, 0.0, 0.0)
+    return time.perf_counter() - t0
+
+
+def _sample_rows(t, duration_s, rate_hz):
+    """:func:`sample_indices` for t.size >= 2 and duration_s > 0, in one compiled pass: grid
+    point g = i / rate (i < ceil(duration rate), as np.arange) up to t[-1] + 0.5 / rate, the row
+    nearest to it (the earlier on a tie), each row once, rows before ``duration_s`` only."""
+    step = 1.0 / rate_hz
+    n = int(math.ceil(duration_s / step))
+    out = np.empty(n, dtype=np.int64)
+    m = 0
+    last = t.size - 1
+    for i in range(n):
+        g = i * step
+        if not g <= t[last] + 0.5 / rate_hz:
+            break
+        j = min(max(np.searchsorted(t, g), 1), last)
+        k = j - 1 if abs(g - t[j - 1]) <= abs(t[j] - g) else j
+        if (m == 0 or out[m - 1] != k) and t[k] < duration_s:
+            out[m] = k
+            m += 1
+    return out[:m]
 
 
 def step_motion(trajectory: dict, step_stamp_ns: int, duration_s: float, walk_step: int, stance_foot,
@@ -321,25 +368,62 @@ def step_motion(trajectory: dict, step_stamp_ns: int, duration_s: float, walk_st
     """
     t = np.asarray(trajectory["t"], dtype=float)
     idx = sample_indices(t, duration_s, rate_hz)
-    q = np.asarray(trajectory["q"], dtype=float)[idx]
-    dq = np.asarray(trajectory["dq"], dtype=float)[idx]
-    u = np.asarray(trajectory["u"], dtype=float)[idx]
-    pos, vel, eff = joint_arrays(q, dq, u, walk_step)
-    foot = np.asarray(stance_foot, dtype=float).reshape(2)
-    base = base_pose(q, foot, config)
     p = _params(config)
-    th_t = q[:, 0] + q[:, 2] + q[:, 4]
-    th_f = q[:, 0] + q[:, 4]
-    dth_t = dq[:, 0] + dq[:, 2] + dq[:, 4]
-    dth_f = dq[:, 0] + dq[:, 4]
-
-    def de(th, dth):  # d/dt e(theta)
-        return np.stack([-np.cos(th) * dth, -np.sin(th) * dth], axis=-1)
-
-    hip_rate = -p["L_tibia"] * de(th_t, dth_t) - p["L_femur"] * de(th_f, dth_f)
-    rate = np.concatenate([hip_rate, dq[:, 4:5]], axis=-1)
+    foot = np.asarray(stance_foot, dtype=float).reshape(2)
+    pos, vel, eff, base, rate = _kernels().swing_samples(
+        np.ascontiguousarray(trajectory["q"], dtype=float), np.ascontiguousarray(trajectory["dq"], dtype=float),
+        np.ascontiguousarray(trajectory["u"], dtype=float), idx, stance_leg(walk_step) == "left",
+        float(p["L_tibia"]), float(p["L_femur"]), float(foot[0]), float(foot[1]))
     stamps = int(step_stamp_ns) + np.rint(t[idx] * 1e9).astype(np.int64)
     return StepMotion(stamps, pos, vel, eff, base, rate, foot, int(walk_step))
+
+
+@functools.cache
+def _kernels():
+    """:func:`_sample_rows` and :func:`_swing_samples` compiled, as ``sample_rows`` and
+    ``swing_samples`` (numba is imported on first use: the recorder never needs it)."""
+    import types
+
+    import numba as nb
+
+    return types.SimpleNamespace(sample_rows=nb.njit(cache=True)(_sample_rows),
+                                 swing_samples=nb.njit(cache=True)(_swing_samples))
+
+
+def _swing_samples(q, dq, u, idx, left_stance, l_tibia, l_femur, foot_x, foot_z):
+    """Rows ``idx`` of a swing phase as :func:`joint_arrays`, :func:`base_pose` and the base's rate
+    give them, in one compiled pass (the simulator node samples every step: ~0.15 ms in numpy).
+    Returns position, velocity, effort (M, 4) in the order of :data:`JOINTS`, base (M, 3) and its
+    rate (M, 3)."""
+    m = idx.size
+    pos = np.empty((m, 4))
+    vel = np.empty((m, 4))
+    eff = np.empty((m, 4))
+    base = np.empty((m, 3))
+    rate = np.empty((m, 3))
+    order = np.array([0, 1, 2, 3]) if left_stance else np.array([1, 0, 3, 2])
+    for r in range(m):
+        i = idx[r]
+        for j in range(4):
+            k = order[j]
+            pos[r, j] = q[i, k]
+            vel[r, j] = dq[i, k]
+            eff[r, j] = u[i, k]
+        for j in range(2):  # hips: q - pi wrapped to (-pi, pi], as _wrap
+            pos[r, j] = np.pi - np.mod(np.pi - (pos[r, j] - np.pi), 2.0 * np.pi)
+        th_t = q[i, 0] + q[i, 2] + q[i, 4]
+        th_f = q[i, 0] + q[i, 4]
+        dth_t = dq[i, 0] + dq[i, 2] + dq[i, 4]
+        dth_f = dq[i, 0] + dq[i, 4]
+        # hip = foot - L_tibia e(th_t) - L_femur e(th_f), e(th) = (-sin th, cos th)
+        base[r, 0] = foot_x - l_tibia * -math.sin(th_t) - l_femur * -math.sin(th_f)
+        base[r, 1] = foot_z - l_tibia * math.cos(th_t) - l_femur * math.cos(th_f)
+        base[r, 2] = q[i, 4]
+        # its rate: d/dt e(th) = (-cos th, -sin th) dth
+        rate[r, 0] = -l_tibia * (-math.cos(th_t) * dth_t) - l_femur * (-math.cos(th_f) * dth_f)
+        rate[r, 1] = -l_tibia * (-math.sin(th_t) * dth_t) - l_femur * (-math.sin(th_f) * dth_f)
+        rate[r, 2] = dq[i, 4]
+    return pos, vel, eff, base, rate
 
 
 class Odometry:
@@ -358,7 +442,7 @@ class Odometry:
     def impact(self, pre_impact_state) -> np.ndarray:
         """The impact of a pre-impact state: returns the new stance foot (x, z) [m]."""
         q = np.asarray(pre_impact_state, dtype=float)[:5]
-        self.foot = self.foot + swing_foot_offset(q, self.config)
+        self.foot = self.foot + _swing_foot_offset_1(q.tolist(), _params(self.config))
         self.footholds.append(self.foot.copy())
         return self.foot.copy()
 
