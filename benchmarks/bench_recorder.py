@@ -4,8 +4,8 @@ For each step of a walk the recorder turns one StepMotion (56 samples at 100 Hz 
 into /joint_states, /tf and /terrain/markers and closes the chunk (crash safety). This times that
 work per step in one process, with the same synthetic steps, two ways in alternation:
 
-- baseline: ``ViewerEncoder.motion`` and one rosbags ``Writer.write`` per message, rosbags'
-  ``close_chunk`` (how the recorder wrote before 2026-12-20; the encoder is today's in both, so
+- baseline (``BagWriter(batched=False)``): ``ViewerEncoder.motion`` and one rosbags
+  ``Writer.write`` per message, rosbags' ``close_chunk`` (how the recorder wrote before 2026-12-20; the encoder is today's in both, so
   the ratio is that of the writes alone);
 - batched: ``ViewerEncoder.motion_samples`` and ``BagWriter.write_samples`` (records built as one
   array, the message index from arrays, a reused zstd context), as the recorder runs now.
@@ -49,19 +49,12 @@ def run(motions, batched: bool, out: Path) -> tuple[float, str]:
     from metastable.viewer import robot
     from metastable_launch import recorder, viewer
 
-    bag = recorder.BagWriter(out, [(t.recorded, t.msgtype, t.qos) for t in names.VIEWER_TOPICS])
-    if not batched:
-        bag._fast, bag._zstd = False, None
+    topics = [(t.recorded, t.msgtype, t.qos) for t in names.VIEWER_TOPICS]
+    bag = recorder.BagWriter(out, topics, batched=batched)
     enc = viewer.ViewerEncoder(robot.urdf_xml())
     t0 = time.perf_counter()
     for m in motions:
-        if batched:
-            stamps, blocks, marker = enc.motion_samples(m)
-            bag.write_samples(stamps, blocks)
-            bag.write(*marker)
-        else:
-            for topic, t, raw in enc.motion(m):
-                bag.write(topic, t, raw)
+        bag.write_motion(enc, m)
         bag.flush()
     dt = time.perf_counter() - t0
     bag.close()

@@ -221,6 +221,10 @@ class BagWriter:
         Keep-last depth of the step QoS [messages], for the metadata.
     custom_data : dict, optional
         ``custom_data`` entries of metadata.yaml.
+    batched : bool
+        Write records in batches with rosbags' bookkeeping done here (the default); False: through
+        rosbags' ``Writer.write`` message by message, the reference the batches are checked
+        against (the same bytes).
 
     Attributes
     ----------
@@ -237,6 +241,7 @@ class BagWriter:
         topic_table=T.LOOP_TOPICS,
         depth: int = T.STEP_QOS_DEPTH,
         custom_data: dict | None = None,
+        batched: bool = True,
     ):
         from rosbags.rosbag2 import StoragePlugin, Writer
         from rosbags.rosbag2.enums import CompressionFormat, CompressionMode
@@ -266,7 +271,7 @@ class BagWriter:
         self.closed = False
         storage = self.writer.storage
         self._can_flush = all(hasattr(storage, a) for a in ("close_chunk", "bio", "chunk"))
-        self._fast = _fast_append_possible(self.writer)
+        self._fast = bool(batched) and _fast_append_possible(self.writer)
         self._zstd = _reusable_zstd(self.writer.storage) if self._fast else None
         self.write_metadata()
 
@@ -350,6 +355,21 @@ class BagWriter:
             min(times),
             max(times),
         )
+
+    def write_motion(self, encoder, motion) -> None:
+        """
+        Write the viewer topics of one StepMotion: its samples, then its markers.
+
+        ``encoder`` is a :class:`metastable_launch.viewer.ViewerEncoder`; the bytes are those of
+        writing each of ``encoder.motion(motion)`` with :meth:`write`, in that order.
+        """
+        if not self._fast:
+            for topic, t, raw in encoder.motion(motion):
+                self.write(topic, t, raw)
+            return
+        stamps, blocks, marker = encoder.motion_samples(motion)
+        self.write_samples(stamps, blocks)
+        self.write(*marker)
 
     def _append(self, records: bytes, entries, lo: int, hi: int) -> None:
         """
@@ -785,9 +805,7 @@ def make_recorder_node(
             from rclpy.serialization import deserialize_message
 
             m = deserialize_message(data, T.message_class(msgtype))
-            stamps, blocks, marker = self.encoder.motion_samples(m)
-            self.bag.write_samples(stamps, blocks)
-            self.bag.write(*marker)
+            self.bag.write_motion(self.encoder, m)
 
         def _tick(self):
             if self.bag.closed:

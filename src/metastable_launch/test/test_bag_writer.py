@@ -45,16 +45,10 @@ def _motion(rng, t0_ns: int, k: int, slope: float):
     )
 
 
-def _write_steps(bag, steps, batched: bool):
+def _write_steps(bag, steps):
     encoder = viewer.ViewerEncoder(robot.urdf_xml())
     for m in steps:
-        if batched:
-            stamps, blocks, marker = encoder.motion_samples(m)
-            bag.write_samples(stamps, blocks)
-            bag.write(*marker)
-        else:
-            for topic, t, raw in encoder.motion(m):
-                bag.write(topic, t, raw)
+        bag.write_motion(encoder, m)
         bag.flush()
     bag.close()
 
@@ -74,9 +68,10 @@ def test_batched_writes_give_rosbags_bytes(tmp_path, big):
     for i in range(12):
         steps.append(_motion(rng, t, 0 if i == 4 else k, 0.01 * i))  # one step without samples
         t += 600_000_000
-    ref = recorder.BagWriter(tmp_path / 'a' / 'bag', TOPICS)
-    ref._fast, ref._zstd = False, None  # rosbags' Writer.write and close_chunk, message by message
-    _write_steps(ref, steps, batched=False)
+    # rosbags' Writer.write and close_chunk, message by message
+    ref = recorder.BagWriter(tmp_path / 'a' / 'bag', TOPICS, batched=False)
+    assert not ref._fast and ref._zstd is None
+    _write_steps(ref, steps)
     fast = recorder.BagWriter(tmp_path / 'b' / 'bag', TOPICS)
     assert fast._fast and fast._zstd is not None
     rng = np.random.default_rng(3)
@@ -85,7 +80,7 @@ def test_batched_writes_give_rosbags_bytes(tmp_path, big):
     for i in range(12):
         steps.append(_motion(rng, t, 0 if i == 4 else k, 0.01 * i))
         t += 600_000_000
-    _write_steps(fast, steps, batched=True)
+    _write_steps(fast, steps)
     a, b = _mcap_bytes(tmp_path / 'a' / 'bag'), _mcap_bytes(tmp_path / 'b' / 'bag')
     assert a == b
     assert (tmp_path / 'a' / 'bag' / 'metadata.yaml').read_text() == (
