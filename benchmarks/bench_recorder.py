@@ -5,10 +5,11 @@ into /joint_states, /tf and /terrain/markers and closes the chunk (crash safety)
 work per step in one process, with the same synthetic steps, two ways in alternation:
 
 - baseline (``BagWriter(batched=False)``): ``ViewerEncoder.motion`` and one rosbags
-  ``Writer.write`` per message, rosbags' ``close_chunk`` (how the recorder wrote before 2026-12-20; the encoder is today's in both, so
-  the ratio is that of the writes alone);
-- batched: ``ViewerEncoder.motion_samples`` and ``BagWriter.write_samples`` (records built as one
-  array, the message index from arrays, a reused zstd context), as the recorder runs now.
+  ``Writer.write`` per message, rosbags' ``close_chunk`` (how the recorder wrote before
+  2026-12-20; the encoder is today's in both, so the ratio is that of the writes alone);
+- batched (``BagWriter.write_motion``): ``ViewerEncoder.motion_samples`` and ``write_samples``
+  (records built as one array, the message index from arrays, a reused zstd context), as the
+  recorder runs now.
 
 It checks that both wrote the same bytes and prints microseconds per step, best of the repeats,
 and their ratio. No assertions on time: this machine is shared.
@@ -79,7 +80,7 @@ def main(argv=None) -> int:
     per = {b: best[b] / a.steps * 1e6 for b in best}
     print(f"{a.steps} steps of {a.samples} samples, best of {a.repeats}, load {os.getloadavg()[0]:.2f}")
     print(f"baseline (rosbags Writer.write per message): {per[False]:8.1f} us/step")
-    print(f"batched (BagWriter.write_samples)          : {per[True]:8.1f} us/step")
+    print(f"batched (BagWriter.write_motion)           : {per[True]:8.1f} us/step")
     print(f"ratio                                      : {per[False] / per[True]:8.2f}x")
     print(f"same bytes                                 : {'yes' if len(digests) == 1 else 'NO'}")
     return 0 if len(digests) == 1 else 1
