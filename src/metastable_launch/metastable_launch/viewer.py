@@ -228,11 +228,15 @@ class ViewerEncoder:
         walked, ahead = robot.terrain_lines(self.footholds, slope_ahead)
         self.footholds = walked.tolist()  # keep the window bounded
         lines = [walked] if ahead is None else [walked, ahead]
-        tpl = self._line_templates.get(len(lines))
+        if len(lines) not in self._line_templates:
+            try:
+                tpl = _LineStripsTemplate(self._marker_array_cdr, len(lines))
+            except RuntimeError:  # a layout the template does not know: the serialiser, always
+                tpl = None
+            self._line_templates[len(lines)] = tpl
+        tpl = self._line_templates[len(lines)]
         if tpl is None:
-            tpl = self._line_templates[len(lines)] = _LineStripsTemplate(
-                self._marker_array_cdr, len(lines)
-            )
+            return self._marker_array_cdr(t_ns, lines)
         return tpl.fill(t_ns, lines)
 
     def markers_reference(self, t_ns: int, lines) -> bytes:
@@ -300,7 +304,8 @@ class _LineStripsTemplate:
     The array's bytes are fixed segments around each marker's point count and points; a point
     sequence keeps the stream's alignment (24 bytes a point), so the segments do not depend on
     the number of points. Found through sentinel values in a serialisation by ``serialize`` and
-    checked against it on construction; an empty strip falls back to ``serialize``.
+    checked against it on construction (RuntimeError if it does not reproduce it); an empty strip
+    falls back to ``serialize``.
     """
 
     _SEC = 0x5EED0200

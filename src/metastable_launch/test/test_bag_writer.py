@@ -154,3 +154,15 @@ def test_markers_of_a_walk_equal_the_reference_step_by_step():
         lines = [walked] if ahead is None else [walked, ahead]
         assert encoder.markers(i * 10**9, slope) == encoder.markers_reference(i * 10**9, lines)
         footholds = [tuple(p) for p in walked]
+
+
+def test_markers_fall_back_to_the_serialiser_when_the_template_cannot_be_made(monkeypatch):
+    def refuse(*_a, **_k):
+        raise RuntimeError('marker template: point count not found')
+
+    encoder = viewer.ViewerEncoder(robot.urdf_xml())
+    monkeypatch.setattr(viewer, '_LineStripsTemplate', refuse)
+    encoder.footholds = [(0.0, 0.0), (0.4, 0.01)]
+    walked, ahead = robot.terrain_lines(encoder.footholds, 0.02)
+    assert encoder.markers(10**9, 0.02) == encoder.markers_reference(10**9, [walked, ahead])
+    assert encoder._line_templates == {2: None}
