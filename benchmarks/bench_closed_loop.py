@@ -11,6 +11,10 @@ processes plus the recorder), with the same seeds and limits, and prints
   cores shared with other jobs here) shows as the spread of the two baselines;
 - the policy decision latency p50/p99 (state and lookahead received -> choice ready to publish,
   measured inside the policy node and recorded per step in PolicyChoice.decision_latency);
+- the CPU time each process of the ROS walk used (from /proc/<pid>/stat, sampled every 0.1 s
+  until the process exits, so the last < 0.1 s of a shutdown may be missing), in total and per
+  step: on 2 shared cores the loop is bound by the sum, and CPU time is far less noisy than the
+  rates when other jobs share the machine;
 - optionally (``--single-process``) the rate with all nodes in one process.
 
 No assertions: numbers depend on the machine and its load (2 shared cores here).
@@ -25,6 +29,7 @@ import os
 import subprocess
 import sys
 import tempfile
+import threading
 import time
 from pathlib import Path
 
@@ -45,8 +50,10 @@ def in_process(a, policy: Path) -> dict:
     terrain = online.TerrainStream(mean, sigma, a.seed)
     sess = online.SimulatorSession(state0, config, max_steps=a.steps, max_falls=a.max_falls)
     sess.warm_up()  # the step map's kernels loaded before the clock starts (as the node does)
+    c0 = time.process_time()
     log = online.closed_loop_walk(agent, terrain, sess)
-    return {"decisions": len(log), "steps": log.steps, "falls": log.falls, "wall_s": log.wall_time_s,
+    cpu_s = time.process_time() - c0
+    return {"cpu_s": cpu_s, "decisions": len(log), "steps": log.steps, "falls": log.falls, "wall_s": log.wall_time_s,
             "rate": len(log) / log.wall_time_s, "decide_us_p50": float(np.median(log.decision_time_s) * 1e6),
             "log": log}
 
@@ -65,14 +72,61 @@ def through_ros(a, policy: Path, single: bool, extra=()) -> dict:
         cmd.append("--single-process")
     cmd += ["--motion-rate", str(a.motion_rate), *extra]
     t0 = time.monotonic()
-    res = subprocess.run(cmd, capture_output=True, text=True, timeout=1800)
-    if res.returncode != 0:
-        sys.stderr.write(res.stdout + res.stderr)
-        raise SystemExit(f"metastable-walk failed with code {res.returncode}")
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    cpu: dict = {}
+    sampler = threading.Thread(target=_sample_cpu, args=(out / "pids.json", proc, cpu), daemon=True)
+    sampler.start()
+    try:
+        stdout, stderr = proc.communicate(timeout=1800)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        stdout, stderr = proc.communicate()
+    sampler.join(5.0)
+    if proc.returncode != 0:
+        sys.stderr.write(stdout + stderr)
+        raise SystemExit(f"metastable-walk failed with code {proc.returncode}")
     s = json.loads((out / "summary.json").read_text())
     s["total_wall_s"] = time.monotonic() - t0
+    s["cpu_s"] = cpu
     s["out"] = str(out)
     return s
+
+
+def _cpu_seconds(pid: int) -> float | None:
+    """User + system CPU time [s] of a live process from /proc, or None once it is gone."""
+    try:
+        with open(f"/proc/{pid}/stat", "rb") as fh:
+            fields = fh.read().rsplit(b")", 1)[1].split()
+    except OSError:
+        return None
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
+def _sample_cpu(pids_file: Path, runner: subprocess.Popen, cpu: dict, period_s: float = 0.1) -> None:
+    """Fill ``cpu`` {process name: CPU s} with the last /proc reading of each of the run's processes."""
+    pids = {"runner": runner.pid}
+    while runner.poll() is None:
+        if len(pids) == 1 and pids_file.is_file():
+            try:
+                pids.update({k: int(v) for k, v in json.loads(pids_file.read_text()).items()
+                             if k not in ("runner", "domain_id", "namespace")})
+            except (ValueError, OSError):  # written while read: try again
+                pass
+        for name, pid in pids.items():
+            v = _cpu_seconds(pid)
+            if v is not None:
+                cpu[name] = v
+        time.sleep(period_s)
+
+
+def _print_cpu(label: str, ros: dict) -> None:
+    cpu = ros.get("cpu_s") or {}
+    if not cpu:
+        return
+    n = max(1, ros["decisions"])
+    parts = ", ".join(f"{k} {v:.1f}" for k, v in sorted(cpu.items(), key=lambda kv: -kv[1]))
+    total = sum(cpu.values())
+    print(f"{label}: {total:.1f} s in all = {1e3 * total / n:.2f} ms a decision ({parts} s)")
 
 
 def main(argv=None) -> int:
@@ -101,11 +155,13 @@ def main(argv=None) -> int:
     ip2 = in_process(a, policy)
     print(f"in-process   : {ip['decisions']} decisions ({ip['steps']} steps, {ip['falls']} falls) "
           f"in {ip['wall_s']:.2f} s = {ip['rate']:.1f} /s before, {ip2['rate']:.1f} /s after the ROS "
-          f"walk  (policy lookup p50 {ip['decide_us_p50']:.0f} us)")
+          f"walk  (policy lookup p50 {ip['decide_us_p50']:.0f} us; "
+          f"CPU {1e3 * ip['cpu_s'] / ip['decisions']:.2f}, {1e3 * ip2['cpu_s'] / ip2['decisions']:.2f} ms a decision)")
     ip = dict(ip, rate=0.5 * (ip["rate"] + ip2["rate"]))
     print(f"3 processes  : {ros['decisions']} decisions ({ros['steps']} steps, {ros['falls']} falls) "
           f"in {ros['wall_time_s']:.2f} s = {ros['steps_per_s']:.1f} /s  (whole run incl. start-up "
           f"{ros['total_wall_s']:.1f} s)")
+    _print_cpu("CPU, 3 procs ", ros)
     print(f"ratio        : {ros['steps_per_s'] / ip['rate']:.3f} of the in-process rate "
           f"({ip['rate']:.1f} /s, mean of the two)")
     print(f"decision latency (state received -> choice ready to publish): p50 {ros['decision_latency_p50_ms']:.3f} ms, "
@@ -114,6 +170,7 @@ def main(argv=None) -> int:
     print(f"same walk    : {'yes' if same else 'NO'} (decisions and falls of both runs)")
     if a.compare_round_trip:
         rt = through_ros(a, policy, single=False, extra=("--no-slopes-ahead",))
+        _print_cpu("CPU, round trip", rt)
         print(f"round trip   : {rt['steps_per_s']:.1f} /s = {rt['steps_per_s'] / ip['rate']:.3f} of in-process "
               f"(terrain reply awaited every step); latency p50 {rt['decision_latency_p50_ms']:.3f} ms, "
               f"p99 {rt['decision_latency_p99_ms']:.3f} ms")

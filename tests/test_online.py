@@ -354,6 +354,26 @@ def test_predictor_learns_alternation_and_persistence():
     assert s2.predict_controller()[0] == 2 and s2.predict_controller()[1] > 0.9
 
 
+def test_predictor_learns_a_choice_that_follows_the_slope_ahead():
+    """A threshold on the coming slope is invisible to controller counts alone (it looks like a
+    coin toss) and learnt exactly when the counts are keyed by the slope's bin as well."""
+    bin_rad = SimulatorSession.PREDICTOR_SLOPE_BIN_RAD
+    s = SimulatorSession(X0, object(), step_fn=fake_step)
+    slopes = np.random.default_rng(3).integers(-4, 5, size=300) * bin_rad
+    hits_slope = hits_plain = 0
+    for k, slope in enumerate(slopes):
+        c = 2 if slope > 0 else 1
+        if k >= 100:  # after a learning phase
+            hits_slope += s.predict_controller(slope)[0] == c
+            hits_plain += s.predict_controller()[0] == c
+        s.apply(c, slope)
+    assert hits_slope == 200 and hits_plain < 150
+    c, p = s.predict_controller(3 * bin_rad)
+    assert c == 2 and p > 0.9
+    # a pair never seen falls back to the counts by the previous controller
+    assert s.predict_controller(40 * bin_rad) == s.predict_controller()
+
+
 def test_default_policy_is_never_looked_for_beside_the_installed_package(tmp_path, monkeypatch):
     """Issue I: the default table is $METASTABLE_POLICY or ./policies/default.npz, nothing
     relative to the package's files (a non-editable install has no repository around it)."""

@@ -292,7 +292,7 @@ class BipedSimNode(LoopNode):
             'When the slope arrives before the choice, compute the step for the '
             'likely controller while waiting (the step map is pure: a correct guess gives the '
             'identical result sooner, a wrong one is recomputed). The guess comes from the '
-            'decisions so far (SimulatorSession.predict_controller).',
+            'decisions so far on steps of the same slope (SimulatorSession.predict_controller).',
         )
         d(
             'speculate_min_confidence',
@@ -539,7 +539,7 @@ class BipedSimNode(LoopNode):
     def _got_slope(self, s: float) -> None:
         self._slope = s
         if self._choice is None and self.speculate:
-            guess, p = self.session.predict_controller()
+            guess, p = self.session.predict_controller(self._slope)
             if p >= self.min_confidence:
                 self.session.prefetch(guess, self._slope)
         self._try_step()

@@ -113,7 +113,8 @@ class SimulatorSession:
         self._current: PreImpact | None = None
         self._prefetched = None
         self._last_controller = None
-        self._transitions: dict = {}
+        self._transitions: dict = {}  # previous controller -> {controller: count}
+        self._slope_transitions: dict = {}  # (previous controller, slope bin) -> {controller: count}
         self.prefetch_hits = 0
         self.prefetch_misses = 0
         self._next_global = 0
@@ -194,15 +195,39 @@ class SimulatorSession:
         """Controller of the most recent step taken (None before the first step)."""
         return self._last_controller
 
-    def predict_controller(self) -> tuple[int, float]:
+    #: Width of the slope bins the predictor keys its counts by [rad] (0.25 deg, the pdf grid of
+    #: the paper's terrain: one bin per slope value there).
+    PREDICTOR_SLOPE_BIN_RAD = math.radians(0.25)
+
+    def _slope_bin(self, slope_rad: float) -> int:
+        return int(round(float(slope_rad) / self.PREDICTOR_SLOPE_BIN_RAD))
+
+    def predict_controller(self, slope_rad: float | None = None) -> tuple[int, float]:
         """Guess the coming decision from the decisions so far: (controller, estimated probability).
 
-        A first-order predictor (like a branch predictor): counts of (previous controller -> next
-        controller) with a Laplace prior. It knows nothing of the policy; a policy that alternates
-        or keeps its controller is learnt within a few steps. Used only to decide what to
-        :meth:`prefetch`.
+        A predictor like a branch predictor: counts of what followed before, with a Laplace prior.
+        With ``slope_rad`` (the slope of the step to be decided [rad], known ahead from the
+        terrain) the counts are those of (previous controller, slope bin) -> controller, falling
+        back to (previous controller) -> controller for a pair not seen yet; without it, only
+        the latter. It knows nothing of the policy: a policy whose choice follows the ground
+        ahead, alternates or keeps its controller is learnt as the walk goes. Used only to decide
+        what to :meth:`prefetch`.
+
+        Parameters
+        ----------
+        slope_rad : float, optional
+            Slope of the coming step [rad]; binned by :attr:`PREDICTOR_SLOPE_BIN_RAD`.
+
+        Returns
+        -------
+        (int, float)
+            The likelier controller (1 on a tie) and its estimated probability.
         """
-        row = self._transitions.get(self._last_controller, {})
+        row = None
+        if slope_rad is not None and math.isfinite(float(slope_rad)):
+            row = self._slope_transitions.get((self._last_controller, self._slope_bin(slope_rad)))
+        if not row:
+            row = self._transitions.get(self._last_controller, {})
         n1, n2 = row.get(1, 0) + 1, row.get(2, 0) + 1
         return (1, n1 / (n1 + n2)) if n1 >= n2 else (2, n2 / (n1 + n2))
 
@@ -278,8 +303,10 @@ class SimulatorSession:
             res = self._step_fn(start.state, s, c, self.config, **self._step_kw)
             if pre is not None:
                 self.prefetch_misses += 1
-        row = self._transitions.setdefault(self._last_controller, {})
-        row[c] = row.get(c, 0) + 1
+        for table, key in ((self._transitions, self._last_controller),
+                           (self._slope_transitions, (self._last_controller, self._slope_bin(s)))):
+            row = table.setdefault(key, {})
+            row[c] = row.get(c, 0) + 1
         self._last_controller = c
         stats = self.walks[-1]
         stats.controller_counts[c] = stats.controller_counts.get(c, 0) + 1
