@@ -18,7 +18,8 @@ metastable-record: record the step loop's wire bytes into a rosbag2 directory (M
 Subscriptions are ``raw=True``, so the bytes written are exactly the CDR bytes on the wire. The
 directory is what ``ros2 bag record -s mcap`` writes: ``metadata.yaml`` (rosbag2 version 9) and
 ``<name>.mcap`` with header profile ``ros2``, ros2msg schemas built from the installed .msg files
-(:mod:`metastable_launch.msgdefs`), ``cdr`` message encoding and zstd-compressed chunks, written
+(:mod:`metastable_launch.msgdefs`), ``cdr`` message encoding and zstd-compressed chunks (level
+:data:`ZSTD_LEVEL`), written
 by rosbags' rosbag2 Writer.
 
 Crash safety: the open chunk is closed and the file flushed whenever a new pre-impact state
@@ -33,6 +34,7 @@ bag properly.
 from __future__ import annotations
 
 import argparse
+import functools
 import io
 import os
 import signal
@@ -161,18 +163,34 @@ _RECORD_DTYPE = np.dtype(
 assert _RECORD_DTYPE.itemsize == _RECORD_HEAD.size == 31
 
 
-def _reusable_zstd(storage):
-    """Return a zstd compressor to reuse for chunks if it writes rosbags' frames, else None."""
+#: zstd level of the chunks: what the MCAP C++ writer (rosbag2's MCAP storage plugin) calls its
+#: Default level. rosbags' writer would use zstd's own default, 3, which costs ~40 % more time a
+#: chunk here (~170 against ~120 us for a step's 56 kB) for 5 % smaller files.
+ZSTD_LEVEL = 1
+
+
+def _set_zstd_level(storage, level: int = ZSTD_LEVEL) -> None:
+    """Have rosbags' MCAP storage compress its chunks at zstd ``level`` (if it uses zstd)."""
     from rosbags.rosbag2 import storage_mcap as sm
 
     zstd = getattr(sm, "zstd", None)
-    if storage.compression != "zstd" or storage.compressor is not getattr(zstd, "compress", None):
+    if getattr(storage, "compression", None) != "zstd" or zstd is None:
+        return
+    storage.compressor = functools.partial(zstd.compress, level=level)
+
+
+def _reusable_zstd(storage, level: int = ZSTD_LEVEL):
+    """Return a zstd compressor to reuse if it writes the storage's frames, else None."""
+    from rosbags.rosbag2 import storage_mcap as sm
+
+    zstd = getattr(sm, "zstd", None)
+    if getattr(storage, "compression", None) != "zstd" or zstd is None:
         return None
     try:
-        comp = zstd.ZstdCompressor()
+        comp = zstd.ZstdCompressor(level=level)
         probe = bytes(range(256)) * 8
         comp.set_pledged_input_size(len(probe))
-        same = comp.compress(probe, mode=comp.FLUSH_FRAME) == zstd.compress(probe)
+        same = comp.compress(probe, mode=comp.FLUSH_FRAME) == storage.compressor(probe)
     except (AttributeError, TypeError, ValueError):
         return None
     return comp if same else None
@@ -253,6 +271,7 @@ class BagWriter:
             self.writer.set_custom_data(str(k), str(v))
         self.writer.open()
         _rosbag2_channel_metadata(self.writer.storage)
+        _set_zstd_level(self.writer.storage)
         self.connections = {}
         for topic, msgtype, kind in topic_table:
             self.connections[topic] = self.writer.add_connection(

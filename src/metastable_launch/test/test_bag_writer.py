@@ -88,6 +88,29 @@ def test_batched_writes_give_rosbags_bytes(tmp_path, big):
     ).read_text()
     assert fast.counts == ref.counts
     assert fast.counts[viewer.JOINT_STATES_TOPIC] == 11 * k
+    _assert_chunks_at_zstd_level(a, recorder.ZSTD_LEVEL)
+
+
+def _assert_chunks_at_zstd_level(mcap: bytes, level: int) -> None:
+    """Every chunk of an MCAP file is the zstd frame of its records at ``level``."""
+    import struct
+
+    from rosbags.rosbag2.storage_mcap import zstd  # the module rosbags compresses with
+
+    pos, chunks = 8, 0
+    while pos < len(mcap) - 8:
+        op, n = mcap[pos], struct.unpack_from('<Q', mcap, pos + 1)[0]
+        if op == 0x06:
+            rec = mcap[pos + 9:pos + 9 + n]
+            size = struct.unpack_from('<Q', rec, 16)[0]
+            clen = struct.unpack_from('<I', rec, 28)[0]
+            assert rec[32:32 + clen] == b'zstd'
+            data = rec[40 + clen:40 + clen + struct.unpack_from('<Q', rec, 32 + clen)[0]]
+            body = zstd.decompress(data)
+            assert len(body) == size and zstd.compress(body, level=level) == data
+            chunks += 1
+        pos += 9 + n
+    assert chunks > 0
 
 
 def test_early_metadata_describes_the_bag_written_so_far(tmp_path):
