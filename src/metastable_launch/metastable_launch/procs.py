@@ -80,13 +80,16 @@ def stop_process(proc: subprocess.Popen, sig=signal.SIGINT, timeout: float = 10.
     Stop a process: signal it, wait, escalate; return its exit code.
 
     Signal ``proc`` (``sig=None``: it was signalled already) and wait; escalate to SIGTERM, then
-    SIGKILL. Returns its exit code. A second SIGINT is never sent: a process that has finished its
-    rclpy shutdown has the default disposition again and would die of it.
+    (after :func:`dump_stacks`, so that its log says where it hung) SIGKILL. Returns its exit
+    code. A second SIGINT is never sent: a process that has finished its rclpy shutdown has the
+    default disposition again and would die of it.
     """
     if proc.poll() is not None:
         return proc.returncode
     for s, t in ((sig, timeout), (signal.SIGTERM, 3.0), (signal.SIGKILL, 3.0)):
         try:
+            if s == signal.SIGKILL:
+                dump_stacks(proc)
             if s is not None:
                 proc.send_signal(s)
         except ProcessLookupError:
@@ -97,6 +100,45 @@ def stop_process(proc: subprocess.Popen, sig=signal.SIGINT, timeout: float = 10.
         except subprocess.TimeoutExpired:
             continue
     return proc.returncode
+
+
+STACK_DUMP_WAIT_S = 0.5
+
+
+def _catches(pid: int, sig: int) -> bool:
+    """Whether process ``pid`` has a handler for ``sig`` (its SigCgt mask in /proc)."""
+    try:
+        with open(f"/proc/{pid}/status") as fh:
+            for line in fh:
+                if line.startswith("SigCgt:"):
+                    return bool(int(line.split()[1], 16) >> (int(sig) - 1) & 1)
+    except (OSError, ValueError, IndexError):
+        pass
+    return False
+
+
+def dump_stacks(proc: subprocess.Popen, wait_s: float = STACK_DUMP_WAIT_S) -> None:
+    """
+    Ask a process that would not stop to write its threads' stacks to its log, before a SIGKILL.
+
+    Our nodes and the recorder dump every thread's Python stack to stderr on
+    ``metastable_node_common.runtime.STACK_DUMP_SIGNAL`` (faulthandler). It is sent only to a
+    process that catches it (``SigCgt`` of /proc/<pid>/status), so that one which has not
+    installed the dump (still importing, or not ours) is not killed by the signal's default
+    action and keeps its SIGKILL exit code.
+    """
+    from metastable_node_common.runtime import STACK_DUMP_SIGNAL
+
+    if proc.poll() is not None or not _catches(proc.pid, STACK_DUMP_SIGNAL):
+        return
+    try:
+        proc.send_signal(STACK_DUMP_SIGNAL)
+    except ProcessLookupError:
+        return
+    try:
+        proc.wait(wait_s)
+    except subprocess.TimeoutExpired:
+        pass
 
 
 def wait_any_exit(procs, timeout: float) -> subprocess.Popen | None:

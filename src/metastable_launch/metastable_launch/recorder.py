@@ -46,7 +46,7 @@ from pathlib import Path
 import numpy as np
 
 from metastable.online import names
-from metastable_node_common import provenance
+from metastable_node_common import provenance, runtime
 
 from . import msgdefs, topics as T
 
@@ -991,6 +991,7 @@ def main(args=None) -> int:
     rclpy.init(args=argv, signal_handler_options=rclpy.signals.SignalHandlerOptions.NO)
     signal.signal(signal.SIGINT, on_signal)
     signal.signal(signal.SIGTERM, on_signal)
+    runtime.install_stack_dump()
     node = None
     rc = 0
     try:

@@ -130,3 +130,32 @@ def test_stop_process_escalates(tmp_path):
     t0 = time.monotonic()
     assert procs.stop_process(p, signal.SIGINT, timeout=0.5) == -signal.SIGKILL
     assert time.monotonic() - t0 < 10
+
+
+def test_a_process_that_will_not_stop_writes_its_stacks_before_the_kill(tmp_path):
+    """A node hung at shutdown leaves where it hung in its log (faulthandler on SIGUSR1)."""
+    log = tmp_path / "node.log"
+    with open(log, "wb") as fh:
+        p = subprocess.Popen(
+            [
+                sys.executable,
+                "-c",
+                "import signal, sys, time\n"
+                "from metastable_node_common import runtime\n"
+                "runtime.install_stack_dump()\n"
+                "signal.signal(signal.SIGINT, signal.SIG_IGN)\n"
+                "signal.signal(signal.SIGTERM, signal.SIG_IGN)\n"
+                "print('ready', flush=True)\n"
+                "def stuck_in_shutdown():\n"
+                "    time.sleep(60)\n"
+                "stuck_in_shutdown()\n",
+            ],
+            stdout=fh,
+            stderr=subprocess.STDOUT,
+        )
+    deadline = time.monotonic() + 30
+    while b"ready" not in log.read_bytes() and time.monotonic() < deadline:
+        time.sleep(0.05)
+    assert procs.stop_process(p, signal.SIGINT, timeout=0.5) == -signal.SIGKILL
+    text = log.read_text()
+    assert "stuck_in_shutdown" in text and "most recent call first" in text

@@ -62,6 +62,24 @@ def install_signal_handlers() -> None:
     """Install SIGINT/SIGTERM handlers that only take note (see the module docstring)."""
     signal.signal(signal.SIGINT, _on_signal)
     signal.signal(signal.SIGTERM, _on_signal)
+    install_stack_dump()
+
+
+STACK_DUMP_SIGNAL = signal.SIGUSR1
+
+
+def install_stack_dump() -> None:
+    """
+    Have ``STACK_DUMP_SIGNAL`` (SIGUSR1) write every thread's Python stack to stderr.
+
+    By :mod:`faulthandler`, from the C signal handler: it works while the main thread is blocked
+    inside rclpy or the DDS library, where no Python handler would run. The runner sends it to a
+    process that did not stop when asked, before it kills it, so the process's log says where
+    it hung.
+    """
+    import faulthandler
+
+    faulthandler.register(STACK_DUMP_SIGNAL, all_threads=True, chain=False)
 
 
 def stop_requested() -> bool:
