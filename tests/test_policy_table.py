@@ -47,6 +47,20 @@ def test_choose_is_the_weighted_nearest_state(table_path):
     assert [t.choose(x, s)[0] for x, s in zip(X, S)] == cs.tolist()
 
 
+def test_slope_index_of_one_slope_is_the_array_rule():
+    """The scalar path of slope_index (one decision) gives the array path's index, ties included."""
+    rng = np.random.default_rng(0)
+    grid = terrain.SLOPES_DEG
+    values = np.concatenate([rng.uniform(-12, 12, 2000), grid, grid + 0.125, grid - 0.125,
+                             [-10.0, 10.0, -1e9, 1e9, 0.0, -0.0, 1e-300]])
+    idx = terrain.slope_index(values)
+    for v, i in zip(values.tolist(), idx.tolist()):
+        j = terrain.slope_index(v)
+        assert type(j) is int and j == i
+        assert terrain.slope_index(np.float64(v)) == i
+    assert terrain.slope_index(np.float32(0.25)) == terrain.slope_index(0.25)
+
+
 def test_choose_rejects_bad_input(table_path):
     t = load_policy_table(table_path)
     with pytest.raises(ValueError, match="10 values"):

@@ -33,6 +33,9 @@ DISCRETISATIONS = ("pdf", "cdf")
 
 def slope_index(slope_deg) -> np.ndarray | int:
     """Index into S of the grid slope nearest to ``slope_deg`` (clipped to S's range)."""
+    if isinstance(slope_deg, float) and math.isfinite(slope_deg):  # one slope (a policy decision):
+        # the same float64 arithmetic and round-half-to-even as below, without numpy's overhead
+        return min(max(round((slope_deg - SLOPE_MIN_DEG) / SLOPE_STEP_DEG), 0), N_SLOPES - 1)
     a = np.asarray(slope_deg, dtype=float)
     idx = np.clip(np.rint((a - SLOPE_MIN_DEG) / SLOPE_STEP_DEG), 0, len(SLOPES_DEG) - 1).astype(np.int64)
     return int(idx) if idx.ndim == 0 else idx
