@@ -992,7 +992,7 @@ def main(args=None) -> int:
     signal.signal(signal.SIGINT, on_signal)
     signal.signal(signal.SIGTERM, on_signal)
     runtime.install_stack_dump()
-    node = None
+    node = ex = None
     rc = 0
     try:
         from rclpy.experimental import EventsExecutor
@@ -1032,6 +1032,8 @@ def main(args=None) -> int:
         print(f"metastable-record: {type(exc).__name__}: {exc}", file=sys.stderr)
         rc = 1
     finally:
+        runtime.close_executor(ex)
+        ex = None
         if node is not None:
             try:
                 node.close()

@@ -46,7 +46,7 @@ import time
 from pathlib import Path
 
 from metastable.online import names
-from metastable_node_common import provenance
+from metastable_node_common import provenance, runtime
 
 from . import dds, launch_file, topics as T
 from .procs import pdeathsig_preexec, stop_process
@@ -816,7 +816,10 @@ def run(a) -> int:
         rc = 1
     finally:
         codes = _stop_all(
-            procs, inproc, settle=lambda: _settle(ex, monitor) if monitor is not None else None
+            procs,
+            inproc,
+            settle=lambda: _settle(ex, monitor) if monitor is not None else None,
+            executor=ex,
         )
         exit_codes.update(codes)
         for name, code in codes.items():
@@ -827,6 +830,8 @@ def run(a) -> int:
                     file=sys.stderr,
                 )
                 rc = 1
+        runtime.close_executor(ex)  # while its nodes and the context are alive
+        ex = None
         if monitor is not None:
             monitor.close()
         rclpy.try_shutdown()
@@ -996,12 +1001,13 @@ def _settle(
             return
 
 
-def _stop_all(procs: dict, inproc: list, settle=None) -> dict:
+def _stop_all(procs: dict, inproc: list, settle=None, executor=None) -> dict:
     """
     Stop the run's processes in dependency order; return their exit codes.
 
     Stop in dependency order: the simulator (no new step starts), then -- once the step in
     flight has been answered and recorded (``settle``) -- terrain and policy, the recorder last.
+    In-process nodes are taken out of ``executor`` before they are destroyed.
     """
     codes = {}
     if "biped_sim_node" in procs:
@@ -1024,6 +1030,8 @@ def _stop_all(procs: dict, inproc: list, settle=None) -> dict:
                 node.close()
             except Exception as exc:  # noqa: BLE001
                 print(f"metastable-walk: closing the recording failed: {exc}", file=sys.stderr)
+        if executor is not None:  # never destroy a node an executor still holds
+            executor.remove_node(node)
         node.destroy_node()
     return codes
 

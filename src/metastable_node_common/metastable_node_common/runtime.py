@@ -122,6 +122,27 @@ def spin(ex, timeout_s: float = SPIN_TIMEOUT_S) -> None:
         ex.spin_once(timeout_sec=timeout_s)
 
 
+EXECUTOR_SHUTDOWN_TIMEOUT_S = 2.0
+
+
+def close_executor(ex, timeout_s: float = EXECUTOR_SHUTDOWN_TIMEOUT_S) -> None:
+    """
+    Shut ``ex`` down while its nodes and the context are still alive; call before destroying them.
+
+    rclpy's EventsExecutor shuts itself down in its destructor, leaving the ``with`` of every
+    entity it waited on. When that destructor runs only after the node has been destroyed and the
+    context shut down (when the function holding the executor returns), it can block there for
+    good: a terrain node hung so at the end of 2 of ~33 benchmark walks, inside
+    ``EventHandler.__exit__`` (SIGUSR1 stack dump), until the runner killed it.
+    """
+    if ex is None:
+        return
+    try:
+        ex.shutdown(timeout_sec=timeout_s)
+    except Exception:  # noqa: BLE001 - a context already gone: nothing left to release
+        pass
+
+
 def _parse_args(prog: str, description: str, argv):
     ap = argparse.ArgumentParser(prog=prog, description=description)
     ap.add_argument(
@@ -169,6 +190,7 @@ def run_node(
         print(f'{prog}: {exc}', file=sys.stderr)
         return 2
     node = None
+    ex = None
     rc = 0
     try:
         from .provenance import write_trust_file
@@ -194,6 +216,8 @@ def run_node(
         rc = 2
     finally:
         _STARTING[0] = False
+        close_executor(ex)
+        ex = None
         # the context first, as rclpy's own handler would, but here no callback is running:
         # nothing can publish into it any more (the executor is not spun again)
         rclpy.try_shutdown()
