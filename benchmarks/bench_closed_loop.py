@@ -8,7 +8,9 @@ processes plus the recorder), with the same seeds and limits, and prints
   last pre-impact state, so start-up and discovery are excluded; the in-process rate from the
   loop's wall time), and their ratio. The in-process walk runs before and after the ROS walk and
   the ratio is taken to their mean, so that a change of the machine's load during the run (2
-  cores shared with other jobs here) shows as the spread of the two baselines;
+  cores shared with other jobs here) shows as the spread of the two baselines. With
+  ``--repeat N`` it runs N ROS walks, each between two in-process walks, and prints the median
+  ratio and its range;
 - the policy decision latency p50/p99 (state and lookahead received -> choice ready to publish,
   measured inside the policy node and recorded per step in PolicyChoice.decision_latency);
 - the CPU time each process of the ROS walk used (from /proc/<pid>/stat, sampled every 0.1 s
@@ -142,6 +144,9 @@ def main(argv=None) -> int:
     ap.add_argument("--single-process", action="store_true", help="also time the one-process ROS graph")
     ap.add_argument("--motion-rate", type=float, default=100.0,
                     help="metastable-walk --motion-rate (sampled swing phases for /joint_states and /tf; 0 = off)")
+    ap.add_argument("--repeat", type=int, default=1,
+                    help="ROS walks, each between two in-process walks; prints the median ratio (a noisy "
+                         "shared machine: the in-process rate alone moves by 30 %% within a minute here)")
     ap.add_argument("--compare-round-trip", action="store_true",
                     help="also time the previous protocol (metastable-walk --no-slopes-ahead)")
     a = ap.parse_args(argv)
@@ -150,24 +155,37 @@ def main(argv=None) -> int:
     policy = Path(a.policy) if a.policy else online.default_policy_path()
     print(f"policy {policy}, {a.steps} steps / {a.max_falls} falls, seed {a.seed}, motion {a.motion_rate:g} Hz, "
           f"{os.cpu_count()} CPUs, load {os.getloadavg()[0]:.2f}")
-    ip = in_process(a, policy)
-    ros = through_ros(a, policy, single=False)
-    ip2 = in_process(a, policy)
-    print(f"in-process   : {ip['decisions']} decisions ({ip['steps']} steps, {ip['falls']} falls) "
-          f"in {ip['wall_s']:.2f} s = {ip['rate']:.1f} /s before, {ip2['rate']:.1f} /s after the ROS "
-          f"walk  (policy lookup p50 {ip['decide_us_p50']:.0f} us; "
-          f"CPU {1e3 * ip['cpu_s'] / ip['decisions']:.2f}, {1e3 * ip2['cpu_s'] / ip2['decisions']:.2f} ms a decision)")
-    ip = dict(ip, rate=0.5 * (ip["rate"] + ip2["rate"]))
-    print(f"3 processes  : {ros['decisions']} decisions ({ros['steps']} steps, {ros['falls']} falls) "
-          f"in {ros['wall_time_s']:.2f} s = {ros['steps_per_s']:.1f} /s  (whole run incl. start-up "
-          f"{ros['total_wall_s']:.1f} s)")
-    _print_cpu("CPU, 3 procs ", ros)
-    print(f"ratio        : {ros['steps_per_s'] / ip['rate']:.3f} of the in-process rate "
-          f"({ip['rate']:.1f} /s, mean of the two)")
-    print(f"decision latency (state received -> choice ready to publish): p50 {ros['decision_latency_p50_ms']:.3f} ms, "
-          f"p99 {ros['decision_latency_p99_ms']:.3f} ms, mean {ros['decision_latency_mean_ms']:.3f} ms")
-    same = ros["decisions"] == ip["decisions"] and ros["falls"] == ip["falls"]
-    print(f"same walk    : {'yes' if same else 'NO'} (decisions and falls of both runs)")
+    # in-process, ROS, in-process, ROS, ..., in-process: each ROS walk between two baselines
+    ips = [in_process(a, policy)]
+    rounds = []
+    for r in range(a.repeat):
+        ros = through_ros(a, policy, single=False)
+        ips.append(in_process(a, policy))
+        before, after = ips[-2], ips[-1]
+        base = 0.5 * (before["rate"] + after["rate"])
+        rounds.append((ros["steps_per_s"] / base, ros))
+        tag = f" [{r + 1}/{a.repeat}]" if a.repeat > 1 else ""
+        print(f"in-process   : {before['decisions']} decisions ({before['steps']} steps, {before['falls']} falls) "
+              f"= {before['rate']:.1f} /s before, {after['rate']:.1f} /s after the ROS walk{tag}  (policy lookup "
+              f"p50 {before['decide_us_p50']:.0f} us; CPU {1e3 * before['cpu_s'] / before['decisions']:.2f}, "
+              f"{1e3 * after['cpu_s'] / after['decisions']:.2f} ms a decision)")
+        print(f"3 processes  : {ros['decisions']} decisions ({ros['steps']} steps, {ros['falls']} falls) "
+              f"in {ros['wall_time_s']:.2f} s = {ros['steps_per_s']:.1f} /s  (whole run incl. start-up "
+              f"{ros['total_wall_s']:.1f} s)")
+        _print_cpu("CPU, 3 procs ", ros)
+        print(f"ratio        : {ros['steps_per_s'] / base:.3f} of the in-process rate "
+              f"({base:.1f} /s, mean of the two)")
+        print(f"decision latency (state received -> choice ready to publish): p50 {ros['decision_latency_p50_ms']:.3f} ms, "
+              f"p99 {ros['decision_latency_p99_ms']:.3f} ms, mean {ros['decision_latency_mean_ms']:.3f} ms")
+        same = ros["decisions"] == before["decisions"] and ros["falls"] == before["falls"]
+        print(f"same walk    : {'yes' if same else 'NO'} (decisions and falls of both runs)")
+    ip = dict(ips[0], rate=float(np.mean([x["rate"] for x in ips])))
+    if a.repeat > 1:
+        ratios = np.array([q for q, _ in rounds])
+        p99 = np.array([x["decision_latency_p99_ms"] for _, x in rounds])
+        print(f"summary      : ratio median {np.median(ratios):.3f} (range {ratios.min():.3f}-{ratios.max():.3f}) "
+              f"over {a.repeat} ROS walks; p99 latency median {np.median(p99):.3f} ms "
+              f"(range {p99.min():.3f}-{p99.max():.3f})")
     if a.compare_round_trip:
         rt = through_ros(a, policy, single=False, extra=("--no-slopes-ahead",))
         _print_cpu("CPU, round trip", rt)
