@@ -67,9 +67,6 @@ def process_key(node: launch_file.LaunchNode) -> str:
 STEP_INPUTS = (names.SLOPE, names.CHOICE)
 """Topics with one message per step that the recorder must hold before the run may end."""
 RECORDER_NICE = 5  # the recorder only has to keep up on average (deep transient-local history)
-# with slopes ahead the terrain is off the loop's critical path too (it announces 512 steps ahead;
-# its per-state slope is for the recording): it yields the core to the simulator and the policy
-TERRAIN_NICE = 5
 RECORDER_GRACE_S = 60.0  # after the walk, how long the recorder may take to catch up
 
 
@@ -858,7 +855,7 @@ def _start_processes(params_file, bag, env, logs, a, ns, trust_dir, custom=None)
     ROS arguments (namespace, ``params_file``, remappings), output to ``logs/<key>.log``,
     PR_SET_PDEATHSIG and its own process group. The recorder also gets the run's trust folder
     and the recording's custom data, and lowers its priority by ``RECORDER_NICE`` once it is
-    subscribed. With slopes ahead the terrain runs at ``TERRAIN_NICE`` (off the critical path).
+    subscribed.
     """
     procs = {}
     values = {"namespace": ns, "bag": str(bag), "executor": a.executor,
@@ -872,7 +869,6 @@ def _start_processes(params_file, bag, env, logs, a, ns, trust_dir, custom=None)
             for k, v in (custom or {}).items():
                 args += ["--custom", f"{k}={v}"]
         args += ["--ros-args", *node.ros_args(values, params_file)]
-        nice = TERRAIN_NICE if key == "terrain_node" and not a.no_slopes_ahead else 0
         fh = open(logs / f"{key}.log", "wb")
         procs[key] = subprocess.Popen(
             args,
@@ -880,7 +876,7 @@ def _start_processes(params_file, bag, env, logs, a, ns, trust_dir, custom=None)
             stdin=subprocess.DEVNULL,
             stdout=fh,
             stderr=subprocess.STDOUT,
-            preexec_fn=pdeathsig_preexec(signal.SIGTERM, nice=nice),
+            preexec_fn=pdeathsig_preexec(signal.SIGTERM),
             process_group=0,
         )
         fh.close()
