@@ -73,6 +73,8 @@ def through_ros(a, policy: Path, single: bool, extra=()) -> dict:
     if single:
         cmd.append("--single-process")
     cmd += ["--motion-rate", str(a.motion_rate), *extra]
+    if a.pin_cpus:
+        cmd.append("--pin-cpus")
     t0 = time.monotonic()
     proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     cpu: dict = {}
@@ -144,6 +146,8 @@ def main(argv=None) -> int:
     ap.add_argument("--single-process", action="store_true", help="also time the one-process ROS graph")
     ap.add_argument("--motion-rate", type=float, default=100.0,
                     help="metastable-walk --motion-rate (sampled swing phases for /joint_states and /tf; 0 = off)")
+    ap.add_argument("--pin-cpus", action="store_true",
+                    help="metastable-walk --pin-cpus: the simulator on a CPU of its own, the rest on the others")
     ap.add_argument("--repeat", type=int, default=1,
                     help="ROS walks, each between two in-process walks; prints the median ratio (a noisy "
                          "shared machine: the in-process rate alone moves by 30 %% within a minute here)")

@@ -40,12 +40,14 @@ def _prctl():
     return _libc.prctl
 
 
-def pdeathsig_preexec(sig: int = signal.SIGTERM, nice: int = 0):
+def pdeathsig_preexec(sig: int = signal.SIGTERM, nice: int = 0, cpus=None):
     """
     Return a ``preexec_fn`` for Popen: deliver ``sig`` to the child when its parent dies.
 
     Also exits at once if the parent already died between fork and exec (the race prctl leaves).
     ``nice`` > 0 lowers the child's CPU priority (for work off the critical path, e.g. recording).
+    ``cpus`` (a set of CPU numbers) pins the child before it execs, so every thread it starts
+    later (DDS, numba) inherits the set.
     """
     parent = os.getpid()
     prctl = _prctl()  # resolve before fork: no dlopen in the child
@@ -57,8 +59,32 @@ def pdeathsig_preexec(sig: int = signal.SIGTERM, nice: int = 0):
             os._exit(122)
         if nice > 0:
             os.nice(nice)
+        if cpus:
+            os.sched_setaffinity(0, cpus)
 
     return preexec
+
+
+def cpu_plan(available=None):
+    """
+    Return (simulator CPUs, everyone else's CPUs) for ``metastable-walk --pin-cpus``, or None.
+
+    The simulator gets the first CPU this process may run on, to itself; the policy, the
+    terrain, the recorder and the runner share the others. None with fewer than two CPUs.
+    """
+    cpus = sorted(os.sched_getaffinity(0) if available is None else available)
+    if len(cpus) < 2:
+        return None
+    return frozenset(cpus[:1]), frozenset(cpus[1:])
+
+
+def pin_this_process(cpus) -> None:
+    """Pin every thread of this process (rclpy's and the DDS library's included) to ``cpus``."""
+    for tid in os.listdir("/proc/self/task"):
+        try:
+            os.sched_setaffinity(int(tid), cpus)
+        except (ProcessLookupError, ValueError):  # a thread that has just ended
+            pass
 
 
 def script_path(name: str) -> str:

@@ -49,7 +49,7 @@ from metastable.online import names
 from metastable_node_common import provenance, runtime
 
 from . import dds, launch_file, topics as T
-from .procs import pdeathsig_preexec, stop_process
+from .procs import cpu_plan, pdeathsig_preexec, pin_this_process, stop_process
 
 LAUNCH = launch_file.load()
 """The run's processes, from launch/walk.launch.yaml (the file ``ros2 launch`` would run)."""
@@ -232,6 +232,13 @@ def build_parser():
         "domain stay apart; '/' = the root namespace)",
     )
     ap.add_argument("--single-process", action="store_true", help="run all nodes in this process")
+    ap.add_argument(
+        "--pin-cpus",
+        action="store_true",
+        help="give the simulator a CPU of its own and pin the policy, the terrain, the recorder "
+        "and this runner to the others (needs two CPUs; on this 2-core machine it kept the "
+        "scheduler from putting the policy behind the simulator; see docs/ros.md)",
+    )
     ap.add_argument("--executor", choices=("events", "single"), default="events")
     ap.add_argument(
         "--timeout", type=float, default=0.0, help="give up after this many seconds (0 = never)"
@@ -758,6 +765,7 @@ def run(a) -> int:
     procs: dict[str, subprocess.Popen] = {}
     inproc = []
     monitor = ex = None
+    pinning = None
     rc = 0
     exit_codes: dict = {}
     t_start = time.monotonic()
@@ -783,8 +791,18 @@ def run(a) -> int:
         if a.single_process:
             inproc = _start_in_process(params, bag, a, ex, ns, trust, monitor)
         else:
+            if a.pin_cpus:
+                pinning = _pin(a)
             procs = _start_processes(
-                params_file, bag, env, logs, a, ns, trust_dir, recording_custom_data(params)
+                params_file,
+                bag,
+                env,
+                logs,
+                a,
+                ns,
+                trust_dir,
+                recording_custom_data(params),
+                pinning=pinning,
             )
         (out / "pids.json").write_text(
             json.dumps(
@@ -844,10 +862,20 @@ def run(a) -> int:
         time.monotonic() - t_start,
         exit_codes,
         foreign_status=monitor.foreign if monitor is not None else 0,
+        pinning=pinning,
     )
 
 
-def _start_processes(params_file, bag, env, logs, a, ns, trust_dir, custom=None) -> dict:
+def _cpus_of(key: str, pinning):
+    """Return the CPUs of process ``key`` under ``pinning`` (from :func:`_pin`), or None."""
+    if not pinning:
+        return None
+    return frozenset(pinning["biped_sim_node" if key == "biped_sim_node" else "others"])
+
+
+def _start_processes(
+    params_file, bag, env, logs, a, ns, trust_dir, custom=None, pinning=None
+) -> dict:
     """
     Start the launch file's nodes as processes, in its order; return them by process key.
 
@@ -855,7 +883,8 @@ def _start_processes(params_file, bag, env, logs, a, ns, trust_dir, custom=None)
     ROS arguments (namespace, ``params_file``, remappings), output to ``logs/<key>.log``,
     PR_SET_PDEATHSIG and its own process group. The recorder also gets the run's trust folder
     and the recording's custom data, and lowers its priority by ``RECORDER_NICE`` once it is
-    subscribed.
+    subscribed. ``pinning`` (``--pin-cpus``, :func:`_pin`) sets each process's CPUs before it
+    execs.
     """
     procs = {}
     values = {"namespace": ns, "bag": str(bag), "executor": a.executor,
@@ -876,7 +905,7 @@ def _start_processes(params_file, bag, env, logs, a, ns, trust_dir, custom=None)
             stdin=subprocess.DEVNULL,
             stdout=fh,
             stderr=subprocess.STDOUT,
-            preexec_fn=pdeathsig_preexec(signal.SIGTERM),
+            preexec_fn=pdeathsig_preexec(signal.SIGTERM, cpus=_cpus_of(key, pinning)),
             process_group=0,
         )
         fh.close()
@@ -1032,7 +1061,23 @@ def _stop_all(procs: dict, inproc: list, settle=None, executor=None) -> dict:
     return codes
 
 
-def _report(a, out, bag, rc, stop, wall, exit_codes, foreign_status: int = 0) -> int:
+def _pin(a):
+    """
+    Pin this runner for ``--pin-cpus``; return {"biped_sim_node": CPUs, "others": CPUs}.
+
+    None (and a note) with fewer than two CPUs: the walk runs unpinned.
+    """
+    plan = cpu_plan()
+    if plan is None:
+        _say(a, "--pin-cpus: fewer than two CPUs to run on; not pinned")
+        return None
+    pin_this_process(plan[1])
+    return {"biped_sim_node": sorted(plan[0]), "others": sorted(plan[1])}
+
+
+def _report(
+    a, out, bag, rc, stop, wall, exit_codes, foreign_status: int = 0, pinning=None
+) -> int:
     from metastable.io import recording
     from metastable.io.safeio import atomic_write_text, os_error_line
 
@@ -1058,6 +1103,7 @@ def _report(a, out, bag, rc, stop, wall, exit_codes, foreign_status: int = 0) ->
             "node_exit_codes": exit_codes,
             "stopped_by_signal": signal.Signals(stop["sig"]).name if stop["sig"] else None,
             "foreign_status_messages": int(foreign_status),
+            "cpu_pinning": pinning,
         }
     )
     # atomically: a full disk leaves no empty or half summary.json, the bag stays as recorded

@@ -117,6 +117,32 @@ def test_children_die_with_their_parent(tmp_path):
     assert not alive, "the grandchild outlived its SIGKILLed parent"
 
 
+def test_cpu_plan_gives_the_simulator_a_cpu_of_its_own():
+    assert procs.cpu_plan({3}) is None
+    assert procs.cpu_plan({5, 1}) == ({1}, {5})
+    assert procs.cpu_plan(range(4)) == ({0}, {1, 2, 3})
+
+
+@pytest.mark.skipif(len(os.sched_getaffinity(0)) < 2, reason="needs two CPUs")
+def test_a_pinned_child_and_its_later_threads_run_on_their_cpus():
+    sim, _ = procs.cpu_plan()
+    code = (
+        "import os, threading\n"
+        "seen = []\n"
+        "t = threading.Thread(target=lambda: seen.append(sorted(os.sched_getaffinity(0))))\n"
+        "t.start(); t.join()\n"
+        "print(sorted(os.sched_getaffinity(0)), seen[0])\n"
+    )
+    out = subprocess.run(
+        [sys.executable, "-c", code],
+        preexec_fn=procs.pdeathsig_preexec(signal.SIGTERM, cpus=sim),
+        capture_output=True,
+        text=True,
+        check=True,
+    ).stdout.strip()
+    assert out == f"{sorted(sim)} {sorted(sim)}"
+
+
 def test_stop_process_escalates(tmp_path):
     p = subprocess.Popen(
         [
