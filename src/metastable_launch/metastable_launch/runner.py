@@ -236,8 +236,8 @@ def build_parser():
         "--pin-cpus",
         action="store_true",
         help="give the simulator a CPU of its own and pin the policy, the terrain, the recorder "
-        "and this runner to the others (needs two CPUs; on this 2-core machine it kept the "
-        "scheduler from putting the policy behind the simulator; see docs/ros.md)",
+        "and this runner to the others (needs two CPUs; not with --single-process; what it "
+        "changed on a 2-core machine: docs/ros.md, Performance)",
     )
     ap.add_argument("--executor", choices=("events", "single"), default="events")
     ap.add_argument(
@@ -789,6 +789,8 @@ def run(a) -> int:
             f"out {out}",
         )
         if a.single_process:
+            if a.pin_cpus:
+                _say(a, "--pin-cpus: all nodes run in this process; not pinned")
             inproc = _start_in_process(params, bag, a, ex, ns, trust, monitor)
         else:
             if a.pin_cpus:
