@@ -232,6 +232,33 @@ def test_single_process_matches_too(table, tmp_path, _session_shm_janitor):
     _assert_same_walk(tab, _reference(table, 120, 20))
 
 
+@pytest.mark.skipif(len(os.sched_getaffinity(0)) < 2, reason="needs two CPUs")
+def test_pinned_cpus_hold_for_every_thread_and_the_walk_is_the_same(table, tmp_path, _session_shm_janitor):
+    from metastable_launch.procs import cpu_plan
+
+    sim_cpus, other_cpus = cpu_plan()
+    out = tmp_path / "run"
+    proc = _start_runner(_cmd(table, out, 10**6, 10**6, "--pin-cpus"), _env(tmp_path),
+                         tmp_path / "runner.log")
+    pids = _wait_walking(out, proc)
+    for key, want in (("biped_sim_node", sim_cpus), ("switching_policy_node", other_cpus),
+                      ("terrain_node", other_cpus), ("recorder", other_cpus), ("runner", other_cpus)):
+        threads = os.listdir(f"/proc/{pids[key]}/task")
+        assert len(threads) > 1  # DDS threads, started after the pinning
+        assert {frozenset(os.sched_getaffinity(int(t))) for t in threads} == {want}, key
+    time.sleep(1.0)  # a few hundred steps
+    proc.send_signal(signal.SIGINT)
+    assert proc.wait(60) == 0, (tmp_path / "runner.log").read_text()
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["cpu_pinning"] == {"biped_sim_node": sorted(sim_cpus), "others": sorted(other_cpus)}
+    tab = recording.load_step_table(out / "bag")
+    n = len(tab) - 1  # the step in flight may lack its choice
+    assert n > 50
+    ref = _reference(table, n, 10**6)
+    assert np.array_equal(tab.controller[:n], ref.controller[:n])
+    assert np.array_equal(tab.state[:n], ref.state[:n])
+
+
 def test_sigint_stops_every_node_with_exit_code_0(table, tmp_path, _session_shm_janitor):
     out = tmp_path / "run"
     proc = _start_runner(_cmd(table, out, 10**6, 10**6), _env(tmp_path), tmp_path / "runner.log")
