@@ -169,23 +169,20 @@ assert _RECORD_DTYPE.itemsize == _RECORD_HEAD.size == 31
 ZSTD_LEVEL = 1
 
 
-def _set_zstd_level(storage, level: int = ZSTD_LEVEL) -> None:
-    """Have rosbags' MCAP storage compress its chunks at zstd ``level`` (if it uses zstd)."""
-    from rosbags.rosbag2 import storage_mcap as sm
+def _use_zstd_level(storage, level: int = ZSTD_LEVEL):
+    """
+    Have rosbags' MCAP storage compress its chunks at zstd ``level``; return a reusable context.
 
-    zstd = getattr(sm, "zstd", None)
-    if getattr(storage, "compression", None) != "zstd" or zstd is None:
-        return
-    storage.compressor = functools.partial(zstd.compress, level=level)
-
-
-def _reusable_zstd(storage, level: int = ZSTD_LEVEL):
-    """Return a zstd compressor to reuse if it writes the storage's frames, else None."""
+    Nothing changes for a storage that does not compress with zstd (None is returned). The
+    context (for :meth:`BagWriter._close_chunk`, which saves a new context a chunk) is returned
+    only if its frames are the storage's own, checked on a probe; else None.
+    """
     from rosbags.rosbag2 import storage_mcap as sm
 
     zstd = getattr(sm, "zstd", None)
     if getattr(storage, "compression", None) != "zstd" or zstd is None:
         return None
+    storage.compressor = functools.partial(zstd.compress, level=level)
     try:
         comp = zstd.ZstdCompressor(level=level)
         probe = bytes(range(256)) * 8
@@ -271,7 +268,7 @@ class BagWriter:
             self.writer.set_custom_data(str(k), str(v))
         self.writer.open()
         _rosbag2_channel_metadata(self.writer.storage)
-        _set_zstd_level(self.writer.storage)
+        zstd_context = _use_zstd_level(self.writer.storage)
         self.connections = {}
         for topic, msgtype, kind in topic_table:
             self.connections[topic] = self.writer.add_connection(
@@ -291,7 +288,7 @@ class BagWriter:
         storage = self.writer.storage
         self._can_flush = all(hasattr(storage, a) for a in ("close_chunk", "bio", "chunk"))
         self._fast = bool(batched) and _fast_append_possible(self.writer)
-        self._zstd = _reusable_zstd(self.writer.storage) if self._fast else None
+        self._zstd = zstd_context if self._fast else None
         self.write_metadata()
 
     def write(self, topic: str, log_time_ns: int, data: bytes) -> None:

@@ -97,11 +97,11 @@ def _assert_chunks_at_zstd_level(mcap: bytes, level: int) -> None:
 
     from rosbags.rosbag2.storage_mcap import zstd  # the module rosbags compresses with
 
-    pos, chunks = 8, 0
-    while pos < len(mcap) - 8:
-        op, n = mcap[pos], struct.unpack_from('<Q', mcap, pos + 1)[0]
+    from metastable.io.recording import _records  # the reader's record walker
+
+    chunks = 0
+    for op, rec, _ in _records(mcap, 8, len(mcap) - 8):  # between the two magics
         if op == 0x06:
-            rec = mcap[pos + 9:pos + 9 + n]
             size = struct.unpack_from('<Q', rec, 16)[0]
             clen = struct.unpack_from('<I', rec, 28)[0]
             assert rec[32:32 + clen] == b'zstd'
@@ -109,7 +109,6 @@ def _assert_chunks_at_zstd_level(mcap: bytes, level: int) -> None:
             body = zstd.decompress(data)
             assert len(body) == size and zstd.compress(body, level=level) == data
             chunks += 1
-        pos += 9 + n
     assert chunks > 0
 
 
