@@ -167,7 +167,8 @@ def main(argv=None) -> int:
         ips.append(in_process(a, policy))
         before, after = ips[-2], ips[-1]
         base = 0.5 * (before["rate"] + after["rate"])
-        rounds.append((ros["steps_per_s"] / base, ros))
+        ratio = ros["steps_per_s"] / base
+        rounds.append((ratio, ros))
         tag = f" [{r + 1}/{a.repeat}]" if a.repeat > 1 else ""
         print(f"in-process   : {before['decisions']} decisions ({before['steps']} steps, {before['falls']} falls) "
               f"= {before['rate']:.1f} /s before, {after['rate']:.1f} /s after the ROS walk{tag}  (policy lookup "
@@ -177,7 +178,7 @@ def main(argv=None) -> int:
               f"in {ros['wall_time_s']:.2f} s = {ros['steps_per_s']:.1f} /s  (whole run incl. start-up "
               f"{ros['total_wall_s']:.1f} s)")
         _print_cpu("CPU, 3 procs ", ros)
-        print(f"ratio        : {ros['steps_per_s'] / base:.3f} of the in-process rate "
+        print(f"ratio        : {ratio:.3f} of the in-process rate "
               f"({base:.1f} /s, mean of the two)")
         print(f"decision latency (state received -> choice ready to publish): p50 {ros['decision_latency_p50_ms']:.3f} ms, "
               f"p99 {ros['decision_latency_p99_ms']:.3f} ms, mean {ros['decision_latency_mean_ms']:.3f} ms")
