@@ -1043,8 +1043,10 @@ def main(args=None) -> int:
                     )
                     rc = 2 if isinstance(exc, OSError) else 1
             finally:
-                node.destroy_node()
-        rclpy.try_shutdown()
+                with runtime.teardown_watchdog():  # the bag is closed: only ROS is left
+                    node.destroy_node()
+        with runtime.teardown_watchdog():
+            rclpy.try_shutdown()
     return rc
 
 

@@ -34,6 +34,7 @@ Facts of rclpy 7.1 from pip on this machine that shape it (see docs/ros.md):
 from __future__ import annotations
 
 import argparse
+import contextlib
 import signal
 import sys
 
@@ -80,6 +81,32 @@ def install_stack_dump() -> None:
     import faulthandler
 
     faulthandler.register(STACK_DUMP_SIGNAL, all_threads=True, chain=False)
+
+
+#: Longest a process may take to release its ROS entities once it stops [s]: longer than the
+#: runner waits before it kills a process that does not stop (10 s, then 3 s after SIGTERM), so
+#: with a live runner this never fires.
+TEARDOWN_TIMEOUT_S = 20.0
+
+
+@contextlib.contextmanager
+def teardown_watchdog(timeout_s: float = TEARDOWN_TIMEOUT_S):
+    """
+    Exit the process (code 1, every thread's stack on stderr) if the block outlasts ``timeout_s``.
+
+    For the end of a process, after its data is safe: releasing the ROS entities can hang for
+    good. After a SIGKILLed runner, a policy node was found at 100 % CPU inside
+    ``rcl_node_fini`` -> Fast DDS ``DomainParticipant::set_listener`` (a busy wait for a listener
+    callback; eProsima/Fast-DDS#6513 describes that wait), holding the GIL, with no parent left
+    to kill it. No Python signal handler runs then; :mod:`faulthandler`'s timer is a C thread.
+    """
+    import faulthandler
+
+    faulthandler.dump_traceback_later(timeout_s, exit=True)
+    try:
+        yield
+    finally:
+        faulthandler.cancel_dump_traceback_later()
 
 
 def stop_requested() -> bool:
@@ -216,12 +243,13 @@ def run_node(
         rc = 2
     finally:
         _STARTING[0] = False
-        close_executor(ex)
-        ex = None
-        # the context first, as rclpy's own handler would, but here no callback is running:
-        # nothing can publish into it any more (the executor is not spun again)
-        rclpy.try_shutdown()
-        if node is not None:
-            node.destroy_node()
+        with teardown_watchdog():
+            close_executor(ex)
+            ex = None
+            # the context first, as rclpy's own handler would, but here no callback is running:
+            # nothing can publish into it any more (the executor is not spun again)
+            rclpy.try_shutdown()
+            if node is not None:
+                node.destroy_node()
         install_signal_handlers()
     return rc

@@ -85,3 +85,30 @@ def test_a_signal_during_start_up_stops_the_node_at_once():
     out, err = p.communicate(timeout=30)
     assert p.returncode == 0 and "stopped during start-up" in err, err
     assert time.monotonic() - t0 < 5
+
+
+STUCK = """
+import re, sys, time
+from metastable_node_common import runtime
+with runtime.teardown_watchdog(float(sys.argv[1])):
+    if sys.argv[2] == "stuck":
+        # a C call that holds the GIL for minutes, as rcl_node_fini did in Fast DDS's busy wait
+        re.match(r"(a+)+$", "a" * 64 + "b")
+print("released", flush=True)
+time.sleep(1.5 * float(sys.argv[1]))  # past the timeout: a watchdog left armed would fire now
+"""
+
+
+@pytest.mark.parametrize("what", ["stuck", "quick"])
+def test_a_teardown_that_hangs_holding_the_gil_ends_the_process(what):
+    import time
+
+    t0 = time.monotonic()
+    p = subprocess.run([sys.executable, "-c", STUCK, "1.0", what], capture_output=True,
+                       text=True, timeout=60, env=_env())
+    if what == "stuck":
+        assert p.returncode == 1 and "released" not in p.stdout
+        assert "Timeout (0:00:01)!" in p.stderr and "<module>" in p.stderr, p.stderr
+        assert time.monotonic() - t0 < 30
+    else:  # a teardown within the time: the watchdog is cancelled and never fires
+        assert p.returncode == 0 and p.stdout.strip() == "released" and p.stderr == ""
