@@ -8,8 +8,10 @@ work per step in one process, with the same synthetic steps, two ways in alterna
   ``Writer.write`` per message, rosbags' ``close_chunk`` (how the recorder wrote before
   2026-12-20; the encoder is today's in both, so the ratio is that of the writes alone);
 - batched (``BagWriter.write_motion``): ``ViewerEncoder.motion_samples`` and ``write_samples``
-  (records built as one array, the message index from arrays, a reused zstd context), as the
-  recorder runs now.
+  (records built as one array, the message index from arrays, a reused zstd context), one step
+  and one chunk at a time, as the recorder ran until 2026-12-21;
+- per poll (``BagWriter.write_motions`` of ``--per-poll`` steps, then one chunk), as the
+  recorder runs now: it takes messages every 20 ms, a few steps during a walk.
 
 It checks that both wrote the same bytes and prints microseconds per step, best of the repeats,
 and their ratio. No assertions on time: this machine is shared.
@@ -45,7 +47,7 @@ def steps(n: int, k: int, seed: int = 0) -> list:
     return out
 
 
-def run(motions, batched: bool, out: Path) -> tuple[float, str]:
+def run(motions, batched: bool, out: Path, per_poll: int = 1) -> tuple[float, str]:
     from metastable.online import names
     from metastable.viewer import robot
     from metastable_launch import recorder, viewer
@@ -54,8 +56,8 @@ def run(motions, batched: bool, out: Path) -> tuple[float, str]:
     bag = recorder.BagWriter(out, topics, batched=batched)
     enc = viewer.ViewerEncoder(robot.urdf_xml())
     t0 = time.perf_counter()
-    for m in motions:
-        bag.write_motion(enc, m)
+    for i in range(0, len(motions), per_poll):
+        bag.write_motions(enc, motions[i: i + per_poll])
         bag.flush()
     dt = time.perf_counter() - t0
     bag.close()
@@ -67,23 +69,36 @@ def main(argv=None) -> int:
     ap.add_argument("--steps", type=int, default=2000)
     ap.add_argument("--samples", type=int, default=56, help="samples per step (100 Hz of 0.56 s)")
     ap.add_argument("--repeats", type=int, default=3)
+    ap.add_argument("--per-poll", type=int, default=4,
+                    help="steps a poll holds (20 ms polls of a walk at ~200 steps/s)")
     a = ap.parse_args(argv)
     motions = steps(a.steps, a.samples)
-    best = {False: float("inf"), True: float("inf")}
-    digests = set()
+    modes = {"baseline": (False, 1), "step": (True, 1), "poll": (True, a.per_poll)}
+    best = {m: float("inf") for m in modes}
+    digests = {1: set(), a.per_poll: set()}  # the same bytes for the same chunking
     with tempfile.TemporaryDirectory() as d:
         for r in range(a.repeats):
-            for batched in (False, True):
-                dt, h = run(motions, batched, Path(d) / f"{r}-{int(batched)}" / "bag")
-                best[batched] = min(best[batched], dt)
-                digests.add(h)
-    per = {b: best[b] / a.steps * 1e6 for b in best}
+            for name, (batched, per) in modes.items():
+                dt, h = run(motions, batched, Path(d) / f"{r}-{name}" / "bag", per)
+                best[name] = min(best[name], dt)
+                digests[per].add(h)
+            if a.per_poll != 1:  # rosbags' writer with a poll's chunks: the reference of "poll"
+                _, h = run(motions, False, Path(d) / f"{r}-ref-poll" / "bag", a.per_poll)
+                digests[a.per_poll].add(h)
+    per = {m: best[m] / a.steps * 1e6 for m in best}
+    same = all(len(v) == 1 for v in digests.values())
     print(f"{a.steps} steps of {a.samples} samples, best of {a.repeats}, load {os.getloadavg()[0]:.2f}")
-    print(f"baseline (rosbags Writer.write per message): {per[False]:8.1f} us/step")
-    print(f"batched (BagWriter.write_motion)           : {per[True]:8.1f} us/step")
-    print(f"ratio                                      : {per[False] / per[True]:8.2f}x")
-    print(f"same bytes                                 : {'yes' if len(digests) == 1 else 'NO'}")
-    return 0 if len(digests) == 1 else 1
+    rows = [
+        ("baseline (rosbags Writer.write per message)", per["baseline"], ""),
+        ("batched, a chunk a step (write_motion)", per["step"],
+         f"  ({per['baseline'] / per['step']:.2f}x)"),
+        (f"batched, {a.per_poll} steps a chunk (write_motions)", per["poll"],
+         f"  ({per['baseline'] / per['poll']:.2f}x)"),
+    ]
+    for label, us, ratio in rows:
+        print(f"{label:46s}: {us:8.1f} us/step{ratio}")
+    print(f"{'same bytes as rosbags' + chr(39) + ' writer':46s}: {'yes' if same else 'NO'}")
+    return 0 if same else 1
 
 
 if __name__ == "__main__":

@@ -19,13 +19,16 @@ Subscriptions are ``raw=True``, so the bytes written are exactly the CDR bytes o
 directory is what ``ros2 bag record -s mcap`` writes: ``metadata.yaml`` (rosbag2 version 9) and
 ``<name>.mcap`` with header profile ``ros2``, ros2msg schemas built from the installed .msg files
 (:mod:`metastable_launch.msgdefs`), ``cdr`` message encoding and zstd-compressed chunks (level
-:data:`ZSTD_LEVEL`), written
-by rosbags' rosbag2 Writer.
+:data:`ZSTD_LEVEL`), written by rosbags' rosbag2 Writer.
 
-Crash safety: the open chunk is closed and the file flushed whenever a new pre-impact state
-arrives (every step) and at least every ``flush_period_s``; metadata.yaml is written at start and
-rewritten every second. A recorder killed with SIGKILL therefore leaves every step before the kill
-in complete chunks; :func:`metastable.recording.read_recording` reads such a file and
+Messages are taken every ``poll_period_s`` (20 ms): everything waiting, in receive order, then the
+viewer topics of the motions among them, all at once (a poll during a walk holds several steps).
+
+Crash safety: every poll that took messages ends by closing the open chunk and flushing the file
+(and a timer does so at least every ``flush_period_s``); metadata.yaml is written at start and
+rewritten every second. A recorder killed with SIGKILL therefore leaves every message of every
+poll before the kill in complete chunks (all but the last ~20 ms);
+:func:`metastable.recording.read_recording` reads such a file and
 :func:`metastable.recording.recover_recording` rewrites it as a complete bag. SIGINT/SIGTERM (also
 sent by the kernel when the runner dies, via PR_SET_PDEATHSIG) drain the queues and close the
 bag properly.
@@ -53,6 +56,10 @@ from . import msgdefs, topics as T
 FOREIGN_PREFIX = names.FOREIGN_PREFIX  # messages of publishers that are not the run's own
 
 INFINITE = (9223372036, 854775807)  # rosbag2's "infinite" duration (sec, nsec)
+
+#: Most steps whose viewer topics are encoded at once (~3 MB of records at 100 Hz): a poll during a
+#: walk holds a few steps, a recorder that joins late gets the publishers' history in one poll.
+MOTIONS_PER_WRITE = 64
 
 
 def _qos_for_metadata(kind: str, depth: int):
@@ -342,14 +349,28 @@ class BagWriter:
                 raise ValueError(
                     f"{topic}: expected {k} rows of uint8, got {buf.shape} {buf.dtype}"
                 )
-        size = k * sum(_RECORD_DTYPE.itemsize + buf.shape[1] for _, buf in blocks)
-        if not self._fast or self.writer.storage.chunk.bio.tell() + size > 2**20:
-            # message by message where the chunk fills up (it closes after the message that
-            # takes it past 1 MiB, as rosbags' writer does)
+        if not self._fast:
             for i in range(k):
                 for topic, buf in blocks:
                     self.write(topic, int(stamps[i]), buf[i].tobytes())
             return
+        row = sum(_RECORD_DTYPE.itemsize + buf.shape[1] for _, buf in blocks)
+        i = 0
+        while i < k:
+            # the samples that fit in the open chunk, at once; the one whose records take it past
+            # 1 MiB message by message (the chunk closes after that message, as rosbags' does)
+            n = min(k - i, (2**20 - self.writer.storage.chunk.bio.tell()) // row)
+            if n > 0:
+                self._append_rows(stamps[i: i + n], [(t, buf[i: i + n]) for t, buf in blocks])
+                i += n
+            if i < k:
+                for topic, buf in blocks:
+                    self.write(topic, int(stamps[i]), buf[i].tobytes())
+                i += 1
+
+    def _append_rows(self, stamps: np.ndarray, blocks) -> None:
+        """Append the records of K samples (:meth:`write_samples`) to the open chunk at once."""
+        k = stamps.size
         parts, starts, row = [], [], 0
         for topic, buf in blocks:
             head = np.zeros(k, dtype=_RECORD_DTYPE)
@@ -373,19 +394,26 @@ class BagWriter:
         )
 
     def write_motion(self, encoder, motion) -> None:
+        """Write the viewer topics of one StepMotion (:meth:`write_motions` of one)."""
+        self.write_motions(encoder, [motion])
+
+    def write_motions(self, encoder, motions) -> None:
         """
-        Write the viewer topics of one StepMotion: its samples, then its markers.
+        Write the viewer topics of several StepMotions: their samples, then their markers.
 
         ``encoder`` is a :class:`metastable_launch.viewer.ViewerEncoder`; the bytes are those of
-        writing each of ``encoder.motion(motion)`` with :meth:`write`, in that order.
+        writing each of ``encoder.motions(motions)`` with :meth:`write`, in that order.
         """
+        if not motions:
+            return
         if not self._fast:
-            for topic, t, raw in encoder.motion(motion):
+            for topic, t, raw in encoder.motions(motions):
                 self.write(topic, t, raw)
             return
-        stamps, blocks, marker = encoder.motion_samples(motion)
+        stamps, blocks, markers = encoder.motions_samples(motions)
         self.write_samples(stamps, blocks)
-        self.write(*marker)
+        for marker in markers:
+            self.write(*marker)
 
     def _append(self, records: bytes, entries, lo: int, hi: int) -> None:
         """
@@ -613,7 +641,7 @@ def make_recorder_node(
     node_name: str = "metastable_recorder",
     context=None,
     trust=None,
-    poll_period_s: float = 0.005,
+    poll_period_s: float = 0.02,
 ):
     """
     Create the recorder node of a run.
@@ -653,7 +681,7 @@ def make_recorder_node(
     trust : metastable_node_common.provenance.TrustList, optional
         The run's own publishers.
     poll_period_s : float
-        Period of taking messages from the subscriptions [s].
+        Period of taking messages from the subscriptions [s]; each poll ends with a flush.
 
     Returns
     -------
@@ -695,7 +723,9 @@ def make_recorder_node(
             self.sim_now = 0
             self.wall_states = [None, None, 0]  # first, last receive time [ns, wall clock], count
             self.encoder = None
-            self._pending_motion = []
+            self._pending_motion = []  # CDR bytes of motions that came before the description
+            self._motions = []  # motions of this poll, turned into viewer topics at its end
+            self.motion_errors = 0  # motions not turned into viewer topics (kept as recorded)
             self._pending = []  # (receive time, topic, data, gid) of publishers not known yet
             self._tap = provenance.GidTap()
             # the subscriptions live on a node no executor spins: only the tap takes their messages
@@ -734,7 +764,12 @@ def make_recorder_node(
             )
 
         def poll(self) -> int:
-            """Take and record every waiting message; returns how many."""
+            """
+            Take and record every waiting message; returns how many.
+
+            The viewer topics of the motions taken are written after them, all at once, and the
+            file is flushed: whatever a poll took is on disk when it returns.
+            """
             bag = self.bag
             if bag.closed:
                 return 0
@@ -761,6 +796,11 @@ def make_recorder_node(
                     self._record(topic, t_ns, data)
                 else:
                     self._record_foreign(topic, data, gid)
+            motions, self._motions = self._motions, []
+            for i in range(0, len(motions), MOTIONS_PER_WRITE):  # a late join's backlog: bounded
+                bag.write_motions(self.encoder, motions[i: i + MOTIONS_PER_WRITE])
+            if bag.unflushed:
+                bag.flush()
             if fresh:
                 self.last_message = time.monotonic()
             return fresh
@@ -768,12 +808,8 @@ def make_recorder_node(
         def _record(self, topic: str, t_recv_ns: int, data: bytes) -> None:
             """Record a message of the run's publishers: stable name, sim time, viewer topics."""
             bag = self.bag
-            name, msgtype, stamped, is_state, is_motion, is_description, is_clock = self._info[
-                topic
-            ]
+            name, _, stamped, is_state, is_motion, is_description, is_clock = self._info[topic]
             if is_state:
-                if bag.unflushed:
-                    bag.flush()  # a new step begins: everything of the previous steps is on disk
                 w = t_recv_ns or time.time_ns()
                 ws = self.wall_states
                 ws[0] = w if ws[0] is None else ws[0]
@@ -787,7 +823,7 @@ def make_recorder_node(
                     t = self.sim_now
             bag.write(name, t, data)
             if is_motion:
-                self._motion(data, msgtype)
+                self._motion(data)
             elif is_description:
                 self._description(data)
 
@@ -811,17 +847,24 @@ def make_recorder_node(
                 viewer.TF_STATIC_TOPIC, self.sim_now, self.encoder.static_tf(self.sim_now)
             )
             pending, self._pending_motion = self._pending_motion, []
-            for d, ty in pending:
-                self._motion(d, ty)
+            for d in pending:
+                self._motion(d)
 
-        def _motion(self, data: bytes, msgtype: str):
+        def _motion(self, data: bytes):
+            """Queue a motion for the viewer topics of this poll; one that is not valid is not."""
             if self.encoder is None:
-                self._pending_motion.append((data, msgtype))
+                self._pending_motion.append(data)
                 return
-            from rclpy.serialization import deserialize_message
-
-            m = deserialize_message(data, T.message_class(msgtype))
-            self.bag.write_motion(self.encoder, m)
+            try:
+                self._motions.append(viewer.parse_step_motion(data))
+            except ValueError as exc:
+                self.motion_errors += 1
+                self.bag.set_custom("viewer_skipped_motions", self.motion_errors)
+                if self.motion_errors == 1 or self.motion_errors % 100 == 0:
+                    self.get_logger().error(
+                        f"a motion message is recorded but not turned into viewer topics "
+                        f"({self.motion_errors} so far): {exc}"
+                    )
 
         def _tick(self):
             if self.bag.closed:

@@ -36,6 +36,7 @@ into copies of it at their offsets, vectorised over the step (rosbags' own seria
 from __future__ import annotations
 
 import struct
+from typing import NamedTuple
 
 import numpy as np
 
@@ -87,32 +88,261 @@ def _tf_message(ts, transforms, stamps_ns):
     return T["tf2_msgs/msg/TFMessage"](transforms=out)
 
 
+class MotionArrays(NamedTuple):
+    """
+    One ``metastable_msgs/StepMotion`` as checked arrays (what the viewer topics need of it).
+
+    Attributes
+    ----------
+    stamp_ns : int
+        Sim time of the step's pre-impact state [ns] (the message's header stamp).
+    sample_stamps_ns : ndarray of int64, shape (K,)
+        Sim time of each sample [ns].
+    position, velocity, effort : ndarray, shape (K, 4)
+        Joint positions [rad], velocities [rad/s] and torques [N m], columns in the order of
+        :data:`metastable.viewer.robot.JOINTS`.
+    base_pose : ndarray, shape (K, 3)
+        Planar pose of base_link in odom: x [m], z [m], torso angle about -y [rad].
+    stance_foot_xz : (float, float)
+        Stance foot in odom [m].
+    slope_rad : float
+        True slope of the step [rad].
+
+    """
+
+    stamp_ns: int
+    sample_stamps_ns: np.ndarray
+    position: np.ndarray
+    velocity: np.ndarray
+    effort: np.ndarray
+    base_pose: np.ndarray
+    stance_foot_xz: tuple
+    slope_rad: float
+
+
+def _checked_motion(stamp_ns, offsets_ns, joint_names, arrays, foot, slope) -> MotionArrays:
+    """Return the arrays of one StepMotion, or raise ValueError naming what does not fit."""
+    names_ = tuple(joint_names)
+    if names_ != robot.JOINTS:
+        raise ValueError(
+            f"StepMotion: joint_names {list(names_)} are not the URDF's {list(robot.JOINTS)}"
+        )
+    offs = np.asarray(offsets_ns, dtype=np.int64).reshape(-1)
+    k = offs.size
+    shaped = {}
+    for field, cols in _MOTION_ARRAYS:
+        v = np.asarray(arrays[field], dtype=float).reshape(-1)
+        if v.size != k * cols:
+            raise ValueError(
+                f"StepMotion: {field} has {v.size} values, expected {k * cols} "
+                f"({k} samples x {cols})"
+            )
+        shaped[field] = v.reshape(k, cols)
+    if k and not np.isfinite(np.concatenate([v.reshape(-1) for v in shaped.values()])).all():
+        bad = next(f for f, v in shaped.items() if not np.isfinite(v).all())
+        raise ValueError(f"StepMotion: {bad} is not finite")
+    foot = (float(foot[0]), float(foot[1]))
+    if not (np.isfinite(foot).all() and np.isfinite(slope)):
+        raise ValueError("StepMotion: stance_foot or slope is not finite")
+    return MotionArrays(
+        int(stamp_ns),
+        int(stamp_ns) + offs,
+        shaped["position"],
+        shaped["velocity"],
+        shaped["effort"],
+        shaped["base_pose"],
+        foot,
+        float(slope),
+    )
+
+
+# the sampled arrays of a StepMotion and their columns per sample
+_MOTION_ARRAYS = (
+    ("position", len(robot.JOINTS)),
+    ("velocity", len(robot.JOINTS)),
+    ("effort", len(robot.JOINTS)),
+    ("base_pose", 3),
+    ("base_rate", 3),
+)
+
+
+def motion_arrays(m) -> MotionArrays:
+    """
+    Return the :class:`MotionArrays` of a StepMotion message object (rclpy, rosbags or alike).
+
+    Raises
+    ------
+    ValueError
+        If its joint names are not the URDF's, an array's size is not a whole number of samples,
+        or a value is not finite.
+
+    """
+    stamp = int(m.header.stamp.sec) * 1_000_000_000 + int(m.header.stamp.nanosec)
+    arrays = {f: getattr(m, f, None) for f, _ in _MOTION_ARRAYS}
+    if arrays["base_rate"] is None:  # a message object without it (older recordings, tests)
+        arrays["base_rate"] = np.zeros(3 * len(np.asarray(m.sample_offset_ns).reshape(-1)))
+    names_ = getattr(m, "joint_names", None)
+    return _checked_motion(
+        stamp,
+        m.sample_offset_ns,
+        robot.JOINTS if names_ is None else names_,
+        arrays,
+        (m.stance_foot.x, m.stance_foot.z),
+        m.slope,
+    )
+
+
+class _CdrCursor:
+    """Reads little-endian CDR (XCDR1, as ROS 2 serialises) field by field, bounds checked."""
+
+    def __init__(self, data, what: str):
+        self.data = memoryview(data).cast("B")
+        self.what = what
+        if len(self.data) < 4 or bytes(self.data[:2]) != b"\x00\x01":
+            raise ValueError(f"{what}: not little-endian CDR ({len(self.data)} bytes)")
+        self.pos = 4
+
+    def _take(self, size: int, align: int, field: str) -> int:
+        self.pos += -(self.pos - 4) % align
+        start, self.pos = self.pos, self.pos + size
+        if self.pos > len(self.data):
+            raise ValueError(f"{self.what}: truncated in {field} ({len(self.data)} bytes)")
+        return start
+
+    def scalar(self, fmt: struct.Struct, field: str):
+        return fmt.unpack_from(self.data, self._take(fmt.size, fmt.size, field))[0]
+
+    def skip(self, size: int, align: int, field: str) -> None:
+        self._take(size, align, field)
+
+    def string(self, field: str) -> str:
+        n = self.scalar(_U32, field)
+        start = self._take(n, 1, field)
+        raw = bytes(self.data[start: start + n])
+        if n == 0 or raw[-1] != 0:
+            raise ValueError(f"{self.what}: {field} is not a terminated string")
+        return raw[:-1].decode("utf-8", errors="replace")
+
+    def array(self, dtype: str, field: str) -> np.ndarray:
+        n = self.scalar(_U32, field)
+        if n == 0:
+            return np.zeros(0, dtype=dtype)
+        start = self._take(8 * n, 8, field)
+        return np.frombuffer(self.data, dtype=dtype, count=n, offset=start)
+
+
+_U32 = struct.Struct("<I")
+_I32 = struct.Struct("<i")
+_F64 = struct.Struct("<d")
+
+
+def parse_step_motion(data) -> MotionArrays:
+    """
+    Read the :class:`MotionArrays` of a ``metastable_msgs/StepMotion`` from its CDR bytes.
+
+    The fields of ``StepMotion.msg`` in order, without building a message object (~20 us
+    against ~250 us for rclpy's ``deserialize_message`` of a 56-sample step). The arrays are
+    views of ``data``.
+
+    Raises
+    ------
+    ValueError
+        If the bytes are not little-endian CDR, end inside a field, or the message fails the
+        checks of :func:`motion_arrays`.
+
+    """
+    c = _CdrCursor(data, "StepMotion")
+    sec = c.scalar(_I32, "header.stamp.sec")
+    nanosec = c.scalar(_U32, "header.stamp.nanosec")
+    c.string("header.frame_id")
+    c.skip(8, 8, "global_step")
+    c.skip(8, 4, "walk, walk_step")
+    c.string("stance_leg")
+    slope = c.scalar(_F64, "slope")
+    c.skip(2, 1, "controller, fell")
+    foot_x = c.scalar(_F64, "stance_foot.x")
+    c.skip(8, 8, "stance_foot.y")
+    foot_z = c.scalar(_F64, "stance_foot.z")
+    joint_names = [c.string("joint_names") for _ in range(c.scalar(_U32, "joint_names"))]
+    offsets = c.array("<i8", "sample_offset_ns")
+    arrays = {field: c.array("<f8", field) for field, _ in _MOTION_ARRAYS}
+    return _checked_motion(
+        sec * 1_000_000_000 + nanosec, offsets, joint_names, arrays, (foot_x, foot_z), slope
+    )
+
+
+_STAMP_DTYPE = np.dtype([("sec", "<i4"), ("nanosec", "<u4")])  # builtin_interfaces/Time
+
+
+def _stamp_array(stamps_ns) -> np.ndarray:
+    """Sim times [ns] as builtin_interfaces/Time records (sec, nanosec), shape of the input."""
+    st = np.asarray(stamps_ns, dtype=np.int64)
+    out = np.empty(st.shape, dtype=_STAMP_DTYPE)
+    out["sec"] = st // 1_000_000_000
+    out["nanosec"] = st % 1_000_000_000
+    return out
+
+
 class _Template:
-    """A serialised message whose numbers sit at fixed offsets, found through sentinel values."""
+    """
+    A serialised message whose numbers sit at fixed offsets, found through sentinel values.
+
+    Filling K messages writes one structured array whose fields are the message's runs of
+    consecutive float64 values and its stamps, over copies of the template's bytes: a few numpy
+    assignments however many numbers the message holds.
+    """
 
     def __init__(self, data: bytes, float_sentinels: list, time_sentinels: list):
         self.data = np.frombuffer(data, dtype=np.uint8)
         self.float_offsets = [_unique(data, struct.pack("<d", v)) for v in float_sentinels]
         self.time_offsets = [_unique(data, struct.pack("<i", s)) for s in time_sentinels]
-        # byte columns of the numbers, in the order of the values written into them
-        self._float_columns = (np.asarray(self.float_offsets)[:, None] + np.arange(8)).ravel()
-        self._time_columns = (np.asarray(self.time_offsets)[:, None] + np.arange(8)).ravel()
+        names, formats, offsets = [], [], []
+        # runs of values that follow each other in the message: (field, first value, count)
+        self._float_runs = []
+        start, offs = 0, self.float_offsets
+        for i in range(1, len(offs) + 1):
+            if i == len(offs) or offs[i] != offs[i - 1] + 8:
+                name = f"f{len(self._float_runs)}"
+                self._float_runs.append((name, start, i - start))
+                names.append(name)
+                formats.append(("<f8", (i - start,)))
+                offsets.append(self.float_offsets[start])
+                start = i
+        self._time_fields = [f"t{j}" for j in range(len(self.time_offsets))]
+        names += self._time_fields
+        formats += [_STAMP_DTYPE] * len(self.time_offsets)
+        offsets += self.time_offsets
+        self._dtype = np.dtype(
+            {"names": names, "formats": formats, "offsets": offsets, "itemsize": self.data.size}
+        )
 
     def fill(self, floats: np.ndarray, stamps_ns: np.ndarray) -> list:
         """``floats`` (K, n_float) and ``stamps_ns`` (K, n_time) into K serialised messages."""
         return [row.tobytes() for row in self.fill_rows(floats, stamps_ns)]
 
     def fill_rows(self, floats: np.ndarray, stamps_ns: np.ndarray) -> np.ndarray:
-        """As :meth:`fill`, the K messages as the rows of a (K, length) uint8 array."""
+        """
+        As :meth:`fill`, the K messages as the rows of a (K, length) uint8 array.
+
+        ``stamps_ns`` may also be (K,) or (K, 1): the one stamp of each sample in every stamp of
+        its message.
+        """
+        floats = np.asarray(floats, dtype=float)
         k = floats.shape[0]
-        buf = np.tile(self.data, (k, 1))
-        buf[:, self._float_columns] = np.ascontiguousarray(floats, dtype="<f8").view(np.uint8)
+        rows = np.empty(k, dtype=self._dtype)
+        out = rows.view(np.uint8).reshape(k, self.data.size)
+        out[:] = self.data
+        for name, start, n in self._float_runs:
+            rows[name] = floats[:, start: start + n]
         st = np.asarray(stamps_ns, dtype=np.int64).reshape(k, -1)
-        stamp = np.empty(st.shape, dtype=[("sec", "<i4"), ("nanosec", "<u4")])
-        stamp["sec"] = st // 1_000_000_000
-        stamp["nanosec"] = st % 1_000_000_000
-        buf[:, self._time_columns] = stamp.view(np.uint8).reshape(k, -1)
-        return buf
+        if st.shape[1] == 1:
+            stamps = _stamp_array(st[:, 0])
+            for name in self._time_fields:
+                rows[name] = stamps
+        else:
+            for j, name in enumerate(self._time_fields):
+                rows[name] = _stamp_array(st[:, j])
+        return out
 
 
 class ViewerEncoder:
@@ -173,18 +403,32 @@ class ViewerEncoder:
 
     def motion(self, m) -> list:
         """(topic, log_time_ns, bytes) for one StepMotion ``m`` (rclpy or rosbags message)."""
-        stamps, blocks, marker = self.motion_samples(m)
+        return self.motions([m])
+
+    def motions(self, motions) -> list:
+        """
+        Return (topic, log_time_ns, bytes) of several StepMotions, ordered as motions_samples.
+
+        The samples of every step (/joint_states and /tf of each sample in turn), then the markers
+        of every step.
+        """
+        stamps, blocks, markers = self.motions_samples(motions)
         out = [
             (topic, int(t), buf[i].tobytes())
             for i, t in enumerate(stamps)
             for topic, buf in blocks
         ]
-        out.append(marker)
-        return out
+        return out + markers
 
     def motion_samples(self, m):
         """
-        Encode one StepMotion ``m`` as arrays, for :meth:`BagWriter.write_samples`.
+        Encode one StepMotion as arrays, for :meth:`BagWriter.write_samples`.
+
+        Parameters
+        ----------
+        m : MotionArrays or StepMotion message
+            The step's motion (:func:`parse_step_motion` of its CDR bytes, or an rclpy or rosbags
+            message, checked by :func:`motion_arrays`).
 
         Returns
         -------
@@ -196,26 +440,81 @@ class ViewerEncoder:
             /terrain/markers at the step's start.
 
         """
-        t0 = int(m.header.stamp.sec) * 1_000_000_000 + int(m.header.stamp.nanosec)
-        offs = np.asarray(m.sample_offset_ns, dtype=np.int64)
-        k = offs.size
-        stamps = t0 + offs
+        stamps, blocks, markers = self.motions_samples([m])
+        return stamps, blocks, markers[0]
+
+    def motions_samples(self, motions):
+        """
+        Encode several StepMotions at once (the samples of all in one array per topic).
+
+        Parameters
+        ----------
+        motions : sequence of MotionArrays or StepMotion messages
+            Steps in the order they were taken (the markers' ground grows step by step).
+
+        Returns
+        -------
+        stamps_ns : ndarray of int64, shape (K,)
+            Sim time of each sample of every step [ns], step after step.
+        blocks : list of (topic, ndarray of uint8, shape (K, L))
+            /joint_states and /tf, one serialised message per sample and row (none if K = 0).
+        markers : list of (topic, log_time_ns, bytes)
+            /terrain/markers at each step's start.
+
+        """
+        ms = [m if isinstance(m, MotionArrays) else motion_arrays(m) for m in motions]
+        if len(ms) == 1:
+            m = ms[0]
+            stamps, pos, vel, eff, base = (
+                m.sample_stamps_ns, m.position, m.velocity, m.effort, m.base_pose
+            )
+        else:
+            stamps, pos, vel, eff, base = (
+                np.concatenate([getattr(m, f) for m in ms])
+                for f in ("sample_stamps_ns", "position", "velocity", "effort", "base_pose")
+            )
+        k = stamps.size
         blocks = []
         if k:
-            n = len(robot.JOINTS)
-            pos = np.asarray(m.position, dtype=float).reshape(k, n)
-            vel = np.asarray(m.velocity, dtype=float).reshape(k, n)
-            eff = np.asarray(m.effort, dtype=float).reshape(k, n)
-            base = np.asarray(m.base_pose, dtype=float).reshape(k, 3)
-            js = self.joint_state.fill_rows(np.hstack([pos, vel, eff]), stamps[:, None])
+            js = self.joint_state.fill_rows(np.hstack([pos, vel, eff]), stamps)
             tf = self.tf.fill_rows(
-                robot.moving_transform_array(base, pos, self.lengths).reshape(k, -1),
-                np.repeat(stamps[:, None], self.n_tf, axis=1),
+                robot.moving_transform_array(base, pos, self.lengths).reshape(k, -1), stamps
             )
             blocks = [(JOINT_STATES_TOPIC, js), (TF_TOPIC, tf)]
-        foot = (float(m.stance_foot.x), float(m.stance_foot.z))
-        self.footholds.append(foot)
-        return stamps, blocks, (MARKERS_TOPIC, t0, self.markers(t0, float(m.slope)))
+        markers = []
+        for m in ms:
+            self.footholds.append(m.stance_foot_xz)
+            markers.append((MARKERS_TOPIC, m.stamp_ns, self.markers(m.stamp_ns, m.slope_rad)))
+        return stamps, blocks, markers
+
+    def motion_reference(self, m) -> list:
+        """
+        :meth:`motion` with every message serialised by rosbags' Jazzy typestore (the reference).
+
+        Slow (~3 ms a step): for tests of the templates.
+        """
+        m = m if isinstance(m, MotionArrays) else motion_arrays(m)
+        ts = typestore()
+        T = ts.types
+        out = []
+        transforms = robot.moving_transform_array(m.base_pose, m.position, self.lengths)
+        for i, t in enumerate(m.sample_stamps_ns.tolist()):
+            js = T["sensor_msgs/msg/JointState"](
+                header=_header(ts, t, ""),
+                name=list(robot.JOINTS),
+                position=m.position[i].copy(),
+                velocity=m.velocity[i].copy(),
+                effort=m.effort[i].copy(),
+            )
+            js_cdr = ts.serialize_cdr(js, "sensor_msgs/msg/JointState")
+            out.append((JOINT_STATES_TOPIC, t, bytes(js_cdr)))
+            trs = [
+                robot.Transform(pa, ch, tuple(transforms[i, e, :3]), tuple(transforms[i, e, 3:]))
+                for e, (pa, ch) in enumerate(robot.MOVING_EDGES)
+            ]
+            tf = ts.serialize_cdr(_tf_message(ts, trs, [t] * len(trs)), "tf2_msgs/msg/TFMessage")
+            out.append((TF_TOPIC, t, bytes(tf)))
+        return out
 
     def markers(self, t_ns: int, slope_ahead: float | None) -> bytes:
         """

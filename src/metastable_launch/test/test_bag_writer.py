@@ -16,6 +16,7 @@
 
 from __future__ import annotations
 
+import struct
 from types import SimpleNamespace
 
 import numpy as np
@@ -45,10 +46,10 @@ def _motion(rng, t0_ns: int, k: int, slope: float):
     )
 
 
-def _write_steps(bag, steps):
+def _write_steps(bag, steps, per_write=1):
     encoder = viewer.ViewerEncoder(robot.urdf_xml())
-    for m in steps:
-        bag.write_motion(encoder, m)
+    for i in range(0, len(steps), per_write):  # as the recorder does: a poll's steps at once
+        bag.write_motions(encoder, steps[i: i + per_write])
         bag.flush()
     bag.close()
 
@@ -57,8 +58,8 @@ def _mcap_bytes(path):
     return next(path.glob('*.mcap')).read_bytes()
 
 
-@pytest.mark.parametrize('big', [False, True])
-def test_batched_writes_give_rosbags_bytes(tmp_path, big):
+@pytest.mark.parametrize('big, per_write', [(False, 1), (True, 1), (False, 5), (True, 5)])
+def test_batched_writes_give_rosbags_bytes(tmp_path, big, per_write):
     """Batched records and fast chunk closing write the file rosbags' own writer writes."""
     rng = np.random.default_rng(3)
     # big: 1,500 samples a step (1.3 MB), so the 1 MiB chunk limit is crossed inside a step
@@ -71,7 +72,7 @@ def test_batched_writes_give_rosbags_bytes(tmp_path, big):
     # rosbags' Writer.write and close_chunk, message by message
     ref = recorder.BagWriter(tmp_path / 'a' / 'bag', TOPICS, batched=False)
     assert not ref._fast and ref._zstd is None
-    _write_steps(ref, steps)
+    _write_steps(ref, steps, per_write)
     fast = recorder.BagWriter(tmp_path / 'b' / 'bag', TOPICS)
     assert fast._fast and fast._zstd is not None
     rng = np.random.default_rng(3)
@@ -80,7 +81,7 @@ def test_batched_writes_give_rosbags_bytes(tmp_path, big):
     for i in range(12):
         steps.append(_motion(rng, t, 0 if i == 4 else k, 0.01 * i))
         t += 600_000_000
-    _write_steps(fast, steps)
+    _write_steps(fast, steps, per_write)
     a, b = _mcap_bytes(tmp_path / 'a' / 'bag'), _mcap_bytes(tmp_path / 'b' / 'bag')
     assert a == b
     assert (tmp_path / 'a' / 'bag' / 'metadata.yaml').read_text() == (
@@ -188,3 +189,91 @@ def test_markers_fall_back_to_the_serialiser_when_the_template_cannot_be_made(mo
     walked, ahead = robot.terrain_lines(encoder.footholds, 0.02)
     assert encoder.markers(10**9, 0.02) == encoder.markers_reference(10**9, [walked, ahead])
     assert encoder._line_templates == {2: None}
+
+
+def _rclpy_motion(rng, k: int):
+    """Return a metastable_msgs/StepMotion of k random samples (rclpy's message class)."""
+    import array
+
+    from metastable_msgs.msg import StepMotion
+
+    n = len(robot.JOINTS)
+    m = StepMotion()
+    m.header.stamp.sec, m.header.stamp.nanosec = 12, 345_678_901
+    m.header.frame_id = 'odom'
+    m.global_step, m.walk, m.walk_step = 2**40 + 3, 7, 11
+    m.stance_leg = 'right'
+    m.slope = float(rng.normal(scale=0.02))
+    m.controller, m.fell = 2, bool(k % 2)
+    m.stance_foot.x, m.stance_foot.y, m.stance_foot.z = 1.25, 0.0, -0.03
+    m.joint_names = list(robot.JOINTS)
+    m.sample_offset_ns = array.array('q', (np.arange(k) * 10_000_000).tolist())
+    for field, cols in (('position', n), ('velocity', n), ('effort', n), ('base_pose', 3),
+                        ('base_rate', 3)):
+        setattr(m, field, array.array('d', rng.normal(size=k * cols).tolist()))
+    return m
+
+
+@pytest.mark.parametrize('k', [0, 1, 56])
+def test_step_motion_bytes_are_read_as_rclpy_reads_them(k):
+    from rclpy.serialization import serialize_message
+
+    m = _rclpy_motion(np.random.default_rng(k), k)
+    got = viewer.parse_step_motion(serialize_message(m))
+    want = viewer.motion_arrays(m)
+    assert got.stamp_ns == want.stamp_ns == 12_345_678_901
+    assert got.stance_foot_xz == want.stance_foot_xz == (1.25, -0.03)
+    assert got.slope_rad == want.slope_rad == m.slope
+    for field in ('sample_stamps_ns', 'position', 'velocity', 'effort', 'base_pose'):
+        a, b = getattr(got, field), getattr(want, field)
+        assert a.shape == b.shape and np.array_equal(a, b), field
+    assert got.position.shape == (k, len(robot.JOINTS)) and got.base_pose.shape == (k, 3)
+
+
+def test_malformed_step_motion_bytes_are_a_value_error_naming_the_field():
+    from rclpy.serialization import serialize_message
+
+    rng = np.random.default_rng(5)
+    m = _rclpy_motion(rng, 3)
+    data = serialize_message(m)
+    for cut in range(len(data)):  # every truncation: a ValueError, never another exception
+        with pytest.raises(ValueError, match='StepMotion'):
+            viewer.parse_step_motion(data[:cut])
+    with pytest.raises(ValueError, match='not little-endian CDR'):
+        viewer.parse_step_motion(b'\x00\x00\x00\x00' + data[4:])
+    inside_position = data.index(struct.pack('<d', m.position[0])) + 4
+    with pytest.raises(ValueError, match='truncated in position'):
+        viewer.parse_step_motion(data[:inside_position])
+    m = _rclpy_motion(rng, 3)
+    m.joint_names = list(reversed(robot.JOINTS))
+    with pytest.raises(ValueError, match="joint_names .* are not the URDF's"):
+        viewer.parse_step_motion(serialize_message(m))
+    m = _rclpy_motion(rng, 3)
+    m.effort = m.effort[:-1]
+    with pytest.raises(ValueError, match=r'effort has 11 values, expected 12 \(3 samples x 4\)'):
+        viewer.parse_step_motion(serialize_message(m))
+    m = _rclpy_motion(rng, 3)
+    m.base_pose[4] = float('nan')
+    with pytest.raises(ValueError, match='base_pose is not finite'):
+        viewer.parse_step_motion(serialize_message(m))
+
+
+def test_viewer_templates_give_the_serialisers_bytes():
+    """Every /joint_states and /tf message equals rosbags' serialisation of the same sample."""
+    encoder = viewer.ViewerEncoder(robot.urdf_xml())
+    rng = np.random.default_rng(4)
+    for k in (1, 2, 56):
+        m = _motion(rng, int(rng.integers(0, 2**31 - 1)) * 10**9 + 999_999_999, k, 0.01)
+        assert encoder.motion(m)[:-1] == encoder.motion_reference(m)
+
+
+def test_several_motions_at_once_are_the_motions_one_by_one():
+    """Samples of every step, then the markers of every step; the same bytes as step by step."""
+    rng = np.random.default_rng(6)
+    steps = [_motion(rng, i * 600_000_000, k, 0.01 * i) for i, k in enumerate((56, 0, 3, 56))]
+    one, many = viewer.ViewerEncoder(robot.urdf_xml()), viewer.ViewerEncoder(robot.urdf_xml())
+    singles = [one.motion(m) for m in steps]
+    together = many.motions(steps)
+    samples = [r for s in singles for r in s[:-1]]
+    markers = [s[-1] for s in singles]
+    assert together == samples + markers
