@@ -19,6 +19,7 @@
   <test_depend>ament_pep257</test_depend>
   <test_depend>ament_copyright</test_depend>
   <test_depend>python3-pytest</test_depend>
+  <test_depend>metastable_msgs</test_depend>
 
   <export>
     <build_type>ament_python</build_type>

@@ -39,7 +39,6 @@ the state they belong to):
 
 from __future__ import annotations
 
-import array
 import collections
 import json
 import sys
@@ -51,10 +50,10 @@ from geometry_msgs.msg import TransformStamped
 from metastable import online
 from metastable.viewer import robot
 from metastable.online import names
+from metastable_node_common import cdr
 from metastable_node_common.loop import latched_qos, qos_profile, step_qos
 from metastable_node_common.node import descriptor, LoopNode, stamp_key as _key
 from metastable_node_common.runtime import run_node
-import numpy as np
 from rclpy.exceptions import ParameterUninitializedException
 from rclpy.parameter import Parameter
 from rosgraph_msgs.msg import Clock
@@ -155,7 +154,6 @@ class BipedSimNode(LoopNode):
         if self.motion_rate > 0:
             from metastable_msgs.msg import StepMotion  # generated at set-up
 
-            self._motion_cls = StepMotion
             self.pub_motion = self.create_publisher(StepMotion, names.MOTION, qos)
         self._paced = collections.deque()  # (due wall time [s], callable), in due order
         self._wall0 = None
@@ -430,7 +428,7 @@ class BipedSimNode(LoopNode):
         if pending is not None and pending.global_step in self._ahead:
             self._got_slope(self._ahead.pop(pending.global_step))
 
-    def _publish_motion(self, out: online.StepOutcome, header):
+    def _publish_motion(self, out: online.StepOutcome):
         """Publish the swing phase of the step just taken, sampled (robot.step_motion)."""
         foot = self.odometry.impact(out.start.state)
         mo = robot.step_motion(
@@ -444,29 +442,29 @@ class BipedSimNode(LoopNode):
         )
         if out.failed:
             self.odometry.new_walk()
-        m = self._motion_cls()
-        m.header.stamp = header.stamp
-        m.header.frame_id = names.ODOM_FRAME
-        m.global_step = out.start.global_step
-        m.walk = out.start.walk
-        m.walk_step = out.start.walk_step
-        m.stance_leg = robot.stance_leg(out.start.walk_step)
-        m.slope = out.slope_rad
-        m.controller = out.controller
-        m.fell = out.failed
-        m.stance_foot.x = float(foot[0])
-        m.stance_foot.z = float(foot[1])
-        m.joint_names = list(robot.JOINTS)
-        m.sample_offset_ns = array.array('q', (mo.stamp_ns - out.start.sim_time_ns).tobytes())
-        for field, values in (
-            ('position', mo.position),
-            ('velocity', mo.velocity),
-            ('effort', mo.effort),
-            ('base_pose', mo.base),
-            ('base_rate', mo.base_rate),
-        ):
-            setattr(m, field, array.array('d', np.ascontiguousarray(values).tobytes()))
-        self.pub_motion.publish(m)
+        # the CDR bytes from the arrays (what serialize_message of a StepMotion gives, without
+        # building the Python message: ~60 us a step here)
+        self.pub_motion.publish(
+            cdr.encode_step_motion(
+                stamp_ns=out.start.sim_time_ns,
+                frame_id=names.ODOM_FRAME,
+                global_step=out.start.global_step,
+                walk=out.start.walk,
+                walk_step=out.start.walk_step,
+                stance_leg=robot.stance_leg(out.start.walk_step),
+                slope_rad=out.slope_rad,
+                controller=out.controller,
+                fell=out.failed,
+                stance_foot_xz=foot,
+                joint_names=robot.JOINTS,
+                sample_offset_ns=mo.stamp_ns - out.start.sim_time_ns,
+                position=mo.position,
+                velocity=mo.velocity,
+                effort=mo.effort,
+                base_pose=mo.base,
+                base_rate=mo.base_rate,
+            )
+        )
         return mo
 
     def _publish_walk_stats(self, stats: online.WalkStats, header, done: bool):
@@ -563,7 +561,7 @@ class BipedSimNode(LoopNode):
         out = self.session.apply(self._choice, self._slope)
         has_motion = self.pub_motion is not None and out.trajectory is not None
         if self.rtf > 0:  # paced: the samples at their sim times, then the next state at its own
-            mo = self._publish_motion(out, header) if has_motion else None
+            mo = self._publish_motion(out) if has_motion else None
             if mo is not None and self.live_viewer:
                 for i in range(len(mo)):
                     self._paced.append(
@@ -577,7 +575,7 @@ class BipedSimNode(LoopNode):
             return
         self._emit(out, header)
         if has_motion:
-            mo = self._publish_motion(out, header)  # after the next state: off the critical path
+            mo = self._publish_motion(out)  # after the next state: off the critical path
             if self.live_viewer:
                 for i in range(len(mo)):  # unpaced: a burst; /clock stays with the states
                     self._publish_sample(mo, i, False)

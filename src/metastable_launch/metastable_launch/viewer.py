@@ -19,8 +19,7 @@ What a ROS viewer needs, from the simulator's per-step motion: /joint_states, /t
 /terrain/markers as CDR bytes with their sim-time stamps.
 
 ``biped_sim_node`` publishes one ``metastable_msgs/StepMotion`` per step (the swing phase sampled
-at
-``motion_rate_hz`` of sim time): a few kilobytes instead of ~60 JointState and ~60 TFMessage
+at ``motion_rate_hz`` of sim time): a few kilobytes instead of ~60 JointState and ~60 TFMessage
 publishes per step, which would cost the loop ~9 ms a step through rclpy. The recorder turns each
 into the standard viewer topics, like robot_state_publisher would, with the kinematics read from
 /robot_description (the URDF of :func:`metastable.robot.urdf_xml`), and ``metastable replay``
@@ -29,8 +28,9 @@ stamped with the sample's sim time.
 
 Encoding: the messages of a run have a fixed layout (fixed frame and joint names), so each is
 serialised once with rosbags' Jazzy typestore as a template and the samples' numbers are written
-into copies of it at their offsets, vectorised over the step (rosbags' own serialiser would cost
-~3 ms a step in Python).
+into copies of it at their offsets, vectorised over the steps of a recorder poll (rosbags' own
+serialiser would cost ~3 ms a step in Python). The recorder reads each StepMotion from its CDR
+bytes (:func:`parse_step_motion`).
 """
 
 from __future__ import annotations
@@ -42,6 +42,7 @@ import numpy as np
 
 from metastable.viewer import robot
 from metastable.online import names
+from metastable_node_common import cdr
 
 JOINT_STATES_TOPIC = names.recorded(names.JOINT_STATES)
 TF_TOPIC = names.recorded(names.TF)
@@ -192,57 +193,14 @@ def motion_arrays(m) -> MotionArrays:
     )
 
 
-class _CdrCursor:
-    """Reads little-endian CDR (XCDR1, as ROS 2 serialises) field by field, bounds checked."""
-
-    def __init__(self, data, what: str):
-        self.data = memoryview(data).cast("B")
-        self.what = what
-        if len(self.data) < 4 or bytes(self.data[:2]) != b"\x00\x01":
-            raise ValueError(f"{what}: not little-endian CDR ({len(self.data)} bytes)")
-        self.pos = 4
-
-    def _take(self, size: int, align: int, field: str) -> int:
-        self.pos += -(self.pos - 4) % align
-        start, self.pos = self.pos, self.pos + size
-        if self.pos > len(self.data):
-            raise ValueError(f"{self.what}: truncated in {field} ({len(self.data)} bytes)")
-        return start
-
-    def scalar(self, fmt: struct.Struct, field: str):
-        return fmt.unpack_from(self.data, self._take(fmt.size, fmt.size, field))[0]
-
-    def skip(self, size: int, align: int, field: str) -> None:
-        self._take(size, align, field)
-
-    def string(self, field: str) -> str:
-        n = self.scalar(_U32, field)
-        start = self._take(n, 1, field)
-        raw = bytes(self.data[start: start + n])
-        if n == 0 or raw[-1] != 0:
-            raise ValueError(f"{self.what}: {field} is not a terminated string")
-        return raw[:-1].decode("utf-8", errors="replace")
-
-    def array(self, dtype: str, field: str) -> np.ndarray:
-        n = self.scalar(_U32, field)
-        if n == 0:
-            return np.zeros(0, dtype=dtype)
-        start = self._take(8 * n, 8, field)
-        return np.frombuffer(self.data, dtype=dtype, count=n, offset=start)
-
-
-_U32 = struct.Struct("<I")
-_I32 = struct.Struct("<i")
-_F64 = struct.Struct("<d")
-
-
 def parse_step_motion(data) -> MotionArrays:
     """
     Read the :class:`MotionArrays` of a ``metastable_msgs/StepMotion`` from its CDR bytes.
 
-    The fields of ``StepMotion.msg`` in order, without building a message object (~20 us
-    against ~250 us for rclpy's ``deserialize_message`` of a 56-sample step). The arrays are
-    views of ``data``.
+    :func:`metastable_node_common.cdr.decode_step_motion` (the fields straight into arrays, ~50
+    us for a 56-sample step in a loop here, against ~80-150 us for rclpy's
+    ``deserialize_message`` and :func:`motion_arrays` of its message), then the checks of
+    :func:`motion_arrays`. The arrays are views of ``data``.
 
     Raises
     ------
@@ -251,23 +209,10 @@ def parse_step_motion(data) -> MotionArrays:
         checks of :func:`motion_arrays`.
 
     """
-    c = _CdrCursor(data, "StepMotion")
-    sec = c.scalar(_I32, "header.stamp.sec")
-    nanosec = c.scalar(_U32, "header.stamp.nanosec")
-    c.string("header.frame_id")
-    c.skip(8, 8, "global_step")
-    c.skip(8, 4, "walk, walk_step")
-    c.string("stance_leg")
-    slope = c.scalar(_F64, "slope")
-    c.skip(2, 1, "controller, fell")
-    foot_x = c.scalar(_F64, "stance_foot.x")
-    c.skip(8, 8, "stance_foot.y")
-    foot_z = c.scalar(_F64, "stance_foot.z")
-    joint_names = [c.string("joint_names") for _ in range(c.scalar(_U32, "joint_names"))]
-    offsets = c.array("<i8", "sample_offset_ns")
-    arrays = {field: c.array("<f8", field) for field, _ in _MOTION_ARRAYS}
+    f = cdr.decode_step_motion(data)
     return _checked_motion(
-        sec * 1_000_000_000 + nanosec, offsets, joint_names, arrays, (foot_x, foot_z), slope
+        f["stamp_ns"], f["sample_offset_ns"], f["joint_names"], f, f["stance_foot_xz"],
+        f["slope_rad"],
     )
 
 

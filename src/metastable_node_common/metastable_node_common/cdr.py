@@ -1,0 +1,224 @@
+# Copyright 2026 metastable developers
+#
+# Licensed under the Apache License, Version 2.0 (the "License");
+# you may not use this file except in compliance with the License.
+# You may obtain a copy of the License at
+#
+#     http://www.apache.org/licenses/LICENSE-2.0
+#
+# Unless required by applicable law or agreed to in writing, software
+# distributed under the License is distributed on an "AS IS" BASIS,
+# WITHOUT WARRANTIES OR CONDITIONS OF ANY KIND, either express or implied.
+# See the License for the specific language governing permissions and
+# limitations under the License.
+
+"""
+``metastable_msgs/StepMotion`` as CDR bytes, written and read without rclpy's message objects.
+
+The simulator publishes one StepMotion a step (~10 kB: five float64 arrays of the sampled swing
+phase) and the recorder reads every one. Through rclpy, building the Python message and
+serialising it cost the simulator ~60 us a step in a loop (more between the other processes'
+work), and the recorder's deserialisation plus the conversion of its arrays ~80-150 us. Here the
+bytes are assembled from the arrays and read back into numpy views. The layout is little-endian
+CDR (XCDR1, what rmw_fastrtps writes for ROS 2): a 4-byte encapsulation header, then the fields of
+``StepMotion.msg`` in order, each aligned to its size relative to the end of the header; strings
+are a uint32 length (with the terminating NUL) and the bytes; sequences a uint32 count and the
+elements. ``test_cdr.py`` checks the bytes against rclpy's ``serialize_message``.
+"""
+
+from __future__ import annotations
+
+import struct
+
+import numpy as np
+
+ENCAPSULATION = b'\x00\x01\x00\x00'  # CDR, little endian
+
+_U32 = struct.Struct('<I')
+_F64 = struct.Struct('<d')
+
+
+class _Writer:
+    """Appends CDR fields to a list of byte strings, keeping the alignment."""
+
+    def __init__(self):
+        self.parts = [ENCAPSULATION]
+        self.pos = 0  # bytes after the encapsulation header
+
+    def _pad(self, align: int) -> None:
+        pad = -self.pos % align
+        if pad:
+            self.parts.append(b'\x00' * pad)
+            self.pos += pad
+
+    def raw(self, data: bytes, align: int) -> None:
+        self._pad(align)
+        self.parts.append(data)
+        self.pos += len(data)
+
+    def string(self, text: str) -> None:
+        data = text.encode('utf-8') + b'\x00'
+        self.raw(_U32.pack(len(data)), 4)
+        self.raw(data, 1)
+
+    def sequence(self, values: np.ndarray, dtype: str) -> None:
+        """Write a sequence of 8-byte numbers (``dtype`` '<f8' or '<i8')."""
+        v = np.ascontiguousarray(values, dtype=dtype).reshape(-1)
+        self.raw(_U32.pack(v.size), 4)
+        if v.size:  # an empty sequence is its count alone (no alignment), as Fast CDR writes it
+            self.raw(v.tobytes(), 8)
+
+    def bytes(self) -> bytes:
+        return b''.join(self.parts)
+
+
+def encode_step_motion(
+    *,
+    stamp_ns: int,
+    frame_id: str,
+    global_step: int,
+    walk: int,
+    walk_step: int,
+    stance_leg: str,
+    slope_rad: float,
+    controller: int,
+    fell: bool,
+    stance_foot_xz,
+    joint_names,
+    sample_offset_ns,
+    position,
+    velocity,
+    effort,
+    base_pose,
+    base_rate,
+) -> bytes:
+    """
+    Return the CDR bytes of a ``metastable_msgs/StepMotion`` (what ``serialize_message`` gives).
+
+    Parameters
+    ----------
+    stamp_ns : int
+        Header stamp [ns] (sim time of the step's pre-impact state), at least 0.
+    frame_id : str
+        Header frame of the poses.
+    global_step, walk, walk_step : int
+        Step identity.
+    stance_leg : str
+        ``'left'`` or ``'right'``.
+    slope_rad : float
+        True slope of the step [rad].
+    controller : int
+        Controller applied (1 or 2).
+    fell : bool
+        Whether the step failed.
+    stance_foot_xz : (float, float)
+        Stance foot in ``frame_id`` [m] (y = 0).
+    joint_names : sequence of str
+        Column order of the joint arrays.
+    sample_offset_ns : array_like of int, shape (K,)
+        Offset of each sample from the stamp [ns].
+    position, velocity, effort : array_like, shape (K, J)
+        Joint positions [rad], velocities [rad/s], torques [N m], row-major.
+    base_pose, base_rate : array_like, shape (K, 3)
+        Planar pose of the base (x [m], z [m], angle [rad]) and its rate, row-major.
+
+    """
+    sec, nanosec = divmod(int(stamp_ns), 1_000_000_000)
+    w = _Writer()
+    w.raw(struct.pack('<iI', sec, nanosec), 4)
+    w.string(frame_id)
+    w.raw(struct.pack('<Q', int(global_step)), 8)
+    w.raw(struct.pack('<II', int(walk), int(walk_step)), 4)
+    w.string(stance_leg)
+    w.raw(_F64.pack(float(slope_rad)), 8)
+    w.raw(struct.pack('<BB', int(controller), bool(fell)), 1)
+    w.raw(struct.pack('<ddd', float(stance_foot_xz[0]), 0.0, float(stance_foot_xz[1])), 8)
+    w.raw(_U32.pack(len(joint_names)), 4)
+    for name in joint_names:
+        w.string(name)
+    w.sequence(sample_offset_ns, '<i8')
+    for values in (position, velocity, effort, base_pose, base_rate):
+        w.sequence(values, '<f8')
+    return w.bytes()
+
+
+class _Reader:
+    """Reads CDR fields in order, bounds checked: a ValueError names the field that is cut."""
+
+    def __init__(self, data, what: str):
+        self.data = memoryview(data).cast('B')
+        self.what = what
+        if len(self.data) < 4 or bytes(self.data[:2]) != ENCAPSULATION[:2]:
+            raise ValueError(f'{what}: not little-endian CDR ({len(self.data)} bytes)')
+        self.pos = 4
+
+    def _take(self, size: int, align: int, field: str) -> int:
+        self.pos += -(self.pos - 4) % align
+        start, self.pos = self.pos, self.pos + size
+        if self.pos > len(self.data):
+            raise ValueError(f'{self.what}: truncated in {field} ({len(self.data)} bytes)')
+        return start
+
+    def unpack(self, fmt: struct.Struct, align: int, field: str) -> tuple:
+        return fmt.unpack_from(self.data, self._take(fmt.size, align, field))
+
+    def string(self, field: str) -> str:
+        (n,) = self.unpack(_U32, 4, field)
+        start = self._take(n, 1, field)
+        raw = bytes(self.data[start: start + n])
+        if n == 0 or raw[-1] != 0:
+            raise ValueError(f'{self.what}: {field} is not a terminated string')
+        return raw[:-1].decode('utf-8', errors='replace')
+
+    def sequence(self, dtype: str, field: str) -> np.ndarray:
+        """Read a sequence of 8-byte numbers (``dtype`` '<f8' or '<i8') as a view."""
+        (n,) = self.unpack(_U32, 4, field)
+        if n == 0:  # no alignment after the count of an empty sequence
+            return np.zeros(0, dtype=dtype)
+        start = self._take(8 * n, 8, field)
+        return np.frombuffer(self.data, dtype=dtype, count=n, offset=start)
+
+
+_HEAD = struct.Struct('<iI')
+_IDS = struct.Struct('<II')
+_FLAGS = struct.Struct('<BB')
+_POINT = struct.Struct('<ddd')
+_GLOBAL = struct.Struct('<Q')
+
+#: The sampled float64 arrays of a StepMotion, in message order.
+MOTION_ARRAYS = ('position', 'velocity', 'effort', 'base_pose', 'base_rate')
+
+
+def decode_step_motion(data) -> dict:
+    """
+    Read a ``metastable_msgs/StepMotion`` from its CDR bytes.
+
+    Returns
+    -------
+    dict
+        The keyword arguments of :func:`encode_step_motion`; the arrays are flat views of
+        ``data`` (``sample_offset_ns`` int64, the others float64), not yet checked or shaped.
+
+    Raises
+    ------
+    ValueError
+        If the bytes are not little-endian CDR, or end inside a field (named).
+
+    """
+    r = _Reader(data, 'StepMotion')
+    sec, nanosec = r.unpack(_HEAD, 4, 'header.stamp')
+    out = {'stamp_ns': sec * 1_000_000_000 + nanosec, 'frame_id': r.string('header.frame_id')}
+    (out['global_step'],) = r.unpack(_GLOBAL, 8, 'global_step')
+    out['walk'], out['walk_step'] = r.unpack(_IDS, 4, 'walk, walk_step')
+    out['stance_leg'] = r.string('stance_leg')
+    (out['slope_rad'],) = r.unpack(_F64, 8, 'slope')
+    controller, fell = r.unpack(_FLAGS, 1, 'controller, fell')
+    out['controller'], out['fell'] = controller, bool(fell)
+    x, _, z = r.unpack(_POINT, 8, 'stance_foot')
+    out['stance_foot_xz'] = (x, z)
+    (n,) = r.unpack(_U32, 4, 'joint_names')
+    out['joint_names'] = [r.string('joint_names') for _ in range(n)]
+    out['sample_offset_ns'] = r.sequence('<i8', 'sample_offset_ns')
+    for field in MOTION_ARRAYS:
+        out[field] = r.sequence('<f8', field)
+    return out
