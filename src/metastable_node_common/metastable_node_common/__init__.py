@@ -21,5 +21,7 @@ What the metastable ROS 2 nodes share; import from the submodules.
 - :mod:`.loop`: rclpy QoS profiles from the library's one definition
   (:mod:`metastable.online.names`);
 - :mod:`.provenance`: publisher GIDs and the run's trust folder;
+- :mod:`.cdr`: ``metastable_msgs/StepMotion`` as CDR bytes, written and read without rclpy's
+  message objects (the simulator's motion publish, the recorder's reading of it);
 - :mod:`.package_checks`: package.xml against the imports (for the packages' tests).
 """
