@@ -839,13 +839,11 @@ def run(a) -> int:
             executor=ex,
         )
         exit_codes.update(codes)
-        for name, code in codes.items():
-            if code not in (0, None) and rc == 0 and stop["sig"] is None:
-                print(
-                    f"metastable-walk: {name} exited with code {code} "
-                    f"(log: {logs / (name + '.log')})",
-                    file=sys.stderr,
-                )
+        for failed, line in stop_verdicts(codes, logs):
+            if not failed:
+                print(line, file=sys.stderr)
+            elif rc == 0 and stop["sig"] is None:
+                print(line, file=sys.stderr)
                 rc = 1
         runtime.close_executor(ex)  # while its nodes and the context are alive
         ex = None
@@ -1026,6 +1024,26 @@ def _settle(
             last, since = dict(monitor.recorder_counts), time.monotonic()
         elif time.monotonic() - since >= quiet_s and not lagging:
             return
+
+
+def stop_verdicts(codes: dict, logs: Path) -> list:
+    """
+    Judge the exit codes of the run's processes once they were stopped: [(failed, line)].
+
+    0 (and None, an in-process node) is a clean stop. :data:`runtime.TEARDOWN_TIMEOUT_EXIT_CODE`
+    is a warning: the process had done its work and stopped, only releasing its ROS entities
+    hung, and it ended itself. Any other code failed the run.
+    """
+    out = []
+    for name, code in codes.items():
+        log = logs / (name + ".log")
+        if code == runtime.TEARDOWN_TIMEOUT_EXIT_CODE:
+            out.append((False, f"metastable-walk: warning: {name} had stopped, but releasing its "
+                        f"ROS entities hung; it ended itself after {runtime.TEARDOWN_TIMEOUT_S:g}"
+                        f" s (stacks in {log})"))
+        elif code not in (0, None):
+            out.append((True, f"metastable-walk: {name} exited with code {code} (log: {log})"))
+    return out
 
 
 def _stop_all(procs: dict, inproc: list, settle=None, executor=None) -> dict:

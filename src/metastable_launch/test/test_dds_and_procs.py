@@ -185,3 +185,21 @@ def test_a_process_that_will_not_stop_writes_its_stacks_before_the_kill(tmp_path
     assert procs.stop_process(p, signal.SIGINT, timeout=0.5) == -signal.SIGKILL
     text = log.read_text()
     assert "stuck_in_shutdown" in text and "most recent call first" in text
+
+
+def test_a_hung_teardown_is_a_warning_and_any_other_code_a_failure(tmp_path):
+    from metastable_launch import runner
+    from metastable_node_common import runtime
+
+    codes = {
+        'biped_sim_node': 0,
+        'switching_policy_node': runtime.TEARDOWN_TIMEOUT_EXIT_CODE,
+        'terrain_node': -9,
+        'in_process': None,
+    }
+    verdicts = runner.stop_verdicts(codes, tmp_path)
+    assert [failed for failed, _ in verdicts] == [False, True]
+    hung = 'switching_policy_node had stopped, but releasing its ROS entities hung'
+    assert hung in verdicts[0][1]
+    assert str(tmp_path / 'switching_policy_node.log') in verdicts[0][1]
+    assert verdicts[1][1].startswith('metastable-walk: terrain_node exited with code -9')

@@ -83,30 +83,47 @@ def install_stack_dump() -> None:
     faulthandler.register(STACK_DUMP_SIGNAL, all_threads=True, chain=False)
 
 
-#: Longest a process may take to release its ROS entities once it stops [s]: longer than the
-#: runner waits before it kills a process that does not stop (10 s, then 3 s after SIGTERM), so
-#: with a live runner this never fires.
-TEARDOWN_TIMEOUT_S = 20.0
+#: Longest a process may take to release its ROS entities once it stops [s]: shorter than the
+#: runner waits for a process it asked to stop (10 s), so that a hung teardown is cut short by the
+#: process itself, with its own exit code, before the runner would kill it.
+TEARDOWN_TIMEOUT_S = 6.0
+
+#: Exit code of a process whose teardown outlasted :data:`TEARDOWN_TIMEOUT_S`: the number of
+#: SIGALRM, whose handler is then libc's ``_exit`` (14). The runner reports it as a warning, not as
+#: a failed run: the process had done its work when it was asked to stop.
+TEARDOWN_TIMEOUT_EXIT_CODE = int(signal.SIGALRM)
 
 
 @contextlib.contextmanager
 def teardown_watchdog(timeout_s: float = TEARDOWN_TIMEOUT_S):
     """
-    Exit the process (code 1, every thread's stack on stderr) if the block outlasts ``timeout_s``.
+    End the process if the block outlasts ``timeout_s``: stacks on stderr, then exit code 14.
 
     For the end of a process, after its data is safe: releasing the ROS entities can hang for
-    good. After a SIGKILLed runner, a policy node was found at 100 % CPU inside
-    ``rcl_node_fini`` -> Fast DDS ``DomainParticipant::set_listener`` (a busy wait for a listener
-    callback; eProsima/Fast-DDS#6513 describes that wait), holding the GIL, with no parent left
-    to kill it. No Python signal handler runs then; :mod:`faulthandler`'s timer is a C thread.
+    good. A policy node was found at 100 % CPU inside ``rcl_node_fini`` -> Fast DDS
+    ``DomainParticipant::set_listener`` (a busy wait for a listener callback;
+    eProsima/Fast-DDS#6513 describes that wait), holding the GIL: once with its runner SIGKILLed
+    and no one left to kill it, once until its runner killed it (a failed run). No Python code
+    runs in such a process, so both parts act from C: :mod:`faulthandler`'s timer thread writes
+    every thread's stack at ``timeout_s``, and 1 s later SIGALRM (an interval timer) reaches
+    libc's ``_exit`` installed as its handler, which exits with the signal's number,
+    :data:`TEARDOWN_TIMEOUT_EXIT_CODE`.
     """
+    import ctypes
     import faulthandler
 
-    faulthandler.dump_traceback_later(timeout_s, exit=True)
+    libc = ctypes.CDLL(None, use_errno=True)
+    libc.signal.argtypes = [ctypes.c_int, ctypes.c_void_p]
+    libc.signal.restype = ctypes.c_void_p
+    previous = libc.signal(signal.SIGALRM, ctypes.cast(libc._exit, ctypes.c_void_p))
+    faulthandler.dump_traceback_later(timeout_s, exit=False)
+    signal.setitimer(signal.ITIMER_REAL, timeout_s + 1.0)
     try:
         yield
     finally:
+        signal.setitimer(signal.ITIMER_REAL, 0.0)
         faulthandler.cancel_dump_traceback_later()
+        libc.signal(signal.SIGALRM, previous)
 
 
 def stop_requested() -> bool:

@@ -95,7 +95,7 @@ with runtime.teardown_watchdog(float(sys.argv[1])):
         # a C call that holds the GIL for minutes, as rcl_node_fini did in Fast DDS's busy wait
         re.match(r"(a+)+$", "a" * 64 + "b")
 print("released", flush=True)
-time.sleep(1.5 * float(sys.argv[1]))  # past the timeout: a watchdog left armed would fire now
+time.sleep(2.5 * float(sys.argv[1]))  # past both timers: a watchdog left armed would fire now
 """
 
 
@@ -106,8 +106,10 @@ def test_a_teardown_that_hangs_holding_the_gil_ends_the_process(what):
     t0 = time.monotonic()
     p = subprocess.run([sys.executable, "-c", STUCK, "1.0", what], capture_output=True,
                        text=True, timeout=60, env=_env())
-    if what == "stuck":
-        assert p.returncode == 1 and "released" not in p.stdout
+    if what == "stuck":  # the stacks at 1 s, the exit 1 s later, with its own code
+        from metastable_node_common.runtime import TEARDOWN_TIMEOUT_EXIT_CODE
+
+        assert p.returncode == TEARDOWN_TIMEOUT_EXIT_CODE == 14 and "released" not in p.stdout
         assert "Timeout (0:00:01)!" in p.stderr and "<module>" in p.stderr, p.stderr
         assert time.monotonic() - t0 < 30
     else:  # a teardown within the time: the watchdog is cancelled and never fires
