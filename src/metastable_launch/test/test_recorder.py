@@ -153,3 +153,46 @@ def test_recorder_stopped_by_sigterm_closes_the_bag(ros_graph, tmp_path):
     assert time.monotonic() - t0 < 10
     raw = recording.read_recording(bag)
     assert raw.complete and raw.count(T.STATE_TOPIC) == 100
+
+
+@pytest.mark.ros
+def test_a_malformed_motion_is_kept_as_recorded_and_counted(ros_graph, tmp_path):
+    """A StepMotion whose arrays do not fit: recorded, not turned into viewer topics, counted."""
+    import array
+
+    from metastable_msgs.msg import StepMotion
+    from std_msgs.msg import String
+
+    from metastable.viewer import robot
+
+    g = ros_graph
+    bag = tmp_path / "bag"
+    desc = g.node.create_publisher(String, "/robot_description", T.qos_profile("latched"))
+    motion = g.node.create_publisher(StepMotion, "/biped/motion", T.qos_profile("step"))
+    rec = g.start_module("metastable_launch.recorder", str(bag), name="rec")
+    g.spin_until(lambda: motion.get_subscription_count() >= 1 and desc.get_subscription_count()
+                 >= 1, 30, "the recorder to subscribe")
+    desc.publish(String(data=robot.urdf_xml()))
+    k = 5
+    for i in range(3):
+        m = StepMotion()
+        m.header.stamp.sec = 10 + i
+        m.header.frame_id = "odom"
+        m.global_step = m.walk_step = i
+        m.stance_leg = robot.stance_leg(i)
+        m.controller = 1
+        m.joint_names = list(robot.JOINTS)
+        m.sample_offset_ns = array.array("q", [10_000_000 * j for j in range(k)])
+        for field, cols in (("position", 4), ("velocity", 4), ("effort", 4), ("base_pose", 3),
+                            ("base_rate", 3)):
+            n = k * cols - (1 if (i == 1 and field == "effort") else 0)  # step 1: one short
+            setattr(m, field, array.array("d", [0.01 * j for j in range(n)]))
+        motion.publish(m)
+    g.spin_for(1.0)
+    assert g.stop(rec, signal.SIGINT) == 0, g.output(rec)
+    raw = recording.read_recording(bag)
+    assert raw.complete and raw.count("/biped/motion") == 3
+    assert raw.count("/joint_states") == raw.count("/tf") == 2 * k  # steps 0 and 2
+    assert raw.count("/terrain/markers") == 2
+    assert raw.custom_data.get("viewer_skipped_motions") == "1"
+    assert "effort has 19 values, expected 20 (5 samples x 4)" in g.output(rec)
