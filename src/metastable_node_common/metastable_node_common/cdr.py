@@ -36,6 +36,12 @@ ENCAPSULATION = b'\x00\x01\x00\x00'  # CDR, little endian
 
 _U32 = struct.Struct('<I')
 _F64 = struct.Struct('<d')
+# the fixed-size fields of StepMotion, one layout for the writer and the reader
+_HEAD = struct.Struct('<iI')  # header.stamp: sec, nanosec
+_GLOBAL = struct.Struct('<Q')  # global_step
+_IDS = struct.Struct('<II')  # walk, walk_step
+_FLAGS = struct.Struct('<BB')  # controller, fell
+_POINT = struct.Struct('<ddd')  # stance_foot
 
 
 class _Writer:
@@ -125,14 +131,14 @@ def encode_step_motion(
     """
     sec, nanosec = divmod(int(stamp_ns), 1_000_000_000)
     w = _Writer()
-    w.raw(struct.pack('<iI', sec, nanosec), 4)
+    w.raw(_HEAD.pack(sec, nanosec), 4)
     w.string(frame_id)
-    w.raw(struct.pack('<Q', int(global_step)), 8)
-    w.raw(struct.pack('<II', int(walk), int(walk_step)), 4)
+    w.raw(_GLOBAL.pack(int(global_step)), 8)
+    w.raw(_IDS.pack(int(walk), int(walk_step)), 4)
     w.string(stance_leg)
     w.raw(_F64.pack(float(slope_rad)), 8)
-    w.raw(struct.pack('<BB', int(controller), bool(fell)), 1)
-    w.raw(struct.pack('<ddd', float(stance_foot_xz[0]), 0.0, float(stance_foot_xz[1])), 8)
+    w.raw(_FLAGS.pack(int(controller), bool(fell)), 1)
+    w.raw(_POINT.pack(float(stance_foot_xz[0]), 0.0, float(stance_foot_xz[1])), 8)
     w.raw(_U32.pack(len(joint_names)), 4)
     for name in joint_names:
         w.string(name)
@@ -178,12 +184,6 @@ class _Reader:
         start = self._take(8 * n, 8, field)
         return np.frombuffer(self.data, dtype=dtype, count=n, offset=start)
 
-
-_HEAD = struct.Struct('<iI')
-_IDS = struct.Struct('<II')
-_FLAGS = struct.Struct('<BB')
-_POINT = struct.Struct('<ddd')
-_GLOBAL = struct.Struct('<Q')
 
 #: The sampled float64 arrays of a StepMotion, in message order.
 MOTION_ARRAYS = ('position', 'velocity', 'effort', 'base_pose', 'base_rate')
