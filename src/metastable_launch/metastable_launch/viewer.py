@@ -157,13 +157,9 @@ def _checked_motion(stamp_ns, offsets_ns, joint_names, arrays, foot, slope) -> M
     )
 
 
-# the sampled arrays of a StepMotion and their columns per sample
-_MOTION_ARRAYS = (
-    ("position", len(robot.JOINTS)),
-    ("velocity", len(robot.JOINTS)),
-    ("effort", len(robot.JOINTS)),
-    ("base_pose", 3),
-    ("base_rate", 3),
+# the sampled arrays of a StepMotion (in message order) and their columns per sample
+_MOTION_ARRAYS = tuple(
+    zip(cdr.MOTION_ARRAYS, (len(robot.JOINTS),) * 3 + (3, 3), strict=True)
 )
 
 
@@ -408,16 +404,10 @@ class ViewerEncoder:
 
         """
         ms = [m if isinstance(m, MotionArrays) else motion_arrays(m) for m in motions]
-        if len(ms) == 1:
-            m = ms[0]
-            stamps, pos, vel, eff, base = (
-                m.sample_stamps_ns, m.position, m.velocity, m.effort, m.base_pose
-            )
-        else:
-            stamps, pos, vel, eff, base = (
-                np.concatenate([getattr(m, f) for m in ms])
-                for f in ("sample_stamps_ns", "position", "velocity", "effort", "base_pose")
-            )
+        stamps, pos, vel, eff, base = (
+            np.concatenate([getattr(m, f) for m in ms])
+            for f in ("sample_stamps_ns", "position", "velocity", "effort", "base_pose")
+        )
         k = stamps.size
         blocks = []
         if k:
