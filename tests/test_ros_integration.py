@@ -148,10 +148,20 @@ def test_three_processes_match_the_in_process_loop(table, tmp_path, _session_shm
     _assert_same_walk(tab, ref)
     assert set(ref.controller.tolist()) == {1, 2}, "the test walk should use both controllers"
     assert not np.array_equal(tab.lookahead_rad, tab.slope_rad)
-    # every topic of the loop holds one message per step
-    for topic in (recording.STATE_TOPIC, recording.SLOPE_TOPIC, recording.CHOICE_TOPIC,
-                  recording.CLOCK_TOPIC):
+    # every topic of the loop holds one message per step; the terrain sends none per step (its
+    # slopes ahead cover every step, topped up from the simulator's progress every 64 states)
+    for topic in (recording.STATE_TOPIC, recording.CHOICE_TOPIC, recording.CLOCK_TOPIC):
         assert raw.count(topic) == len(ref), topic
+    assert raw.count(recording.SLOPE_TOPIC) == 0
+    ahead = {}
+    for _, m in raw.get(recording.SLOPES_AHEAD_TOPIC):
+        ahead.update({int(m.first_step) + i: v for i, v in enumerate(m.slope)})
+    assert [ahead[int(g)] for g in ref.global_step] == ref.slope_rad.tolist()
+    progress, due = [], 0
+    for g in tab.step.tolist():  # the first state, then the first at or beyond every 64 more
+        if g >= due:
+            progress, due = progress + [g], g + 64
+    assert [int(m.global_step) for _, m in raw.get("/biped/progress")] == progress
     assert raw.msgtypes[raw.topic(recording.CHOICE_TOPIC)] == "metastable_msgs/msg/PolicyChoice"
     assert raw.count(recording.FALL_TOPIC) == ref.falls
     assert raw.count(recording.STATS_TOPIC) == len(ref.walks)
@@ -161,9 +171,14 @@ def test_three_processes_match_the_in_process_loop(table, tmp_path, _session_shm
 
 
 def _assert_told_the_next_slope(raw: recording.RawRecording, ref: online.WalkLog):
-    """terrain/slope carried gamma[n+1] as told (next_lookahead), step by step as the reference."""
+    """gamma[n+1] was told as the reference's, step by step: on terrain/slope (next_lookahead) in
+    the round trip, else as the lookahead of step g + 1 on terrain/slopes_ahead."""
     told = {int(m.global_step): list(m.next_lookahead) for _, m in raw.get(recording.SLOPE_TOPIC)}
-    assert len(told) == len(ref)
+    if not told:
+        for _, m in raw.get(recording.SLOPES_AHEAD_TOPIC):
+            told.update({int(m.first_step) + i - 1: [v] for i, v in enumerate(m.lookahead)})
+    else:
+        assert len(told) == len(ref)
     assert [told[int(g)] for g in ref.global_step] == [[v] for v in ref.next_lookahead_rad.tolist()]
     assert np.array_equal(recording.step_table(raw).next_lookahead_rad, ref.next_lookahead_rad)
     from metastable import terrain

@@ -65,7 +65,7 @@ def test_recording_has_the_viewer_topics_under_stable_names(run, _session_shm_ja
     import yaml
     conns, msgs = _raw(run)
     assert all(not t.startswith("/walk_") for t in conns), sorted(conns)
-    for t in VIEWER + ("/biped/pre_impact_state", "/biped/motion", "/clock", "/policy/choice", "/terrain/slope"):
+    for t in VIEWER + ("/biped/pre_impact_state", "/biped/motion", "/clock", "/policy/choice", "/terrain/slopes_ahead"):
         assert t in conns and msgs.get(t), t
     assert conns["/tf"].msgtype == "tf2_msgs/msg/TFMessage"
     assert conns["/terrain/markers"].msgtype == "visualization_msgs/msg/MarkerArray"

@@ -34,7 +34,11 @@ the state they belong to):
   ``motion_rate_hz`` of sim time (URDF joint names, efforts = applied torques, planar base pose in
   odom, :mod:`metastable.robot`), header = the step's; one message per step;
 - ``robot_description`` (std_msgs/String, transient local): the URDF generated from the model's
-  parameters (:func:`metastable.robot.urdf_xml`).
+  parameters (:func:`metastable.robot.urdf_xml`);
+- ``biped/progress`` (metastable_msgs/StepInfo, with ``slopes_ahead`` only): the step of the first
+  state, of every ``progress_every_steps``-th and of a state whose slope is not announced yet,
+  header = the state's. The terrain tops up ``terrain/slopes_ahead`` from it, without a message
+  per step.
 """
 
 from __future__ import annotations
@@ -170,9 +174,13 @@ class BipedSimNode(LoopNode):
             self._pace_timer = self.create_timer(0.002, self._pace)
         self.slopes_ahead = bool(gp('slopes_ahead').value)
         self._ahead: dict[int, float] = {}
+        self.progress_every = int(gp('progress_every_steps').value)
+        self._next_progress = 0  # global step of the next state announced on biped/progress
         if self.slopes_ahead:  # the slope of every step is known before its state exists
-            from metastable_msgs.msg import SlopesAhead
+            from metastable_msgs.msg import SlopesAhead, StepInfo
 
+            self._progress_cls = StepInfo
+            self.pub_progress = self.create_publisher(StepInfo, names.PROGRESS, qos)
             self.sub_slope = self.create_subscription(
                 SlopesAhead, names.SLOPES_AHEAD, self.on_slopes_ahead, qos
             )
@@ -267,8 +275,9 @@ class BipedSimNode(LoopNode):
         d(
             'expected_state_subscribers',
             3,
-            'Do not take step 1 before this many subscribers '
-            '(terrain, policy, recorder) are matched on biped/pre_impact_state.',
+            'Do not take step 1 before this many subscribers are matched on '
+            'biped/pre_impact_state: the policy, the recorder and, when it answers every state '
+            '(its echo_states), the terrain.',
             int_range=(0, 1000),
         )
         d(
@@ -306,6 +315,14 @@ class BipedSimNode(LoopNode):
             '(published ahead by terrain_node, keyed by step index) instead of waiting for '
             'terrain/slope of its state: no terrain round trip in the loop, and the step is '
             'computed for the predicted controller while the policy decides.',
+        )
+        d(
+            'progress_every_steps',
+            64,
+            'With slopes_ahead: announce the step on biped/progress at the first state, every '
+            'this many states and at a state whose slope has not been announced yet (the '
+            "terrain's cue to publish more slopes ahead; it needs no message per step).",
+            int_range=(1, 10**6),
         )
         d(
             'live_viewer',
@@ -408,8 +425,17 @@ class BipedSimNode(LoopNode):
                 self._wall0 -= p.sim_time_ns * 1e-9 / self.rtf
         if self.slopes_ahead:
             s = self._ahead.pop(p.global_step, None)
+            if s is None or p.global_step >= self._next_progress:
+                self._publish_progress(p, h)
             if s is not None:
                 self._got_slope(s)
+
+    def _publish_progress(self, p: online.PreImpact, header) -> None:
+        """Announce the step of state ``p`` on biped/progress (the terrain tops up from it)."""
+        m = self._progress_cls(global_step=p.global_step, walk=p.walk, walk_step=p.walk_step)
+        m.header = header
+        self.pub_progress.publish(m)
+        self._next_progress = p.global_step + self.progress_every
 
     def on_slopes_ahead(self, msg) -> None:
         """Take the true slopes [rad] of coming steps, keyed by step index."""

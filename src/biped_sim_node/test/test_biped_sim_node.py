@@ -192,6 +192,57 @@ def test_sim_node_walks_like_the_session_and_rejects_bad_inputs(ros_graph):
     del extra
 
 
+def test_sim_node_tells_its_progress_for_the_slopes_ahead(ros_graph):
+    """
+    With slopes_ahead the simulator tells its step on biped/progress.
+
+    At the first state, every progress_every_steps states, and at a state whose slope is not
+    announced yet (the simulator then waits for it); header = the state's.
+    """
+    from metastable_msgs.msg import PolicyChoice, SlopesAhead, StepInfo, StepState
+
+    g = ros_graph
+    qos = step_qos(1000)
+    states, progress = [], []
+    pub_ahead = g.node.create_publisher(SlopesAhead, names.SLOPES_AHEAD, qos)
+    pub_choice = g.node.create_publisher(PolicyChoice, names.CHOICE, qos)
+
+    def on_state(m):
+        states.append(m)
+        c = PolicyChoice(controller=1)
+        c.header = m.header
+        pub_choice.publish(c)
+
+    g.node.create_subscription(StepState, names.STATE, on_state, qos)
+    g.node.create_subscription(StepInfo, names.PROGRESS, progress.append, qos)
+
+    def announce(first, n):
+        m = SlopesAhead(first_step=first, lookahead_steps=1)
+        m.slope = [0.0] * n
+        m.lookahead = [0.0] * n
+        pub_ahead.publish(m)
+
+    announce(0, 25)
+    sim = g.start(
+        ['biped_sim_node', '--ros-args', '-p', 'max_steps:=40', '-p', 'slopes_ahead:=true',
+         '-p', 'progress_every_steps:=10', '-p', 'expected_state_subscribers:=1'],
+        name='sim',
+    )
+    g.spin_until(lambda: len(states) >= 26, 60, 'the walk up to the first slope not announced')
+    g.spin_for(0.5)
+    assert len(states) == 26  # state 25 waits for its slope
+    assert [m.global_step for m in progress] == [0, 10, 20, 25]
+    by_step = {m.global_step: m for m in states}
+    for m in progress:
+        assert m.header == by_step[m.global_step].header
+        assert (m.walk, m.walk_step) == (0, m.global_step)
+    announce(25, 30)
+    g.spin_until(lambda: len(states) >= 40, 60, 'the rest of the walk')
+    g.spin_for(0.3)
+    assert [m.global_step for m in progress] == [0, 10, 20, 25, 35]
+    assert g.stop(sim, signal.SIGINT) == 0
+
+
 def test_sim_node_bad_parameters_exit_cleanly(ros_graph):
     g = ros_graph
     p = g.start(

@@ -30,6 +30,7 @@ STATE = "biped/pre_impact_state"      # metastable_msgs/StepState: the state and
 SLOPE = "terrain/slope"               # metastable_msgs/StepSlope: true slope and lookahead
 SLOPES_AHEAD = "terrain/slopes_ahead"  # metastable_msgs/SlopesAhead: by step index, ahead
 CHOICE = "policy/choice"              # metastable_msgs/PolicyChoice: controller, mesh, latency
+PROGRESS = "biped/progress"           # metastable_msgs/StepInfo: the simulator's step, now and then
 # topics of recordings made before the step loop had its own messages (still read, never written)
 STEP_INFO = "biped/step_info"         # metastable_msgs/StepInfo beside a sensor_msgs/JointState
 LOOKAHEAD = "terrain/lookahead"       # geometry_msgs/Vector3Stamped, x = lookahead
@@ -120,6 +121,7 @@ LOOP_TOPICS = (
     Topic(FALL, "diagnostic_msgs/msg/DiagnosticArray", "step"),
     Topic(STATS, "diagnostic_msgs/msg/DiagnosticArray", "step"),
     Topic(SLOPES_AHEAD, "metastable_msgs/msg/SlopesAhead", "step"),
+    Topic(PROGRESS, "metastable_msgs/msg/StepInfo", "step"),
     Topic(MOTION, "metastable_msgs/msg/StepMotion", "step"),
     Topic(ROBOT_DESCRIPTION, "std_msgs/msg/String", "latched"),
     Topic(CLOCK, "rosgraph_msgs/msg/Clock", "step"),

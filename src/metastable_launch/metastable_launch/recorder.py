@@ -698,6 +698,7 @@ def make_recorder_node(
     ns = T.validate_namespace(namespace)
     table = T.loop_topics(ns) if topic_table is None else tuple(topic_table)
     state_topic = T.resolve(names.STATE, ns)
+    ahead_topic = T.resolve(names.SLOPES_AHEAD, ns)
     motion_topic = T.resolve(names.MOTION, ns)
     description_topic = T.resolve(names.ROBOT_DESCRIPTION, ns)
     unstamped = {T.resolve(names.DIAGNOSTICS, ns), description_topic}
@@ -726,6 +727,8 @@ def make_recorder_node(
             self._pending_motion = []  # CDR bytes of motions that came before the description
             self._motions = []  # motions of this poll, turned into viewer topics at its end
             self.motion_errors = 0  # motions not turned into viewer topics (kept as recorded)
+            self.slopes = StepCoverage()  # steps whose slope terrain/slopes_ahead holds
+            self.slopes_errors = 0
             self._pending = []  # (receive time, topic, data, gid) of publishers not known yet
             self._tap = provenance.GidTap()
             # the subscriptions live on a node no executor spins: only the tap takes their messages
@@ -733,7 +736,7 @@ def make_recorder_node(
                 f"{node_name}_tap", namespace=ns or None, context=context
             )
             self.subs = []
-            # topic -> (recorded name, type, stamped, state, motion, description, clock)
+            # topic -> (recorded name, type, stamped, state, motion, description, clock, ahead)
             self._info = {}
             for topic, msgtype, kind in table:
                 sub = self._tap_node.create_subscription(
@@ -752,6 +755,7 @@ def make_recorder_node(
                     topic == motion_topic,
                     topic == description_topic,
                     topic in clock_topics or not clock_topics,
+                    topic == ahead_topic,
                 )
             self.pub_status = self.create_publisher(
                 DiagnosticArray, T.resolve(T.RECORDER_STATUS, ns), T.qos_profile("diagnostics")
@@ -808,7 +812,9 @@ def make_recorder_node(
         def _record(self, topic: str, t_recv_ns: int, data: bytes) -> None:
             """Record a message of the run's publishers: stable name, sim time, viewer topics."""
             bag = self.bag
-            name, _, stamped, is_state, is_motion, is_description, is_clock = self._info[topic]
+            name, _, stamped, is_state, is_motion, is_description, is_clock, is_ahead = (
+                self._info[topic]
+            )
             if is_state:
                 w = t_recv_ns or time.time_ns()
                 ws = self.wall_states
@@ -826,6 +832,24 @@ def make_recorder_node(
                 self._motion(data)
             elif is_description:
                 self._description(data)
+            elif is_ahead:
+                self._slopes_ahead(data)
+
+        def _slopes_ahead(self, data: bytes) -> None:
+            """Count the steps a recorded terrain/slopes_ahead message holds the slopes of."""
+            from metastable_msgs.msg import SlopesAhead
+            from rclpy.serialization import deserialize_message
+
+            try:
+                m = deserialize_message(data, SlopesAhead)
+            except Exception as exc:  # noqa: BLE001 - bytes that are not the type
+                self.slopes_errors += 1
+                self.get_logger().error(
+                    f"a terrain/slopes_ahead message is recorded but cannot be read "
+                    f"({self.slopes_errors} so far): {exc}"
+                )
+                return
+            self.slopes.add(int(m.first_step), min(len(m.slope), len(m.lookahead)))
 
         def _record_foreign(self, topic: str, data: bytes, gid: str) -> None:
             """
@@ -897,6 +921,7 @@ def make_recorder_node(
                 )
                 for t, n in self.bag.counts.items()
             ]
+            vals.append(KeyValue(key="slopes_ahead_covered", value=str(self.slopes.covered)))
             vals.append(KeyValue(key="closed", value=str(self.bag.closed).lower()))
             arr.status = [
                 DiagnosticStatus(
@@ -937,6 +962,35 @@ def make_recorder_node(
             return super().destroy_node()
 
     return RecorderNode()
+
+
+class StepCoverage:
+    """
+    The steps [0, covered) that spans of step indices cover, the spans added in any order.
+
+    The recorder adds the span of every terrain/slopes_ahead message it records (first step,
+    number of slopes): ``covered`` is then the number of leading steps whose slope it holds.
+    """
+
+    def __init__(self):
+        self.covered = 0
+        self._beyond: dict[int, int] = {}  # first -> end of spans that start beyond ``covered``
+
+    def add(self, first: int, n: int) -> None:
+        """Add the steps [first, first + n)."""
+        end = first + n
+        if n <= 0 or end <= self.covered:
+            return
+        if first > self.covered:
+            self._beyond[first] = max(end, self._beyond.get(first, end))
+            return
+        self.covered = end
+        while True:  # spans that start within the covered steps now extend them
+            joined = [f for f in self._beyond if f <= self.covered]
+            if not joined:
+                return
+            for f in joined:
+                self.covered = max(self.covered, self._beyond.pop(f))
 
 
 def drain(executor, node, quiet_s: float = 0.3, max_s: float = 5.0) -> None:

@@ -64,7 +64,9 @@ def process_key(node: launch_file.LaunchNode) -> str:
     return "recorder" if node.exec == RECORDER_EXEC else node.name
 
 
-STEP_INPUTS = (names.SLOPE, names.CHOICE)
+# per-state inputs the recorder must hold besides each state: with the terrain round trip the
+# stamped echo and the choice; with slopes ahead the choice, and the slopes cover the steps
+STEP_INPUTS = {False: (names.SLOPE, names.CHOICE), True: (names.CHOICE,)}
 """Topics with one message per step that the recorder must hold before the run may end."""
 RECORDER_NICE = 5  # the recorder only has to keep up on average (deep transient-local history)
 RECORDER_GRACE_S = 60.0  # after the walk, how long the recorder may take to catch up
@@ -406,6 +408,7 @@ def resolve_config(a) -> dict:
             "lookahead_noise_deg": float(a.lookahead_noise_deg),
             "qos_depth": T.STEP_QOS_DEPTH,
             "ahead_steps": 0 if a.no_slopes_ahead else 512,
+            "echo_states": bool(a.no_slopes_ahead),
             "lookahead_steps": int(told),
         },
         "switching_policy_node": {
@@ -421,7 +424,7 @@ def resolve_config(a) -> dict:
             "max_steps": int(a.steps),
             "max_falls": int(a.max_falls),
             "reset_on_fall": not a.no_reset_on_fall,
-            "expected_state_subscribers": 3,
+            "expected_state_subscribers": 3 if a.no_slopes_ahead else 2,  # the terrain's echo
             "start_timeout_s": float(a.discovery_timeout),
             "speculate": not a.no_speculate,
             "motion_rate_hz": float(a.motion_rate),
@@ -547,17 +550,21 @@ class Monitor:
         Messages the recorder holds per topic (absolute names of the run), from its status.
     recorder_seen : bool
         Whether a status of the run's own recorder has arrived.
+    recorder_slopes_covered : int
+        Steps [0, n) whose slope the recorder holds on terrain/slopes_ahead, from its status.
     foreign : int
         Status messages of other publishers, ignored.
 
     """
 
-    def __init__(self, namespace: str = "", context=None, trust=None):
+    def __init__(self, namespace: str = "", context=None, trust=None, slopes_ahead: bool = True):
         """
         Create the monitor node of the run in ``namespace``.
 
         ``trust``: the run's own publishers (provenance.TrustList); walk statistics and recorder
         counts of any other publisher are ignored (a forged "done" must not end the run).
+        ``slopes_ahead``: the run's slopes go out on terrain/slopes_ahead only (no terrain echo
+        of each state); else the terrain answers every state on terrain/slope.
         """
         import rclpy
         from diagnostic_msgs.msg import DiagnosticArray
@@ -569,6 +576,9 @@ class Monitor:
         self.done = None
         self.walks = 0
         self.recorder_counts = {}
+        self.recorder_slopes_covered = 0
+        self.slopes_ahead = bool(slopes_ahead)
+        self.step_inputs = STEP_INPUTS[self.slopes_ahead]
         self.recorder_seen = False  # a status of the run's own recorder has arrived
         self.recorder_closed = False
         self.state_topic = T.resolve(names.STATE, self.ns)
@@ -636,6 +646,8 @@ class Monitor:
                 k: int(v) for k, v in kv.items() if k.startswith("/") and v.isdigit()
             }
             self.recorder_closed = kv.get("closed") == "true"
+            covered = kv.get("slopes_ahead_covered", "0")
+            self.recorder_slopes_covered = int(covered) if covered.isdigit() else 0
 
     def decisions_done(self) -> int | None:
         """Return the run's decisions (steps + falls) once it is done, else None."""
@@ -650,6 +662,9 @@ class Monitor:
         """
         Return whether the recorder holds ``n`` states with their inputs and the walk statistics.
 
+        With slopes ahead the inputs are the choices, and the slopes of steps [0, n) on
+        terrain/slopes_ahead (the recorder's ``slopes_ahead_covered``).
+
         Parameters
         ----------
         n : int
@@ -657,8 +672,10 @@ class Monitor:
 
         """
         c = self.recorder_counts
-        loop = [T.resolve(t, self.ns) for t in (names.STATE, *STEP_INPUTS)]
-        return bool(c) and all(c.get(t, 0) >= n for t in loop) and c.get(self.stats_topic, 0) >= 1
+        loop = [T.resolve(t, self.ns) for t in (names.STATE, *self.step_inputs)]
+        slopes = not self.slopes_ahead or self.recorder_slopes_covered >= n
+        return (bool(c) and all(c.get(t, 0) >= n for t in loop) and slopes
+                and c.get(self.stats_topic, 0) >= 1)
 
     def recorder_lags(self) -> bool:
         """
@@ -675,8 +692,9 @@ class Monitor:
             return True
         c = self.recorder_counts
         n = c.get(self.state_topic, 0)
-        inputs = [T.resolve(t, self.ns) for t in STEP_INPUTS]
-        return n > 1 and any(c.get(t, 0) < n - 1 for t in inputs)
+        inputs = [T.resolve(t, self.ns) for t in self.step_inputs]
+        slopes = self.slopes_ahead and self.recorder_slopes_covered < n - 1
+        return n > 1 and (slopes or any(c.get(t, 0) < n - 1 for t in inputs))
 
 
 def _say(a, text):
@@ -775,7 +793,7 @@ def run(a) -> int:
             if a.single_process  # filled in by _start_in_process
             else provenance.TrustList(trust_dir, (*LOOP_NODES, RECORDER_NODE))
         )
-        monitor = Monitor(ns, trust=trust)
+        monitor = Monitor(ns, trust=trust, slopes_ahead=not a.no_slopes_ahead)
         from rclpy.experimental import EventsExecutor
         from rclpy.executors import SingleThreadedExecutor
 

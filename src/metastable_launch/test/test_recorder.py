@@ -72,6 +72,28 @@ def _wait_matched(g, pubs):
 
 
 @pytest.mark.ros
+def test_step_coverage_counts_the_leading_steps_of_spans_in_any_order():
+    from metastable_launch.recorder import StepCoverage
+
+    c = StepCoverage()
+    c.add(0, 0)
+    assert c.covered == 0
+    c.add(10, 5)  # beyond: held until the gap is filled
+    c.add(20, 5)
+    assert c.covered == 0
+    c.add(0, 10)
+    assert c.covered == 15
+    c.add(5, 3)  # inside: nothing changes
+    c.add(12, 10)  # overlaps the held [20, 25) and joins it
+    assert c.covered == 25
+    c.add(24, 1)
+    c.add(25, 0)
+    assert c.covered == 25
+    c.add(30, 2)
+    c.add(25, 5)
+    assert c.covered == 32
+
+
 def test_recorder_writes_a_bag_rosbags_and_mcap_ros2_read(ros_graph, tmp_path):
     g = ros_graph
     bag = tmp_path / "bag"

@@ -15,11 +15,12 @@
 """
 terrain_node: the slope of every step, for the simulator (true) and the policy (lookahead).
 
-A thin adapter over :class:`metastable.online.TerrainStream`. For every pre-impact state on
-``biped/pre_impact_state`` (metastable_msgs/StepState: the state's global step index and its
-stamp) it publishes ``terrain/slope`` (metastable_msgs/StepSlope: ``slope`` = true slope,
-``lookahead`` = the slope the policy is told [rad], positive uphill) with the state's stamp, its
-global step and frame_id ``world``. The slope depends only on the seed and the global step index.
+A thin adapter over :class:`metastable.online.TerrainStream`. With ``echo_states`` (the terrain
+round trip), for every pre-impact state on ``biped/pre_impact_state`` (metastable_msgs/StepState:
+the state's global step index and its stamp) it publishes ``terrain/slope``
+(metastable_msgs/StepSlope: ``slope`` = true slope, ``lookahead`` = the slope the policy is told
+[rad], positive uphill) with the state's stamp, its global step and frame_id ``world``. The
+slope depends only on the seed and the global step index.
 With ``lookahead_steps`` 2 the policy is told two slopes per state, gamma[n] and gamma[n+1] (for
 a two-step table): ``next_lookahead`` holds the lookahead of the next step
 (``TerrainStream.lookaheads_rad``: that step's own noise draw), and ``terrain/slopes_ahead`` says
@@ -27,9 +28,13 @@ a two-step table): ``next_lookahead`` holds the lookahead of the next step
 
 With ``ahead_steps > 0`` it also publishes the slopes of coming steps on ``terrain/slopes_ahead``
 (metastable_msgs/SlopesAhead, keyed by global step index): steps [0, ahead_steps) at start, then
-``ahead_block`` more whenever a state comes within ``ahead_steps`` of the end of what has been
-published. A simulator and a policy that read them (their ``slopes_ahead`` parameter) never wait
-for the terrain.
+``ahead_block`` more whenever a step announced on ``biped/progress`` (metastable_msgs/StepInfo,
+sent by the simulator every ``progress_every_steps`` states) or an echoed state comes within
+``ahead_steps`` of the end of what has been published. A simulator and a policy that read them
+(their ``slopes_ahead`` parameter) never wait for the terrain, and with ``echo_states`` false
+the terrain takes no part in a step at all: ``metastable-walk`` runs it so, and the recording
+holds every step's slope in ``terrain/slopes_ahead`` (``metastable.io.recording.step_table``
+joins them by step index).
 """
 
 from __future__ import annotations
@@ -68,8 +73,13 @@ class TerrainNode(LoopNode):
                 'ahead_steps',
                 'ahead_block',
                 'lookahead_steps',
+                'echo_states',
             )
         }
+        if not p['echo_states'] and p['ahead_steps'] == 0:
+            raise ValueError(
+                'terrain_node would publish no slope: echo_states is false and ahead_steps is 0'
+            )
         self.lookahead_steps = online.check_lookahead_steps(p['lookahead_steps'])
         if p['slope_file']:
             self.stream = online.TerrainStream.from_file(
@@ -93,11 +103,14 @@ class TerrainNode(LoopNode):
             )
         qos = step_qos(p['qos_depth'])
         # generated at set-up (scripts/build_interfaces.sh)
-        from metastable_msgs.msg import StepSlope, StepState
+        from metastable_msgs.msg import StepInfo, StepSlope, StepState
 
         self._slope_cls = StepSlope
-        self.pub_slope = self.create_publisher(StepSlope, names.SLOPE, qos)
-        self.sub_state = self.create_subscription(StepState, names.STATE, self.on_step, qos)
+        self.echo_states = bool(p['echo_states'])
+        self.pub_slope = self.sub_state = self.sub_progress = None
+        if self.echo_states:
+            self.pub_slope = self.create_publisher(StepSlope, names.SLOPE, qos)
+            self.sub_state = self.create_subscription(StepState, names.STATE, self.on_step, qos)
         self.published = 0
         self.max_jump = int(p['max_jump'])
         self.guard = online.StepIndexGuard(self.max_jump)
@@ -111,6 +124,9 @@ class TerrainNode(LoopNode):
             self._ahead_cls = SlopesAhead
             self.pub_ahead = self.create_publisher(SlopesAhead, names.SLOPES_AHEAD, qos)
             self._publish_ahead(0)
+            self.sub_progress = self.create_subscription(
+                StepInfo, names.PROGRESS, self.on_progress, qos
+            )
         self.get_logger().info(
             f"terrain: {src}; lookahead noise {p['lookahead_noise_deg']:g} deg; "
             f'{self.lookahead_steps} slope(s) told per state'
@@ -167,7 +183,7 @@ class TerrainNode(LoopNode):
             'run: a step whose index jumps beyond the largest one served counts its gap against '
             'it, and is rejected once the total would exceed this (corrupt or forged step ids '
             'must not make the node draw millions of slopes; metastable.online.StepIndexGuard). '
-            'Slopes ahead are announced only beyond steps that were served.',
+            'Slopes ahead are announced only beyond steps that were served or announced.',
             int_range=(1, 10**8),
         )
         d(
@@ -178,6 +194,13 @@ class TerrainNode(LoopNode):
             int_range=(0, 10**6),
         )
         d('ahead_block', 256, 'Steps per terrain/slopes_ahead message.', int_range=(1, 10**5))
+        d(
+            'echo_states',
+            True,
+            'Answer every pre-impact state with terrain/slope (the terrain round trip). False: '
+            'no message per step; the slopes go out on terrain/slopes_ahead only (needs '
+            'ahead_steps > 0), topped up from biped/progress.',
+        )
         # no int_range: a value outside {1, 2} is refused by check_lookahead_steps in one line
         # naming the parameter (exit 2), not by rclpy's generic range exception
         d(
@@ -208,6 +231,9 @@ class TerrainNode(LoopNode):
                 la.append(smp.lookahead_rad)
             if not sl:
                 self.ahead_steps = 0  # a replayed sequence is exhausted: nothing more to announce
+                if not self.echo_states:  # else each echo of a later state says so
+                    self._error(f'no slopes ahead beyond step {first - 1}: the replayed '
+                                'sequence is exhausted (replay_loop is false)')
                 return
             m = self._ahead_cls()
             m.header.frame_id = names.GROUND_FRAME
@@ -217,6 +243,19 @@ class TerrainNode(LoopNode):
             m.lookahead = array.array('d', la)
             self.pub_ahead.publish(m)
             self.ahead_end = first + len(sl)
+
+    def on_progress(self, msg) -> None:
+        """Top up the slopes ahead from the simulator's step on biped/progress."""
+        g = int(msg.global_step)
+        if g > self.ahead_end:  # beyond what this node announced (it was restarted): catch up
+            try:
+                self.guard.check(g)
+            except ValueError as exc:
+                self._error(f'no slopes ahead for progress at step {g}: {exc}', msg.header)
+                return
+            self.guard.served(g)
+        if self.ahead_steps > 0:
+            self._publish_ahead(g)
 
     def on_step(self, msg) -> None:
         """Answer a pre-impact state with its step's stamped slope and lookahead [rad]."""

@@ -221,6 +221,75 @@ def test_terrain_node_publishes_the_slopes_ahead_of_the_walk(ros_graph):
     assert g.stop(proc, signal.SIGINT) == 0
 
 
+def _progress(g: int, t_ns: int):
+    """Return the simulator's biped/progress of step g."""
+    from metastable_msgs.msg import StepInfo
+
+    m = StepInfo(global_step=g, walk=0, walk_step=g)
+    sec, ns = online.split_ns(t_ns)
+    m.header.stamp = Time(sec=sec, nanosec=ns)
+    m.header.frame_id = 'base_link'
+    return m
+
+
+def test_terrain_node_without_echo_tops_up_from_progress_only(ros_graph):
+    """
+    echo_states false: no subscription to the states, no terrain/slope, top-ups from progress.
+
+    The slopes ahead follow biped/progress (a step within ahead_steps of the end of what was
+    announced); a step far beyond it (a forged or corrupt one) spends the max_jump budget and is
+    refused once the budget is spent, with an error, and the node stays up.
+    """
+    from metastable_msgs.msg import SlopesAhead, StepInfo
+
+    g = ros_graph
+    pub_state, got = _probe(g)
+    ahead = []
+    qos = step_qos(1000)
+    g.node.create_subscription(SlopesAhead, names.SLOPES_AHEAD, ahead.append, qos)
+    pub = g.node.create_publisher(StepInfo, names.PROGRESS, qos)
+    proc = g.start(
+        ['terrain_node', '--ros-args', '-p', 'seed:=9', '-p', 'echo_states:=false',
+         '-p', 'ahead_steps:=100', '-p', 'ahead_block:=40', '-p', 'max_jump:=5000'],
+        name='terrain',
+    )
+    g.spin_until(
+        lambda: pub.get_subscription_count() >= 1 and len(ahead) >= 3, 30, 'the first slopes ahead'
+    )
+    assert [m.first_step for m in ahead] == [0, 40, 80]
+    pub_state.publish(_state(30, 1000))  # nobody listens to the states
+    pub.publish(_progress(10, 2000))  # 10 + 100 <= 120: nothing to add
+    pub.publish(_progress(30, 3000))  # 30 + 100 > 120: one more block
+    g.spin_until(lambda: len(ahead) >= 4, 20, 'the top-up')
+    g.spin_for(0.3)
+    assert [m.first_step for m in ahead] == [0, 40, 80, 120]
+    assert pub_state.get_subscription_count() == 0 and got['slope'] == []
+    ref = online.TerrainStream(0.0, 1.0, 9)
+    assert [s for m in ahead for s in m.slope] == [ref.sample(i).slope_rad for i in range(160)]
+    # a restarted terrain catches up with the simulator within the budget: 3000 is announced
+    pub.publish(_progress(3000, 4000))
+    g.spin_until(lambda: ahead[-1].first_step + len(ahead[-1].slope) >= 3100, 20, 'catch-up')
+    # beyond the budget: refused with an error, nothing drawn
+    n = len(ahead)
+    pub.publish(_progress(10**7, 5000))
+    g.spin_until(lambda: len(got['diag']) >= 1, 20, 'error diagnostics')
+    g.spin_for(0.3)
+    assert len(ahead) == n and proc.poll() is None
+    assert g.stop(proc, signal.SIGINT) == 0
+    out = g.output(proc)
+    assert 'no slopes ahead for progress at step 10000000' in out and 'max_jump' in out
+
+
+def test_terrain_node_refuses_to_publish_nothing(ros_graph):
+    """echo_states false with ahead_steps 0 would publish no slope: exit 2, naming both."""
+    g = ros_graph
+    proc = g.start(['terrain_node', '--ros-args', '-p', 'echo_states:=false', '-p',
+                    'ahead_steps:=0'], name='terrain')
+    assert proc.wait(timeout=60) == 2
+    out = g.output(proc)
+    assert 'echo_states is false and ahead_steps is 0' in out
+
+
 def test_terrain_node_tells_two_slopes_per_state(ros_graph):
     """
     lookahead_steps 2: each state is also told the next step's lookahead (gamma[n+1]).

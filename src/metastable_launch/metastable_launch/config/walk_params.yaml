@@ -6,7 +6,7 @@
 # params.yaml.
 /**/biped_sim_node:
   ros__parameters:
-    expected_state_subscribers: 3
+    expected_state_subscribers: 2
     gait_controller: 1
     gait_slope_deg: 0.0
     live_viewer: false
@@ -30,6 +30,7 @@
   ros__parameters:
     ahead_steps: 512
     discretisation: pdf
+    echo_states: false
     lookahead_noise_deg: 0.0
     lookahead_steps: 1
     mean_deg: 0.0
