@@ -47,6 +47,24 @@ def test_choose_is_the_weighted_nearest_state(table_path):
     assert [t.choose(x, s)[0] for x, s in zip(X, S)] == cs.tolist()
 
 
+def test_a_table_loaded_without_its_index_builds_it_at_the_first_lookup(table_path):
+    """build_index=False (the runner only checks the table): same answers, the KD-tree built once,
+    at the first lookup; a corrupt file is refused all the same."""
+    eager, lazy = load_policy_table(table_path), load_policy_table(table_path, build_index=False)
+    assert eager._kdtree is not None and lazy._kdtree is None
+    X = RNG.normal(0, 1, (9, 10))
+    S = RNG.uniform(-10, 10, 9)
+    assert [lazy.choose(x, s) for x, s in zip(X, S)] == [eager.choose(x, s) for x, s in zip(X, S)]
+    tree = lazy._kdtree
+    assert tree is not None
+    lazy.choose_batch(X, S)
+    assert lazy._kdtree is tree
+    bad = table_path.parent / "bad.npz"
+    bad.write_bytes(table_path.read_bytes()[:100])
+    with pytest.raises(PolicyTableError, match="truncated or corrupt"):
+        load_policy_table(bad, build_index=False)
+
+
 def test_slope_index_of_one_slope_is_the_array_rule():
     """The scalar path of slope_index (one decision) gives the array path's index, ties included."""
     rng = np.random.default_rng(0)

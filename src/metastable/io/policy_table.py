@@ -108,17 +108,27 @@ def _validate_arrays(X, R, S, C, where, version: int = FORMAT_VERSION):
 class PolicyTable:
     """A loaded policy table with nearest-mesh-state lookup (see the module docstring)."""
 
-    def __init__(self, mesh_states, weights_r, choice, metadata: dict, path=None):
-        from scipy.spatial import cKDTree
-
+    def __init__(self, mesh_states, weights_r, choice, metadata: dict, path=None, *, build_index: bool = True):
+        """``build_index=False`` defers the KD-tree (and scipy.spatial's ~0.4 s import) to the first
+        lookup: for a table that is only checked or read for its metadata."""
         self.mesh_states = np.ascontiguousarray(mesh_states, dtype=np.float64)
         self.weights_r = np.ascontiguousarray(weights_r, dtype=np.float64)
         self.choice = np.ascontiguousarray(choice, dtype=np.int8)
         self.metadata = dict(metadata)
         self.path = None if path is None else Path(path)
         self._inv_r = 1.0 / self.weights_r
-        self._tree = cKDTree(self.mesh_states * self._inv_r)
+        self._kdtree = None
+        if build_index:
+            self._index()
         self._buf = np.empty(10)
+
+    def _index(self):
+        """The KD-tree of the mesh states scaled by 1/r (the weighted distance of eq. 15), built once."""
+        if self._kdtree is None:
+            from scipy.spatial import cKDTree
+
+            self._kdtree = cKDTree(self.mesh_states * self._inv_r)
+        return self._kdtree
 
     def __len__(self) -> int:
         return self.mesh_states.shape[0]
@@ -142,7 +152,7 @@ class PolicyTable:
         x = _validate.state(pre_impact_state, "pre_impact_state")
         s = _validate.slope_deg(slope_deg)
         np.multiply(x, self._inv_r, out=self._buf)
-        dist, idx = self._tree.query(self._buf)
+        dist, idx = self._index().query(self._buf)
         j = terrain.slope_index(s)
         if self.choice.ndim == 3:
             if next_slope_deg is None:
@@ -160,7 +170,7 @@ class PolicyTable:
         if S.shape[0] != X.shape[0]:
             raise ValueError("one slope per state is needed")
         S = _validate.slopes_deg(S, S.shape[0], "slopes")
-        dist, idx = self._tree.query(X * self._inv_r)
+        dist, idx = self._index().query(X * self._inv_r)
         j = terrain.slope_index(S)
         if self.choice.ndim == 3:
             if next_slopes_deg is None:
@@ -173,8 +183,12 @@ class PolicyTable:
         return self.choice[idx, j], dist * dist, idx
 
 
-def load_policy_table(path, expected_model_hash: str | None = None) -> PolicyTable:
-    """Load and validate a policy table; raise PolicyTableError naming the file and the problem."""
+def load_policy_table(path, expected_model_hash: str | None = None, *, build_index: bool = True) -> PolicyTable:
+    """Load and validate a policy table; raise PolicyTableError naming the file and the problem.
+
+    ``build_index=False``: the nearest-state index is built at the first lookup instead
+    (:class:`PolicyTable`), for a caller that only checks the table or reads its metadata.
+    """
     p = Path(path)
     where = f"policy table {p}"
     try:
@@ -207,4 +221,5 @@ def load_policy_table(path, expected_model_hash: str | None = None) -> PolicyTab
     d_max = meta.get("d_max")
     if d_max is not None and not (isinstance(d_max, (int, float)) and math.isfinite(d_max) and d_max > 0):
         raise PolicyTableError(f"{where}: d_max must be a positive number, got {d_max!r}")
-    return PolicyTable(arrays["mesh_states"], arrays["weights_r"], arrays["choice"], meta, p)
+    return PolicyTable(arrays["mesh_states"], arrays["weights_r"], arrays["choice"], meta, p,
+                       build_index=build_index)

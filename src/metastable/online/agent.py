@@ -119,13 +119,16 @@ class PolicyAgent:
         self.lookahead_steps = int(steps)  # coming slopes the table needs per state (2: two-step)
 
     @classmethod
-    def from_file(cls, path=None, **kwargs) -> "PolicyAgent":
+    def from_file(cls, path=None, *, build_index: bool = True, **kwargs) -> "PolicyAgent":
         """Load a policy table (``metastable.policy_table.load_policy_table``) into an agent.
 
         Parameters
         ----------
         path : path, optional
             The .npz table; None or '' = the default table (:func:`default_policy_path`).
+        build_index : bool
+            Build the nearest-state index now (default), else at the first decision (a caller
+            that only checks the table: ~0.5 s less).
         **kwargs
             ``far_factor`` or ``far_distance`` (see the class).
 
@@ -142,7 +145,7 @@ class PolicyAgent:
             raise ValueError(f"policy table {p} does not exist")
         from metastable.io.policy_table import load_policy_table
         try:
-            table = load_policy_table(p)
+            table = load_policy_table(p, build_index=build_index)
         except Exception as exc:  # noqa: BLE001 - a corrupt file must become a clear error
             text = str(exc)
             if str(p) not in text:

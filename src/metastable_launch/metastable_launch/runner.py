@@ -324,7 +324,8 @@ def resolve_config(a) -> dict:
     if not policy.is_file():
         raise RunError(f"policy table {policy} does not exist")
     try:
-        agent = online.PolicyAgent.from_file(policy, far_factor=a.far_factor)
+        # checked and read for its metadata; the policy node builds the lookup index
+        agent = online.PolicyAgent.from_file(policy, far_factor=a.far_factor, build_index=False)
     except (ValueError, OSError) as exc:
         raise RunError(str(exc)) from None
     told = agent.lookahead_steps
