@@ -64,10 +64,10 @@ def process_key(node: launch_file.LaunchNode) -> str:
     return "recorder" if node.exec == RECORDER_EXEC else node.name
 
 
-# per-state inputs the recorder must hold besides each state: with the terrain round trip the
-# stamped echo and the choice; with slopes ahead the choice, and the slopes cover the steps
 STEP_INPUTS = {False: (names.SLOPE, names.CHOICE), True: (names.CHOICE,)}
-"""Topics with one message per step that the recorder must hold before the run may end."""
+"""Topics with one message per step that the recorder must hold before the run may end, by whether
+the run uses slopes ahead: the round trip's stamped echo and the choice, or the choice alone (the
+slopes ahead must then cover every step: ``Monitor.recorder_slopes_covered``)."""
 RECORDER_NICE = 5  # the recorder only has to keep up on average (deep transient-local history)
 RECORDER_GRACE_S = 60.0  # after the walk, how long the recorder may take to catch up
 
@@ -425,7 +425,8 @@ def resolve_config(a) -> dict:
             "max_steps": int(a.steps),
             "max_falls": int(a.max_falls),
             "reset_on_fall": not a.no_reset_on_fall,
-            "expected_state_subscribers": 3 if a.no_slopes_ahead else 2,  # the terrain's echo
+            # the policy and the recorder, and the terrain when it echoes every state
+            "expected_state_subscribers": 3 if a.no_slopes_ahead else 2,
             "start_timeout_s": float(a.discovery_timeout),
             "speculate": not a.no_speculate,
             "motion_rate_hz": float(a.motion_rate),
