@@ -182,8 +182,9 @@ def test_replay_republishes_every_message(run, ros_graph):
 
 
 def test_live_viewer_paced_walk_publishes_joint_states_and_tf_at_sim_time(tmp_path, ros_graph):
-    """--live-viewer --real-time-factor 3 (40 steps, ~8 s, so that discovery of this probe -- up to
-    ~2.5 s here -- leaves most of the walk to see): the simulator itself publishes joint_states and /tf at
+    """--live-viewer --real-time-factor 3 (60 steps, ~12 s, so that discovery of this probe -- up to
+    ~2.5 s here, more under load; the walk itself starts without waiting for it -- leaves most of
+    the walk to see): the simulator itself publishes joint_states and /tf at
     the samples' sim times (3x real time), /tf_static once, and the walk is still recorded. (The
     live topics are volatile, like robot_state_publisher's: what was published before this probe
     was matched is not delivered.)"""
@@ -207,7 +208,7 @@ def test_live_viewer_paced_walk_publishes_joint_states_and_tf_at_sim_time(tmp_pa
     g.node.create_subscription(Clock, "/lv/clock", got["clock"].append, T.qos_profile("step"))
     out = tmp_path / "run"
     cmd = [sys.executable, "-m", "metastable_launch.runner", "--policy", str(table), "--out", str(out),
-           "--steps", "40", "--max-falls", "2", "--mean-deg", str(WALK["mean_deg"]), "--sigma-deg",
+           "--steps", "60", "--max-falls", "2", "--mean-deg", str(WALK["mean_deg"]), "--sigma-deg",
            str(WALK["sigma_deg"]), "--seed", str(WALK["seed"]), "--gait-controller", str(WALK["gait_controller"]),
            "--gait-slope-deg", str(WALK["gait_slope_deg"]), "--quiet", "--namespace", "/lv",
            "--live-viewer", "--real-time-factor", "3", "--domain-id", str(g.domain_id)]
