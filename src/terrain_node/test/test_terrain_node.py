@@ -30,11 +30,11 @@ from metastable_node_common.loop import step_qos
 pytestmark = pytest.mark.ros
 
 
-def _state(g: int, t_ns: int):
-    """Return a pre-impact state of step g as biped_sim_node publishes it."""
-    from metastable_msgs.msg import StepState
+def _state(g: int, t_ns: int, msgtype: str = 'StepState'):
+    """Return step g's pre-impact state (or ``'StepInfo'``: progress) as the simulator sends it."""
+    import metastable_msgs.msg
 
-    m = StepState(global_step=g, walk=0, walk_step=g)
+    m = getattr(metastable_msgs.msg, msgtype)(global_step=g, walk=0, walk_step=g)
     sec, ns = online.split_ns(t_ns)
     m.header.stamp = Time(sec=sec, nanosec=ns)
     m.header.frame_id = 'base_link'
@@ -223,13 +223,7 @@ def test_terrain_node_publishes_the_slopes_ahead_of_the_walk(ros_graph):
 
 def _progress(g: int, t_ns: int):
     """Return the simulator's biped/progress of step g."""
-    from metastable_msgs.msg import StepInfo
-
-    m = StepInfo(global_step=g, walk=0, walk_step=g)
-    sec, ns = online.split_ns(t_ns)
-    m.header.stamp = Time(sec=sec, nanosec=ns)
-    m.header.frame_id = 'base_link'
-    return m
+    return _state(g, t_ns, 'StepInfo')
 
 
 def test_terrain_node_without_echo_tops_up_from_progress_only(ros_graph):
