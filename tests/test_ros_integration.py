@@ -136,6 +136,8 @@ def test_three_processes_match_the_in_process_loop(table, tmp_path, _session_shm
     summary = json.loads((out / "summary.json").read_text())
     assert summary["node_exit_codes"] == {"biped_sim_node": 0, "terrain_node": 0,
                                           "switching_policy_node": 0, "recorder": 0}
+    # the recorder's receive time of the first state, from the runner's start
+    assert 0 < summary["first_state_after_s"] < summary["run_wall_time_s"] + 10
     pids = json.loads((out / "pids.json").read_text())
     assert _wait_gone([v for k, v in pids.items() if k not in ("runner", "domain_id")], 5) == []
 

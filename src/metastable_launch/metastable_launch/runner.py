@@ -45,11 +45,14 @@ import sys
 import time
 from pathlib import Path
 
-from metastable.online import names
-from metastable_node_common import provenance, runtime
+STARTED_NS = time.time_ns()
+"""Wall time [ns] the runner started (before its imports; the interpreter's own start not)."""
 
-from . import dds, launch_file, topics as T
-from .procs import cpu_plan, pdeathsig_preexec, pin_this_process, stop_process
+from metastable.online import names  # noqa: E402 - after STARTED_NS on purpose
+from metastable_node_common import provenance, runtime  # noqa: E402
+
+from . import dds, launch_file, topics as T  # noqa: E402
+from .procs import cpu_plan, pdeathsig_preexec, pin_this_process, stop_process  # noqa: E402
 
 LAUNCH = launch_file.load()
 """The run's processes, from launch/walk.launch.yaml (the file ``ros2 launch`` would run)."""
@@ -988,7 +991,7 @@ def _supervise(a, ex, monitor, procs, stop, t_start) -> int:
         n_state = monitor.recorder_counts.get(monitor.state_topic, 0)
         if t_first is None and n_state > 0:
             t_first = time.monotonic()
-            _say(a, f"discovery done, first step after {t_first - t_start:.2f} s")
+            _say(a, f"discovery done, first step seen after {t_first - t_start:.2f} s")
         n_done = monitor.decisions_done()
         now = time.monotonic()
         if n_done is not None:
@@ -1135,8 +1138,13 @@ def _report(
         )
         return rc or 1
     s = recording.summary(tab)
+    try:  # the recorder's receive time of the first state (wall clock, custom data)
+        first = (int(tab.custom_data["wall_first_state_ns"]) - STARTED_NS) * 1e-9
+    except (KeyError, TypeError, ValueError):
+        first = None
     s.update(
         {
+            "first_state_after_s": first,
             "recording": str(bag),
             "exit_code": rc,
             "run_wall_time_s": wall,
@@ -1170,6 +1178,11 @@ def _report(
             f"decision latency  mean {lat:.3f} ms  p50 {s['decision_latency_p50_ms']:.3f} ms  "
             f"p99 {s['decision_latency_p99_ms']:.3f} ms\n"
             f"far from mesh {s['far_from_mesh']}  fall reasons {s['fall_reasons'] or '-'}\n"
+            + (
+                f"first state {first:.2f} s after the runner started (recorded)\n"
+                if first is not None
+                else ""
+            )
             + (
                 f"foreign messages (not the run's publishers; recorded apart, not counted above) "
                 f"{s['foreign_messages']}\n"
