@@ -7,9 +7,9 @@ work per step in one process, with the same synthetic steps, two ways in alterna
 - baseline (``BagWriter(batched=False)``): ``ViewerEncoder.motion`` and one rosbags
   ``Writer.write`` per message, rosbags' ``close_chunk`` (how the recorder wrote before
   2026-12-20; the encoder is today's in both, so the ratio is that of the writes alone);
-- batched (``BagWriter.write_motion``): ``ViewerEncoder.motion_samples`` and ``write_samples``
-  (records built as one array, the message index from arrays, a reused zstd context), one step
-  and one chunk at a time, as the recorder ran until 2026-12-21;
+- batched (``BagWriter.write_motions`` of one step): ``ViewerEncoder.motions_samples`` and
+  ``write_samples`` (records built as one array, the message index from arrays, a reused zstd
+  context), one step and one chunk at a time, as the recorder ran until 2026-12-21;
 - per poll (``BagWriter.write_motions`` of ``--per-poll`` steps, then one chunk), as the
   recorder runs now: it takes messages every 20 ms, a few steps during a walk.
 
@@ -90,7 +90,7 @@ def main(argv=None) -> int:
     print(f"{a.steps} steps of {a.samples} samples, best of {a.repeats}, load {os.getloadavg()[0]:.2f}")
     rows = [
         ("baseline (rosbags Writer.write per message)", per["baseline"], ""),
-        ("batched, a chunk a step (write_motion)", per["step"],
+        ("batched, a chunk a step (write_motions of 1)", per["step"],
          f"  ({per['baseline'] / per['step']:.2f}x)"),
         (f"batched, {a.per_poll} steps a chunk (write_motions)", per["poll"],
          f"  ({per['baseline'] / per['poll']:.2f}x)"),

@@ -393,10 +393,6 @@ class BagWriter:
             max(times),
         )
 
-    def write_motion(self, encoder, motion) -> None:
-        """Write the viewer topics of one StepMotion (:meth:`write_motions` of one)."""
-        self.write_motions(encoder, [motion])
-
     def write_motions(self, encoder, motions) -> None:
         """
         Write the viewer topics of several StepMotions: their samples, then their markers.

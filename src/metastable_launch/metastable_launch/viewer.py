@@ -361,29 +361,6 @@ class ViewerEncoder:
         ]
         return out + markers
 
-    def motion_samples(self, m):
-        """
-        Encode one StepMotion as arrays, for :meth:`BagWriter.write_samples`.
-
-        Parameters
-        ----------
-        m : MotionArrays or StepMotion message
-            The step's motion (:func:`parse_step_motion` of its CDR bytes, or an rclpy or rosbags
-            message, checked by :func:`motion_arrays`).
-
-        Returns
-        -------
-        stamps_ns : ndarray of int64, shape (K,)
-            Sim time of each sample [ns].
-        blocks : list of (topic, ndarray of uint8, shape (K, L))
-            /joint_states and /tf, one serialised message per sample and row.
-        marker : (topic, log_time_ns, bytes)
-            /terrain/markers at the step's start.
-
-        """
-        stamps, blocks, markers = self.motions_samples([m])
-        return stamps, blocks, markers[0]
-
     def motions_samples(self, motions):
         """
         Encode several StepMotions at once (the samples of all in one array per topic).

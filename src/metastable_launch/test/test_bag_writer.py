@@ -119,7 +119,7 @@ def test_early_metadata_describes_the_bag_written_so_far(tmp_path):
     bag = recorder.BagWriter(tmp_path / 'bag', TOPICS)
     rng = np.random.default_rng(0)
     encoder = viewer.ViewerEncoder(robot.urdf_xml())
-    stamps, blocks, marker = encoder.motion_samples(_motion(rng, 5_000_000_000, 7, 0.02))
+    stamps, blocks, (marker,) = encoder.motions_samples([_motion(rng, 5_000_000_000, 7, 0.02)])
     bag.write_samples(stamps, blocks)
     bag.write(*marker)
     bag.flush()
