@@ -1,6 +1,7 @@
 #!/usr/bin/env bash
 # Create .venv (Python 3.11) and install metastable, its pinned dependencies and the node packages;
-# then generate the interface packages of src/interfaces (scripts/build_interfaces.sh).
+# then generate the interface packages of src/interfaces (scripts/build_interfaces.sh) and compile
+# the walk's numba kernels (metastable precompile, when the sources changed).
 # Idempotent and quick when nothing changed: the installs are skipped while requirements.txt, the
 # packaging metadata (pyproject.toml, setup.py/setup.cfg/package.xml), the list of Python files
 # and the interpreter are the same as at the last successful run (stamp in .venv/.setup-stamp).
@@ -39,3 +40,11 @@ if [ ! -f "$stamp" ] || [ "$(cat "$stamp")" != "$want" ]; then
   echo "$want" >"$stamp"
 fi
 bash scripts/build_interfaces.sh
+# numba compiles the walk's kernels into a cache folder keyed by the package's source hash
+# (metastable/__init__.py): once per source change, so that the first walk starts at once
+# instead of waiting about a minute for its simulator to compile.
+cache=$(.venv/bin/python -c 'import os, metastable; print(os.environ["NUMBA_CACHE_DIR"])')
+if [ ! -f "$cache/walk-kernels.ok" ]; then
+  echo "setup.sh: compiling the walk's numba kernels into $cache (once per source change, about a minute)" >&2
+  .venv/bin/metastable precompile >/dev/null || { echo "setup.sh: 'metastable precompile' failed" >&2; exit 1; }
+fi

@@ -110,6 +110,28 @@ def test_walk_rejects_unknown_controller(capsys):
 
 
 def test_every_command_has_help():
-    for cmd in ("step", "gait", "walk", "identify"):
+    for cmd in ("step", "gait", "walk", "identify", "precompile"):
         p = subprocess.run([sys.executable, "-m", "metastable.cli", cmd, "--help"], capture_output=True, text=True, timeout=120)
         assert p.returncode == 0 and "usage: metastable " + cmd in p.stdout
+
+
+def test_precompile_loads_the_walk_kernels_and_marks_the_cache(capsys):
+    """What setup.sh runs once per source change (fast here: the suite's kernels are in the cache)."""
+    import os
+    from pathlib import Path
+
+    from metastable.cli.model import PRECOMPILED_MARKER
+
+    rc, out, _ = run(capsys, "precompile")
+    d = json.loads(out)
+    assert rc == 0 and d["numba_cache"] == os.environ["NUMBA_CACHE_DIR"]
+    assert d["marker"] == str(Path(d["numba_cache"], PRECOMPILED_MARKER)) and Path(d["marker"]).is_file()
+    assert all(d[k] >= 0 for k in ("start_gait_s", "step_map_s", "motion_sampler_s", "total_s"))
+
+
+def test_precompile_names_a_bad_policy_table(capsys, tmp_path):
+    rc, _, err = run(capsys, "precompile", "--policy", str(tmp_path / "missing.npz"))
+    assert rc == 2 and "missing.npz" in err and "does not exist" in err
+    (tmp_path / "bad.npz").write_bytes(b"not a zip")
+    rc, _, err = run(capsys, "precompile", "--policy", str(tmp_path / "bad.npz"))
+    assert rc == 2 and "bad.npz" in err

@@ -305,8 +305,54 @@ def cmd_identify_fit(a) -> int:
 
 
 
+# ----------------------------------------------------------------------------- precompile
+
+#: File written into numba's cache folder (one folder per source hash) once ``precompile`` succeeded.
+PRECOMPILED_MARKER = "walk-kernels.ok"
+
+
+def cmd_precompile(a) -> int:
+    """``precompile``: load (compiling on first use) the kernels a walk's simulator needs."""
+    import time
+
+    from metastable import online
+    from metastable.config import ModelConfig
+    from metastable.viewer import robot
+
+    t0 = time.perf_counter()
+    config, path = None, None
+    if a.policy is None:  # the model the walk simulates is the table's (its start gait is cached per model)
+        path = next((c for c in online.default_policy_candidates() if c.is_file()), None)
+    elif a.policy != "none":
+        path = Path(a.policy)
+    if path is not None:
+        from metastable.io.policy_table import PolicyTableError, load_policy_table
+
+        try:
+            mc = load_policy_table(path, build_index=False).metadata.get("model_config")
+        except PolicyTableError as exc:
+            raise CliError(str(exc)) from None
+        config = ModelConfig.from_dict(mc) if isinstance(mc, dict) else None
+    session = online.SimulatorSession.from_gait(1, 0.0, config, trajectory=True)
+    t_gait = time.perf_counter() - t0
+    t_step = session.warm_up()
+    t_motion = robot.load_kernels()
+    cache = os.environ.get("NUMBA_CACHE_DIR", "")
+    marker = None
+    if cache and os.path.isdir(cache):  # numba made it: the kernels are on disk
+        try:
+            Path(cache, PRECOMPILED_MARKER).write_text(json.dumps({"finished": time.time()}) + "\n")
+            marker = str(Path(cache, PRECOMPILED_MARKER))
+        except OSError as exc:
+            print(f"metastable precompile: warning: cannot write {PRECOMPILED_MARKER} into {cache} ({exc})",
+                  file=sys.stderr)
+    print_json({"numba_cache": cache, "marker": marker, "start_gait_s": round(t_gait, 3), "step_map_s": round(t_step, 3),
+                "motion_sampler_s": round(t_motion, 3), "total_s": round(time.perf_counter() - t0, 3)})
+    return EXIT_OK
+
+
 def register(sub) -> None:
-    """Add step, gait, walk and identify to the sub-command parsers ``sub``."""
+    """Add step, gait, walk, identify and precompile to the sub-command parsers ``sub``."""
     from metastable.analysis.identify import VARIANTS
     from metastable.engine import add_engine_arguments
 
@@ -343,6 +389,15 @@ def register(sub) -> None:
     add_config_argument(p)
     add_engine_arguments(p)
     p.set_defaults(func=cmd_walk)
+
+    p = sub.add_parser("precompile", help="compile (once per source change) the numba kernels a walk's simulator uses",
+                       description="Load the step map's and the motion sampler's numba kernels, compiling them "
+                       "into numba's cache when the sources changed (about a minute), and the start gait of the "
+                       "policy table's model. scripts/setup.sh runs it, so that the first walk starts at once. "
+                       "Prints the times as JSON.")
+    p.add_argument("--policy", metavar="PATH", help="policy table whose model the walk simulates (default: the "
+                   "default table; 'none' = the default model)")
+    p.set_defaults(func=cmd_precompile)
 
     p = sub.add_parser("identify", help="model identification study (gaits of every model variant)",
                        description="Scan the named model variants and both controllers' gaits over constant slopes.")
