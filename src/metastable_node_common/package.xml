@@ -20,6 +20,8 @@
   <test_depend>ament_copyright</test_depend>
   <test_depend>python3-pytest</test_depend>
   <test_depend>metastable_msgs</test_depend>
+  <test_depend>rosgraph_msgs</test_depend>
+  <test_depend>std_msgs</test_depend>
 
   <export>
     <build_type>ament_python</build_type>

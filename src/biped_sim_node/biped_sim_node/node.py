@@ -143,7 +143,6 @@ class BipedSimNode(LoopNode):
         # generated at set-up (scripts/build_interfaces.sh)
         from metastable_msgs.msg import PolicyChoice, StepSlope, StepState
 
-        self._state_cls = StepState
         self.pub_state = self.create_publisher(StepState, names.STATE, qos)
         self.pub_clock = self.create_publisher(Clock, names.CLOCK, qos)
         self.pub_fall = self.create_publisher(DiagnosticArray, names.FALL, qos)
@@ -188,11 +187,11 @@ class BipedSimNode(LoopNode):
             self.sub_slope = self.create_subscription(
                 StepSlope, names.SLOPE, self.on_slope, qos
             )
+        # raw: the choice's CDR bytes, read by cdr (no rclpy message built for every step)
         self.sub_choice = self.create_subscription(
-            PolicyChoice, names.CHOICE, self.on_choice, qos
+            PolicyChoice, names.CHOICE, self.on_choice, qos, raw=True
         )
         self._pending_key = None
-        self._pending_header = None
         self._pending_id = ''
         self._slope = None
         self._choice = None
@@ -406,19 +405,25 @@ class BipedSimNode(LoopNode):
         return h
 
     def _publish_state(self, p: online.PreImpact):
-        h = self._header(p)
+        """Publish a pre-impact state and its /clock (as CDR bytes: cdr.encode_step_state)."""
         self._pending_key = p.sim_time_ns
-        self._pending_header = h
         self._slope = None
         self._choice = None
         self._since = time.monotonic()
         self._warned = False
         self._pending_id = online.format_step_id(p.global_step, p.walk, p.walk_step)
-        m = self._state_cls(global_step=p.global_step, walk=p.walk, walk_step=p.walk_step,
-                            position=p.state[:5], velocity=p.state[5:])
-        m.header = h
-        self.pub_state.publish(m)
-        self.pub_clock.publish(Clock(clock=h.stamp))
+        self.pub_state.publish(
+            cdr.encode_step_state(
+                stamp_ns=p.sim_time_ns,
+                frame_id=names.ROBOT_FRAME,
+                global_step=p.global_step,
+                walk=p.walk,
+                walk_step=p.walk_step,
+                position=p.state[:5],
+                velocity=p.state[5:],
+            )
+        )
+        self.pub_clock.publish(cdr.encode_clock(p.sim_time_ns))
         if self._wall0 is None:
             self._wall0 = time.monotonic()
             if self.rtf > 0:
@@ -426,14 +431,14 @@ class BipedSimNode(LoopNode):
         if self.slopes_ahead:
             s = self._ahead.pop(p.global_step, None)
             if s is None or p.global_step >= self._next_progress:
-                self._publish_progress(p, h)
+                self._publish_progress(p)
             if s is not None:
                 self._got_slope(s)
 
-    def _publish_progress(self, p: online.PreImpact, header) -> None:
+    def _publish_progress(self, p: online.PreImpact) -> None:
         """Announce the step of state ``p`` on biped/progress (the terrain tops up from it)."""
         m = self._progress_cls(global_step=p.global_step, walk=p.walk, walk_step=p.walk_step)
-        m.header = header
+        m.header = self._header(p)
         self.pub_progress.publish(m)
         self._next_progress = p.global_step + self.progress_every
 
@@ -532,8 +537,8 @@ class BipedSimNode(LoopNode):
             )
 
     # -- inputs ------------------------------------------------------------------------------
-    def _for_pending(self, msg, what: str) -> bool:
-        key = _key(msg.header)
+    def _for_pending(self, header, what: str) -> bool:
+        key = _key(header)
         if key == self._pending_key:
             return True
         if self._pending_key is None or key > self._pending_key:
@@ -545,13 +550,13 @@ class BipedSimNode(LoopNode):
             self._error(
                 f'{what} with stamp {key} ns does not belong to the step awaiting '
                 f'inputs ({pending}); ignored',
-                msg.header,
+                header,
             )
         return False  # older stamps: a late duplicate, silently ignored
 
     def on_slope(self, msg) -> None:
         """Take the stamped true slope [rad] of the pending step (terrain round trip)."""
-        if not self._for_pending(msg, 'slope'):
+        if not self._for_pending(msg.header, 'slope'):
             return
         try:
             s = online.validate_slope_rad(msg.slope, 'true slope')
@@ -568,21 +573,25 @@ class BipedSimNode(LoopNode):
                 self.session.prefetch(guess, self._slope)
         self._try_step()
 
-    def on_choice(self, msg) -> None:
-        """Take the policy's controller for the pending step."""
-        if not self._for_pending(msg, 'choice'):
+    def on_choice(self, data: bytes) -> None:
+        """Take the policy's controller for the pending step (the PolicyChoice's CDR bytes)."""
+        try:
+            msg = cdr.decode_policy_choice(data)
+        except ValueError as exc:
+            self._error(f'unreadable choice ({len(data)} bytes): {exc}; ignored')
+            return
+        if not self._for_pending(msg['header'], 'choice'):
             return
         try:
-            self._choice = online.validate_controller(msg.controller)
+            self._choice = online.validate_controller(msg['controller'])
         except ValueError as exc:
-            self._error(f'rejected choice for {self._pending_id}: {exc}', msg.header)
+            self._error(f'rejected choice for {self._pending_id}: {exc}', msg['header'])
             return
         self._try_step()
 
     def _try_step(self) -> None:
         if self._slope is None or self._choice is None:
             return
-        header = self._pending_header
         self._pending_key = None
         out = self.session.apply(self._choice, self._slope)
         has_motion = self.pub_motion is not None and out.trajectory is not None
@@ -597,9 +606,9 @@ class BipedSimNode(LoopNode):
                         )
                     )
             due = out.next.sim_time_ns if out.next is not None else self.session.sim_time_ns
-            self._paced.append((self._wall_of(due), lambda: self._emit(out, header)))
+            self._paced.append((self._wall_of(due), lambda: self._emit(out)))
             return
-        self._emit(out, header)
+        self._emit(out)
         if has_motion:
             mo = self._publish_motion(out)  # after the next state: off the critical path
             if self.live_viewer:
@@ -645,8 +654,10 @@ class BipedSimNode(LoopNode):
         if clock:
             self.pub_clock.publish(Clock(clock=js.header.stamp))
 
-    def _emit(self, out: online.StepOutcome, header) -> None:
+    def _emit(self, out: online.StepOutcome) -> None:
         """Publish what follows a step: its fall, the walk's statistics, the next state."""
+        reported = out.failed or out.walk_ended is not None or out.next is None
+        header = self._header(out.start) if reported else None  # the step's, for the reports
         if out.failed:
             arr = DiagnosticArray()
             arr.header = header

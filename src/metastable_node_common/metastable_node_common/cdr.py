@@ -13,7 +13,9 @@
 # limitations under the License.
 
 """
-``metastable_msgs/StepMotion`` as CDR bytes, written and read without rclpy's message objects.
+The step loop's messages as CDR bytes, written and read without rclpy's message objects.
+
+``metastable_msgs/StepMotion``, ``StepState`` and ``PolicyChoice``, and ``rosgraph_msgs/Clock``.
 
 The simulator publishes one StepMotion a step (~10 kB: five float64 arrays of the sampled swing
 phase) and the recorder reads every one. Through rclpy, building the Python message and
@@ -24,11 +26,18 @@ CDR (XCDR1, what rmw_fastrtps writes for ROS 2): a 4-byte encapsulation header, 
 ``StepMotion.msg`` in order, each aligned to its size relative to the end of the header; strings
 are a uint32 length (with the terminating NUL) and the bytes; sequences a uint32 count and the
 elements. ``test_cdr.py`` checks the bytes against rclpy's ``serialize_message``.
+
+The per-step messages of the loop go the same way: the simulator publishes each pre-impact state
+(StepState) and its /clock as bytes and reads the policy's choice raw, the policy reads the state
+raw and publishes its choice as bytes. Building and converting the rclpy messages cost each of
+them ~20-30 us a message in a loop here (the message's field checks in Python, the conversion to
+C), on the critical path of every step.
 """
 
 from __future__ import annotations
 
 import struct
+from typing import NamedTuple
 
 import numpy as np
 
@@ -42,6 +51,25 @@ _GLOBAL = struct.Struct('<Q')  # global_step
 _IDS = struct.Struct('<II')  # walk, walk_step
 _FLAGS = struct.Struct('<BB')  # controller, fell
 _POINT = struct.Struct('<ddd')  # stance_foot
+_STATE_DIM = 5  # StepState's float64[5] position and velocity
+_VEC5 = struct.Struct('<5d')
+_CHOICE_IDX = struct.Struct('<I')  # PolicyChoice.mesh_index (after controller, aligned to 4)
+_I16 = struct.Struct('<h')
+_U8 = struct.Struct('<B')
+
+
+class Stamp(NamedTuple):
+    """A header stamp read from bytes (``builtin_interfaces/Time``'s fields)."""
+
+    sec: int
+    nanosec: int
+
+
+class Header(NamedTuple):
+    """A ``std_msgs/Header`` read from bytes: what ``stamp_key`` and the nodes' errors read."""
+
+    stamp: Stamp
+    frame_id: str
 
 
 class _Writer:
@@ -76,6 +104,99 @@ class _Writer:
 
     def bytes(self) -> bytes:
         return b''.join(self.parts)
+
+    def header(self, stamp_ns: int, frame_id: str) -> None:
+        """Write a std_msgs/Header (stamp [ns] at least 0, frame)."""
+        self.raw(_HEAD.pack(*_split_stamp(stamp_ns)), 4)
+        self.string(frame_id)
+
+
+def _split_stamp(stamp_ns: int) -> tuple:
+    sec, nanosec = divmod(int(stamp_ns), 1_000_000_000)
+    if not 0 <= sec < 2**31:
+        raise ValueError(f'stamp {stamp_ns} ns is outside builtin_interfaces/Time (0 to 2^31 s)')
+    return sec, nanosec
+
+
+def _vec5(values, field: str) -> bytes:
+    v = np.ascontiguousarray(values, dtype='<f8').reshape(-1)
+    if v.size != _STATE_DIM:
+        raise ValueError(f'{field} must have {_STATE_DIM} values, got {v.size}')
+    return v.tobytes()
+
+
+def encode_clock(stamp_ns: int) -> bytes:
+    """Return the CDR bytes of a ``rosgraph_msgs/Clock`` at ``stamp_ns`` [ns]."""
+    return ENCAPSULATION + _HEAD.pack(*_split_stamp(stamp_ns))
+
+
+def encode_step_state(*, stamp_ns: int, frame_id: str, global_step: int, walk: int, walk_step: int,
+                      position, velocity) -> bytes:
+    """
+    Return the CDR bytes of a ``metastable_msgs/StepState`` (what ``serialize_message`` gives).
+
+    Parameters
+    ----------
+    stamp_ns : int
+        Header stamp [ns]: the sim time of the pre-impact state, at least 0.
+    frame_id : str
+        Header frame.
+    global_step, walk, walk_step : int
+        The state's step identity.
+    position, velocity : array_like, shape (5,)
+        q1..q5 [rad] and dq1..dq5 [rad/s].
+
+    """
+    w = _Writer()
+    w.header(stamp_ns, frame_id)
+    w.raw(_GLOBAL.pack(int(global_step)), 8)
+    w.raw(_IDS.pack(int(walk), int(walk_step)), 4)
+    w.raw(_vec5(position, 'position'), 8)
+    w.raw(_vec5(velocity, 'velocity'), 8)
+    return w.bytes()
+
+
+def encode_policy_choice(*, stamp_ns: int, frame_id: str, global_step: int, controller: int,
+                         mesh_index: int, slope_index: int, mesh_distance: float, far: bool,
+                         decision_latency: float, next_slope_index: int) -> bytes:
+    """
+    Return the CDR bytes of a ``metastable_msgs/PolicyChoice`` (fields as in PolicyChoice.msg).
+
+    Parameters
+    ----------
+    stamp_ns : int
+        Header stamp [ns]: the stamp of the state decided on.
+    frame_id : str
+        Header frame (the state's).
+    global_step : int
+        Step index of that state.
+    controller : int
+        The choice, 1 or 2.
+    mesh_index : int
+        Nearest mesh state.
+    slope_index : int
+        The lookahead's member of S.
+    mesh_distance : float
+        Squared weighted distance to the nearest mesh state.
+    far : bool
+        Whether that distance is beyond the table's far threshold.
+    decision_latency : float
+        State (and lookahead) received to choice ready [s].
+    next_slope_index : int
+        The next lookahead's member of S, -1 for a one-step table.
+
+    """
+    w = _Writer()
+    w.header(stamp_ns, frame_id)
+    w.raw(_GLOBAL.pack(int(global_step)), 8)
+    w.raw(bytes((int(controller),)), 1)
+    w.raw(_CHOICE_IDX.pack(int(mesh_index)), 4)
+    w.raw(bytes((int(slope_index),)), 1)
+    w.raw(_F64.pack(float(mesh_distance)), 8)
+    w.raw(b'\x01' if far else b'\x00', 1)
+    w.raw(_F64.pack(float(decision_latency)), 8)
+    w.raw(_I16.pack(int(next_slope_index)), 2)
+    return w.bytes()
 
 
 def encode_step_motion(
@@ -129,10 +250,8 @@ def encode_step_motion(
         Planar pose of the base (x [m], z [m], angle [rad]) and its rate, row-major.
 
     """
-    sec, nanosec = divmod(int(stamp_ns), 1_000_000_000)
     w = _Writer()
-    w.raw(_HEAD.pack(sec, nanosec), 4)
-    w.string(frame_id)
+    w.header(stamp_ns, frame_id)
     w.raw(_GLOBAL.pack(int(global_step)), 8)
     w.raw(_IDS.pack(int(walk), int(walk_step)), 4)
     w.string(stance_leg)
@@ -185,6 +304,65 @@ class _Reader:
         return np.frombuffer(self.data, dtype=dtype, count=n, offset=start)
 
 
+def _read_header(r: '_Reader') -> Header:
+    sec, nanosec = r.unpack(_HEAD, 4, 'header.stamp')
+    return Header(Stamp(sec, nanosec), r.string('header.frame_id'))
+
+
+def decode_step_state(data) -> dict:
+    """
+    Read a ``metastable_msgs/StepState`` from its CDR bytes.
+
+    Returns
+    -------
+    dict
+        ``header`` (:class:`Header`), ``global_step``, ``walk``, ``walk_step``, and ``position``
+        and ``velocity`` as tuples of 5 floats (not yet checked for finiteness).
+
+    Raises
+    ------
+    ValueError
+        If the bytes are not little-endian CDR, or end inside a field (named).
+
+    """
+    r = _Reader(data, 'StepState')
+    out = {'header': _read_header(r)}
+    (out['global_step'],) = r.unpack(_GLOBAL, 8, 'global_step')
+    out['walk'], out['walk_step'] = r.unpack(_IDS, 4, 'walk, walk_step')
+    out['position'] = r.unpack(_VEC5, 8, 'position')
+    out['velocity'] = r.unpack(_VEC5, 8, 'velocity')
+    return out
+
+
+def decode_policy_choice(data) -> dict:
+    """
+    Read a ``metastable_msgs/PolicyChoice`` from its CDR bytes.
+
+    Returns
+    -------
+    dict
+        ``header`` (:class:`Header`) and the message's other fields by name (``far`` a bool).
+
+    Raises
+    ------
+    ValueError
+        If the bytes are not little-endian CDR, or end inside a field (named).
+
+    """
+    r = _Reader(data, 'PolicyChoice')
+    out = {'header': _read_header(r)}
+    (out['global_step'],) = r.unpack(_GLOBAL, 8, 'global_step')
+    (out['controller'],) = r.unpack(_U8, 1, 'controller')
+    (out['mesh_index'],) = r.unpack(_CHOICE_IDX, 4, 'mesh_index')
+    (out['slope_index'],) = r.unpack(_U8, 1, 'slope_index')
+    (out['mesh_distance'],) = r.unpack(_F64, 8, 'mesh_distance')
+    (far,) = r.unpack(_U8, 1, 'far')
+    out['far'] = bool(far)
+    (out['decision_latency'],) = r.unpack(_F64, 8, 'decision_latency')
+    (out['next_slope_index'],) = r.unpack(_I16, 2, 'next_slope_index')
+    return out
+
+
 #: The sampled float64 arrays of a StepMotion, in message order.
 MOTION_ARRAYS = ('position', 'velocity', 'effort', 'base_pose', 'base_rate')
 
@@ -206,8 +384,8 @@ def decode_step_motion(data) -> dict:
 
     """
     r = _Reader(data, 'StepMotion')
-    sec, nanosec = r.unpack(_HEAD, 4, 'header.stamp')
-    out = {'stamp_ns': sec * 1_000_000_000 + nanosec, 'frame_id': r.string('header.frame_id')}
+    h = _read_header(r)
+    out = {'stamp_ns': h.stamp.sec * 1_000_000_000 + h.stamp.nanosec, 'frame_id': h.frame_id}
     (out['global_step'],) = r.unpack(_GLOBAL, 8, 'global_step')
     out['walk'], out['walk_step'] = r.unpack(_IDS, 4, 'walk, walk_step')
     out['stance_leg'] = r.string('stance_leg')

@@ -120,3 +120,94 @@ def test_cut_or_foreign_bytes_are_a_value_error_naming_the_field():
         cdr.decode_step_motion(b'\x00\x00\x00\x00' + data[4:])
     with pytest.raises(ValueError, match='truncated in base_rate'):
         cdr.decode_step_motion(data[:-4])
+
+
+# -- the per-step messages: StepState, PolicyChoice, Clock -------------------------------------
+
+def _padding_only_differs(data: bytes, ref: bytes) -> None:
+    """Equal length; where bytes differ, ours are zeros (rclpy's padding: whatever was there)."""
+    assert len(data) == len(ref)
+    diff = [i for i, (a, b) in enumerate(zip(data, ref)) if a != b]
+    assert all(data[i] == 0 for i in diff) and len(diff) <= 7 * 4
+
+
+def _header(stamp_ns: int, frame_id: str):
+    from std_msgs.msg import Header
+
+    h = Header(frame_id=frame_id)
+    h.stamp.sec, h.stamp.nanosec = divmod(stamp_ns, 1_000_000_000)
+    return h
+
+
+@pytest.mark.parametrize('frame', ['', 'b', 'base_link', 'a_frame_name'])
+def test_step_state_bytes_are_rclpys_both_ways(frame):
+    from metastable_msgs.msg import StepState
+    from rclpy.serialization import deserialize_message, serialize_message
+
+    rng = np.random.default_rng(len(frame))
+    x = rng.normal(size=10)
+    stamp = 1_234 * 1_000_000_000 + 567_890_123
+    data = cdr.encode_step_state(stamp_ns=stamp, frame_id=frame, global_step=2**40 + 3, walk=7,
+                                 walk_step=11, position=x[:5], velocity=x[5:])
+    m = StepState(header=_header(stamp, frame), global_step=2**40 + 3, walk=7, walk_step=11,
+                  position=x[:5], velocity=x[5:])
+    ref = serialize_message(m)
+    _padding_only_differs(data, ref)
+    assert deserialize_message(data, StepState) == m
+    for raw in (data, ref):
+        d = cdr.decode_step_state(raw)
+        assert d['header'] == cdr.Header(cdr.Stamp(1_234, 567_890_123), frame)
+        assert (d['global_step'], d['walk'], d['walk_step']) == (2**40 + 3, 7, 11)
+        assert d['position'] == tuple(x[:5]) and d['velocity'] == tuple(x[5:])
+
+
+@pytest.mark.parametrize(
+    'frame,far,nxt', [('base_link', False, -1), ('', True, 40), ('abc', True, 0)]
+)
+def test_policy_choice_bytes_are_rclpys_both_ways(frame, far, nxt):
+    from metastable_msgs.msg import PolicyChoice
+    from rclpy.serialization import deserialize_message, serialize_message
+
+    f = dict(global_step=2**33 + 5, controller=2, mesh_index=40_819, slope_index=80,
+             mesh_distance=0.012345, far=far, decision_latency=1.9e-4, next_slope_index=nxt)
+    stamp = 99 * 1_000_000_000 + 1
+    data = cdr.encode_policy_choice(stamp_ns=stamp, frame_id=frame, **f)
+    m = PolicyChoice(header=_header(stamp, frame), **f)
+    ref = serialize_message(m)
+    _padding_only_differs(data, ref)
+    assert deserialize_message(data, PolicyChoice) == m
+    for raw in (data, ref):
+        d = cdr.decode_policy_choice(raw)
+        assert d.pop('header') == cdr.Header(cdr.Stamp(99, 1), frame) and d == f
+
+
+def test_clock_bytes_are_rclpys():
+    from rclpy.serialization import deserialize_message, serialize_message
+    from rosgraph_msgs.msg import Clock
+
+    m = Clock()
+    m.clock.sec, m.clock.nanosec = 12, 345
+    assert cdr.encode_clock(12_000_000_345) == serialize_message(m)
+    assert deserialize_message(cdr.encode_clock(12_000_000_345), Clock) == m
+
+
+def test_step_messages_refuse_bad_fields_and_cut_bytes():
+    with pytest.raises(ValueError, match='position must have 5 values'):
+        cdr.encode_step_state(stamp_ns=0, frame_id='', global_step=0, walk=0, walk_step=0,
+                              position=np.zeros(4), velocity=np.zeros(5))
+    with pytest.raises(ValueError, match='outside builtin_interfaces/Time'):
+        cdr.encode_clock(-1)
+    data = cdr.encode_step_state(stamp_ns=5, frame_id='base_link', global_step=1, walk=0,
+                                 walk_step=1, position=np.ones(5), velocity=np.ones(5))
+    for cut in range(len(data)):
+        with pytest.raises(ValueError, match='StepState'):
+            cdr.decode_step_state(data[:cut])
+    with pytest.raises(ValueError, match='truncated in velocity'):
+        cdr.decode_step_state(data[:-8])
+    choice = cdr.encode_policy_choice(stamp_ns=5, frame_id='base_link', global_step=1,
+                                      controller=1, mesh_index=0, slope_index=0,
+                                      mesh_distance=0.0, far=False, decision_latency=0.0,
+                                      next_slope_index=-1)
+    for cut in range(len(choice)):
+        with pytest.raises(ValueError, match='PolicyChoice'):
+            cdr.decode_policy_choice(choice[:cut])

@@ -50,10 +50,10 @@ import time
 
 from metastable import online
 from metastable.online import names
+from metastable_node_common import cdr
 from metastable_node_common.loop import step_qos
 from metastable_node_common.node import LoopNode, stamp_key as _key
 from metastable_node_common.runtime import run_node
-import numpy as np
 from rcl_interfaces.msg import SetParametersResult
 
 PROG = 'switching_policy_node'
@@ -112,7 +112,6 @@ class SwitchingPolicyNode(LoopNode):
         qos = step_qos(int(self.get_parameter('qos_depth').value))
         # generated at set-up (scripts/build_interfaces.sh)
         from metastable_msgs.msg import PolicyChoice, SlopesAhead, StepSlope, StepState
-        self._choice_cls = PolicyChoice
         self.pub_choice = self.create_publisher(PolicyChoice, names.CHOICE, qos)
         self._states: OrderedDict[int, tuple] = OrderedDict()
         # stamp -> (lookahead [rad], next step's lookahead [rad] or None)
@@ -123,7 +122,10 @@ class SwitchingPolicyNode(LoopNode):
         self.agent = None
         self._load(self.get_parameter('policy_path').value, at_start=True)
         self.add_on_set_parameters_callback(self._on_set_parameters)
-        self.sub_state = self.create_subscription(StepState, names.STATE, self.on_state, qos)
+        # raw: the state's CDR bytes in, the choice's out (cdr; no rclpy message per step)
+        self.sub_state = self.create_subscription(
+            StepState, names.STATE, self.on_state, qos, raw=True
+        )
         if self.slopes_ahead:
             self.sub_lookahead = self.create_subscription(
                 SlopesAhead, names.SLOPES_AHEAD, self.on_slopes_ahead, qos
@@ -168,17 +170,23 @@ class SwitchingPolicyNode(LoopNode):
         while len(d) > MAX_PENDING:
             d.popitem(last=False)
 
-    def on_state(self, msg) -> None:
-        """Take a pre-impact state (q1..q5 [rad], dq1..dq5 [rad/s]); decide once joined."""
+    def on_state(self, data: bytes) -> None:
+        """Take a pre-impact state (StepState's CDR bytes: q1..q5 [rad], dq1..dq5 [rad/s])."""
         t_in = time.perf_counter()
-        key = _key(msg.header)
         try:
-            x = online.validate_state(np.concatenate((msg.position, msg.velocity)))
+            msg = cdr.decode_step_state(data)
         except ValueError as exc:
-            self._error(f'rejected pre-impact state at stamp {key} ns: {exc}', msg.header)
+            self._error(f'unreadable pre-impact state ({len(data)} bytes): {exc}; ignored')
             return
-        g = int(msg.global_step)
-        self._remember(self._states, key, (x, msg.header, g))
+        header = msg['header']
+        key = _key(header)
+        try:
+            x = online.validate_state(msg['position'] + msg['velocity'])
+        except ValueError as exc:
+            self._error(f'rejected pre-impact state at stamp {key} ns: {exc}', header)
+            return
+        g = int(msg['global_step'])
+        self._remember(self._states, key, (x, header, g))
         if self.slopes_ahead:
             # kept, not popped: a second state claiming the same step (a restarted simulator, a
             # stranger) must not take the lookahead of the real one
@@ -264,13 +272,20 @@ class SwitchingPolicyNode(LoopNode):
         except ValueError as exc:
             self._error(f'no choice at stamp {_key(header)} ns: {exc}', header)
             return
-        ch = self._choice_cls(global_step=g, controller=dec.controller,
-                              mesh_index=dec.mesh_index, slope_index=dec.slope_index,
-                              mesh_distance=dec.distance, far=dec.far,
-                              next_slope_index=dec.next_slope_index)
-        ch.header = header
-        ch.decision_latency = time.perf_counter() - t_in
-        self.pub_choice.publish(ch)
+        self.pub_choice.publish(
+            cdr.encode_policy_choice(
+                stamp_ns=_key(header),
+                frame_id=header.frame_id,
+                global_step=g,
+                controller=dec.controller,
+                mesh_index=dec.mesh_index,
+                slope_index=dec.slope_index,
+                mesh_distance=dec.distance,
+                far=dec.far,
+                decision_latency=time.perf_counter() - t_in,
+                next_slope_index=dec.next_slope_index,
+            )
+        )
         self.decisions += 1
         if dec.far:
             self.far_count += 1
