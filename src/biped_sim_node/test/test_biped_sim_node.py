@@ -236,11 +236,15 @@ def test_sim_node_tells_its_progress_for_the_slopes_ahead(ros_graph):
     for m in progress:
         assert m.header == by_step[m.global_step].header
         assert (m.walk, m.walk_step) == (0, m.global_step)
+    pub_choice.publish(b'\x00\x01\x00\x00\x07')  # bytes that are no PolicyChoice: named, ignored
+    g.spin_for(0.3)
     announce(25, 30)
     g.spin_until(lambda: len(states) >= 40, 60, 'the rest of the walk')
     g.spin_for(0.3)
     assert [m.global_step for m in progress] == [0, 10, 20, 25, 35]
     assert g.stop(sim, signal.SIGINT) == 0
+    out = g.output(sim)  # (the transport pads the 5 bytes to a multiple of 4)
+    assert 'unreadable choice (8 bytes): PolicyChoice: truncated in header.stamp' in out
 
 
 def test_sim_node_bad_parameters_exit_cleanly(ros_graph):

@@ -126,11 +126,14 @@ def test_policy_node_chooses_like_the_agent_and_survives_bad_input(ros_graph, ta
     probe.send(102, 5002, x[:5], x[5:], slope_rad=math.radians(15.0))  # slope outside S
     probe.send(103, 5003, x[:5], x[5:], slope_rad=float('nan'))  # NaN slope
     probe.send(104, 5004, x[:5], np.r_[np.inf, x[6:]], slope_rad=0.0)  # infinite velocity
-    g.spin_until(lambda: len(probe.diag) >= 4, 20, 'four error diagnostics')
+    probe.pub_state.publish(b'\x00\x01\x00\x00' + bytes(20))  # no StepState: an empty frame_id
+    g.spin_until(lambda: len(probe.diag) >= 5, 20, 'five error diagnostics')
     g.spin_for(0.5)
     assert len(probe.choices) == n_before, 'a choice was published for bad input'
     out = g.output(proc)
-    for needle in ('non-finite values', 'outside the slope set', 'must be finite'):
+    for needle in ('non-finite values', 'outside the slope set', 'must be finite',
+                   'unreadable pre-impact state (24 bytes): StepState: header.frame_id is not a '
+                   'terminated string; ignored'):
         assert needle in out, needle
     assert all(d.status[0].level == DiagnosticStatus.ERROR for d in probe.diag)
     probe.send(105, 5005, x[:5], x[5:], slope_rad=0.0)
