@@ -172,3 +172,7 @@ def test_step_motion_equals_the_joint_map_and_the_base_pose(walk):
     odo = robot.Odometry(DEFAULT_CONFIG)
     x = walk[1][0]
     assert np.abs(odo.impact(x) - robot.swing_foot_offset(x[:5], DEFAULT_CONFIG)).max() < 1e-15
+    for _ in range(100):  # a walk of any length keeps the last 40 footholds only
+        odo.impact(x)
+    assert len(odo.footholds) == 40 and np.array_equal(odo.footholds[-1], odo.foot)
+    assert np.abs(odo.footholds[-1] - odo.footholds[-2] - robot.swing_foot_offset(x[:5], DEFAULT_CONFIG)).max() < 1e-12

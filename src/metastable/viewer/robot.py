@@ -432,12 +432,17 @@ class Odometry:
     A walk starts with the pre-impact stance foot at ``origin``; each impact puts the new stance
     foot where the swing foot of the pre-impact state was. A new walk (after a fall) starts at the
     last stance foot, so the walks follow each other along +x instead of overlapping.
+    ``footholds`` keeps the last ``keep`` of them (x, z) [m], oldest first: the simulator takes
+    one a step for as long as it runs, so the memory stays bounded (the markers' ground strip,
+    :func:`terrain_lines`, shows 40).
     """
 
-    def __init__(self, config=None, origin=(0.0, 0.0)):
+    def __init__(self, config=None, origin=(0.0, 0.0), keep: int = 40):
+        import collections
+
         self.config = config
         self.foot = np.asarray(origin, dtype=float).reshape(2).copy()
-        self.footholds = [self.foot.copy()]
+        self.footholds = collections.deque([self.foot.copy()], maxlen=int(keep))
 
     def impact(self, pre_impact_state) -> np.ndarray:
         """The impact of a pre-impact state: returns the new stance foot (x, z) [m]."""
