@@ -460,43 +460,41 @@ class BipedSimNode(LoopNode):
             self._got_slope(self._ahead.pop(pending.global_step))
 
     def _publish_motion(self, out: online.StepOutcome):
-        """Publish the swing phase of the step just taken, sampled (robot.step_motion)."""
+        """
+        Publish the swing phase of the step just taken, sampled (robot.step_motion).
+
+        The samples are written straight into the message's CDR bytes
+        (``cdr.step_motion_buffer``, ``robot.swing_samples_into``): no rclpy message is built and
+        no array copied (~30 us a step against ~55 us for sampling, then encoding).
+        """
         foot = self.odometry.impact(out.start.state)
-        mo = robot.step_motion(
-            out.trajectory,
-            out.start.sim_time_ns,
-            out.duration_s,
-            out.start.walk_step,
-            foot,
-            self.motion_rate,
-            self.config,
-        )
         if out.failed:
             self.odometry.new_walk()
-        # the CDR bytes from the arrays (what serialize_message of a StepMotion gives, without
-        # building the Python message: 27 us against 71 us, in a loop here)
-        self.pub_motion.publish(
-            cdr.encode_step_motion(
-                stamp_ns=out.start.sim_time_ns,
-                frame_id=names.ODOM_FRAME,
-                global_step=out.start.global_step,
-                walk=out.start.walk,
-                walk_step=out.start.walk_step,
-                stance_leg=robot.stance_leg(out.start.walk_step),
-                slope_rad=out.slope_rad,
-                controller=out.controller,
-                fell=out.failed,
-                stance_foot_xz=foot,
-                joint_names=robot.JOINTS,
-                sample_offset_ns=mo.stamp_ns - out.start.sim_time_ns,
-                position=mo.position,
-                velocity=mo.velocity,
-                effort=mo.effort,
-                base_pose=mo.base,
-                base_rate=mo.base_rate,
-            )
+        p = out.start
+        idx = robot.sample_indices(out.trajectory['t'], out.duration_s, self.motion_rate)
+        buf, v = cdr.step_motion_buffer(
+            stamp_ns=p.sim_time_ns,
+            frame_id=names.ODOM_FRAME,
+            global_step=p.global_step,
+            walk=p.walk,
+            walk_step=p.walk_step,
+            stance_leg=robot.stance_leg(p.walk_step),
+            slope_rad=out.slope_rad,
+            controller=out.controller,
+            fell=out.failed,
+            stance_foot_xz=foot,
+            joint_names=robot.JOINTS,
+            n_samples=idx.size,
         )
-        return mo
+        robot.swing_samples_into(
+            out.trajectory, idx, p.walk_step, foot, self.config, v['sample_offset_ns'],
+            v['position'], v['velocity'], v['effort'], v['base_pose'], v['base_rate'],
+        )
+        self.pub_motion.publish(bytes(buf))
+        return robot.StepMotion(
+            p.sim_time_ns + v['sample_offset_ns'], v['position'], v['velocity'], v['effort'],
+            v['base_pose'], v['base_rate'], foot, p.walk_step,
+        )
 
     def _publish_walk_stats(self, stats: online.WalkStats, header, done: bool):
         s = self.session

@@ -322,7 +322,9 @@ def load_kernels() -> float:
     t = np.array([0.0, 0.005, 0.01])
     idx = k.sample_rows(t, 0.01, 100.0)
     z = np.zeros((3, 5))
-    k.swing_samples(z, z, np.zeros((3, 4)), idx, True, 0.4, 0.4, 0.0, 0.0)
+    m = idx.size
+    k.swing_samples(t, z, z, np.zeros((3, 4)), idx, True, 0.4, 0.4, 0.0, 0.0, np.empty(m, np.int64),
+                    np.empty((m, 4)), np.empty((m, 4)), np.empty((m, 4)), np.empty((m, 3)), np.empty((m, 3)))
     return time.perf_counter() - t0
 
 
@@ -368,14 +370,42 @@ def step_motion(trajectory: dict, step_stamp_ns: int, duration_s: float, walk_st
     """
     t = np.asarray(trajectory["t"], dtype=float)
     idx = sample_indices(t, duration_s, rate_hz)
+    m = idx.size
+    offsets = np.empty(m, dtype=np.int64)
+    pos, vel, eff = np.empty((m, 4)), np.empty((m, 4)), np.empty((m, 4))
+    base, rate = np.empty((m, 3)), np.empty((m, 3))
+    swing_samples_into(trajectory, idx, walk_step, stance_foot, config, offsets, pos, vel, eff, base, rate)
+    foot = np.asarray(stance_foot, dtype=float).reshape(2)
+    return StepMotion(int(step_stamp_ns) + offsets, pos, vel, eff, base, rate, foot, int(walk_step))
+
+
+def swing_samples_into(trajectory: dict, idx, walk_step: int, stance_foot, config,
+                       sample_offset_ns, position, velocity, effort, base_pose, base_rate) -> None:
+    """Write the rows ``idx`` of a swing phase (:func:`sample_indices`) into the given arrays.
+
+    What :func:`step_motion` returns, written in place: the simulator node passes views into the
+    bytes of the message it publishes. ``sample_offset_ns`` (M,) int64 gets each row's time from
+    the impact [ns, rounded]; ``position``, ``velocity``, ``effort`` (M, 4) float64 the joints in
+    the order of :data:`JOINTS`; ``base_pose`` and ``base_rate`` (M, 3) float64 the planar base
+    pose in odom and its rate. Every array must be C-contiguous and hold exactly M rows.
+    """
+    idx = np.ascontiguousarray(idx, dtype=np.int64)
+    m = idx.size
+    for name, a, cols in (("sample_offset_ns", sample_offset_ns, None), ("position", position, 4),
+                          ("velocity", velocity, 4), ("effort", effort, 4), ("base_pose", base_pose, 3),
+                          ("base_rate", base_rate, 3)):
+        shape = (m,) if cols is None else (m, cols)
+        if a.shape != shape or not a.flags.c_contiguous or not a.flags.writeable:
+            raise ValueError(f"{name} must be a writable C-contiguous array of shape {shape}, "
+                             f"got {a.shape}")
     p = _params(config)
     foot = np.asarray(stance_foot, dtype=float).reshape(2)
-    pos, vel, eff, base, rate = _kernels().swing_samples(
+    _kernels().swing_samples(
+        np.ascontiguousarray(trajectory["t"], dtype=float),
         np.ascontiguousarray(trajectory["q"], dtype=float), np.ascontiguousarray(trajectory["dq"], dtype=float),
         np.ascontiguousarray(trajectory["u"], dtype=float), idx, stance_leg(walk_step) == "left",
-        float(p["L_tibia"]), float(p["L_femur"]), float(foot[0]), float(foot[1]))
-    stamps = int(step_stamp_ns) + np.rint(t[idx] * 1e9).astype(np.int64)
-    return StepMotion(stamps, pos, vel, eff, base, rate, foot, int(walk_step))
+        float(p["L_tibia"]), float(p["L_femur"]), float(foot[0]), float(foot[1]),
+        sample_offset_ns, position, velocity, effort, base_pose, base_rate)
 
 
 @functools.cache
@@ -390,20 +420,17 @@ def _kernels():
                                  swing_samples=nb.njit(cache=True)(_swing_samples))
 
 
-def _swing_samples(q, dq, u, idx, left_stance, l_tibia, l_femur, foot_x, foot_z):
+def _swing_samples(t, q, dq, u, idx, left_stance, l_tibia, l_femur, foot_x, foot_z, off, pos, vel, eff, base,
+                   rate):
     """Rows ``idx`` of a swing phase as :func:`joint_arrays`, :func:`base_pose` and the base's rate
-    give them, in one compiled pass (the simulator node samples every step: ~0.15 ms in numpy).
-    Returns position, velocity, effort (M, 4) in the order of :data:`JOINTS`, base (M, 3) and its
-    rate (M, 3)."""
+    give them, in one compiled pass (the simulator node samples every step: ~0.15 ms in numpy),
+    written into off (M,) [ns from the impact], position, velocity, effort (M, 4) in the order of
+    :data:`JOINTS`, base (M, 3) and its rate (M, 3)."""
     m = idx.size
-    pos = np.empty((m, 4))
-    vel = np.empty((m, 4))
-    eff = np.empty((m, 4))
-    base = np.empty((m, 3))
-    rate = np.empty((m, 3))
     order = np.array([0, 1, 2, 3]) if left_stance else np.array([1, 0, 3, 2])
     for r in range(m):
         i = idx[r]
+        off[r] = np.int64(np.rint(t[i] * 1e9))
         for j in range(4):
             k = order[j]
             pos[r, j] = q[i, k]
@@ -423,7 +450,6 @@ def _swing_samples(q, dq, u, idx, left_stance, l_tibia, l_femur, foot_x, foot_z)
         rate[r, 0] = -l_tibia * (-math.cos(th_t) * dth_t) - l_femur * (-math.cos(th_f) * dth_f)
         rate[r, 1] = -l_tibia * (-math.sin(th_t) * dth_t) - l_femur * (-math.sin(th_f) * dth_f)
         rate[r, 2] = dq[i, 4]
-    return pos, vel, eff, base, rate
 
 
 class Odometry:

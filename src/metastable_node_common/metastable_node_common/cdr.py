@@ -36,6 +36,7 @@ C), on the critical path of every step.
 
 from __future__ import annotations
 
+import functools
 import struct
 from typing import NamedTuple
 
@@ -94,13 +95,6 @@ class _Writer:
         data = text.encode('utf-8') + b'\x00'
         self.raw(_U32.pack(len(data)), 4)
         self.raw(data, 1)
-
-    def sequence(self, values: np.ndarray, dtype: str) -> None:
-        """Write a sequence of 8-byte numbers (``dtype`` '<f8' or '<i8')."""
-        v = np.ascontiguousarray(values, dtype=dtype).reshape(-1)
-        self.raw(_U32.pack(v.size), 4)
-        if v.size:  # an empty sequence is its count alone (no alignment), as Fast CDR writes it
-            self.raw(v.tobytes(), 8)
 
     def bytes(self) -> bytes:
         return b''.join(self.parts)
@@ -199,6 +193,105 @@ def encode_policy_choice(*, stamp_ns: int, frame_id: str, global_step: int, cont
     return w.bytes()
 
 
+#: The sampled arrays of a StepMotion in message order: (name, dtype, columns; None = one a joint).
+_MOTION_LAYOUT = (
+    ('sample_offset_ns', '<i8', 1),
+    ('position', '<f8', None),
+    ('velocity', '<f8', None),
+    ('effort', '<f8', None),
+    ('base_pose', '<f8', 3),
+    ('base_rate', '<f8', 3),
+)
+
+
+def step_motion_buffer(
+    *,
+    stamp_ns: int,
+    frame_id: str,
+    global_step: int,
+    walk: int,
+    walk_step: int,
+    stance_leg: str,
+    slope_rad: float,
+    controller: int,
+    fell: bool,
+    stance_foot_xz,
+    joint_names,
+    n_samples: int,
+) -> tuple:
+    """
+    Lay out a ``metastable_msgs/StepMotion`` of ``n_samples`` samples, all but the samples written.
+
+    The simulator samples each swing phase straight into the message this way: it fills the
+    views, then publishes ``bytes(buffer)``. Parameters as :func:`encode_step_motion`.
+
+    Returns
+    -------
+    (bytearray, dict)
+        The message's bytes, and writable numpy views into them by field: ``sample_offset_ns``
+        int64 (K,), ``position``, ``velocity``, ``effort`` float64 (K, J), ``base_pose`` and
+        ``base_rate`` float64 (K, 3), K = ``n_samples``, J = ``len(joint_names)``.
+
+    """
+    n = int(n_samples)
+    if n < 0:
+        raise ValueError(f'n_samples must be at least 0, got {n}')
+    w = _Writer()
+    w.header(stamp_ns, frame_id)
+    w.raw(_GLOBAL.pack(int(global_step)), 8)
+    w.raw(_IDS.pack(int(walk), int(walk_step)), 4)
+    w.string(stance_leg)
+    w.raw(_F64.pack(float(slope_rad)), 8)
+    w.raw(_FLAGS.pack(int(controller), bool(fell)), 1)
+    w.raw(_POINT.pack(float(stance_foot_xz[0]), 0.0, float(stance_foot_xz[1])), 8)
+    w.raw(_joint_names_block(tuple(joint_names)), 4)
+    head = w.bytes()
+    places, size = _motion_places(w.pos, n, len(joint_names))
+    buf = bytearray(size)
+    buf[:len(head)] = head
+    views = {}
+    for name, dtype, shape, count_at, start, count in places:
+        _U32.pack_into(buf, count_at, count)
+        views[name] = (
+            np.frombuffer(buf, dtype=dtype, count=count, offset=start).reshape(shape)
+            if count else np.zeros(shape, dtype=dtype)
+        )
+    return buf, views
+
+
+@functools.lru_cache(maxsize=16)
+def _joint_names_block(joint_names: tuple) -> bytes:
+    """Return the joint_names field (count, then the strings) written from a 4-aligned place."""
+    w = _Writer()
+    w.raw(_U32.pack(len(joint_names)), 4)
+    for name in joint_names:
+        w.string(name)
+    return w.bytes()[len(ENCAPSULATION):]
+
+
+@functools.lru_cache(maxsize=512)
+def _motion_places(pos: int, n: int, joints: int) -> tuple:
+    """
+    Place the sampled arrays after a head that ends ``pos`` bytes after the encapsulation.
+
+    Returns ((name, dtype, shape, count offset, data offset, count) in message order, the size of
+    the whole message), offsets from the start of the bytes.
+    """
+    places = []
+    for name, dtype, cols in _MOTION_LAYOUT:
+        shape = (n,) if cols == 1 else (n, joints if cols is None else cols)
+        count = n * (1 if cols == 1 else shape[1])
+        pos += -pos % 4
+        count_at = pos
+        pos += 4
+        if count:  # an empty sequence is its count alone (no alignment), as Fast CDR writes it
+            pos += -pos % 8
+        places.append((name, dtype, shape, len(ENCAPSULATION) + count_at,
+                       len(ENCAPSULATION) + pos, count))
+        pos += 8 * count
+    return tuple(places), len(ENCAPSULATION) + pos
+
+
 def encode_step_motion(
     *,
     stamp_ns: int,
@@ -249,22 +342,27 @@ def encode_step_motion(
     base_pose, base_rate : array_like, shape (K, 3)
         Planar pose of the base (x [m], z [m], angle [rad]) and its rate, row-major.
 
+    Raises
+    ------
+    ValueError
+        An array whose size is not that of K samples (K = the number of offsets).
+
     """
-    w = _Writer()
-    w.header(stamp_ns, frame_id)
-    w.raw(_GLOBAL.pack(int(global_step)), 8)
-    w.raw(_IDS.pack(int(walk), int(walk_step)), 4)
-    w.string(stance_leg)
-    w.raw(_F64.pack(float(slope_rad)), 8)
-    w.raw(_FLAGS.pack(int(controller), bool(fell)), 1)
-    w.raw(_POINT.pack(float(stance_foot_xz[0]), 0.0, float(stance_foot_xz[1])), 8)
-    w.raw(_U32.pack(len(joint_names)), 4)
-    for name in joint_names:
-        w.string(name)
-    w.sequence(sample_offset_ns, '<i8')
-    for values in (position, velocity, effort, base_pose, base_rate):
-        w.sequence(values, '<f8')
-    return w.bytes()
+    arrays = dict(sample_offset_ns=sample_offset_ns, position=position, velocity=velocity,
+                  effort=effort, base_pose=base_pose, base_rate=base_rate)
+    buf, views = step_motion_buffer(
+        stamp_ns=stamp_ns, frame_id=frame_id, global_step=global_step, walk=walk,
+        walk_step=walk_step, stance_leg=stance_leg, slope_rad=slope_rad, controller=controller,
+        fell=fell, stance_foot_xz=stance_foot_xz, joint_names=joint_names,
+        n_samples=np.size(sample_offset_ns),
+    )
+    for name, view in views.items():
+        a = np.asarray(arrays[name]).reshape(-1)
+        if a.size != view.size:
+            raise ValueError(f'{name} has {a.size} values; {view.size} for '
+                             f'{view.shape[0]} samples of shape {view.shape[1:]}')
+        view.reshape(-1)[:] = a
+    return bytes(buf)
 
 
 class _Reader:

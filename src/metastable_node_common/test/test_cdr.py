@@ -111,6 +111,22 @@ def test_odd_string_lengths_keep_the_alignment():
         _same_message(cdr.encode_step_motion(**f), f)
 
 
+def test_a_buffer_filled_in_place_is_the_encoded_message():
+    """step_motion_buffer's views, filled, give encode_step_motion's bytes (as the simulator)."""
+    rng = np.random.default_rng(4)
+    for k in (0, 1, 57):
+        f = _fields(rng, k)
+        arrays = {name: f.pop(name) for name in ('sample_offset_ns', *cdr.MOTION_ARRAYS)}
+        buf, views = cdr.step_motion_buffer(**f, n_samples=k)
+        assert {n: v.shape for n, v in views.items()} == {n: a.shape for n, a in arrays.items()}
+        for name, a in arrays.items():
+            views[name][...] = a
+        assert bytes(buf) == cdr.encode_step_motion(**f, **arrays)
+    with pytest.raises(ValueError, match='position has 8 values; 12 for 3 samples'):
+        f = _fields(rng, 3)
+        cdr.encode_step_motion(**dict(f, position=np.zeros((2, 4))))
+
+
 def test_cut_or_foreign_bytes_are_a_value_error_naming_the_field():
     data = cdr.encode_step_motion(**_fields(np.random.default_rng(1), 3))
     for cut in range(len(data)):
