@@ -223,7 +223,30 @@ def step_motion_buffer(
     Lay out a ``metastable_msgs/StepMotion`` of ``n_samples`` samples, all but the samples written.
 
     The simulator samples each swing phase straight into the message this way: it fills the
-    views, then publishes ``bytes(buffer)``. Parameters as :func:`encode_step_motion`.
+    views, then publishes ``bytes(buffer)``.
+
+    Parameters
+    ----------
+    stamp_ns : int
+        Header stamp [ns] (sim time of the step's pre-impact state), at least 0.
+    frame_id : str
+        Header frame of the poses.
+    global_step, walk, walk_step : int
+        Step identity.
+    stance_leg : str
+        ``'left'`` or ``'right'``.
+    slope_rad : float
+        True slope of the step [rad].
+    controller : int
+        Controller applied (1 or 2).
+    fell : bool
+        Whether the step failed.
+    stance_foot_xz : (float, float)
+        Stance foot in ``frame_id`` [m] (y = 0).
+    joint_names : sequence of str
+        Column order of the joint arrays.
+    n_samples : int
+        Samples K of the swing phase.
 
     Returns
     -------
@@ -292,55 +315,23 @@ def _motion_places(pos: int, n: int, joints: int) -> tuple:
     return tuple(places), len(ENCAPSULATION) + pos
 
 
-def encode_step_motion(
-    *,
-    stamp_ns: int,
-    frame_id: str,
-    global_step: int,
-    walk: int,
-    walk_step: int,
-    stance_leg: str,
-    slope_rad: float,
-    controller: int,
-    fell: bool,
-    stance_foot_xz,
-    joint_names,
-    sample_offset_ns,
-    position,
-    velocity,
-    effort,
-    base_pose,
-    base_rate,
-) -> bytes:
+def encode_step_motion(*, sample_offset_ns, position, velocity, effort, base_pose, base_rate,
+                       **fields) -> bytes:
     """
     Return the CDR bytes of a ``metastable_msgs/StepMotion`` (what ``serialize_message`` gives).
 
     Parameters
     ----------
-    stamp_ns : int
-        Header stamp [ns] (sim time of the step's pre-impact state), at least 0.
-    frame_id : str
-        Header frame of the poses.
-    global_step, walk, walk_step : int
-        Step identity.
-    stance_leg : str
-        ``'left'`` or ``'right'``.
-    slope_rad : float
-        True slope of the step [rad].
-    controller : int
-        Controller applied (1 or 2).
-    fell : bool
-        Whether the step failed.
-    stance_foot_xz : (float, float)
-        Stance foot in ``frame_id`` [m] (y = 0).
-    joint_names : sequence of str
-        Column order of the joint arrays.
     sample_offset_ns : array_like of int, shape (K,)
         Offset of each sample from the stamp [ns].
     position, velocity, effort : array_like, shape (K, J)
         Joint positions [rad], velocities [rad/s], torques [N m], row-major.
     base_pose, base_rate : array_like, shape (K, 3)
         Planar pose of the base (x [m], z [m], angle [rad]) and its rate, row-major.
+    **fields
+        The message's other fields, as :func:`step_motion_buffer` takes them (``stamp_ns``,
+        ``frame_id``, ``global_step``, ``walk``, ``walk_step``, ``stance_leg``, ``slope_rad``,
+        ``controller``, ``fell``, ``stance_foot_xz``, ``joint_names``).
 
     Raises
     ------
@@ -350,12 +341,7 @@ def encode_step_motion(
     """
     arrays = dict(sample_offset_ns=sample_offset_ns, position=position, velocity=velocity,
                   effort=effort, base_pose=base_pose, base_rate=base_rate)
-    buf, views = step_motion_buffer(
-        stamp_ns=stamp_ns, frame_id=frame_id, global_step=global_step, walk=walk,
-        walk_step=walk_step, stance_leg=stance_leg, slope_rad=slope_rad, controller=controller,
-        fell=fell, stance_foot_xz=stance_foot_xz, joint_names=joint_names,
-        n_samples=np.size(sample_offset_ns),
-    )
+    buf, views = step_motion_buffer(**fields, n_samples=np.size(sample_offset_ns))
     for name, view in views.items():
         a = np.asarray(arrays[name]).reshape(-1)
         if a.size != view.size:
