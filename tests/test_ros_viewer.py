@@ -221,7 +221,11 @@ def test_live_viewer_paced_walk_publishes_joint_states_and_tf_at_sim_time(tmp_pa
     live = [_ns(m.header) for _, m in got["js"]]
     assert len(live) > 0.5 * len(recorded) and len(recorded) > 200
     assert live == recorded[recorded.index(live[0]):]  # every sample from the match on, in order
-    assert len(got["tf"]) >= len(live) and all(len(m.transforms) == 5 for m in got["tf"])
+    # /tf the same samples once both topics are matched (each is discovered on its own)
+    tf_stamps = [_ns(m.transforms[0].header) for m in got["tf"]]
+    both = max(live[0], tf_stamps[0])
+    assert [s for s in tf_stamps if s >= both] == [s for s in live if s >= both]
+    assert len(tf_stamps) > 0.9 * len(live) and all(len(m.transforms) == 5 for m in got["tf"])
     assert all(list(m.name) == list(robot.JOINTS) for _, m in got["js"])
     assert {t.child_frame_id for t in got["static"][0].transforms} == {"odom", "left_sole", "right_sole"}
     # paced: wall time between samples follows sim time / 5

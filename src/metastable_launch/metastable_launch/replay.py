@@ -25,7 +25,9 @@ plays R seconds of sim time per wall second (0 = as fast as possible). Besides t
 
 QoS: /robot_description and /tf_static reliable + transient local (depth 1), everything else
 reliable, volatile, keep all; ``--wait-subscribers N`` holds the start until every topic has N
-subscribers. DDS stays on this host (metastable_launch.dds), domain from $ROS_DOMAIN_ID.
+subscribers, and at the end the replay waits (up to ACK_TIMEOUT_S) until its subscribers have
+acknowledged every message, so that one that fell behind still gets the rest by retransmission.
+DDS stays on this host (metastable_launch.dds), domain from $ROS_DOMAIN_ID.
 
 Messages of foreign publishers (``/_foreign/...``, recorded apart by metastable-walk) are evidence,
 not part of the walk: they are never replayed.
@@ -46,6 +48,9 @@ import time
 from metastable.online import names
 
 from . import dds, topics as T
+
+#: How long the replay waits at its end for its subscribers to acknowledge every message [s].
+ACK_TIMEOUT_S = 10.0
 
 LATCHED = tuple(
     t.recorded for t in (*names.LOOP_TOPICS, *names.VIEWER_TOPICS) if t.qos == "latched"
@@ -158,6 +163,7 @@ def main(argv=None) -> int:
     dds.apply_dds_env(int(domain) if domain else None, os.environ.get("ROS_LOG_DIR") or None)
 
     import rclpy
+    from rclpy.duration import Duration
     from rosgraph_msgs.msg import Clock
 
     stop = {"sig": None}
@@ -219,10 +225,17 @@ def main(argv=None) -> int:
             pubs[topic].publish(data)
             if topic == names.CLOCK:
                 last_clock = t
-        # let reliable samples reach their readers before the participant goes away
-        end = time.monotonic() + 1.0
-        while time.monotonic() < end and stop["sig"] is None:
-            rclpy.spin_once(node, timeout_sec=0.05)
+        # let reliable samples reach their readers before the participant goes away: a reader
+        # that fell behind gets the rest by retransmission, which needs this writer alive
+        # (a fixed 1 s here lost 21 of 30 states to a busy reader once)
+        end = time.monotonic() + ACK_TIMEOUT_S
+        for pub in {id(p): p for p in (*pubs.values(), clock_pub)}.values():
+            left = end - time.monotonic()
+            if stop["sig"] is not None or left <= 0:
+                break
+            if not pub.wait_for_all_acked(Duration(nanoseconds=int(left * 1e9))):
+                print(f"metastable replay: warning: {pub.topic_name} not acknowledged by every "
+                      f"subscriber within {ACK_TIMEOUT_S:g} s", file=sys.stderr)
     finally:
         node.destroy_node()
         rclpy.try_shutdown()
