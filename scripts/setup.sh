@@ -41,10 +41,10 @@ if [ ! -f "$stamp" ] || [ "$(cat "$stamp")" != "$want" ]; then
 fi
 bash scripts/build_interfaces.sh
 # numba compiles the walk's kernels into a cache folder keyed by the package's source hash
-# (metastable/__init__.py): once per source change, so that the first walk starts at once
-# instead of waiting about a minute for its simulator to compile.
-cache=$(.venv/bin/python -c 'import os, metastable; print(os.environ["NUMBA_CACHE_DIR"])')
-if [ ! -f "$cache/walk-kernels.ok" ]; then
-  echo "setup.sh: compiling the walk's numba kernels into $cache (once per source change, about a minute)" >&2
+# (metastable/__init__.py): once per source change and checkout, so that the first walk starts
+# at once instead of waiting about a minute for its simulator to compile.
+marker=$(.venv/bin/python -c 'import metastable; print(metastable.walk_kernels_marker())')
+if [ ! -f "$marker" ]; then
+  echo "setup.sh: compiling the walk's numba kernels into $(dirname "$marker") (once per source change, about a minute)" >&2
   .venv/bin/metastable precompile >/dev/null || { echo "setup.sh: 'metastable precompile' failed" >&2; exit 1; }
 fi

@@ -120,12 +120,13 @@ def test_precompile_loads_the_walk_kernels_and_marks_the_cache(capsys):
     import os
     from pathlib import Path
 
-    from metastable.cli.model import PRECOMPILED_MARKER
+    from metastable import walk_kernels_marker
 
     rc, out, _ = run(capsys, "precompile")
     d = json.loads(out)
     assert rc == 0 and d["numba_cache"] == os.environ["NUMBA_CACHE_DIR"]
-    assert d["marker"] == str(Path(d["numba_cache"], PRECOMPILED_MARKER)) and Path(d["marker"]).is_file()
+    assert d["marker"] == walk_kernels_marker() and Path(d["marker"]).is_file()
+    assert Path(d["marker"]).parent == Path(d["numba_cache"])
     assert all(d[k] >= 0 for k in ("start_gait_s", "step_map_s", "motion_sampler_s", "total_s"))
 
 

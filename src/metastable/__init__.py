@@ -38,6 +38,21 @@ def _configure_numba_cache() -> None:
         os.environ["NUMBA_CACHE_DIR"] = path
 
 
+def walk_kernels_marker() -> str:
+    """Path of the file ``metastable precompile`` leaves once the walk's kernels are compiled.
+
+    In the cache folder of this source hash (set at import), and named by this installation's
+    folder too: numba keeps each checkout's kernels apart (its cache index is keyed by the
+    source file's path), so a second clone of the same sources compiles its own.
+    """
+    import hashlib
+    import os
+
+    here = os.path.dirname(os.path.abspath(__file__))
+    tag = hashlib.sha256(here.encode()).hexdigest()[:12]
+    return os.path.join(os.environ["NUMBA_CACHE_DIR"], f"walk-kernels-{tag}.ok")
+
+
 def _configure_openmp() -> None:
     """Let idle OpenMP threads sleep instead of spinning (``OMP_WAIT_POLICY=PASSIVE``), unless set.
 

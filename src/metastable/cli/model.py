@@ -307,10 +307,6 @@ def cmd_identify_fit(a) -> int:
 
 # ----------------------------------------------------------------------------- precompile
 
-#: File written into numba's cache folder (one folder per source hash) once ``precompile`` succeeded.
-PRECOMPILED_MARKER = "walk-kernels.ok"
-
-
 def cmd_precompile(a) -> int:
     """``precompile``: load (compiling on first use) the kernels a walk's simulator needs."""
     import time
@@ -337,15 +333,16 @@ def cmd_precompile(a) -> int:
     t_gait = time.perf_counter() - t0
     t_step = session.warm_up()
     t_motion = robot.load_kernels()
+    from metastable import walk_kernels_marker
+
     cache = os.environ.get("NUMBA_CACHE_DIR", "")
     marker = None
     if cache and os.path.isdir(cache):  # numba made it: the kernels are on disk
         try:
-            Path(cache, PRECOMPILED_MARKER).write_text(json.dumps({"finished": time.time()}) + "\n")
-            marker = str(Path(cache, PRECOMPILED_MARKER))
+            Path(walk_kernels_marker()).write_text(json.dumps({"finished": time.time()}) + "\n")
+            marker = walk_kernels_marker()
         except OSError as exc:
-            print(f"metastable precompile: warning: cannot write {PRECOMPILED_MARKER} into {cache} ({exc})",
-                  file=sys.stderr)
+            print(f"metastable precompile: warning: cannot write {walk_kernels_marker()} ({exc})", file=sys.stderr)
     print_json({"numba_cache": cache, "marker": marker, "start_gait_s": round(t_gait, 3), "step_map_s": round(t_step, 3),
                 "motion_sampler_s": round(t_motion, 3), "total_s": round(time.perf_counter() - t0, 3)})
     return EXIT_OK

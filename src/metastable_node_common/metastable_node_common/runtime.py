@@ -37,7 +37,6 @@ import argparse
 import contextlib
 import signal
 import sys
-import time
 
 import rclpy
 from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
@@ -188,34 +187,6 @@ def close_executor(ex, timeout_s: float = EXECUTOR_SHUTDOWN_TIMEOUT_S) -> None:
         pass
 
 
-#: Longest wait at shutdown for a node's subscribers to acknowledge what it published [s].
-FLUSH_TIMEOUT_S = 1.5
-
-
-def flush_publishers(node, timeout_s: float = FLUSH_TIMEOUT_S) -> bool:
-    """
-    Wait until the subscribers of ``node``'s reliable publishers have acknowledged every message.
-
-    A reader that fell behind gets the rest by retransmission, which needs the writer alive: a
-    node that stops right after its last publish (the simulator at the end of a walk) would
-    otherwise lose those messages for it. Returns whether all were acknowledged within
-    ``timeout_s`` in all (a reader that never acknowledges costs that long, once).
-    """
-    from rclpy.duration import Duration
-
-    end = time.monotonic() + timeout_s
-    for pub in list(node.publishers):
-        left = end - time.monotonic()
-        if left <= 0:
-            return False
-        try:
-            if not pub.wait_for_all_acked(Duration(nanoseconds=int(left * 1e9))):
-                return False
-        except Exception:  # noqa: BLE001 - a publisher or context already gone: no wait
-            continue
-    return True
-
-
 def _parse_args(prog: str, description: str, argv):
     ap = argparse.ArgumentParser(prog=prog, description=description)
     ap.add_argument(
@@ -290,8 +261,6 @@ def run_node(
     finally:
         _STARTING[0] = False
         with teardown_watchdog():
-            if node is not None and rclpy.ok():
-                flush_publishers(node)
             close_executor(ex)
             ex = None
             # the context first, as rclpy's own handler would, but here no callback is running:

@@ -115,31 +115,3 @@ def test_a_teardown_that_hangs_holding_the_gil_ends_the_process(what):
     else:  # a teardown within the time: the watchdog is cancelled and never fires
         assert p.returncode == 0 and p.stdout.strip() == "released" and p.stderr == ""
 
-
-def test_flush_publishers_waits_for_the_acknowledgements_and_is_bounded():
-    """What run_node does before it tears a node down: every reliable message acknowledged."""
-    code = '''
-import time, rclpy
-from rclpy.qos import QoSProfile, ReliabilityPolicy, HistoryPolicy
-from std_msgs.msg import String
-from metastable_node_common.runtime import flush_publishers
-rclpy.init()
-node = rclpy.create_node('flush_probe')
-qos = QoSProfile(reliability=ReliabilityPolicy.RELIABLE, history=HistoryPolicy.KEEP_ALL, depth=1)
-pub = node.create_publisher(String, 'flush_probe', qos)
-t = time.monotonic()
-assert flush_publishers(node, 1.0) and time.monotonic() - t < 0.9  # nobody to wait for
-got = []
-node.create_subscription(String, 'flush_probe', got.append, qos)
-end = time.monotonic() + 10
-while pub.get_subscription_count() < 1 and time.monotonic() < end:
-    time.sleep(0.01)
-for i in range(200):
-    pub.publish(String(data=str(i)))
-assert flush_publishers(node, 5.0)  # acknowledged by the reader, spun or not
-node.destroy_publisher(pub)
-assert flush_publishers(node, 1.0)  # publishers gone: nothing to wait for
-print('ok')
-'''
-    p = subprocess.run([sys.executable, '-c', code], capture_output=True, text=True, timeout=120)
-    assert p.returncode == 0 and p.stdout.strip().endswith('ok'), p.stdout + p.stderr
