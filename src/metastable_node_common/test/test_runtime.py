@@ -114,4 +114,3 @@ def test_a_teardown_that_hangs_holding_the_gil_ends_the_process(what):
         assert time.monotonic() - t0 < 30
     else:  # a teardown within the time: the watchdog is cancelled and never fires
         assert p.returncode == 0 and p.stdout.strip() == "released" and p.stderr == ""
-
