@@ -7,6 +7,10 @@ user-facing edges (command line, files meant for people), as in the paper.
 __version__ = "0.1.0"
 
 
+_NUMBA_CACHE_DIR = ""
+"""numba's cache folder this package chose at import (:func:`_configure_numba_cache`)."""
+
+
 def _configure_numba_cache() -> None:
     """Point numba's on-disk cache at a folder keyed by the hash of this package's sources.
 
@@ -31,6 +35,8 @@ def _configure_numba_cache() -> None:
             or os.path.join(os.environ.get("XDG_CACHE_HOME")
                             or os.path.join(os.path.expanduser("~"), ".cache"), "metastable-numba"))
     path = os.path.join(root, digest.hexdigest()[:16])
+    global _NUMBA_CACHE_DIR
+    _NUMBA_CACHE_DIR = path
     os.environ["METASTABLE_NUMBA_CACHE_ROOT"] = root
     if "numba" in sys.modules:
         sys.modules["numba"].config.CACHE_DIR = path
@@ -50,7 +56,7 @@ def walk_kernels_marker() -> str:
 
     here = os.path.dirname(os.path.abspath(__file__))
     tag = hashlib.sha256(here.encode()).hexdigest()[:12]
-    return os.path.join(os.environ["NUMBA_CACHE_DIR"], f"walk-kernels-{tag}.ok")
+    return os.path.join(_NUMBA_CACHE_DIR, f"walk-kernels-{tag}.ok")
 
 
 def _configure_openmp() -> None:

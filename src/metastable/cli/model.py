@@ -336,13 +336,15 @@ def cmd_precompile(a) -> int:
     from metastable import walk_kernels_marker
 
     cache = os.environ.get("NUMBA_CACHE_DIR", "")
-    marker = None
-    if cache and os.path.isdir(cache):  # numba made it: the kernels are on disk
+    marker = walk_kernels_marker()
+    if os.path.isdir(os.path.dirname(marker)):  # numba made it: the kernels are on disk
         try:
-            Path(walk_kernels_marker()).write_text(json.dumps({"finished": time.time()}) + "\n")
-            marker = walk_kernels_marker()
+            Path(marker).write_text(json.dumps({"finished": time.time()}) + "\n")
         except OSError as exc:
-            print(f"metastable precompile: warning: cannot write {walk_kernels_marker()} ({exc})", file=sys.stderr)
+            print(f"metastable precompile: warning: cannot write {marker} ({exc})", file=sys.stderr)
+            marker = None
+    else:
+        marker = None
     print_json({"numba_cache": cache, "marker": marker, "start_gait_s": round(t_gait, 3), "step_map_s": round(t_step, 3),
                 "motion_sampler_s": round(t_motion, 3), "total_s": round(time.perf_counter() - t0, 3)})
     return EXIT_OK

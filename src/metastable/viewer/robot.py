@@ -25,6 +25,7 @@ joints.
 
 from __future__ import annotations
 
+import collections
 import dataclasses
 import functools
 import math
@@ -464,8 +465,6 @@ class Odometry:
     """
 
     def __init__(self, config=None, origin=(0.0, 0.0), keep: int = 40):
-        import collections
-
         self.config = config
         self.foot = np.asarray(origin, dtype=float).reshape(2).copy()
         self.footholds = collections.deque([self.foot.copy()], maxlen=int(keep))

@@ -157,9 +157,11 @@ def _checked_motion(stamp_ns, offsets_ns, joint_names, arrays, foot, slope) -> M
     )
 
 
-# the sampled arrays of a StepMotion (in message order) and their columns per sample
+# the sampled float64 arrays of a StepMotion (in message order) and their columns per sample
 _MOTION_ARRAYS = tuple(
-    zip(cdr.MOTION_ARRAYS, (len(robot.JOINTS),) * 3 + (3, 3), strict=True)
+    (name, len(robot.JOINTS) if cols is None else cols)
+    for name, _, cols in cdr.MOTION_LAYOUT
+    if name in cdr.MOTION_ARRAYS
 )
 
 

@@ -54,7 +54,6 @@ _FLAGS = struct.Struct('<BB')  # controller, fell
 _POINT = struct.Struct('<ddd')  # stance_foot
 _STATE_DIM = 5  # StepState's float64[5] position and velocity
 _VEC5 = struct.Struct('<5d')
-_CHOICE_IDX = struct.Struct('<I')  # PolicyChoice.mesh_index (after controller, aligned to 4)
 _I16 = struct.Struct('<h')
 _U8 = struct.Struct('<B')
 
@@ -183,18 +182,19 @@ def encode_policy_choice(*, stamp_ns: int, frame_id: str, global_step: int, cont
     w = _Writer()
     w.header(stamp_ns, frame_id)
     w.raw(_GLOBAL.pack(int(global_step)), 8)
-    w.raw(bytes((int(controller),)), 1)
-    w.raw(_CHOICE_IDX.pack(int(mesh_index)), 4)
-    w.raw(bytes((int(slope_index),)), 1)
+    w.raw(_U8.pack(int(controller)), 1)
+    w.raw(_U32.pack(int(mesh_index)), 4)
+    w.raw(_U8.pack(int(slope_index)), 1)
     w.raw(_F64.pack(float(mesh_distance)), 8)
-    w.raw(b'\x01' if far else b'\x00', 1)
+    w.raw(_U8.pack(bool(far)), 1)
     w.raw(_F64.pack(float(decision_latency)), 8)
     w.raw(_I16.pack(int(next_slope_index)), 2)
     return w.bytes()
 
 
-#: The sampled arrays of a StepMotion in message order: (name, dtype, columns; None = one a joint).
-_MOTION_LAYOUT = (
+#: The sampled arrays of a StepMotion in message order: (name, dtype, columns per sample; 1 = a
+#: sequence of scalars, None = one column a joint).
+MOTION_LAYOUT = (
     ('sample_offset_ns', '<i8', 1),
     ('position', '<f8', None),
     ('velocity', '<f8', None),
@@ -301,7 +301,7 @@ def _motion_places(pos: int, n: int, joints: int) -> tuple:
     the whole message), offsets from the start of the bytes.
     """
     places = []
-    for name, dtype, cols in _MOTION_LAYOUT:
+    for name, dtype, cols in MOTION_LAYOUT:
         shape = (n,) if cols == 1 else (n, joints if cols is None else cols)
         count = n * (1 if cols == 1 else shape[1])
         pos += -pos % 4
@@ -437,7 +437,7 @@ def decode_policy_choice(data) -> dict:
     out = {'header': _read_header(r)}
     (out['global_step'],) = r.unpack(_GLOBAL, 8, 'global_step')
     (out['controller'],) = r.unpack(_U8, 1, 'controller')
-    (out['mesh_index'],) = r.unpack(_CHOICE_IDX, 4, 'mesh_index')
+    (out['mesh_index'],) = r.unpack(_U32, 4, 'mesh_index')
     (out['slope_index'],) = r.unpack(_U8, 1, 'slope_index')
     (out['mesh_distance'],) = r.unpack(_F64, 8, 'mesh_distance')
     (far,) = r.unpack(_U8, 1, 'far')
@@ -448,7 +448,7 @@ def decode_policy_choice(data) -> dict:
 
 
 #: The sampled float64 arrays of a StepMotion, in message order.
-MOTION_ARRAYS = ('position', 'velocity', 'effort', 'base_pose', 'base_rate')
+MOTION_ARRAYS = tuple(name for name, dtype, _ in MOTION_LAYOUT if dtype == '<f8')
 
 
 def decode_step_motion(data) -> dict:
@@ -480,7 +480,6 @@ def decode_step_motion(data) -> dict:
     out['stance_foot_xz'] = (x, z)
     (n,) = r.unpack(_U32, 4, 'joint_names')
     out['joint_names'] = [r.string('joint_names') for _ in range(n)]
-    out['sample_offset_ns'] = r.sequence('<i8', 'sample_offset_ns')
-    for field in MOTION_ARRAYS:
-        out[field] = r.sequence('<f8', field)
+    for field, dtype, _ in MOTION_LAYOUT:
+        out[field] = r.sequence(dtype, field)
     return out
