@@ -159,6 +159,38 @@ def test_compiled_sample_indices_equal_the_vectorised_definition():
     assert robot.sample_indices(np.array([0.0, 0.01]), 1.0, 0.0).size == 0
 
 
+@pytest.mark.parametrize("rate", [100.0, 30.0, 250.0])
+def test_trajectory_recorded_on_the_sampling_grid_gives_the_same_motion(walk, rate):
+    """step(trajectory_rate_hz=rate) keeps only rows near the grid: the same samples, the same step."""
+    for k, (x, full) in enumerate(walk):
+        for c, slope in ((1, SLOPE), (2, math.radians(2.0))):
+            if (c, slope) != (1, SLOPE):
+                full = step(x, slope, c, DEFAULT_CONFIG, trajectory=True)
+            thin = step(x, slope, c, DEFAULT_CONFIG, trajectory=True, trajectory_rate_hz=rate)
+            assert thin.failed == full.failed and thin.duration_s == full.duration_s
+            assert np.array_equal(thin.next_state, full.next_state) or full.next_state is None
+            tf, tt = full.trajectory["t"], thin.trajectory["t"]
+            assert tt.size < 0.5 * tf.size if rate <= 100 else tt.size < tf.size
+            rows = np.searchsorted(tf, tt)  # the kept rows are rows of the full recording
+            for f in full.trajectory:
+                assert np.array_equal(thin.trajectory[f], full.trajectory[f][rows]), f
+            assert tt[-1] == tf[-1]  # the impact row is kept
+            foot = np.array([0.3 * k, 0.0])
+            a = robot.step_motion(full.trajectory, 7, full.duration_s, k, foot, rate, DEFAULT_CONFIG)
+            b = robot.step_motion(thin.trajectory, 7, thin.duration_s, k, foot, rate, DEFAULT_CONFIG)
+            for f in ("stamp_ns", "position", "velocity", "effort", "base", "base_rate"):
+                assert np.array_equal(getattr(a, f), getattr(b, f)), f
+
+
+def test_trajectory_rate_must_be_a_rate():
+    x = online.gait_initial_state(1, 0.0, DEFAULT_CONFIG)
+    for bad in (-1.0, float("nan"), float("inf")):
+        with pytest.raises(ValueError, match="trajectory_rate_hz"):
+            step(x, 0.0, 1, DEFAULT_CONFIG, trajectory=True, trajectory_rate_hz=bad)
+        with pytest.raises(ValueError, match="trajectory_rate_hz"):
+            online.SimulatorSession(x, DEFAULT_CONFIG, trajectory=True, trajectory_rate_hz=bad)
+
+
 def test_step_motion_equals_the_joint_map_and_the_base_pose(walk):
     for k, (x, r) in enumerate(walk):
         foot = np.array([0.3 * k, -0.01 * k])

@@ -218,6 +218,7 @@ class BipedSimNode(LoopNode):
             max_falls=params['max_falls'],
             reset_on_fall=params['reset_on_fall'],
             trajectory=self.motion_rate > 0,
+            trajectory_rate_hz=self.motion_rate,  # only the rows the motion's sampler takes
         )
         if params['initial_state'] is not None and len(params['initial_state']) > 0:
             session = online.SimulatorSession(list(params['initial_state']), config, **limits)

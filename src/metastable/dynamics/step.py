@@ -25,7 +25,7 @@ Kernels, split the way the hybrid model is:
 - checks during the swing (validity conditions 1, 5, 6, posture, time limit):
   :func:`_stance_friction`, :func:`_contacts`, :func:`_posture_code`, :func:`_take_step`, and the
   end of the step at the impact, :func:`_end_at_impact`;
-- recording of the swing phase: :func:`_record_sample`, :func:`_record_impact`.
+- recording of the swing phase: :func:`_keep_row` (the sampling grid), :func:`_record_sample`, :func:`_record_impact`.
 
 :func:`_run_lanes` drives them for a range of steps, integrating up to :data:`LANES` walkers in
 lockstep (see the lane kernels of :mod:`metastable.model`): a lane whose step ends takes the next
@@ -173,9 +173,39 @@ def _new_lanes(W):
                  f(10))
 
 
-Recorder = namedtuple("Recorder", ["t", "x", "ddq", "u", "grf"])
+Recorder = namedtuple("Recorder", ["t", "x", "ddq", "u", "grf", "grid"])
 """Swing-phase samples: t (n,) [s from the impact], x (n, 10) state, ddq (n, 5) [rad/s^2],
-u (n, 4) [N m], grf (n, 2) stance-foot force (world x, y) [N]; zero rows = not recorded."""
+u (n, 4) [N m], grf (n, 2) stance-foot force (world x, y) [N]; zero rows = not recorded.
+grid (2,) = [period, half window] [s]: with period > 0 only the rows within the half window of
+a multiple of the period are kept (and the impact row), see :func:`record_grid`; period 0 = every
+row."""
+
+
+def record_grid(rate_hz: float, config: ModelConfig) -> tuple[float, float]:
+    """The recording grid of a swing phase that will be sampled at ``rate_hz`` (Recorder.grid).
+
+    A sampler at ``rate_hz`` (:func:`metastable.viewer.robot.sample_indices`) takes, for each grid
+    point g = i / rate, the recorded row nearest to g. Consecutive rows are at most one integrator
+    step h = control_dt / substeps apart (every integrator step starts with a row), so the nearest
+    row, and both rows of a tie, lie within h / 2 of g: keeping only the rows within h / 2 of a grid
+    point (and the impact row, the last one, which also bounds the grid) leaves the sampler's
+    choice unchanged, row for row, at about a fifth of the rows at 100 Hz.
+
+    Parameters
+    ----------
+    rate_hz : float
+        Sampling rate in sim time [Hz], > 0.
+    config : ModelConfig
+
+    Returns
+    -------
+    (float, float)
+        Grid period 1 / rate_hz [s] and the half window h / 2 plus 1 ns of slack [s].
+    """
+    rate = float(rate_hz)
+    if not (math.isfinite(rate) and rate > 0):
+        raise ValueError(f"trajectory_rate_hz must be a positive finite rate [Hz], got {rate_hz!r}")
+    return 1.0 / rate, 0.5 * config.control_dt / config.substeps + 1e-9
 
 
 def record_capacity(config: ModelConfig) -> int:
@@ -555,6 +585,17 @@ def _locate(kind, w, l, pv):
 
 
 # ----------------------------------------------------------------------------- recording
+
+@nb.njit(cache=True, inline="always")
+def _keep_row(grid, t):
+    """Whether a row at time t [s] is recorded under Recorder.grid (:func:`record_grid`).
+
+    Checked before the call of :func:`_record_sample`, whose arguments (the lanes) cost more to
+    pass than this test.
+    """
+    period = grid[0]
+    return period <= 0.0 or abs(t - period * math.floor(t / period + 0.5)) <= grid[1]
+
 
 @nb.njit(cache=True, _nrt=False)
 def _record_sample(rec, n, t, w, l, grf_x, grf_y):
@@ -983,7 +1024,7 @@ def _drive(w, states, slopes, zs, pv, opts, refs, gains, j0, j1, W, out_next, po
             if code == _RUNNING:
                 # validity condition 1 at the start of the step (recorded there)
                 code, grf_x, grf_y = _stance_friction(w, l, pv, opts)
-                if rec.t.shape[0] > 0:
+                if rec.t.shape[0] > 0 and _keep_row(rec.grid, w.t[l]):
                     n_rec = _record_sample(rec, n_rec, w.t[l], w, l, grf_x, grf_y)
                 if code == OK:
                     # the reference switch inside the step: the step is truncated there
@@ -1050,7 +1091,8 @@ def posture_failures(states, config: ModelConfig = DEFAULT_CONFIG) -> np.ndarray
 
 
 _NO_POST = np.empty((0, 10))
-_NO_RECORD = Recorder(np.empty(0), np.empty((0, 10)), np.empty((0, 5)), np.empty((0, 4)), np.empty((0, 2)))
+_NO_RECORD = Recorder(np.empty(0), np.empty((0, 10)), np.empty((0, 5)), np.empty((0, 4)), np.empty((0, 2)),
+                      np.zeros(2))
 
 
 _CHUNK = 512
@@ -1133,7 +1175,7 @@ def validate_slope_rad(slope_rad) -> float:
 
 
 def step(pre_impact_state, slope_rad, controller, config: ModelConfig = DEFAULT_CONFIG,
-         trajectory: bool = False) -> StepResult:
+         trajectory: bool = False, trajectory_rate_hz: float = 0.0) -> StepResult:
     """One step of the full-model map: x[n+1] = h(x[n], gamma[n], zeta[n]).
 
     Parameters
@@ -1147,6 +1189,11 @@ def step(pre_impact_state, slope_rad, controller, config: ModelConfig = DEFAULT_
     config : ModelConfig
     trajectory : bool
         Also return the swing phase sampled at every integrator step (t, q, dq, ddq, u, grf).
+    trajectory_rate_hz : float
+        With ``trajectory``: keep only the rows a sampler at this rate [Hz] can take (those near
+        its grid, and the impact row; :func:`record_grid`), for a caller that samples the swing
+        phase at that rate anyway (the simulator node's motion). 0 = every row. The step's result
+        is the same either way.
     """
     x = validate_state(pre_impact_state)
     s = validate_slope_rad(slope_rad)
@@ -1157,7 +1204,10 @@ def step(pre_impact_state, slope_rad, controller, config: ModelConfig = DEFAULT_
     codes = np.empty(1, np.int8)
     durs = np.empty(1)
     lengths = np.empty(1)
-    rec = _record_buffers(record_capacity(config)) if trajectory else _NO_RECORD
+    rec = _NO_RECORD
+    if trajectory:
+        rec = _record_buffers(record_capacity(config))
+        rec.grid[:] = record_grid(trajectory_rate_hz, config) if trajectory_rate_hz else (0.0, 0.0)
     X, S = _writable(x[None], np.array([s]))
     n = _run_lanes(X, S, np.array([c - 1], np.int64), pv, step_options(config), REFERENCES_RAD, GAINS, 0, 1, LANES, nxt,
                    post, codes, durs, lengths, rec)
@@ -1184,7 +1234,7 @@ def _record_buffers(capacity: int) -> Recorder:
     rec = getattr(_RECORD_BUFFERS, "rec", None)
     if rec is None or rec.t.shape[0] != capacity:
         rec = Recorder(np.empty(capacity), np.empty((capacity, 10)), np.empty((capacity, 5)),
-                       np.empty((capacity, 4)), np.empty((capacity, 2)))
+                       np.empty((capacity, 4)), np.empty((capacity, 2)), np.zeros(2))
         _RECORD_BUFFERS.rec = rec
     return rec
 

@@ -86,10 +86,15 @@ class SimulatorSession:
         Ask the step map for the swing phase too (``trajectory=True``) and return it in
         :attr:`StepOutcome.trajectory`. The step's result is the same bit for bit (the kernel only
         copies its states out).
+    trajectory_rate_hz : float
+        With ``trajectory``: the rate [Hz] the swing phase will be sampled at; only the rows such a
+        sampler can take are recorded (``metastable.step.step(..., trajectory_rate_hz=...)``, the
+        same samples from a fifth of the rows at 100 Hz). 0 = every integrator step.
     """
 
     def __init__(self, initial_state, config=None, *, max_steps: int = 0, max_falls: int = 0,
-                 reset_on_fall: bool = True, step_fn: Callable | None = None, trajectory: bool = False):
+                 reset_on_fall: bool = True, step_fn: Callable | None = None, trajectory: bool = False,
+                 trajectory_rate_hz: float = 0.0):
         self.initial_state = validate_state(initial_state, "initial state").copy()
         self.initial_state.setflags(write=False)
         if config is None:
@@ -100,6 +105,11 @@ class SimulatorSession:
             from metastable.dynamics.step import step as step_fn
         self._step_fn = step_fn
         self._step_kw = {"trajectory": True} if trajectory else {}
+        if trajectory and trajectory_rate_hz:
+            from metastable.dynamics.step import record_grid
+
+            record_grid(trajectory_rate_hz, config)  # ValueError for a rate that is not one
+            self._step_kw["trajectory_rate_hz"] = float(trajectory_rate_hz)
         for name, val in (("max_steps", max_steps), ("max_falls", max_falls)):
             if isinstance(val, bool) or int(val) != val or val < 0:
                 raise ValueError(f"{name} must be a non-negative integer, got {val!r}")
