@@ -17,6 +17,11 @@ processes plus the recorder), with the same seeds and limits, and prints
   until the process exits, so the last < 0.1 s of a shutdown may be missing), in total and per
   step: on 2 shared cores the loop is bound by the sum, and CPU time is far less noisy than the
   rates when other jobs share the machine;
+- the machine's CPU time during each walk, from /proc/stat, in CPUs: busy (user, system,
+  interrupts), stolen by the hypervisor and idle. On a virtual machine whose host is contended the
+  steal grows with the CPUs a workload asks for: a walk over two busy cores can lose far more of
+  them than the one-core in-process walk, and then its ratio says more about the host than
+  about the loop;
 - optionally (``--single-process``) the rate with all nodes in one process.
 
 No assertions: numbers depend on the machine and its load (2 shared cores here).
@@ -38,6 +43,31 @@ from pathlib import Path
 import numpy as np
 
 
+def _cpu_ticks() -> tuple[float, list[int]]:
+    """(monotonic time [s], the aggregate 'cpu' line of /proc/stat [ticks]); ticks [] off Linux."""
+    try:
+        with open("/proc/stat") as fh:
+            ticks = [int(v) for v in fh.readline().split()[1:]]
+    except OSError:
+        ticks = []
+    return time.monotonic(), ticks
+
+
+def _cpu_split(before, after) -> dict | None:
+    """Busy, stolen and idle CPUs [CPU-seconds per second] between two :func:`_cpu_ticks` readings."""
+    (t0, a), (t1, b) = before, after
+    if len(a) < 8 or len(b) < 8 or t1 <= t0:
+        return None
+    d = [y - x for x, y in zip(a, b)]
+    hz = os.sysconf("SC_CLK_TCK") * (t1 - t0)
+    # user nice system idle iowait irq softirq steal
+    return {"busy": (d[0] + d[1] + d[2] + d[5] + d[6]) / hz, "steal": d[7] / hz, "idle": (d[3] + d[4]) / hz}
+
+
+def _fmt_split(c: dict | None) -> str:
+    return "" if c is None else f"; CPUs busy {c['busy']:.2f}, stolen {c['steal']:.2f}, idle {c['idle']:.2f}"
+
+
 def in_process(a, policy: Path) -> dict:
     from metastable import online
     from metastable.config import DEFAULT_CONFIG, ModelConfig
@@ -53,9 +83,11 @@ def in_process(a, policy: Path) -> dict:
     sess = online.SimulatorSession(state0, config, max_steps=a.steps, max_falls=a.max_falls)
     sess.warm_up()  # the step map's kernels loaded before the clock starts (as the node does)
     c0 = time.process_time()
+    m0 = _cpu_ticks()
     log = online.closed_loop_walk(agent, terrain, sess)
+    machine = _cpu_split(m0, _cpu_ticks())
     cpu_s = time.process_time() - c0
-    return {"cpu_s": cpu_s, "decisions": len(log), "steps": log.steps, "falls": log.falls, "wall_s": log.wall_time_s,
+    return {"cpu_s": cpu_s, "machine": machine, "decisions": len(log), "steps": log.steps, "falls": log.falls, "wall_s": log.wall_time_s,
             "rate": len(log) / log.wall_time_s, "decide_us_p50": float(np.median(log.decision_time_s) * 1e6),
             "log": log}
 
@@ -76,6 +108,7 @@ def through_ros(a, policy: Path, single: bool, extra=()) -> dict:
     if a.pin_cpus:
         cmd.append("--pin-cpus")
     t0 = time.monotonic()
+    m0 = _cpu_ticks()
     proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     cpu: dict = {}
     sampler = threading.Thread(target=_sample_cpu, args=(out / "pids.json", proc, cpu), daemon=True)
@@ -86,12 +119,14 @@ def through_ros(a, policy: Path, single: bool, extra=()) -> dict:
         proc.kill()
         stdout, stderr = proc.communicate()
     sampler.join(5.0)
+    machine = _cpu_split(m0, _cpu_ticks())  # the whole run, start-up and shutdown included
     if proc.returncode != 0:
         sys.stderr.write(stdout + stderr)
         raise SystemExit(f"metastable-walk failed with code {proc.returncode}")
     s = json.loads((out / "summary.json").read_text())
     s["total_wall_s"] = time.monotonic() - t0
     s["cpu_s"] = cpu
+    s["machine"] = machine
     s["out"] = str(out)
     return s
 
@@ -173,10 +208,10 @@ def main(argv=None) -> int:
         print(f"in-process   : {before['decisions']} decisions ({before['steps']} steps, {before['falls']} falls) "
               f"= {before['rate']:.1f} /s before, {after['rate']:.1f} /s after the ROS walk{tag}  (policy lookup "
               f"p50 {before['decide_us_p50']:.0f} us; CPU {1e3 * before['cpu_s'] / before['decisions']:.2f}, "
-              f"{1e3 * after['cpu_s'] / after['decisions']:.2f} ms a decision)")
+              f"{1e3 * after['cpu_s'] / after['decisions']:.2f} ms a decision{_fmt_split(before['machine'])})")
         print(f"3 processes  : {ros['decisions']} decisions ({ros['steps']} steps, {ros['falls']} falls) "
               f"in {ros['wall_time_s']:.2f} s = {ros['steps_per_s']:.1f} /s  (whole run incl. start-up "
-              f"{ros['total_wall_s']:.1f} s)")
+              f"{ros['total_wall_s']:.1f} s{_fmt_split(ros['machine'])})")
         _print_cpu("CPU, 3 procs ", ros)
         print(f"ratio        : {ratio:.3f} of the in-process rate "
               f"({base:.1f} /s, mean of the two)")
@@ -191,6 +226,11 @@ def main(argv=None) -> int:
         print(f"summary      : ratio median {np.median(ratios):.3f} (range {ratios.min():.3f}-{ratios.max():.3f}) "
               f"over {a.repeat} ROS walks; p99 latency median {np.median(p99):.3f} ms "
               f"(range {p99.min():.3f}-{p99.max():.3f})")
+        st_ros = [x["machine"]["steal"] for _, x in rounds if x.get("machine")]
+        st_ip = [x["machine"]["steal"] for x in ips if x.get("machine")]
+        if st_ros and st_ip:
+            print(f"steal        : the hypervisor took {np.median(st_ros):.2f} CPUs (median) during the ROS walks, "
+                  f"{np.median(st_ip):.2f} during the in-process walks")
     if a.compare_round_trip:
         rt = through_ros(a, policy, single=False, extra=("--no-slopes-ahead",))
         _print_cpu("CPU, round trip", rt)
