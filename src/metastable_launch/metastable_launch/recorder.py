@@ -170,10 +170,12 @@ _RECORD_DTYPE = np.dtype(
 assert _RECORD_DTYPE.itemsize == _RECORD_HEAD.size == 31
 
 
-#: zstd level of the chunks: what the MCAP C++ writer (rosbag2's MCAP storage plugin) calls its
-#: Default level. rosbags' writer would use zstd's own default, 3, which costs ~40 % more time a
-#: chunk here (~170 against ~120 us for a step's 56 kB) for 5 % smaller files.
-ZSTD_LEVEL = 1
+#: zstd level of the chunks: -3, what the MCAP C++ writer (rosbag2's MCAP storage plugin) calls
+#: its Fast level (Default is 1, zstd's own default 3). On 300 chunks of a recorded walk (141 MB):
+#: 1,251 MB/s at ratio 2.53, against 703 MB/s at 2.71 for level 1 and 443 MB/s at 2.74 for 3; so
+#: 43 % less compression time than level 1 for 7 % larger files. Compression was a quarter of the
+#: recorder's CPU time in a walk (py-spy), and the recorder shares two cores with the loop.
+ZSTD_LEVEL = -3
 
 
 def _use_zstd_level(storage, level: int = ZSTD_LEVEL):
