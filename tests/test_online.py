@@ -341,6 +341,29 @@ def test_protocol_helpers():
         online.state_from_joint_arrays(["a"] * 5, [1] * 5, [2] * 5)
 
 
+def test_policy_guess_is_the_speculation_policys_choice_at_the_current_state():
+    class Two(FakeTable):  # a two-step table: the choice depends on the next lookahead too
+        lookahead_steps = 2
+
+        def choose(self, state, slope_deg, next_slope_deg):
+            return (2 if next_slope_deg > 0 else 1), 0.0, 0
+
+    s = SimulatorSession(X0, object(), step_fn=fake_step)
+    assert s.speculation_policy is None and s.policy_guess(0.0) is None
+    agent = PolicyAgent(FakeTable())
+    s = SimulatorSession(X0, object(), step_fn=fake_step, speculation_policy=agent)
+    for slope in (math.radians(-1.0), math.radians(1.0)):
+        assert s.policy_guess(slope) == agent.decide(s.current.state, slope).controller
+    s.apply(1, 0.0)  # the guess is for the state now current
+    assert s.policy_guess(0.01) == agent.decide(s.current.state, 0.01).controller
+    assert s.policy_guess(math.radians(30.0)) is None  # a lookahead out of range: no guess
+    two = SimulatorSession(X0, object(), step_fn=fake_step, speculation_policy=PolicyAgent(Two()))
+    assert two.policy_guess(0.0) is None  # the next lookahead is not known yet
+    assert two.policy_guess(0.0, 0.01) == 2 and two.policy_guess(0.0, -0.01) == 1
+    with pytest.raises(ValueError, match="speculation_policy must be a PolicyAgent"):
+        SimulatorSession(X0, object(), step_fn=fake_step, speculation_policy="policies/default.npz")
+
+
 def test_predictor_learns_alternation_and_persistence():
     s = SimulatorSession(X0, object(), step_fn=fake_step)
     assert s.predict_controller() == (1, 0.5)

@@ -45,6 +45,7 @@ from __future__ import annotations
 
 import collections
 import json
+import math
 import sys
 import time
 
@@ -117,6 +118,7 @@ class BipedSimNode(LoopNode):
         self.min_confidence = float(gp('speculate_min_confidence').value)
         self.motion_rate = float(gp('motion_rate_hz').value)
         self.live_viewer = bool(gp('live_viewer').value)
+        self.slopes_ahead = bool(gp('slopes_ahead').value)
         self.rtf = float(gp('real_time_factor').value)
         params = {
             n: gp(n).value
@@ -127,6 +129,7 @@ class BipedSimNode(LoopNode):
                 'max_steps',
                 'max_falls',
                 'reset_on_fall',
+                'speculate_policy_path',
             )
         }
         try:
@@ -139,6 +142,8 @@ class BipedSimNode(LoopNode):
         else:
             self.session = self._make_session(params)
             self.get_logger().info(f'ready in {time.monotonic() - t0:.1f} s')
+        # the choice guessed from a copy of the policy's table where the counts are unsure
+        self._guess_from_policy = getattr(self.session, 'speculation_policy', None) is not None
         qos = step_qos(int(gp('qos_depth').value))
         # generated at set-up (scripts/build_interfaces.sh)
         from metastable_msgs.msg import PolicyChoice, StepSlope, StepState
@@ -171,8 +176,9 @@ class BipedSimNode(LoopNode):
             self.pub_tf_static.publish(self._tf_message(robot.static_transforms(self.config), 0))
         if self.rtf > 0:
             self._pace_timer = self.create_timer(0.002, self._pace)
-        self.slopes_ahead = bool(gp('slopes_ahead').value)
         self._ahead: dict[int, float] = {}
+        self._told: dict[int, float] = {}  # the policy's lookahead of coming steps [rad]
+        self._told_steps = 1  # slopes the policy is told per state (SlopesAhead.lookahead_steps)
         self.progress_every = int(gp('progress_every_steps').value)
         self._next_progress = 0  # global step of the next state announced on biped/progress
         if self.slopes_ahead:  # the slope of every step is known before its state exists
@@ -204,6 +210,8 @@ class BipedSimNode(LoopNode):
             self.get_logger().info(f'step map loaded in {self.session.warm_up():.2f} s')
             if self.pub_motion is not None:
                 self.get_logger().info(f'motion sampler loaded in {robot.load_kernels():.2f} s')
+            if self._guess_from_policy:
+                self._load_speculation_policy()
         slope_topic = names.SLOPES_AHEAD if self.slopes_ahead else names.SLOPE
         self.get_logger().info(
             f'waiting for {self.expected_subscribers} subscribers of {names.STATE}, '
@@ -220,6 +228,12 @@ class BipedSimNode(LoopNode):
             trajectory=self.motion_rate > 0,
             trajectory_rate_hz=self.motion_rate,  # only the rows the motion's sampler takes
         )
+        if params['speculate_policy_path'] and self.speculate and self.slopes_ahead:
+            # the file is checked now (a bad path is a configuration error, exit 2); its
+            # nearest-state index is built while discovery runs (_load_speculation_policy)
+            limits['speculation_policy'] = online.PolicyAgent.from_file(
+                params['speculate_policy_path'], build_index=False
+            )
         if params['initial_state'] is not None and len(params['initial_state']) > 0:
             session = online.SimulatorSession(list(params['initial_state']), config, **limits)
             src = 'the given initial state'
@@ -233,6 +247,16 @@ class BipedSimNode(LoopNode):
             )
         self.get_logger().info(f'walks start from {src} (model {config.model_hash()})')
         return session
+
+    def _load_speculation_policy(self) -> None:
+        """Build the speculation table's nearest-state index now, not at the first guess."""
+        t0 = time.monotonic()
+        agent = self.session.speculation_policy
+        agent.decide(self.session.initial_state, 0.0, 0.0)
+        self.get_logger().info(
+            f'guesses the choice from {agent.path} where its counts are unsure '
+            f'(index built in {time.monotonic() - t0:.2f} s)'
+        )
 
     def _declare(self):
         d = self.declare
@@ -307,6 +331,16 @@ class BipedSimNode(LoopNode):
             "Guess only when the predicted controller's "
             'estimated probability is at least this (a wrong guess costs a whole extra step).',
             float_range=(0.5, 1.0),
+        )
+        d(
+            'speculate_policy_path',
+            '',
+            'With speculate and slopes_ahead: a copy of the policy table the policy node decides '
+            'from (metastable-walk passes the walk\'s own). Where the counts of past decisions '
+            'are less sure than speculate_min_confidence, the guess is that table\'s choice for '
+            'the state and the lookaheads on terrain/slopes_ahead, which is the policy\'s own '
+            'unless the policy node runs another table. Checked against the choice like every '
+            "guess. '' = the counts only.",
         )
         d(
             'slopes_ahead',
@@ -449,14 +483,20 @@ class BipedSimNode(LoopNode):
         pending = (
             None if self._pending_key is None or self._slope is not None else self.session.current
         )
+        now = self.session.current.global_step if self.session.current is not None else 0
         for i, v in enumerate(msg.slope):
             g = first + i
-            if self.session.current is not None and g < self.session.current.global_step:
+            if g < now:
                 continue
             try:
                 self._ahead[g] = online.validate_slope_rad(v, 'true slope')
             except ValueError as exc:
                 self._error(f'rejected slope ahead for step {g}: {exc}')
+        if self._guess_from_policy:
+            self._told_steps = int(msg.lookahead_steps)
+            for i, v in enumerate(msg.lookahead):
+                if first + i >= now and math.isfinite(v):  # policy_guess checks the range
+                    self._told[first + i] = float(v)
         if pending is not None and pending.global_step in self._ahead:
             self._got_slope(self._ahead.pop(pending.global_step))
 
@@ -568,8 +608,18 @@ class BipedSimNode(LoopNode):
         self._slope = s
         if self._choice is None and self.speculate:
             guess, p = self.session.predict_controller(self._slope)
+            if p < self.min_confidence and self._guess_from_policy:
+                g = self.session.current.global_step
+                told = self._told.pop(g, None)
+                nxt = self._told.get(g + 1) if self._told_steps >= 2 else None
+                if told is not None:
+                    c = self.session.policy_guess(told, nxt)
+                    if c is not None:
+                        guess, p = c, 1.0
             if p >= self.min_confidence:
                 self.session.prefetch(guess, self._slope)
+        if self._told and self.session.current is not None:
+            self._told.pop(self.session.current.global_step, None)
         self._try_step()
 
     def on_choice(self, data: bytes) -> None:

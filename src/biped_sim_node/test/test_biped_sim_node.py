@@ -247,6 +247,57 @@ def test_sim_node_tells_its_progress_for_the_slopes_ahead(ros_graph):
     assert 'unreadable choice (8 bytes): PolicyChoice: truncated in header.stamp' in out
 
 
+def test_sim_node_guesses_every_choice_from_a_copy_of_the_table(ros_graph, tmp_path):
+    """
+    speculate_policy_path: where the counts are unsure, the guess is the table's own choice.
+
+    With speculate_min_confidence 1 the counts are never sure enough (a Laplace prior), so every
+    step is computed ahead for the table's controller: all of them hits when the policy decides
+    from the same table, as the walk statistics say.
+    """
+    from metastable_launch.tables import make_threshold_table
+    from metastable_msgs.msg import PolicyChoice, SlopesAhead, StepState
+
+    table = make_threshold_table(tmp_path / 'table.npz', n_states=20, threshold_deg=0.5)
+    agent = online.PolicyAgent.from_file(table)
+    g = ros_graph
+    qos = step_qos(1000)
+    states, stats = [], []
+    pub_ahead = g.node.create_publisher(SlopesAhead, names.SLOPES_AHEAD, qos)
+    pub_choice = g.node.create_publisher(PolicyChoice, names.CHOICE, qos)
+
+    def on_state(m):
+        states.append(m)
+        x = np.r_[m.position, m.velocity]
+        c = PolicyChoice(controller=agent.decide(x, 0.0).controller, global_step=m.global_step)
+        c.header = m.header
+        pub_choice.publish(c)
+
+    g.node.create_subscription(StepState, names.STATE, on_state, qos)
+    g.node.create_subscription(DiagnosticArray, names.STATS, stats.append, qos)
+    ahead = SlopesAhead(first_step=0, lookahead_steps=1)
+    ahead.slope = [0.0] * 40
+    ahead.lookahead = [0.0] * 40
+    pub_ahead.publish(ahead)
+    sim = g.start(
+        ['biped_sim_node', '--ros-args', '-p', 'max_steps:=30', '-p', 'slopes_ahead:=true',
+         '-p', 'expected_state_subscribers:=1', '-p', 'speculate_min_confidence:=1.0',
+         '-p', f'speculate_policy_path:={table}', '-p', 'reset_on_fall:=false'],
+        name='sim-guess',
+    )
+    g.spin_until(lambda: any(_values(m).get('done') == 'true' for m in stats), 60, 'the walk')
+    v = _values(stats[-1])
+    decisions = int(v['total_steps']) + int(v['total_falls'])
+    assert decisions >= 1 and int(v['prefetch_hits']) == decisions  # every step guessed, right
+    assert int(v['prefetch_misses']) == 0
+    assert g.stop(sim, signal.SIGINT) == 0
+    assert f'guesses the choice from {table}' in g.output(sim)
+
+
+def _values(arr) -> dict:
+    return {kv.key: kv.value for kv in arr.status[0].values}
+
+
 def test_sim_node_bad_parameters_exit_cleanly(ros_graph):
     g = ros_graph
     p = g.start(
@@ -260,3 +311,9 @@ def test_sim_node_bad_parameters_exit_cleanly(ros_graph):
     )
     assert p.wait(60) == 2
     assert "10 values" in g.output(p)
+    p = g.start(
+        ["biped_sim_node", "--ros-args", "-p", "slopes_ahead:=true",
+         "-p", "speculate_policy_path:=/nonexistent/table.npz"], name="sim-bad3"
+    )
+    assert p.wait(60) == 2
+    assert "policy table /nonexistent/table.npz does not exist" in g.output(p)

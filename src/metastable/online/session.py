@@ -90,11 +90,15 @@ class SimulatorSession:
         With ``trajectory``: the rate [Hz] the swing phase will be sampled at; only the rows such a
         sampler can take are recorded (``metastable.step.step(..., trajectory_rate_hz=...)``, the
         same samples from a fifth of the rows at 100 Hz). 0 = every integrator step.
+    speculation_policy : metastable.online.PolicyAgent, optional
+        A copy of the policy that decides the walk, for :meth:`policy_guess`: where the counts of
+        :meth:`predict_controller` are unsure, a node can guess the choice from the policy's own
+        table. Used only to decide what to :meth:`prefetch`; the decision stays the policy's.
     """
 
     def __init__(self, initial_state, config=None, *, max_steps: int = 0, max_falls: int = 0,
                  reset_on_fall: bool = True, step_fn: Callable | None = None, trajectory: bool = False,
-                 trajectory_rate_hz: float = 0.0):
+                 trajectory_rate_hz: float = 0.0, speculation_policy=None):
         self.initial_state = validate_state(initial_state, "initial state").copy()
         self.initial_state.setflags(write=False)
         if config is None:
@@ -110,6 +114,10 @@ class SimulatorSession:
 
             record_grid(trajectory_rate_hz, config)  # ValueError for a rate that is not one
             self._step_kw["trajectory_rate_hz"] = float(trajectory_rate_hz)
+        if speculation_policy is not None and not callable(getattr(speculation_policy, "decide", None)):
+            raise ValueError("speculation_policy must be a PolicyAgent (an object with decide(state, slope_rad, "
+                             f"next_slope_rad)), got {type(speculation_policy).__name__}")
+        self.speculation_policy = speculation_policy
         for name, val in (("max_steps", max_steps), ("max_falls", max_falls)):
             if isinstance(val, bool) or int(val) != val or val < 0:
                 raise ValueError(f"{name} must be a non-negative integer, got {val!r}")
@@ -221,7 +229,7 @@ class SimulatorSession:
         back to (previous controller) -> controller for a pair not seen yet; without it, only
         the latter. It knows nothing of the policy: a policy whose choice follows the ground
         ahead, alternates or keeps its controller is learnt as the walk goes. Used only to decide
-        what to :meth:`prefetch`.
+        what to :meth:`prefetch`; where it is unsure a node can ask :meth:`policy_guess`.
 
         Parameters
         ----------
@@ -240,6 +248,37 @@ class SimulatorSession:
             row = self._transitions.get(self._last_controller, {})
         n1, n2 = row.get(1, 0) + 1, row.get(2, 0) + 1
         return (1, n1 / (n1 + n2)) if n1 >= n2 else (2, n2 / (n1 + n2))
+
+    def policy_guess(self, lookahead_rad, next_lookahead_rad=None) -> int | None:
+        """The controller :attr:`speculation_policy` chooses at the current state, or None.
+
+        The policy node decides from the same table, state and lookaheads, so the guess is its
+        choice unless that node runs another policy; a guess is checked against the choice like
+        any other (:meth:`apply`). ~0.1–0.3 ms (a KD-tree query), so a node asks only when
+        :meth:`predict_controller` is unsure.
+
+        Parameters
+        ----------
+        lookahead_rad : float
+            The slope the policy is told for the coming step [rad] (terrain/slopes_ahead's
+            ``lookahead``, noise included).
+        next_lookahead_rad : float, optional
+            The one told for the step after it, for a two-step table.
+
+        Returns
+        -------
+        int or None
+            1 or 2; None without a speculation policy or a current state, or when the policy
+            cannot decide from these inputs (a two-step table without the next lookahead, a value
+            out of range).
+        """
+        if self.speculation_policy is None or self._current is None:
+            return None
+        try:
+            return int(self.speculation_policy.decide(self._current.state, lookahead_rad,
+                                                      next_lookahead_rad).controller)
+        except ValueError:
+            return None
 
     def warm_up(self) -> float:
         """Take one step from the initial state and discard it: load the step map's kernels.

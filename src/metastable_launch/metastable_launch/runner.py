@@ -189,6 +189,12 @@ def build_parser():
         help="the simulator waits for the choice before computing the step (no guess)",
     )
     ap.add_argument(
+        "--no-policy-guess",
+        action="store_true",
+        help="the simulator guesses the controller from the counts of past decisions only, "
+        "without its copy of the policy table (biped_sim_node speculate_policy_path)",
+    )
+    ap.add_argument(
         "--no-slopes-ahead",
         action="store_true",
         help="the simulator and the policy wait for the terrain's reply to every state "
@@ -432,6 +438,8 @@ def resolve_config(a) -> dict:
             "expected_state_subscribers": 3 if a.no_slopes_ahead else 2,
             "start_timeout_s": float(a.discovery_timeout),
             "speculate": not a.no_speculate,
+            # a copy of the policy's table, for the guesses the counts are unsure of
+            "speculate_policy_path": "" if a.no_policy_guess else str(policy.resolve()),
             "motion_rate_hz": float(a.motion_rate),
             "slopes_ahead": not a.no_slopes_ahead,
             "live_viewer": bool(a.live_viewer),
