@@ -192,6 +192,24 @@ def test_sim_node_walks_like_the_session_and_rejects_bad_inputs(ros_graph):
     del extra
 
 
+def _policy_peer(g, choose):
+    """Answer every pre-impact state with the controller ``choose(state message)``."""
+    from metastable_msgs.msg import PolicyChoice, StepState
+
+    qos = step_qos(1000)
+    states = []
+    pub_choice = g.node.create_publisher(PolicyChoice, names.CHOICE, qos)
+
+    def on_state(m):
+        states.append(m)
+        c = PolicyChoice(controller=int(choose(m)), global_step=m.global_step)
+        c.header = m.header
+        pub_choice.publish(c)
+
+    g.node.create_subscription(StepState, names.STATE, on_state, qos)
+    return states, pub_choice
+
+
 def test_sim_node_tells_its_progress_for_the_slopes_ahead(ros_graph):
     """
     With slopes_ahead the simulator tells its step on biped/progress.
@@ -199,21 +217,13 @@ def test_sim_node_tells_its_progress_for_the_slopes_ahead(ros_graph):
     At the first state, every progress_every_steps states, and at a state whose slope is not
     announced yet (the simulator then waits for it); header = the state's.
     """
-    from metastable_msgs.msg import PolicyChoice, SlopesAhead, StepInfo, StepState
+    from metastable_msgs.msg import SlopesAhead, StepInfo
 
     g = ros_graph
     qos = step_qos(1000)
-    states, progress = [], []
+    progress = []
+    states, pub_choice = _policy_peer(g, lambda m: 1)
     pub_ahead = g.node.create_publisher(SlopesAhead, names.SLOPES_AHEAD, qos)
-    pub_choice = g.node.create_publisher(PolicyChoice, names.CHOICE, qos)
-
-    def on_state(m):
-        states.append(m)
-        c = PolicyChoice(controller=1)
-        c.header = m.header
-        pub_choice.publish(c)
-
-    g.node.create_subscription(StepState, names.STATE, on_state, qos)
     g.node.create_subscription(StepInfo, names.PROGRESS, progress.append, qos)
 
     def announce(first, n):
@@ -256,24 +266,15 @@ def test_sim_node_guesses_every_choice_from_a_copy_of_the_table(ros_graph, tmp_p
     from the same table, as the walk statistics say.
     """
     from metastable_launch.tables import make_threshold_table
-    from metastable_msgs.msg import PolicyChoice, SlopesAhead, StepState
+    from metastable_msgs.msg import SlopesAhead
 
     table = make_threshold_table(tmp_path / 'table.npz', n_states=20, threshold_deg=0.5)
     agent = online.PolicyAgent.from_file(table)
     g = ros_graph
     qos = step_qos(1000)
-    states, stats = [], []
+    stats = []
+    _policy_peer(g, lambda m: agent.decide(np.r_[m.position, m.velocity], 0.0).controller)
     pub_ahead = g.node.create_publisher(SlopesAhead, names.SLOPES_AHEAD, qos)
-    pub_choice = g.node.create_publisher(PolicyChoice, names.CHOICE, qos)
-
-    def on_state(m):
-        states.append(m)
-        x = np.r_[m.position, m.velocity]
-        c = PolicyChoice(controller=agent.decide(x, 0.0).controller, global_step=m.global_step)
-        c.header = m.header
-        pub_choice.publish(c)
-
-    g.node.create_subscription(StepState, names.STATE, on_state, qos)
     g.node.create_subscription(DiagnosticArray, names.STATS, stats.append, qos)
     ahead = SlopesAhead(first_step=0, lookahead_steps=1)
     ahead.slope = [0.0] * 40

@@ -487,11 +487,13 @@ def launch_default_params() -> dict:
 
     What ``metastable-walk`` gives the nodes with its default arguments, on N(0, 1) deg terrain
     and the default model, with ``policy_path`` = '' (the policy node's default table: see
-    ``metastable.online.default_policy_path``). Keys are ``/**/<node>``, for any namespace.
+    ``metastable.online.default_policy_path``) and ``speculate_policy_path`` = '' (the simulator
+    guesses from its counts only). Keys are ``/**/<node>``, for any namespace.
     Needs a readable default table (the runner checks it).
     """
     params = resolve_config(build_parser().parse_args(list(LAUNCH_DEFAULTS_ARGS)))
     params["switching_policy_node"]["policy_path"] = ""
+    params["biped_sim_node"]["speculate_policy_path"] = ""  # no machine's path in a shipped file
     return {f"/**/{node}": {"ros__parameters": p} for node, p in params.items()}
 
 
@@ -501,7 +503,8 @@ LAUNCH_DEFAULTS_HEADER = """\
 # keeps the two equal: regenerate with runner.write_launch_defaults()). policy_path '' =
 # $METASTABLE_POLICY or ./policies/default.npz. model_config_json '' = the default model: give
 # the one the table was built for (metastable-walk --model-config table does) or use a run's
-# params.yaml.
+# params.yaml. speculate_policy_path '' = the simulator guesses from its counts only; set it to
+# the policy's table to guess from that where the counts are unsure (metastable-walk does).
 """
 
 

@@ -3,7 +3,8 @@
 # keeps the two equal: regenerate with runner.write_launch_defaults()). policy_path '' =
 # $METASTABLE_POLICY or ./policies/default.npz. model_config_json '' = the default model: give
 # the one the table was built for (metastable-walk --model-config table does) or use a run's
-# params.yaml.
+# params.yaml. speculate_policy_path '' = the simulator guesses from its counts only; set it to
+# the policy's table to guess from that where the counts are unsure (metastable-walk does).
 /**/biped_sim_node:
   ros__parameters:
     expected_state_subscribers: 2
@@ -19,6 +20,7 @@
     reset_on_fall: true
     slopes_ahead: true
     speculate: true
+    speculate_policy_path: ''
     start_timeout_s: 60.0
 /**/switching_policy_node:
   ros__parameters:
