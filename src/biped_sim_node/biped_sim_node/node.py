@@ -336,7 +336,8 @@ class BipedSimNode(LoopNode):
             'speculate_policy_path',
             '',
             'With speculate and slopes_ahead: a copy of the policy table the policy node decides '
-            'from (metastable-walk passes the walk\'s own). Where the counts of past decisions '
+            'from (metastable-walk --policy-guess passes the walk\'s own). Where the counts of '
+            'past decisions '
             'are less sure than speculate_min_confidence, the guess is that table\'s choice for '
             'the state and the lookaheads on terrain/slopes_ahead, which is the policy\'s own '
             'unless the policy node runs another table. Checked against the choice like every '

@@ -189,10 +189,11 @@ def build_parser():
         help="the simulator waits for the choice before computing the step (no guess)",
     )
     ap.add_argument(
-        "--no-policy-guess",
+        "--policy-guess",
         action="store_true",
-        help="the simulator guesses the controller from the counts of past decisions only, "
-        "without its copy of the policy table (biped_sim_node speculate_policy_path)",
+        help="give the simulator a copy of the policy table to guess the controller from where "
+        "its counts of past decisions are unsure (biped_sim_node speculate_policy_path); off by "
+        "default: no gain measured yet, ~1.4 s later start on a busy host (docs/ros.md)",
     )
     ap.add_argument(
         "--no-slopes-ahead",
@@ -438,8 +439,8 @@ def resolve_config(a) -> dict:
             "expected_state_subscribers": 3 if a.no_slopes_ahead else 2,
             "start_timeout_s": float(a.discovery_timeout),
             "speculate": not a.no_speculate,
-            # a copy of the policy's table, for the guesses the counts are unsure of
-            "speculate_policy_path": "" if a.no_policy_guess else str(policy.resolve()),
+            # a copy of the policy's table, for the guesses the counts are unsure of (opt-in)
+            "speculate_policy_path": str(policy.resolve()) if a.policy_guess else "",
             "motion_rate_hz": float(a.motion_rate),
             "slopes_ahead": not a.no_slopes_ahead,
             "live_viewer": bool(a.live_viewer),
@@ -487,13 +488,11 @@ def launch_default_params() -> dict:
 
     What ``metastable-walk`` gives the nodes with its default arguments, on N(0, 1) deg terrain
     and the default model, with ``policy_path`` = '' (the policy node's default table: see
-    ``metastable.online.default_policy_path``) and ``speculate_policy_path`` = '' (the simulator
-    guesses from its counts only). Keys are ``/**/<node>``, for any namespace.
+    ``metastable.online.default_policy_path``). Keys are ``/**/<node>``, for any namespace.
     Needs a readable default table (the runner checks it).
     """
     params = resolve_config(build_parser().parse_args(list(LAUNCH_DEFAULTS_ARGS)))
     params["switching_policy_node"]["policy_path"] = ""
-    params["biped_sim_node"]["speculate_policy_path"] = ""  # no machine's path in a shipped file
     return {f"/**/{node}": {"ros__parameters": p} for node, p in params.items()}
 
 
@@ -504,7 +503,8 @@ LAUNCH_DEFAULTS_HEADER = """\
 # $METASTABLE_POLICY or ./policies/default.npz. model_config_json '' = the default model: give
 # the one the table was built for (metastable-walk --model-config table does) or use a run's
 # params.yaml. speculate_policy_path '' = the simulator guesses from its counts only; set it to
-# the policy's table to guess from that where the counts are unsure (metastable-walk does).
+# the policy's table to guess from that where the counts are unsure (metastable-walk
+# --policy-guess does).
 """
 
 
