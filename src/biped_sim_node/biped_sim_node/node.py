@@ -607,20 +607,17 @@ class BipedSimNode(LoopNode):
 
     def _got_slope(self, s: float) -> None:
         self._slope = s
+        g = self.session.current.global_step if self.session.current is not None else None
+        told = self._told.pop(g, None)  # filled only with a speculation policy
         if self._choice is None and self.speculate:
             guess, p = self.session.predict_controller(self._slope)
-            if p < self.min_confidence and self._guess_from_policy:
-                g = self.session.current.global_step
-                told = self._told.pop(g, None)
+            if p < self.min_confidence and told is not None:
                 nxt = self._told.get(g + 1) if self._told_steps >= 2 else None
-                if told is not None:
-                    c = self.session.policy_guess(told, nxt)
-                    if c is not None:
-                        guess, p = c, 1.0
+                c = self.session.policy_guess(told, nxt)
+                if c is not None:
+                    guess, p = c, 1.0
             if p >= self.min_confidence:
                 self.session.prefetch(guess, self._slope)
-        if self._told and self.session.current is not None:
-            self._told.pop(self.session.current.global_step, None)
         self._try_step()
 
     def on_choice(self, data: bytes) -> None:
