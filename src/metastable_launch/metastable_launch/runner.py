@@ -189,11 +189,11 @@ def build_parser():
         help="the simulator waits for the choice before computing the step (no guess)",
     )
     ap.add_argument(
-        "--policy-guess",
+        "--no-policy-guess",
         action="store_true",
-        help="give the simulator a copy of the policy table to guess the controller from where "
-        "its counts of past decisions are unsure (biped_sim_node speculate_policy_path); off by "
-        "default: no gain measured yet, ~1.4 s later start on a busy host (docs/ros.md)",
+        help="the simulator guesses the controller from its counts of past decisions only, "
+        "without a copy of the policy table for the steps they are unsure of (by default it "
+        "gets the walk's table: biped_sim_node speculate_policy_path; docs/ros.md)",
     )
     ap.add_argument(
         "--no-slopes-ahead",
@@ -439,8 +439,8 @@ def resolve_config(a) -> dict:
             "expected_state_subscribers": 3 if a.no_slopes_ahead else 2,
             "start_timeout_s": float(a.discovery_timeout),
             "speculate": not a.no_speculate,
-            # a copy of the policy's table, for the guesses the counts are unsure of (opt-in)
-            "speculate_policy_path": str(policy.resolve()) if a.policy_guess else "",
+            # a copy of the policy's table, for the guesses the counts are unsure of
+            "speculate_policy_path": "" if a.no_policy_guess else str(policy.resolve()),
             "motion_rate_hz": float(a.motion_rate),
             "slopes_ahead": not a.no_slopes_ahead,
             "live_viewer": bool(a.live_viewer),
@@ -493,6 +493,7 @@ def launch_default_params() -> dict:
     """
     params = resolve_config(build_parser().parse_args(list(LAUNCH_DEFAULTS_ARGS)))
     params["switching_policy_node"]["policy_path"] = ""
+    params["biped_sim_node"]["speculate_policy_path"] = ""  # no machine's path in a shipped file
     return {f"/**/{node}": {"ros__parameters": p} for node, p in params.items()}
 
 
@@ -503,8 +504,8 @@ LAUNCH_DEFAULTS_HEADER = """\
 # $METASTABLE_POLICY or ./policies/default.npz. model_config_json '' = the default model: give
 # the one the table was built for (metastable-walk --model-config table does) or use a run's
 # params.yaml. speculate_policy_path '' = the simulator guesses from its counts only; set it to
-# the policy's table to guess from that where the counts are unsure (metastable-walk
-# --policy-guess does).
+# the policy's table to guess from that where the counts are unsure, as metastable-walk does
+# (it passes the walk's own table).
 """
 
 

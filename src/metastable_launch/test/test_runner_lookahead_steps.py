@@ -58,8 +58,9 @@ def test_the_runner_refuses_what_cannot_feed_the_table(tables):
             _resolve('--policy', str(one), '--lookahead-steps', bad)
 
 
-def test_the_simulator_gets_a_copy_of_the_table_to_guess_from_on_request(tables):
+def test_the_simulator_gets_a_copy_of_the_table_to_guess_from_unless_told_not_to(tables):
     one, _ = tables
-    sim = _resolve('--policy', str(one), '--policy-guess')['biped_sim_node']
+    sim = _resolve('--policy', str(one))['biped_sim_node']
     assert sim['speculate_policy_path'] == str(one.resolve()) and sim['speculate'] is True
-    assert _resolve('--policy', str(one))['biped_sim_node']['speculate_policy_path'] == ''
+    off = _resolve('--policy', str(one), '--no-policy-guess')['biped_sim_node']
+    assert off['speculate_policy_path'] == ''

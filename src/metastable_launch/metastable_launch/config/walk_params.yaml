@@ -4,8 +4,8 @@
 # $METASTABLE_POLICY or ./policies/default.npz. model_config_json '' = the default model: give
 # the one the table was built for (metastable-walk --model-config table does) or use a run's
 # params.yaml. speculate_policy_path '' = the simulator guesses from its counts only; set it to
-# the policy's table to guess from that where the counts are unsure (metastable-walk
-# --policy-guess does).
+# the policy's table to guess from that where the counts are unsure, as metastable-walk does
+# (it passes the walk's own table).
 /**/biped_sim_node:
   ros__parameters:
     expected_state_subscribers: 2
