@@ -71,7 +71,7 @@ STEP_INPUTS = {False: (names.SLOPE, names.CHOICE), True: (names.CHOICE,)}
 """Topics with one message per step that the recorder must hold before the run may end, by whether
 the run uses slopes ahead: the round trip's stamped echo and the choice, or the choice alone (the
 slopes ahead must then cover every step: ``Monitor.recorder_slopes_covered``)."""
-RECORDER_NICE = 5  # the recorder only has to keep up on average (deep transient-local history)
+RECORDER_NICE = 10  # the recorder only has to keep up on average (deep transient-local history)
 RECORDER_GRACE_S = 60.0  # after the walk, how long the recorder may take to catch up
 
 
