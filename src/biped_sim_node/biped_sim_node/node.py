@@ -16,10 +16,12 @@
 biped_sim_node: the full-model step map of the five-link biped, one pre-impact state per step.
 
 A thin adapter over :class:`metastable.online.SimulatorSession` (which calls
-``metastable.step.step``). It waits until every expected peer is matched, then publishes the
-first pre-impact state; for each state it waits for the true slope (``terrain/slopes_ahead`` by
-step index, or ``terrain/slope``) and the controller (``policy/choice``) carrying *that state's*
-header stamp, applies the step and publishes the next state. Messages (all with the header of
+``metastable.step.step``). It waits until every expected peer is matched (and, with
+``slopes_ahead``, until it holds the first step's slope, up to ``first_slope_wait_s`` more),
+then publishes the first pre-impact state; for each state it waits for the true slope
+(``terrain/slopes_ahead`` by step index, or ``terrain/slope``) and the controller
+(``policy/choice``) carrying *that state's* header stamp, applies the step and publishes the
+next state. Messages (all with the header of
 the state they belong to):
 
 - ``biped/pre_impact_state`` (metastable_msgs/StepState): the step's ``global_step``, ``walk``
@@ -119,6 +121,7 @@ class BipedSimNode(LoopNode):
         self.motion_rate = float(gp('motion_rate_hz').value)
         self.live_viewer = bool(gp('live_viewer').value)
         self.slopes_ahead = bool(gp('slopes_ahead').value)
+        self.first_slope_wait = float(gp('first_slope_wait_s').value)
         self.rtf = float(gp('real_time_factor').value)
         params = {
             n: gp(n).value
@@ -204,6 +207,7 @@ class BipedSimNode(LoopNode):
         self._since = time.monotonic()
         self._warned = False
         self.started = False
+        self._matched_at = None  # when the peers were first matched (_first_slope_awaited)
         self._created = time.monotonic()
         self._timer = self.create_timer(0.01, self._wait_for_peers)
         if session_factory is None:  # while discovery runs: the first step costs like the rest
@@ -352,6 +356,15 @@ class BipedSimNode(LoopNode):
             'computed for the predicted controller while the policy decides.',
         )
         d(
+            'first_slope_wait_s',
+            1.0,
+            'With slopes_ahead: once the peers are matched, hold the first state back until its '
+            "slope has arrived on terrain/slopes_ahead, for up to this long [s], then start "
+            'without it. A state whose choice comes before its slope is not computed ahead; the '
+            "terrain's first slopes arrive just after the match.",
+            float_range=(0.0, 1e6),
+        )
+        d(
             'progress_every_steps',
             64,
             'With slopes_ahead: announce the step on biped/progress at the first state, every '
@@ -410,13 +423,38 @@ class BipedSimNode(LoopNode):
                 )
                 raise SystemExit(1)
             return
+        if self.slopes_ahead and self._first_slope_awaited():
+            return
         self.started = True
         self._timer.cancel()
         self._timer = self.create_timer(0.5, self._watchdog)
-        self.get_logger().info(
-            f'peers matched after {time.monotonic() - self._created:.2f} s; walking'
+        now = time.monotonic()
+        held = (
+            ''
+            if self._matched_at is None
+            else f', the first slope ahead {now - self._matched_at:.3f} s later'
         )
+        matched = (self._matched_at or now) - self._created
+        self.get_logger().info(f'peers matched after {matched:.2f} s{held}; walking')
         self._publish_state(self.session.current)
+
+    def _first_slope_awaited(self) -> bool:
+        """
+        Return whether to hold the first state back until its slope ahead has arrived.
+
+        The terrain publishes its first slopes ahead when it starts (transient local), and they
+        reach the simulator just after the match. A state published before its slope is held
+        can get its choice first, and then its step is not computed ahead: hold the first state
+        back for up to ``first_slope_wait_s`` after the peers matched, then start without it (a
+        terrain that does not publish ahead: the stall warning names the missing slope).
+        """
+        cur = self.session.current
+        if cur is None or cur.global_step in self._ahead:
+            return False
+        now = time.monotonic()
+        if self._matched_at is None:
+            self._matched_at = now
+        return now - self._matched_at < self.first_slope_wait
 
     def _watchdog(self):
         if self._pending_key is None or self._warned or not self.stall_warn:
@@ -500,6 +538,8 @@ class BipedSimNode(LoopNode):
                     self._told[first + i] = float(v)
         if pending is not None and pending.global_step in self._ahead:
             self._got_slope(self._ahead.pop(pending.global_step))
+        elif not self.started and self._matched_at is not None:
+            self._wait_for_peers()  # the first state's slope was awaited: start now
 
     def _publish_motion(self, out: online.StepOutcome):
         """

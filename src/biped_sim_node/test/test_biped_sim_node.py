@@ -295,6 +295,73 @@ def test_sim_node_guesses_every_choice_from_a_copy_of_the_table(ros_graph, tmp_p
     assert f'guesses the choice from {table}' in g.output(sim)
 
 
+def test_sim_node_holds_its_first_state_until_it_has_that_steps_slope(ros_graph, tmp_path):
+    """
+    first_slope_wait_s: with slopes_ahead the first state waits for its slope after the match.
+
+    A terrain matched before its first slopes ahead arrive: the first state comes only after
+    them, so its step is computed ahead like every other (had its choice come first, there would
+    have been no slope to guess with, and that step would have been computed only on apply).
+    """
+    from metastable_launch.tables import make_threshold_table
+    from metastable_msgs.msg import SlopesAhead
+
+    table = make_threshold_table(tmp_path / 'table.npz', n_states=20, threshold_deg=0.5)
+    agent = online.PolicyAgent.from_file(table)
+    g = ros_graph
+    qos = step_qos(1000)
+    stats = []
+    states, _ = _policy_peer(
+        g, lambda m: agent.decide(np.r_[m.position, m.velocity], 0.0).controller
+    )
+    pub_ahead = g.node.create_publisher(SlopesAhead, names.SLOPES_AHEAD, qos)
+    g.node.create_subscription(DiagnosticArray, names.STATS, stats.append, qos)
+    sim = g.start(
+        ['biped_sim_node', '--ros-args', '-p', 'max_steps:=10', '-p', 'slopes_ahead:=true',
+         '-p', 'expected_state_subscribers:=1', '-p', 'speculate_min_confidence:=1.0',
+         '-p', f'speculate_policy_path:={table}', '-p', 'first_slope_wait_s:=60.0'],
+        name='sim-hold',
+    )
+    g.spin_until(lambda: pub_ahead.get_subscription_count() >= 1, 60, 'the match')
+    g.spin_for(1.0)
+    assert states == []  # matched, but its slope has not come
+    ahead = SlopesAhead(first_step=0, lookahead_steps=1)
+    ahead.slope = [0.0] * 20
+    ahead.lookahead = [0.0] * 20
+    pub_ahead.publish(ahead)
+    g.spin_until(lambda: any(_values(m).get('done') == 'true' for m in stats), 60, 'the walk')
+    v = _values(stats[-1])
+    decisions = int(v['total_steps']) + int(v['total_falls'])
+    assert decisions == 10 and int(v['prefetch_hits']) == 10 and int(v['prefetch_misses']) == 0
+    assert g.stop(sim, signal.SIGINT) == 0
+
+
+def test_sim_node_starts_without_the_first_slope_after_first_slope_wait_s(ros_graph):
+    """A matched terrain that sends no slopes ahead: the walk starts anyway and tells its step."""
+    from metastable_msgs.msg import SlopesAhead, StepInfo
+
+    g = ros_graph
+    qos = step_qos(1000)
+    progress = []
+    states, _ = _policy_peer(g, lambda m: 1)
+    pub_ahead = g.node.create_publisher(SlopesAhead, names.SLOPES_AHEAD, qos)
+    g.node.create_subscription(StepInfo, names.PROGRESS, progress.append, qos)
+    sim = g.start(
+        ['biped_sim_node', '--ros-args', '-p', 'max_steps:=3', '-p', 'slopes_ahead:=true',
+         '-p', 'expected_state_subscribers:=1', '-p', 'first_slope_wait_s:=0.2'],
+        name='sim-nowait',
+    )
+    g.spin_until(lambda: len(states) >= 1 and len(progress) >= 1, 60, 'the first state')
+    assert pub_ahead.get_subscription_count() >= 1
+    assert [m.global_step for m in states] == [0] and progress[0].global_step == 0
+    ahead = SlopesAhead(first_step=0, lookahead_steps=1)  # the state waits for it as before
+    ahead.slope = [0.0] * 5
+    ahead.lookahead = [0.0] * 5
+    pub_ahead.publish(ahead)
+    g.spin_until(lambda: len(states) >= 3, 60, 'the walk')
+    assert g.stop(sim, signal.SIGINT) == 0
+
+
 def _values(arr) -> dict:
     return {kv.key: kv.value for kv in arr.status[0].values}
 
