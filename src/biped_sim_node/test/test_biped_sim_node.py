@@ -210,21 +210,11 @@ def _policy_peer(g, choose):
     return states, pub_choice
 
 
-def test_sim_node_tells_its_progress_for_the_slopes_ahead(ros_graph):
-    """
-    With slopes_ahead the simulator tells its step on biped/progress.
+def _slopes_peer(g):
+    """Stand in for the terrain: (publisher of terrain/slopes_ahead, announce(first, n))."""
+    from metastable_msgs.msg import SlopesAhead
 
-    At the first state, every progress_every_steps states, and at a state whose slope is not
-    announced yet (the simulator then waits for it); header = the state's.
-    """
-    from metastable_msgs.msg import SlopesAhead, StepInfo
-
-    g = ros_graph
-    qos = step_qos(1000)
-    progress = []
-    states, pub_choice = _policy_peer(g, lambda m: 1)
-    pub_ahead = g.node.create_publisher(SlopesAhead, names.SLOPES_AHEAD, qos)
-    g.node.create_subscription(StepInfo, names.PROGRESS, progress.append, qos)
+    pub_ahead = g.node.create_publisher(SlopesAhead, names.SLOPES_AHEAD, step_qos(1000))
 
     def announce(first, n):
         m = SlopesAhead(first_step=first, lookahead_steps=1)
@@ -232,6 +222,23 @@ def test_sim_node_tells_its_progress_for_the_slopes_ahead(ros_graph):
         m.lookahead = [0.0] * n
         pub_ahead.publish(m)
 
+    return pub_ahead, announce
+
+
+def test_sim_node_tells_its_progress_for_the_slopes_ahead(ros_graph):
+    """
+    With slopes_ahead the simulator tells its step on biped/progress.
+
+    At the first state, every progress_every_steps states, and at a state whose slope is not
+    announced yet (the simulator then waits for it); header = the state's.
+    """
+    from metastable_msgs.msg import StepInfo
+
+    g = ros_graph
+    progress = []
+    states, pub_choice = _policy_peer(g, lambda m: 1)
+    _, announce = _slopes_peer(g)
+    g.node.create_subscription(StepInfo, names.PROGRESS, progress.append, step_qos(1000))
     announce(0, 25)
     sim = g.start(
         ['biped_sim_node', '--ros-args', '-p', 'max_steps:=40', '-p', 'slopes_ahead:=true',
@@ -266,20 +273,15 @@ def test_sim_node_guesses_every_choice_from_a_copy_of_the_table(ros_graph, tmp_p
     from the same table, as the walk statistics say.
     """
     from metastable_launch.tables import make_threshold_table
-    from metastable_msgs.msg import SlopesAhead
 
     table = make_threshold_table(tmp_path / 'table.npz', n_states=20, threshold_deg=0.5)
     agent = online.PolicyAgent.from_file(table)
     g = ros_graph
-    qos = step_qos(1000)
     stats = []
     _policy_peer(g, lambda m: agent.decide(np.r_[m.position, m.velocity], 0.0).controller)
-    pub_ahead = g.node.create_publisher(SlopesAhead, names.SLOPES_AHEAD, qos)
-    g.node.create_subscription(DiagnosticArray, names.STATS, stats.append, qos)
-    ahead = SlopesAhead(first_step=0, lookahead_steps=1)
-    ahead.slope = [0.0] * 40
-    ahead.lookahead = [0.0] * 40
-    pub_ahead.publish(ahead)
+    _, announce = _slopes_peer(g)
+    g.node.create_subscription(DiagnosticArray, names.STATS, stats.append, step_qos(1000))
+    announce(0, 40)
     sim = g.start(
         ['biped_sim_node', '--ros-args', '-p', 'max_steps:=30', '-p', 'slopes_ahead:=true',
          '-p', 'expected_state_subscribers:=1', '-p', 'speculate_min_confidence:=1.0',
@@ -304,18 +306,16 @@ def test_sim_node_holds_its_first_state_until_it_has_that_steps_slope(ros_graph,
     have been no slope to guess with, and that step would have been computed only on apply).
     """
     from metastable_launch.tables import make_threshold_table
-    from metastable_msgs.msg import SlopesAhead
 
     table = make_threshold_table(tmp_path / 'table.npz', n_states=20, threshold_deg=0.5)
     agent = online.PolicyAgent.from_file(table)
     g = ros_graph
-    qos = step_qos(1000)
     stats = []
     states, _ = _policy_peer(
         g, lambda m: agent.decide(np.r_[m.position, m.velocity], 0.0).controller
     )
-    pub_ahead = g.node.create_publisher(SlopesAhead, names.SLOPES_AHEAD, qos)
-    g.node.create_subscription(DiagnosticArray, names.STATS, stats.append, qos)
+    pub_ahead, announce = _slopes_peer(g)
+    g.node.create_subscription(DiagnosticArray, names.STATS, stats.append, step_qos(1000))
     sim = g.start(
         ['biped_sim_node', '--ros-args', '-p', 'max_steps:=10', '-p', 'slopes_ahead:=true',
          '-p', 'expected_state_subscribers:=1', '-p', 'speculate_min_confidence:=1.0',
@@ -325,10 +325,7 @@ def test_sim_node_holds_its_first_state_until_it_has_that_steps_slope(ros_graph,
     g.spin_until(lambda: pub_ahead.get_subscription_count() >= 1, 60, 'the match')
     g.spin_for(1.0)
     assert states == []  # matched, but its slope has not come
-    ahead = SlopesAhead(first_step=0, lookahead_steps=1)
-    ahead.slope = [0.0] * 20
-    ahead.lookahead = [0.0] * 20
-    pub_ahead.publish(ahead)
+    announce(0, 20)
     g.spin_until(lambda: any(_values(m).get('done') == 'true' for m in stats), 60, 'the walk')
     v = _values(stats[-1])
     decisions = int(v['total_steps']) + int(v['total_falls'])
@@ -338,14 +335,13 @@ def test_sim_node_holds_its_first_state_until_it_has_that_steps_slope(ros_graph,
 
 def test_sim_node_starts_without_the_first_slope_after_first_slope_wait_s(ros_graph):
     """A matched terrain that sends no slopes ahead: the walk starts anyway and tells its step."""
-    from metastable_msgs.msg import SlopesAhead, StepInfo
+    from metastable_msgs.msg import StepInfo
 
     g = ros_graph
-    qos = step_qos(1000)
     progress = []
     states, _ = _policy_peer(g, lambda m: 1)
-    pub_ahead = g.node.create_publisher(SlopesAhead, names.SLOPES_AHEAD, qos)
-    g.node.create_subscription(StepInfo, names.PROGRESS, progress.append, qos)
+    pub_ahead, announce = _slopes_peer(g)
+    g.node.create_subscription(StepInfo, names.PROGRESS, progress.append, step_qos(1000))
     sim = g.start(
         ['biped_sim_node', '--ros-args', '-p', 'max_steps:=3', '-p', 'slopes_ahead:=true',
          '-p', 'expected_state_subscribers:=1', '-p', 'first_slope_wait_s:=0.2'],
@@ -354,10 +350,7 @@ def test_sim_node_starts_without_the_first_slope_after_first_slope_wait_s(ros_gr
     g.spin_until(lambda: len(states) >= 1 and len(progress) >= 1, 60, 'the first state')
     assert pub_ahead.get_subscription_count() >= 1
     assert [m.global_step for m in states] == [0] and progress[0].global_step == 0
-    ahead = SlopesAhead(first_step=0, lookahead_steps=1)  # the state waits for it as before
-    ahead.slope = [0.0] * 5
-    ahead.lookahead = [0.0] * 5
-    pub_ahead.publish(ahead)
+    announce(0, 5)  # the state waits for its slope as before
     g.spin_until(lambda: len(states) >= 3, 60, 'the walk')
     assert g.stop(sim, signal.SIGINT) == 0
 
