@@ -21,8 +21,7 @@ A thin adapter over :class:`metastable.online.SimulatorSession` (which calls
 then publishes the first pre-impact state; for each state it waits for the true slope
 (``terrain/slopes_ahead`` by step index, or ``terrain/slope``) and the controller
 (``policy/choice``) carrying *that state's* header stamp, applies the step and publishes the
-next state. Messages (all with the header of
-the state they belong to):
+next state. Messages (all with the header of the state they belong to):
 
 - ``biped/pre_impact_state`` (metastable_msgs/StepState): the step's ``global_step``, ``walk``
   and ``walk_step``, position = q1..q5 [rad], velocity = dq1..dq5 [rad/s]; header.stamp = sim
@@ -340,10 +339,10 @@ class BipedSimNode(LoopNode):
             'speculate_policy_path',
             '',
             'With speculate and slopes_ahead: a copy of the policy table the policy node decides '
-            'from (metastable-walk --policy-guess passes the walk\'s own). Where the counts of '
-            'past decisions '
-            'are less sure than speculate_min_confidence, the guess is that table\'s choice for '
-            'the state and the lookaheads on terrain/slopes_ahead, which is the policy\'s own '
+            'from (metastable-walk passes the walk\'s own unless given --no-policy-guess). '
+            'Where the counts of past decisions are less sure than speculate_min_confidence, '
+            'the guess is that table\'s choice for the state and the lookaheads on '
+            'terrain/slopes_ahead, which is the policy\'s own '
             'unless the policy node runs another table. Checked against the choice like every '
             "guess. '' = the counts only.",
         )
