@@ -17,7 +17,9 @@ DDS hygiene for every process of the stack: host-only discovery, own domain, own
 
 SPEC.md section 9: default discovery multicasts out of the network interface, so every process
 that touches ROS gets ``ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST`` *and*
-``FASTDDS_BUILTIN_TRANSPORTS=SHM`` (shared memory only: no UDP socket at all), its own
+``FASTDDS_BUILTIN_TRANSPORTS=SHM``, either of which keeps DDS on this host. With both, the
+localhost range is in effect: discovery over UDP on the loopback, the data through shared
+memory; docs/ros.md "DDS hygiene" has what was measured. Each process also gets its own
 ``ROS_DOMAIN_ID`` (0..101; 233 makes rclpy exit silently) and a writable ``ROS_LOG_DIR``.
 Fast DDS leaves files in /dev/shm when a participant is killed; :class:`ShmJanitor` removes
 exactly the files that appeared while it was watching and that no live process holds open.

@@ -1028,9 +1028,11 @@ def parse_args(argv):
                                  description=__doc__.strip().splitlines()[0])
     ap.add_argument("out", help="bag directory to create (must not exist)")
     ap.add_argument("--nice", type=int, default=0,
-                    help="lower the CPU priority by this much once the recorder is subscribed (a "
-                    "recorder only has to keep up on average; starting at full priority keeps "
-                    "it off the walk's start-up path)")
+                    help="lower the CPU priority of the recorder's main thread, where it takes "
+                    "and writes the messages, by this much once it is subscribed (a recorder only "
+                    "has to keep up on average; starting at full priority keeps it off the walk's "
+                    "start-up path). On Linux a nice value is a thread's: the DDS library's "
+                    "threads keep theirs")
     ap.add_argument(
         "--namespace", default="", help="namespace of the run whose loop topics are recorded"
     )

@@ -917,9 +917,9 @@ def _start_processes(
     Each runs ``python -m <module of its executable>`` with the launch file's arguments and
     ROS arguments (namespace, ``params_file``, remappings), output to ``logs/<key>.log``,
     PR_SET_PDEATHSIG and its own process group. The recorder also gets the run's trust folder
-    and the recording's custom data, and lowers its priority by ``RECORDER_NICE`` once it is
-    subscribed. ``pinning`` (``--pin-cpus``, :func:`_pin`) sets each process's CPUs before it
-    execs.
+    and the recording's custom data, and lowers its main thread's priority by ``RECORDER_NICE``
+    once it is subscribed. ``pinning`` (``--pin-cpus``, :func:`_pin`) sets each process's CPUs
+    before it execs.
     """
     procs = {}
     values = {"namespace": ns, "bag": str(bag), "executor": a.executor,
