@@ -225,6 +225,24 @@ def _slopes_peer(g):
     return pub_ahead, announce
 
 
+def _table_policy_peer(g, tmp_path):
+    """
+    Stand in for a policy deciding from a threshold table, and take the walk statistics.
+
+    Returns (the table's path, the states received, the biped/walk_stats messages).
+    """
+    from metastable_launch.tables import make_threshold_table
+
+    table = make_threshold_table(tmp_path / 'table.npz', n_states=20, threshold_deg=0.5)
+    agent = online.PolicyAgent.from_file(table)
+    states, _ = _policy_peer(
+        g, lambda m: agent.decide(np.r_[m.position, m.velocity], 0.0).controller
+    )
+    stats = []
+    g.node.create_subscription(DiagnosticArray, names.STATS, stats.append, step_qos(1000))
+    return table, states, stats
+
+
 def test_sim_node_tells_its_progress_for_the_slopes_ahead(ros_graph):
     """
     With slopes_ahead the simulator tells its step on biped/progress.
@@ -272,15 +290,9 @@ def test_sim_node_guesses_every_choice_from_a_copy_of_the_table(ros_graph, tmp_p
     step is computed ahead for the table's controller: all of them hits when the policy decides
     from the same table, as the walk statistics say.
     """
-    from metastable_launch.tables import make_threshold_table
-
-    table = make_threshold_table(tmp_path / 'table.npz', n_states=20, threshold_deg=0.5)
-    agent = online.PolicyAgent.from_file(table)
     g = ros_graph
-    stats = []
-    _policy_peer(g, lambda m: agent.decide(np.r_[m.position, m.velocity], 0.0).controller)
+    table, _, stats = _table_policy_peer(g, tmp_path)
     _, announce = _slopes_peer(g)
-    g.node.create_subscription(DiagnosticArray, names.STATS, stats.append, step_qos(1000))
     announce(0, 40)
     sim = g.start(
         ['biped_sim_node', '--ros-args', '-p', 'max_steps:=30', '-p', 'slopes_ahead:=true',
@@ -305,17 +317,9 @@ def test_sim_node_holds_its_first_state_until_it_has_that_steps_slope(ros_graph,
     them, so its step is computed ahead like every other (had its choice come first, there would
     have been no slope to guess with, and that step would have been computed only on apply).
     """
-    from metastable_launch.tables import make_threshold_table
-
-    table = make_threshold_table(tmp_path / 'table.npz', n_states=20, threshold_deg=0.5)
-    agent = online.PolicyAgent.from_file(table)
     g = ros_graph
-    stats = []
-    states, _ = _policy_peer(
-        g, lambda m: agent.decide(np.r_[m.position, m.velocity], 0.0).controller
-    )
+    table, states, stats = _table_policy_peer(g, tmp_path)
     pub_ahead, announce = _slopes_peer(g)
-    g.node.create_subscription(DiagnosticArray, names.STATS, stats.append, step_qos(1000))
     sim = g.start(
         ['biped_sim_node', '--ros-args', '-p', 'max_steps:=10', '-p', 'slopes_ahead:=true',
          '-p', 'expected_state_subscribers:=1', '-p', 'speculate_min_confidence:=1.0',
