@@ -73,6 +73,9 @@ the run uses slopes ahead: the round trip's stamped echo and the choice, or the 
 slopes ahead must then cover every step: ``Monitor.recorder_slopes_covered``)."""
 RECORDER_NICE = 10  # the recorder only has to keep up on average (deep transient-local history)
 RECORDER_GRACE_S = 60.0  # after the walk, how long the recorder may take to catch up
+# longest wait of the supervising loop for its executor [s]: it then reads the recorder's status
+# (published every 0.1 s) and polls the processes. At 0.02 s it used 2-4 % of a core all walk.
+SUPERVISE_PERIOD_S = 0.05
 
 
 class RunError(Exception):
@@ -990,7 +993,7 @@ def _supervise(a, ex, monitor, procs, stop, t_start) -> int:
     t_first = None
     t_done = None
     while True:
-        ex.spin_once(timeout_sec=0.02)
+        ex.spin_once(timeout_sec=SUPERVISE_PERIOD_S)
         monitor.poll()
         if stop["sig"] is not None:
             _say(a, f"signal {signal.Signals(stop['sig']).name}: stopping")
