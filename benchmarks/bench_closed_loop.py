@@ -10,7 +10,8 @@ processes plus the recorder), with the same seeds and limits, and prints
   the ratio is taken to their mean, so that a change of the machine's load during the run (2
   cores shared with other jobs here) shows as the spread of the two baselines. With
   ``--repeat N`` it runs N ROS walks, each between two in-process walks, and prints the median
-  ratio and its range;
+  ratio and its range, over all walks and over each group of walks by the host's phase (quiet:
+  fewer than ``--quiet-steal`` CPUs taken by the hypervisor in the walk and both its baselines);
 - the policy decision latency p50/p99 (state and lookahead received -> choice ready to publish,
   measured inside the policy node and recorded per step in PolicyChoice.decision_latency);
 - the CPU time each process of the ROS walk used (from /proc/<pid>/stat, sampled every 0.1 s
@@ -66,6 +67,24 @@ def _cpu_split(before, after) -> dict | None:
 
 def _fmt_split(c: dict | None) -> str:
     return "" if c is None else f"; CPUs busy {c['busy']:.2f}, stolen {c['steal']:.2f}, idle {c['idle']:.2f}"
+
+
+def _quiet_rounds(rounds: list, ips: list, max_steal: float):
+    """
+    Return which ROS walks had a quiet host: < ``max_steal`` CPUs stolen in it and both baselines.
+
+    ``rounds[r]`` is (ratio, ROS walk) and ``ips[r]``, ``ips[r + 1]`` are its baselines. None when
+    /proc/stat gave no figures (off Linux). On this virtual machine the hypervisor takes CPUs in
+    phases, and a two-core walk loses more of them than the one-core baseline, so a walk in such a
+    phase measures the host more than the loop; the summary prints both groups, never one alone.
+    """
+    steal = []
+    for r, (_, ros) in enumerate(rounds):
+        m = [x.get("machine") for x in (ros, ips[r], ips[r + 1])]
+        if any(v is None for v in m):
+            return None
+        steal.append(max(v["steal"] for v in m))
+    return np.array(steal) < max_steal
 
 
 def in_process(a, policy: Path) -> dict:
@@ -186,6 +205,9 @@ def main(argv=None) -> int:
     ap.add_argument("--repeat", type=int, default=1,
                     help="ROS walks, each between two in-process walks; prints the median ratio (a noisy "
                          "shared machine: the in-process rate alone moves by 30 %% within a minute here)")
+    ap.add_argument("--quiet-steal", type=float, default=0.1,
+                    help="with --repeat: the summary also groups the walks by the CPUs the hypervisor took "
+                         "(below this in the walk and both baselines = a quiet host) [CPUs]")
     ap.add_argument("--compare-round-trip", action="store_true",
                     help="also time the previous protocol (metastable-walk --no-slopes-ahead)")
     a = ap.parse_args(argv)
@@ -231,6 +253,16 @@ def main(argv=None) -> int:
         if st_ros and st_ip:
             print(f"steal        : the hypervisor took {np.median(st_ros):.2f} CPUs (median) during the ROS walks, "
                   f"{np.median(st_ip):.2f} during the in-process walks")
+        quiet = _quiet_rounds(rounds, ips, a.quiet_steal)
+        if quiet is not None:
+            for label, sel in (("quiet host", quiet), ("busy host", ~quiet)):
+                if sel.any():
+                    print(f"{label:13s}: {int(sel.sum())} of {a.repeat} ROS walks (the hypervisor took "
+                          f"{'<' if label == 'quiet host' else '>='} {a.quiet_steal:g} CPUs in the walk and in "
+                          f"{'both' if label == 'quiet host' else 'either'} of its baselines): ratio median "
+                          f"{np.median(ratios[sel]):.3f} (range {ratios[sel].min():.3f}-{ratios[sel].max():.3f}), "
+                          f"p99 latency median {np.median(p99[sel]):.3f} ms (range {p99[sel].min():.3f}-"
+                          f"{p99[sel].max():.3f})")
     if a.compare_round_trip:
         rt = through_ros(a, policy, single=False, extra=("--no-slopes-ahead",))
         _print_cpu("CPU, round trip", rt)
