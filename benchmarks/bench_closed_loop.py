@@ -76,7 +76,8 @@ def _quiet_rounds(rounds: list, ips: list, max_steal: float):
     ``rounds[r]`` is (ratio, ROS walk) and ``ips[r]``, ``ips[r + 1]`` are its baselines. None when
     /proc/stat gave no figures (off Linux). On this virtual machine the hypervisor takes CPUs in
     phases, and a two-core walk loses more of them than the one-core baseline, so a walk in such a
-    phase measures the host more than the loop; the summary prints both groups, never one alone.
+    phase measures the host more than the loop; the summary prints each group that has walks
+    after the median over all of them.
     """
     steal = []
     for r, (_, ros) in enumerate(rounds):
@@ -257,9 +258,10 @@ def main(argv=None) -> int:
         if quiet is not None:
             for label, sel in (("quiet host", quiet), ("busy host", ~quiet)):
                 if sel.any():
+                    where = ("< {} CPUs in the walk and in both of its baselines" if label == "quiet host"
+                             else ">= {} CPUs in the walk or in one of its baselines").format(f"{a.quiet_steal:g}")
                     print(f"{label:13s}: {int(sel.sum())} of {a.repeat} ROS walks (the hypervisor took "
-                          f"{'<' if label == 'quiet host' else '>='} {a.quiet_steal:g} CPUs in the walk and in "
-                          f"{'both' if label == 'quiet host' else 'either'} of its baselines): ratio median "
+                          f"{where}): ratio median "
                           f"{np.median(ratios[sel]):.3f} (range {ratios[sel].min():.3f}-{ratios[sel].max():.3f}), "
                           f"p99 latency median {np.median(p99[sel]):.3f} ms (range {p99[sel].min():.3f}-"
                           f"{p99[sel].max():.3f})")
