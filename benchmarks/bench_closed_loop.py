@@ -69,6 +69,11 @@ def _fmt_split(c: dict | None) -> str:
     return "" if c is None else f"; CPUs busy {c['busy']:.2f}, stolen {c['steal']:.2f}, idle {c['idle']:.2f}"
 
 
+def _spread(values) -> str:
+    """'median M (range A-B)' of an array, three decimals."""
+    return f"median {np.median(values):.3f} (range {values.min():.3f}-{values.max():.3f})"
+
+
 def _quiet_rounds(rounds: list, ips: list, max_steal: float):
     """
     Return which ROS walks had a quiet host: < ``max_steal`` CPUs stolen in it and both baselines.
@@ -246,9 +251,7 @@ def main(argv=None) -> int:
     if a.repeat > 1:
         ratios = np.array([q for q, _ in rounds])
         p99 = np.array([x["decision_latency_p99_ms"] for _, x in rounds])
-        print(f"summary      : ratio median {np.median(ratios):.3f} (range {ratios.min():.3f}-{ratios.max():.3f}) "
-              f"over {a.repeat} ROS walks; p99 latency median {np.median(p99):.3f} ms "
-              f"(range {p99.min():.3f}-{p99.max():.3f})")
+        print(f"summary      : ratio {_spread(ratios)} over {a.repeat} ROS walks; p99 latency {_spread(p99)} ms")
         st_ros = [x["machine"]["steal"] for _, x in rounds if x.get("machine")]
         st_ip = [x["machine"]["steal"] for x in ips if x.get("machine")]
         if st_ros and st_ip:
@@ -256,15 +259,12 @@ def main(argv=None) -> int:
                   f"{np.median(st_ip):.2f} during the in-process walks")
         quiet = _quiet_rounds(rounds, ips, a.quiet_steal)
         if quiet is not None:
-            for label, sel in (("quiet host", quiet), ("busy host", ~quiet)):
+            q = f"{a.quiet_steal:g}"
+            for label, sel, where in (("quiet host", quiet, f"< {q} CPUs in the walk and in both of its baselines"),
+                                      ("busy host", ~quiet, f">= {q} CPUs in the walk or in one of its baselines")):
                 if sel.any():
-                    where = ("< {} CPUs in the walk and in both of its baselines" if label == "quiet host"
-                             else ">= {} CPUs in the walk or in one of its baselines").format(f"{a.quiet_steal:g}")
-                    print(f"{label:13s}: {int(sel.sum())} of {a.repeat} ROS walks (the hypervisor took "
-                          f"{where}): ratio median "
-                          f"{np.median(ratios[sel]):.3f} (range {ratios[sel].min():.3f}-{ratios[sel].max():.3f}), "
-                          f"p99 latency median {np.median(p99[sel]):.3f} ms (range {p99[sel].min():.3f}-"
-                          f"{p99[sel].max():.3f})")
+                    print(f"{label:13s}: {int(sel.sum())} of {a.repeat} ROS walks (the hypervisor took {where}): "
+                          f"ratio {_spread(ratios[sel])}, p99 latency {_spread(p99[sel])} ms")
     if a.compare_round_trip:
         rt = through_ros(a, policy, single=False, extra=("--no-slopes-ahead",))
         _print_cpu("CPU, round trip", rt)
